@@ -1,0 +1,128 @@
+"""One graph layer on an Argoverse-2-sized heterogeneous graph: HeteroHMP vs
+HeteroConv(GATv2Conv) vs HEATConv on ``to_homogeneous()``.
+
+Prints median forward and forward+backward milliseconds and the ratios
+HMP/GATv2 and HMP/HEAT, all measured in the same run::
+
+    python benchmarks/bench_layers.py --threads 2
+"""
+import argparse
+import statistics
+import time
+
+import torch
+from torch_geometric.data import HeteroData
+from torch_geometric.nn import GATv2Conv, HEATConv, HeteroConv
+
+from pyg_gorela.nn import HeteroHMP
+
+# (relation, number of edges): 12,600 edges over 8 relations on 1,200 lane
+# and 60 agent nodes, roughly an AV2 scene at 3 m spacing.
+RELATIONS = {
+    ("lane", "successor_1", "lane"): 1200,
+    ("lane", "successor_2", "lane"): 1200,
+    ("lane", "predecessor_1", "lane"): 1200,
+    ("lane", "left", "lane"): 800,
+    ("lane", "conflict", "lane"): 5200,
+    ("agent", "to_agent", "agent"): 2880,
+    ("agent", "to_lane", "lane"): 60,
+    ("lane", "to_agent", "agent"): 60,
+}
+NUM_NODES = {"lane": 1200, "agent": 60}
+
+
+def make_graph(channels: int, edge_dim: int, seed: int = 0) -> HeteroData:
+    gen = torch.Generator().manual_seed(seed)
+    data = HeteroData()
+    for node_type, num in NUM_NODES.items():
+        data[node_type].x = torch.randn(num, channels, generator=gen)
+    for (src, rel, dst), num in RELATIONS.items():
+        data[src, rel, dst].edge_index = torch.stack([
+            torch.randint(NUM_NODES[src], (num, ), generator=gen),
+            torch.randint(NUM_NODES[dst], (num, ), generator=gen),
+        ])
+        data[src, rel, dst].edge_attr = torch.randn(num, edge_dim,
+                                                    generator=gen)
+    return data
+
+
+def median_ms(step, warmup: int, repeats: int) -> float:
+    for _ in range(warmup):
+        step()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def measure(run, params, warmup, repeats):
+    def forward():
+        with torch.no_grad():
+            run()
+
+    def forward_backward():
+        out = run()
+        sum(o.sum() for o in out).backward()
+        for p in params:
+            p.grad = None
+
+    return (median_ms(forward, warmup, repeats),
+            median_ms(forward_backward, warmup, repeats))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--channels", type=int, default=128)
+    parser.add_argument("--edge-dim", type=int, default=128)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=30)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    data = make_graph(args.channels, args.edge_dim)
+    edge_types = list(RELATIONS)
+    c, d = args.channels, args.edge_dim
+
+    hmp = HeteroHMP(c, c, edge_types, edge_dim=d)
+    gat = HeteroConv({
+        e: GATv2Conv(c, c, edge_dim=d, add_self_loops=False)
+        for e in edge_types
+    }, aggr="max")
+    homo = data.to_homogeneous()
+    heat = HEATConv(c, c, num_node_types=len(NUM_NODES),
+                    num_edge_types=len(edge_types), edge_type_emb_dim=16,
+                    edge_dim=d, edge_attr_emb_dim=16, heads=1)
+
+    x_dict, ei_dict = data.x_dict, data.edge_index_dict
+    ea_dict = data.edge_attr_dict
+    rows = {
+        "HeteroHMP (exact)": measure(
+            lambda: hmp(x_dict, ei_dict, ea_dict).values(),
+            list(hmp.parameters()), args.warmup, args.repeats),
+        "HeteroConv(GATv2Conv)": measure(
+            lambda: gat(x_dict, ei_dict, edge_attr_dict=ea_dict).values(),
+            list(gat.parameters()), args.warmup, args.repeats),
+        "HEATConv (homogeneous)": measure(
+            lambda: [heat(homo.x, homo.edge_index, homo.node_type,
+                          homo.edge_type, homo.edge_attr)],
+            list(heat.parameters()), args.warmup, args.repeats),
+    }
+    num_edges = sum(RELATIONS.values())
+    print(f"graph: {sum(NUM_NODES.values())} nodes, {num_edges} edges, "
+          f"{len(RELATIONS)} relations, hidden {c}, edge_dim {d}, "
+          f"{args.threads} threads, median of {args.repeats}")
+    print(f"| layer | forward ms | forward+backward ms |")
+    print(f"|---|---:|---:|")
+    for name, (fwd, fwd_bwd) in rows.items():
+        print(f"| {name} | {fwd:.1f} | {fwd_bwd:.1f} |")
+    hmp_f, hmp_fb = rows["HeteroHMP (exact)"]
+    for peer in ("HeteroConv(GATv2Conv)", "HEATConv (homogeneous)"):
+        f, fb = rows[peer]
+        print(f"| HMP / {peer} | {hmp_f / f:.2f}x | {hmp_fb / fb:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()

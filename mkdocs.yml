@@ -1,0 +1,33 @@
+site_name: pyg-gorela
+site_description: Viewpoint-invariant heterogeneous GNNs (GoRela) on PyTorch Geometric
+repo_name: pyg-gorela
+theme:
+  name: material
+  features:
+    - content.code.copy
+markdown_extensions:
+  - admonition
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.superfences
+  - tables
+extra_javascript:
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            heading_level: 3
+            merge_init_into_class: true
+nav:
+  - Home: index.md
+  - Layers: layers.md
+  - Benchmarks: benchmarks.md
+  - API reference:
+      - pyg_gorela.nn: api/nn.md
+      - pyg_gorela.geometry: api/geometry.md

@@ -1,0 +1,95 @@
+"""Radius and nearest-neighbour queries by spatial hashing in numpy (float64, no torch-cluster/pyg-lib).
+
+Points are binned into square cells of side ``r``; a query only looks at the 3 x 3 cells around it, so the
+cost grows with the number of points and the number of returned pairs, never with their product.
+"""
+from __future__ import annotations
+
+from typing import Tuple
+
+import numpy as np
+
+
+def _expand_ranges(lo: np.ndarray, hi: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """For ranges ``[lo_i, hi_i)`` return (range index, position) of every element, vectorised."""
+    counts = hi - lo
+    total = int(counts.sum())
+    owner = np.repeat(np.arange(len(lo)), counts)
+    start = np.cumsum(counts) - counts
+    pos = np.arange(total) - np.repeat(start, counts) + np.repeat(lo, counts)
+    return owner, pos
+
+
+def radius_pairs(query: np.ndarray, points: np.ndarray, r: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All pairs ``(q, p)`` with ``|query[q] - points[p]| < r``.
+
+    Args:
+        query (np.ndarray): ``[Q, 2]`` float64.
+        points (np.ndarray): ``[P, 2]`` float64.
+        r (float): Radius (strict), > 0.
+
+    Returns:
+        ``(q_index [M], p_index [M], distance [M])``, sorted by ``q`` then ``p``.
+    """
+    query = np.asarray(query, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float64))
+    if len(query) == 0 or len(points) == 0:
+        return empty
+    if not r > 0:
+        raise ValueError(f"'r' must be > 0, got {r}")
+    lo = np.minimum(query.min(0), points.min(0))
+    cq = np.floor((query - lo) / r).astype(np.int64) + 1
+    cp = np.floor((points - lo) / r).astype(np.int64) + 1
+    ny = int(max(cq[:, 1].max(), cp[:, 1].max())) + 2
+    kp = cp[:, 0] * ny + cp[:, 1]
+    order = np.argsort(kp, kind="stable")
+    kp_sorted = kp[order]
+    kq = cq[:, 0] * ny + cq[:, 1]
+    offsets = (np.arange(-1, 2)[:, None] * ny + np.arange(-1, 2)[None, :]).reshape(-1)
+    keys = (kq[:, None] + offsets[None, :]).reshape(-1)                    # [Q * 9]
+    start = np.searchsorted(kp_sorted, keys, side="left")
+    stop = np.searchsorted(kp_sorted, keys, side="right")
+    owner, pos = _expand_ranges(start, stop)
+    qi = owner // len(offsets)
+    pi = order[pos]
+    d = np.linalg.norm(query[qi] - points[pi], axis=1)
+    keep = d < r
+    qi, pi, d = qi[keep], pi[keep], d[keep]
+    srt = np.lexsort((pi, qi))
+    return qi[srt], pi[srt], d[srt]
+
+
+def nearest(query: np.ndarray, points: np.ndarray, search_radius: float = 25.0,
+            chunk: int = 4096, exact: bool = True) -> Tuple[np.ndarray, np.ndarray]:
+    """Index and distance of the nearest point of ``points`` ``[P, 2]`` for each ``query`` ``[Q, 2]``.
+
+    Candidates come from :func:`radius_pairs` within ``search_radius``; the few queries with none
+    there fall back to an exact search over all points, in chunks of ``chunk`` queries (with
+    ``exact=False`` they get index ``-1`` and distance ``inf`` instead). Ties break towards the lower
+    point index.
+    """
+    query = np.asarray(query, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) == 0:
+        raise ValueError("'points' is empty: no nearest neighbour exists")
+    idx = np.full(len(query), -1, dtype=np.int64)
+    dist = np.full(len(query), np.inf)
+    if len(query) == 0:
+        return idx, dist
+    qi, pi, d = radius_pairs(query, points, search_radius)
+    if len(qi):
+        srt = np.lexsort((pi, d, qi))
+        qi, pi, d = qi[srt], pi[srt], d[srt]
+        first = np.ones(len(qi), dtype=bool)
+        first[1:] = qi[1:] != qi[:-1]
+        idx[qi[first]] = pi[first]
+        dist[qi[first]] = d[first]
+    missing = np.flatnonzero(idx < 0) if exact else np.zeros(0, dtype=np.int64)
+    for s in range(0, len(missing), chunk):
+        m = missing[s:s + chunk]
+        dd = np.linalg.norm(query[m, None, :] - points[None, :, :], axis=-1)
+        j = dd.argmin(1)
+        idx[m] = j
+        dist[m] = dd[np.arange(len(m)), j]
+    return idx, dist

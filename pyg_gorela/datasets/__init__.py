@@ -1,0 +1,4 @@
+"""Datasets of pyg-gorela."""
+from pyg_gorela.datasets.argoverse2 import Argoverse2
+
+__all__ = ["Argoverse2"]

@@ -1,0 +1,407 @@
+"""Argoverse 2 motion forecasting: readers into the containers and a PyG dataset over AV2's folder layout.
+
+Reading needs :mod:`pyarrow` only (the ``av2`` extra: ``pip install pyg-gorela[av2]``); the map JSON is read
+with the standard library. The ``av2`` package itself is never imported.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import os.path as osp
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from typing import Any, Callable, Dict, List, Optional, Tuple
+
+import numpy as np
+import torch
+from torch_geometric.data import Dataset, HeteroData
+
+from pyg_gorela.data.map import Crosswalk, Lane, MapElements
+from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
+
+log = logging.getLogger(__name__)
+
+#: AV2 ``TrackCategory`` values.
+TRACK_FRAGMENT, UNSCORED_TRACK, SCORED_TRACK, FOCAL_TRACK = 0, 1, 2, 3
+#: AV2 splits into 5 s of history (50 steps at 10 Hz) and 6 s of future (60 steps).
+AV2_NUM_HISTORY, AV2_NUM_FUTURE, AV2_DT = 50, 60, 0.1
+#: AV2's ``NUM_CENTERLINE_INTERP_PTS``: centerline points derived from lane boundaries.
+NUM_CENTERLINE_INTERP_PTS = 10
+
+_COLUMNS = ["track_id", "object_type", "object_category", "timestep", "position_x", "position_y",
+            "heading", "velocity_x", "velocity_y"]
+
+
+class ScenarioReadError(ValueError):
+    """An AV2 scenario or map file is missing, truncated or malformed."""
+
+
+def _require_pyarrow():
+    try:
+        import pyarrow.parquet as pq
+    except ImportError as e:  # pragma: no cover - exercised only without pyarrow
+        raise ImportError("Reading Argoverse 2 scenarios needs pyarrow, which is not installed. Install the "
+                          "extra with `pip install pyg-gorela[av2]` (or `pip install pyarrow`).") from e
+    return pq
+
+
+# --- map -----------------------------------------------------------------------------------------
+def _xy(points: Any, what: str, z: bool = False) -> np.ndarray:
+    try:
+        if z:
+            arr = np.array([[p["x"], p["y"], p.get("z", 0.0)] for p in points], dtype=np.float64)
+        else:
+            arr = np.array([[p["x"], p["y"]] for p in points], dtype=np.float64)
+    except (TypeError, KeyError, AttributeError) as e:
+        raise ScenarioReadError(f"{what}: expected a list of {{'x', 'y', 'z'}} points") from e
+    return arr.reshape(-1, 3 if z else 2)
+
+
+def _interp_arc(num: int, points: np.ndarray) -> np.ndarray:
+    """``num`` points equally spaced in arc length (what av2's ``interp_arc`` computes)."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return np.repeat(points[:1], num, axis=0)
+    t = np.linspace(0.0, s[-1], num)
+    return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], axis=1)
+
+
+def centerline_from_boundaries(left: np.ndarray, right: np.ndarray,
+                               num_points: int = NUM_CENTERLINE_INTERP_PTS) -> np.ndarray:
+    """The centerline the av2 API derives from two lane boundaries (``compute_midpoint_line``): both
+    boundaries resampled to ``num_points`` points equally spaced in arc length and averaged; a boundary of
+    a single point (cul-de-sac) is pivoted around, giving ``len(other)`` midpoints. Boundaries may be
+    ``[P, 2]`` or ``[P, 3]`` (av2 measures arc length in 3-D); returns ``[num_points, 2]``."""
+    if len(left) == 1 or len(right) == 1:
+        return ((left + right) / 2.0)[:, :2]
+    return ((_interp_arc(num_points, left) + _interp_arc(num_points, right)) / 2.0)[:, :2]
+
+
+def parse_av2_map(raw: Dict[str, Any], source: str = "map") -> Tuple[MapElements, int]:
+    """Turn a parsed AV2 map JSON into :class:`MapElements`.
+
+    Lanes without a ``centerline`` key get the centerline av2 derives from their boundaries
+    (:func:`centerline_from_boundaries`). Successor / predecessor / neighbour ids that name no lane of
+    this (cropped) map are dropped (the documented repair, :meth:`MapElements.drop_dangling_references`).
+    AV2 pedestrian crossings (two edges ``edge1``, ``edge2``) become the polygon ``edge1 + reversed(edge2)``.
+
+    Returns:
+        ``(map, num_dropped_references)``.
+    """
+    if not isinstance(raw, dict) or "lane_segments" not in raw:
+        raise ScenarioReadError(f"{source}: not an AV2 map (no 'lane_segments' key)")
+    lanes = []
+    for key, seg in raw["lane_segments"].items():
+        try:
+            lane_id = int(seg.get("id", key))
+            left = _xy(seg["left_lane_boundary"], f"{source}: lane {lane_id} left_lane_boundary")
+            right = _xy(seg["right_lane_boundary"], f"{source}: lane {lane_id} right_lane_boundary")
+            if "centerline" in seg:
+                center = _xy(seg["centerline"], f"{source}: lane {lane_id} centerline")
+            else:
+                if len(left) == 0 or len(right) == 0:
+                    raise ScenarioReadError(f"{source}: lane {lane_id} has no centerline and an empty boundary")
+                center = centerline_from_boundaries(
+                    _xy(seg["left_lane_boundary"], f"{source}: lane {lane_id}", z=True),
+                    _xy(seg["right_lane_boundary"], f"{source}: lane {lane_id}", z=True))
+            lanes.append(Lane(
+                id=lane_id, centerline=center, left_boundary=left if len(left) else None,
+                right_boundary=right if len(right) else None,
+                successors=list(seg.get("successors") or []), predecessors=list(seg.get("predecessors") or []),
+                left_neighbor=seg.get("left_neighbor_id"), right_neighbor=seg.get("right_neighbor_id"),
+                lane_type=str(seg.get("lane_type", "VEHICLE")),
+                left_mark=str(seg.get("left_lane_mark_type", "NONE")),
+                right_mark=str(seg.get("right_lane_mark_type", "NONE")),
+                is_intersection=bool(seg.get("is_intersection", False))))
+        except KeyError as e:
+            raise ScenarioReadError(f"{source}: lane segment {key} misses key {e}") from e
+    crosswalks = []
+    for key, pc in (raw.get("pedestrian_crossings") or {}).items():
+        try:
+            e1 = _xy(pc["edge1"], f"{source}: crosswalk {key} edge1")
+            e2 = _xy(pc["edge2"], f"{source}: crosswalk {key} edge2")
+        except KeyError as e:
+            raise ScenarioReadError(f"{source}: pedestrian crossing {key} misses key {e}") from e
+        crosswalks.append(Crosswalk(id=int(pc.get("id", key)), polygon=np.concatenate([e1, e2[::-1]])))
+    m, dropped = MapElements(lanes=lanes, crosswalks=crosswalks).drop_dangling_references()
+    return m, dropped
+
+
+def read_av2_map(path: str) -> MapElements:
+    """Read an AV2 ``log_map_archive_*.json`` into :class:`MapElements` (see :func:`parse_av2_map`)."""
+    try:
+        with open(path, "r") as f:
+            raw = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ScenarioReadError(f"could not read AV2 map '{path}': {e}") from e
+    return parse_av2_map(raw, source=path)[0]
+
+
+# --- tracks --------------------------------------------------------------------------------------
+def read_av2_tracks(path: str, num_history: int = AV2_NUM_HISTORY,
+                    num_future: int = AV2_NUM_FUTURE) -> Tuple[AgentTracks, Dict[str, Any]]:
+    """Read an AV2 ``scenario_*.parquet`` into :class:`AgentTracks`.
+
+    Timesteps ``0 .. num_history-1`` are the history (the last is t = 0), the next ``num_future`` the
+    future (absent in the test split: then ``future_position`` is :obj:`None`). A track's step is observed
+    where the file has a row for it. ``predict`` = focal or scored track; box sizes are the per-type
+    defaults of :obj:`pyg_gorela.data.DEFAULT_BOX_SIZE` (AV2 ships none). Tracks keep file order.
+
+    Returns:
+        ``(tracks, info)`` with ``info`` = ``{"scenario_id", "city", "focal_track_id"}``.
+
+    Raises:
+        ScenarioReadError: the file is missing, truncated, or lacks AV2's columns.
+    """
+    pq = _require_pyarrow()
+    try:
+        table = pq.read_table(path)
+    except Exception as e:  # pyarrow raises ArrowInvalid / OSError on truncated files
+        raise ScenarioReadError(f"could not read AV2 scenario parquet '{path}': {e}") from e
+    missing = [c for c in _COLUMNS if c not in table.column_names]
+    if missing:
+        raise ScenarioReadError(f"'{path}' is not an AV2 scenario: missing columns {missing}")
+    col = {c: table.column(c).to_numpy(zero_copy_only=False) for c in _COLUMNS}
+    meta = {}
+    for c in ("scenario_id", "city", "focal_track_id"):
+        if c in table.column_names and table.num_rows:
+            meta[c] = str(table.column(c)[0].as_py())
+    if table.num_rows == 0:
+        raise ScenarioReadError(f"'{path}' has no rows")
+    ids, first, inv = np.unique(col["track_id"].astype(str), return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")            # file order
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    a = rank[inv]
+    t = col["timestep"].astype(np.int64)
+    total = num_history + num_future
+    keep = (t >= 0) & (t < total)
+    a, t = a[keep], t[keep]
+    num_agents = len(ids)
+    pos = np.zeros((num_agents, total, 2))
+    yaw = np.zeros((num_agents, total))
+    vel = np.zeros((num_agents, total, 2))
+    seen = np.zeros((num_agents, total), dtype=bool)
+    pos[a, t, 0], pos[a, t, 1] = col["position_x"][keep], col["position_y"][keep]
+    yaw[a, t] = col["heading"][keep]
+    vel[a, t, 0], vel[a, t, 1] = col["velocity_x"][keep], col["velocity_y"][keep]
+    seen[a, t] = True
+    otype = np.full(num_agents, OBJECT_TYPES.index("unknown"), dtype=np.int64)
+    lookup = {name: i for i, name in enumerate(OBJECT_TYPES)}
+    first_row = first[order]
+    otype[:] = [lookup.get(str(o), lookup["unknown"]) for o in col["object_type"][first_row]]
+    category = col["object_category"][first_row].astype(np.int64)
+    track_ids = [str(i) for i in ids[order]]
+    focal = np.array([tid == meta.get("focal_track_id") for tid in track_ids]) | (category == FOCAL_TRACK)
+    has_future = bool(seen[:, num_history:].any())
+    tracks = AgentTracks(
+        track_ids=track_ids, object_type=otype,
+        history_position=pos[:, :num_history], history_yaw=yaw[:, :num_history],
+        history_velocity=vel[:, :num_history], history_observed=seen[:, :num_history],
+        size=default_box_size(otype), predict=focal | (category == SCORED_TRACK), history_dt=AV2_DT,
+        future_position=pos[:, num_history:] if has_future else None,
+        future_valid=seen[:, num_history:] if has_future else None, future_dt=AV2_DT, focal=focal)
+    return tracks, meta
+
+
+def scenario_paths(scenario_dir: str) -> Tuple[str, str]:
+    """``(parquet, map json)`` paths of an AV2 scenario folder ``<dir>/<id>/``."""
+    sid = osp.basename(osp.normpath(scenario_dir))
+    return (osp.join(scenario_dir, f"scenario_{sid}.parquet"),
+            osp.join(scenario_dir, f"log_map_archive_{sid}.json"))
+
+
+def read_av2_scenario(scenario_dir: str, num_history: int = AV2_NUM_HISTORY,
+                      num_future: int = AV2_NUM_FUTURE) -> Tuple[MapElements, AgentTracks, Dict[str, Any]]:
+    """Read an AV2 scenario folder (``scenario_<id>.parquet`` + ``log_map_archive_<id>.json``).
+
+    Returns:
+        ``(map, tracks, info)``; ``info`` holds ``scenario_id``, ``city`` and ``focal_track_id``.
+    """
+    parquet, map_json = scenario_paths(scenario_dir)
+    for p in (parquet, map_json):
+        if not osp.isfile(p):
+            raise ScenarioReadError(f"AV2 scenario folder '{scenario_dir}' has no file '{osp.basename(p)}'")
+    tracks, info = read_av2_tracks(parquet, num_history, num_future)
+    info.setdefault("scenario_id", osp.basename(osp.normpath(scenario_dir)))
+    return read_av2_map(map_json), tracks, info
+
+
+def build_av2_scene(scenario_dir: str, spacing: float = 3.0, **scene_kwargs: Any) -> HeteroData:
+    """Read an AV2 scenario folder and build its scene graph (lane graph + agents, scene frame)."""
+    from pyg_gorela.data.lane_graph import build_lane_graph
+    from pyg_gorela.data.scene_graph import build_scene_graph
+    m, tracks, info = read_av2_scenario(scenario_dir)
+    data = build_scene_graph(build_lane_graph(m, spacing=spacing), tracks, scenario_id=info["scenario_id"],
+                             **scene_kwargs)
+    data.city = info.get("city", "")
+    return data
+
+
+# --- dataset -------------------------------------------------------------------------------------
+class _Counter:
+    """Fallback progress report when tqdm (the ``progress`` extra) is not installed."""
+
+    def __init__(self, total: int, desc: str, enabled: bool) -> None:
+        self.total, self.desc, self.enabled, self.n = total, desc, enabled, 0
+        self.step = max(1, total // 20)
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        if self.enabled and (self.n % self.step == 0 or self.n == self.total):
+            print(f"{self.desc}: {self.n}/{self.total}", flush=True)
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:
+        return _Counter(total, desc, enabled)
+    return tqdm(total=total, desc=desc, disable=not enabled)
+
+
+def _process_one(args: Tuple[str, str, float, Dict[str, Any], Optional[Callable], Optional[Callable]]
+                 ) -> Tuple[str, Optional[str]]:
+    """Worker: build one scenario and save it atomically. Returns ``(scenario_id, error or None)``."""
+    scenario_dir, out_path, spacing, scene_kwargs, pre_filter, pre_transform = args
+    sid = osp.basename(osp.normpath(scenario_dir))
+    try:
+        data = build_av2_scene(scenario_dir, spacing=spacing, **scene_kwargs)
+        if pre_filter is not None and not pre_filter(data):
+            return sid, "rejected by pre_filter"
+        if pre_transform is not None:
+            data = pre_transform(data)
+        tmp = f"{out_path}.tmp{os.getpid()}"
+        torch.save(data, tmp)
+        os.replace(tmp, out_path)  # a crash never leaves a half-written file that looks processed
+        return sid, None
+    except Exception as e:  # noqa: BLE001 - every failure is reported, the others go on
+        return sid, f"{type(e).__name__}: {e}"
+
+
+class Argoverse2(Dataset):
+    r"""The `Argoverse 2 motion forecasting <https://www.argoverse.org/av2.html>`_ dataset as scene
+    graphs (:func:`pyg_gorela.data.build_scene_graph`), one processed file per scenario.
+
+    Expects AV2's layout: ``root/<split>/<scenario_id>/{scenario_<id>.parquet, log_map_archive_<id>.json}``.
+    Processed files go to ``root/processed/<split>/<scenario_id>.pt`` (or ``processed_dir``).
+    Processing runs in ``num_workers`` worker processes with a progress bar; scenarios already processed
+    are skipped, so an interrupted run resumes. A scenario that cannot be read or built is skipped and
+    listed, with the reason, in ``processed_dir/report.json`` (``{"skipped": {id: reason}}``); every other
+    scenario is processed. Skipped scenarios are not retried on later runs (delete the report to retry).
+
+    Args:
+        root (str): Folder holding the split folders.
+        split (str): ``"train"``, ``"val"``, ``"test"`` or any sub-folder name. (default: ``"train"``)
+        spacing (float, optional): Lane node spacing in metres. (default: :obj:`3.0`)
+        scene_kwargs (dict, optional): More arguments of :func:`~pyg_gorela.data.build_scene_graph`.
+        processed_dir (str, optional): Where to store processed files. (default: ``root/processed/split``)
+        num_workers (int, optional): Worker processes for processing; ``0`` processes in this process.
+            (default: ``min(8, os.cpu_count())``)
+        transform, pre_transform, pre_filter (callable, optional): As in
+            :class:`torch_geometric.data.Dataset` (``pre_*`` must be picklable when ``num_workers > 0``).
+        log (bool, optional): Show the progress bar and the skip summary. (default: :obj:`True`)
+    """
+
+    def __init__(self, root: str, split: str = "train", spacing: float = 3.0,
+                 scene_kwargs: Optional[Dict[str, Any]] = None, processed_dir: Optional[str] = None,
+                 num_workers: Optional[int] = None, transform: Optional[Callable] = None,
+                 pre_transform: Optional[Callable] = None, pre_filter: Optional[Callable] = None,
+                 log: bool = True) -> None:
+        _require_pyarrow()
+        self.split = split
+        self.spacing = float(spacing)
+        self.scene_kwargs = dict(scene_kwargs or {})
+        self._processed_dir = processed_dir
+        self.num_workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
+        split_dir = osp.join(osp.expanduser(root), split)
+        if not osp.isdir(split_dir):
+            raise FileNotFoundError(f"Argoverse2: no folder '{split_dir}'. Download AV2 motion forecasting "
+                                    f"(https://www.argoverse.org/av2.html) and pass the folder holding "
+                                    f"'{split}/<scenario_id>/' as 'root'.")
+        self._scenarios = sorted(d for d in os.listdir(split_dir) if osp.isdir(osp.join(split_dir, d)))
+        super().__init__(root, transform, pre_transform, pre_filter, log=log)
+        self._ids = [s for s in self._scenarios if s not in self.skipped]
+
+    @property
+    def raw_dir(self) -> str:
+        return osp.join(self.root, self.split)
+
+    @property
+    def processed_dir(self) -> str:
+        return self._processed_dir or osp.join(self.root, "processed", self.split)
+
+    @property
+    def raw_file_names(self) -> List[str]:
+        return self._scenarios
+
+    @property
+    def skipped(self) -> Dict[str, str]:
+        """Scenario id -> reason for the scenarios that could not be processed."""
+        path = osp.join(self.processed_dir, "report.json")
+        if not osp.isfile(path):
+            return {}
+        with open(path) as f:
+            return json.load(f).get("skipped", {})
+
+    @property
+    def processed_file_names(self) -> List[str]:
+        skipped = self.skipped
+        return [f"{s}.pt" for s in self._scenarios if s not in skipped]
+
+    def download(self) -> None:
+        raise RuntimeError(f"Argoverse2 cannot download AV2; place the '{self.split}' split under "
+                           f"'{self.root}' (https://www.argoverse.org/av2.html).")
+
+    def process(self) -> None:
+        os.makedirs(self.processed_dir, exist_ok=True)
+        skipped = self.skipped
+        todo = [s for s in self._scenarios
+                if s not in skipped and not osp.isfile(osp.join(self.processed_dir, f"{s}.pt"))]
+        jobs = [(osp.join(self.raw_dir, s), osp.join(self.processed_dir, f"{s}.pt"), self.spacing,
+                 self.scene_kwargs, self.pre_filter, self.pre_transform) for s in todo]
+        bar = _progress(len(jobs), f"Processing AV2 {self.split}", self.log)
+        errors: Dict[str, str] = {}
+        if self.num_workers > 0 and len(jobs) > 1:
+            with ProcessPoolExecutor(max_workers=min(self.num_workers, len(jobs))) as pool:
+                futures = {pool.submit(_process_one, job): job for job in jobs}
+                for fut in as_completed(futures):
+                    try:
+                        sid, err = fut.result()
+                    except Exception as e:  # noqa: BLE001 - a worker died (e.g. out of memory)
+                        sid, err = osp.basename(futures[fut][0]), f"worker failed: {type(e).__name__}: {e}"
+                    if err is not None:
+                        errors[sid] = err
+                    bar.update()
+        else:
+            for job in jobs:
+                sid, err = _process_one(job)
+                if err is not None:
+                    errors[sid] = err
+                bar.update()
+        bar.close()
+        skipped.update(errors)
+        with open(osp.join(self.processed_dir, "report.json"), "w") as f:
+            json.dump({"skipped": skipped}, f, indent=1, sort_keys=True)
+        if errors:
+            log.warning("Argoverse2: skipped %d of %d scenarios (see %s): %s", len(errors), len(jobs),
+                        osp.join(self.processed_dir, "report.json"),
+                        "; ".join(f"{k}: {v}" for k, v in sorted(errors.items())[:5]))
+
+    def len(self) -> int:
+        return len(self._ids)
+
+    def get(self, idx: int) -> HeteroData:
+        return torch.load(osp.join(self.processed_dir, f"{self._ids[idx]}.pt"), weights_only=False)
+
+    @property
+    def scenario_ids(self) -> List[str]:
+        """Ids of the scenarios this dataset serves, in index order."""
+        return list(self._ids)
+
+    def __repr__(self) -> str:
+        return f"{self.__class__.__name__}({len(self)}, split={self.split!r})"

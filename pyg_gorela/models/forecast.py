@@ -1,0 +1,101 @@
+r"""The output contract of every forecaster in :mod:`pyg_gorela.models`."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+__all__ = ['Forecast']
+
+
+@dataclass
+class Forecast:
+    r"""Multi-modal trajectories of the predicted agents of a (batched) scene.
+
+    Attributes:
+        trajectories (torch.Tensor): ``[P, K, T_f, 2]`` float, scene frame
+            (the map frame translated by ``-data.origin`` of the agent's
+            scene), future steps ``1..T_f`` (the current step is excluded).
+        probabilities (torch.Tensor): ``[P, K]``, each row sums to 1.
+        agent_index (torch.Tensor): ``[P]`` int64, indices into
+            ``data['agent']`` of the predicted agents, in order (usually
+            ``data['agent'].predict.nonzero()``).
+        batch (torch.Tensor, optional): ``[P]`` int64 scene of each predicted
+            agent within a batch (``data['agent'].batch[agent_index]``);
+            ``None`` for a single scene. (default: :obj:`None`)
+    """
+    trajectories: Tensor
+    probabilities: Tensor
+    agent_index: Tensor
+    batch: Optional[Tensor] = None
+
+    def __post_init__(self) -> None:
+        traj, prob = self.trajectories, self.probabilities
+        if traj.dim() != 4 or traj.size(-1) != 2:
+            raise ValueError(f"'trajectories' must have shape [P, K, T_f, 2] "
+                             f"(got {list(traj.shape)})")
+        P, K = traj.shape[:2]
+        if prob.shape != (P, K):
+            raise ValueError(f"'probabilities' must have shape [P, K] = "
+                             f"{[P, K]} (got {list(prob.shape)})")
+        if self.agent_index.shape != (P,) or self.agent_index.dtype != torch.long:
+            raise ValueError(f"'agent_index' must be an int64 tensor [P] = "
+                             f"{[P]} (got {self.agent_index.dtype} "
+                             f"{list(self.agent_index.shape)})")
+        if self.batch is not None and (self.batch.shape != (P,) or
+                                       self.batch.dtype != torch.long):
+            raise ValueError(f"'batch' must be an int64 tensor [P] = {[P]} "
+                             f"(got {self.batch.dtype} {list(self.batch.shape)})")
+
+    @property
+    def num_agents(self) -> int:
+        return self.trajectories.size(0)
+
+    @property
+    def num_modes(self) -> int:
+        return self.trajectories.size(1)
+
+    @property
+    def num_steps(self) -> int:
+        return self.trajectories.size(2)
+
+    def to_city(self, origin: Tensor) -> Tensor:
+        r"""Trajectories in the map (city) frame, ``[P, K, T_f, 2]`` float64.
+
+        Adds each agent's scene origin in ``float64`` (AV2 coordinates are
+        kilometres from the map origin; ``float32`` would lose centimetres).
+
+        Args:
+            origin (torch.Tensor): ``data.origin``, ``[B, 2]`` float64, one row
+                per scene, indexed by :attr:`batch` (row 0 for all agents when
+                :attr:`batch` is ``None``).
+        """
+        if origin.dim() != 2 or origin.size(-1) != 2:
+            raise ValueError(f"'origin' must have shape [B, 2] "
+                             f"(got {list(origin.shape)})")
+        batch = self.batch
+        if batch is None:
+            if origin.size(0) != 1:
+                raise ValueError(f"'origin' has {origin.size(0)} rows but the "
+                                 f"forecast has no 'batch' vector (one scene)")
+            batch = torch.zeros(self.num_agents, dtype=torch.long,
+                                device=origin.device)
+        elif self.num_agents and int(batch.max()) >= origin.size(0):
+            raise ValueError(f"'origin' has {origin.size(0)} rows but 'batch' "
+                             f"refers to scene {int(batch.max())}")
+        shift = origin.to(torch.float64)[batch.to(origin.device)]
+        traj = self.trajectories.to(origin.device, torch.float64)
+        return traj + shift[:, None, None, :]
+
+    def to(self, device: torch.device | str) -> 'Forecast':
+        r"""A copy with every tensor on ``device``."""
+        return Forecast(self.trajectories.to(device),
+                        self.probabilities.to(device),
+                        self.agent_index.to(device),
+                        None if self.batch is None else self.batch.to(device))
+
+    def __repr__(self) -> str:
+        return (f'{self.__class__.__name__}(agents={self.num_agents}, '
+                f'modes={self.num_modes}, steps={self.num_steps})')

@@ -1,0 +1,103 @@
+"""PairPose edge embeddings for every relation of a heterogeneous graph."""
+from typing import Dict, List, Optional
+
+import torch
+from torch import Tensor
+from torch.nn import Module, ModuleDict
+from torch_geometric.typing import EdgeType, NodeType
+
+from pyg_gorela.nn.pair_pose import FreqMode, PairPose, pair_pose_features
+from pyg_gorela.nn.validation import check_edge_index, check_poses
+
+
+class HeteroPairPose(Module):
+    r"""Computes :class:`PairPose` embeddings
+    :math:`\mathbf{e}_{i \to j} = \mathrm{MLP}(\mathbf{g}_{i \to j})` for
+    every relation of a heterogeneous graph, ready to be passed as
+    ``edge_attr_dict`` to :class:`~pyg_gorela.nn.HeteroHMP` (or to a
+    :class:`torch_geometric.nn.HeteroConv`).
+
+    With ``shared=True`` one MLP serves all relations and runs once over the
+    concatenated edges (the edge class enters through the relation-specific
+    weights of the message layer); with ``shared=False`` each relation has
+    its own MLP.
+
+    Args:
+        out_channels (int): Width of the edge embeddings.
+        edge_types (list): Relations ``(src, rel, dst)``.
+        num_freqs (int, optional): Distance frequencies. (default: :obj:`16`)
+        hidden_channels (int, optional): MLP hidden width; :obj:`None` uses
+            ``out_channels``. (default: :obj:`None`)
+        num_layers (int, optional): MLP depth. (default: :obj:`2`)
+        freq_mode (str, optional): See
+            :func:`~pyg_gorela.nn.pair_pose_frequencies`.
+            (default: :obj:`"inverse"`)
+        shared (bool, optional): One MLP for all relations.
+            (default: :obj:`True`)
+
+    Shapes:
+        - **input:** ``pose_dict`` ``{type: (|V_t|, 3)}``, ``edge_index_dict``
+          ``{rel: (2, |E_r|)}``
+        - **output:** ``{rel: (|E_r|, F_out)}`` for every relation present
+    """
+    def __init__(self, out_channels: int, edge_types: List[EdgeType],
+                 num_freqs: int = 16, hidden_channels: Optional[int] = None,
+                 num_layers: int = 2, freq_mode: FreqMode = "inverse",
+                 shared: bool = True):
+        super().__init__()
+        self.out_channels = out_channels
+        self.edge_types = [tuple(e) for e in edge_types]
+        self.shared = shared
+
+        def make() -> PairPose:
+            return PairPose(out_channels, num_freqs, hidden_channels,
+                            num_layers, freq_mode)
+
+        if shared:
+            self.encoder = make()
+        else:
+            self.encoders = ModuleDict(
+                {"__".join(e): make()
+                 for e in self.edge_types})
+
+    def reset_parameters(self):
+        for module in self.children():
+            module.reset_parameters()
+
+    def features(self, pose_dict: Dict[NodeType, Tensor],
+                 edge_type: EdgeType, edge_index: Tensor) -> Tensor:
+        r"""The raw invariant features :math:`\mathbf{g}` of one relation."""
+        src, _, dst = edge_type
+        for node_type in (src, dst):
+            if node_type not in pose_dict:
+                raise ValueError(f"pose_dict has no poses for node type "
+                                 f"'{node_type}' of relation {edge_type}")
+            check_poses(pose_dict[node_type], f"pose_dict['{node_type}']")
+        check_edge_index(edge_index, pose_dict[src].size(0),
+                         pose_dict[dst].size(0),
+                         f"edge_index_dict[{edge_type}]")
+        encoder = self.encoder if self.shared else self.encoders["__".join(
+            edge_type)]
+        return pair_pose_features(pose_dict[src].index_select(
+            0, edge_index[0]), pose_dict[dst].index_select(0, edge_index[1]),
+                                  encoder.num_freqs, encoder.freq_mode)
+
+    def forward(self, pose_dict: Dict[NodeType, Tensor],
+                edge_index_dict: Dict[EdgeType, Tensor]
+                ) -> Dict[EdgeType, Tensor]:
+        present = [e for e in self.edge_types if e in edge_index_dict]
+        feats = [self.features(pose_dict, e, edge_index_dict[e])
+                 for e in present]
+        if self.shared:
+            if not present:
+                return {}
+            out = self.encoder.mlp(torch.cat(feats))
+            return dict(zip(present, out.split([f.size(0) for f in feats])))
+        return {
+            e: self.encoders["__".join(e)].mlp(f)
+            for e, f in zip(present, feats)
+        }
+
+    def __repr__(self) -> str:
+        return (f"{self.__class__.__name__}({self.out_channels}, "
+                f"num_relations={len(self.edge_types)}, shared={self.shared})")

@@ -1,0 +1,65 @@
+"""Input checks shared by the layers: clear errors instead of silent NaNs."""
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+
+def check_poses(pose: Tensor, name: str = "pose") -> None:
+    r"""Raises if ``pose`` is not a finite floating ``[N, 3]`` tensor."""
+    if not isinstance(pose, Tensor):
+        raise TypeError(f"{name} must be a tensor, got {type(pose).__name__}")
+    if pose.dim() != 2 or pose.size(-1) != 3:
+        raise ValueError(f"{name} must have shape [N, 3] (x, y, yaw), got "
+                         f"{list(pose.shape)}")
+    if not pose.is_floating_point():
+        raise TypeError(f"{name} must be a floating tensor, got {pose.dtype}")
+    if not bool(torch.isfinite(pose).all()):
+        bad = int((~torch.isfinite(pose)).any(dim=-1).sum())
+        raise ValueError(f"{name} holds {bad} non-finite (NaN or inf) poses")
+
+
+def check_edge_index(edge_index: Tensor, num_src: int, num_dst: int,
+                     name: str = "edge_index") -> None:
+    r"""Raises if ``edge_index`` is not a ``[2, E]`` integer tensor whose
+    sources lie in ``[0, num_src)`` and targets in ``[0, num_dst)``."""
+    if not isinstance(edge_index, Tensor):
+        raise TypeError(f"{name} must be a tensor, got "
+                        f"{type(edge_index).__name__}")
+    if edge_index.dim() != 2 or edge_index.size(0) != 2:
+        raise ValueError(f"{name} must have shape [2, E], got "
+                         f"{list(edge_index.shape)}")
+    if edge_index.dtype not in (torch.long, torch.int32):
+        raise TypeError(f"{name} must be int64 or int32, got "
+                        f"{edge_index.dtype}")
+    if edge_index.numel() == 0:
+        return
+    lo = edge_index.amin(dim=1)
+    hi = edge_index.amax(dim=1)
+    if int(lo.min()) < 0:
+        raise IndexError(f"{name} holds negative node indices")
+    if int(hi[0]) >= num_src:
+        raise IndexError(f"{name} source index {int(hi[0])} is out of range "
+                         f"for {num_src} source nodes")
+    if int(hi[1]) >= num_dst:
+        raise IndexError(f"{name} target index {int(hi[1])} is out of range "
+                         f"for {num_dst} target nodes")
+
+
+def check_edge_attr(edge_attr: Optional[Tensor], num_edges: int,
+                    edge_dim: Optional[int], name: str = "edge_attr") -> None:
+    r"""Raises if ``edge_attr`` does not match ``[num_edges, edge_dim]``."""
+    if edge_dim is None:
+        if edge_attr is not None:
+            raise ValueError(f"{name} was given but the layer was built with "
+                             f"edge_dim=None")
+        return
+    if edge_attr is None:
+        raise ValueError(f"{name} is required (the layer was built with "
+                         f"edge_dim={edge_dim})")
+    if edge_attr.dim() != 2 or edge_attr.size(1) != edge_dim:
+        raise ValueError(f"{name} must have shape [E, {edge_dim}], got "
+                         f"{list(edge_attr.shape)}")
+    if edge_attr.size(0) != num_edges:
+        raise ValueError(f"{name} has {edge_attr.size(0)} rows but there are "
+                         f"{num_edges} edges")

@@ -1,0 +1,704 @@
+r"""Vectorised reactive highway traffic: IDM car following and MOBIL lane changes on :class:`HighwayMap` s.
+
+Every vehicle lives in the curvilinear frame of its road: arc length ``s`` along the road's reference,
+lateral offset ``d``, speed ``v`` along its path. One step (``dt = 0.1`` s) for all vehicles of all maps:
+
+1. *Leaders.* Each vehicle is an entry ``(lane slot, s)``; a vehicle changing lanes is an entry in both
+   lanes, and vehicles near a road's ends are copied into the predecessor / successor lane slot, shifted by
+   the road length. One sort of all entries by ``lane * K + s`` then answers every "who is ahead / behind
+   me in lane l" query with :func:`numpy.searchsorted`.
+2. *IDM* (Treiber et al. 2000) with per-driver desired speed, time headway, minimum gap, acceleration and
+   comfortable deceleration. Slots that end (acceleration lanes) act as a standing obstacle at their end.
+   Cooperative drivers also follow a merging vehicle in the acceleration lane beside them, gently.
+3. *MOBIL* (Kesting et al. 2007) with politeness, threshold and a keep-right bias, evaluated for left
+   changes on even steps and right changes on odd steps (two vehicles never claim one gap from both sides).
+   Lane changes are *mandatory* when the current slot does not lead where the driver's route goes (the
+   ramp or branch it chose, or the end of an acceleration lane): then only the safety criterion applies.
+   A started change is a smooth quintic lateral motion over the driver's 2.5-6 s (slower when crawling).
+4. Ballistic integration, road transitions (a slot has at most one successor), removal at the map's exits,
+   and Poisson arrivals at every entry slot when there is room.
+
+All random numbers are counter-based (:mod:`pyg_gorela.sim.random`), keyed by the map's key, the vehicle
+and the step, so a map's traffic does not depend on which other maps it is simulated with.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from pyg_gorela.data.tracks import OBJECT_TYPES
+from pyg_gorela.sim.highway_map import HighwayMap
+from pyg_gorela.sim.random import uniform
+
+_KEY = 1.0e5          # lane stride of the sort key; |s| of any entry stays far below it
+_KOFF = 2.0e4         # s offset so that copies with negative s keep their lane's key range
+_FREE = 1.0e4         # gap used when nobody is ahead
+
+VEHICLE = OBJECT_TYPES.index("vehicle")
+BUS = OBJECT_TYPES.index("bus")
+MOTORCYCLIST = OBJECT_TYPES.index("motorcyclist")
+
+# Random streams: one integer per purpose so no two draws coincide.
+_S_TYPE, _S_PARAM, _S_ROUTE, _S_LC, _S_SPAWN, _S_INIT, _S_COOL = range(1, 8)
+
+
+@dataclass
+class TrafficConfig:
+    r"""Parameters of the traffic model. Ranges ``(low, high)`` are sampled per map or per driver.
+
+    Args:
+        dt (float): Simulation step in seconds. (default: ``0.1``)
+        flow (tuple[float, float]): Arrivals per second and entry lane of the main road, per map.
+            (default: ``(0.12, 0.35)``)
+        ramp_flow (tuple[float, float]): Arrivals per second on an on-ramp, per map. (default: ``(0.08, 0.25)``)
+        exit_probability (tuple[float, float]): Chance that a driver takes a given off-ramp, per map.
+            (default: ``(0.15, 0.45)``)
+        fork_probability (tuple[float, float]): Chance that a driver takes a fork's right branch, per map.
+            (default: ``(0.3, 0.7)``)
+        type_mix (tuple[float, float, float]): Fractions of trucks/buses, motorcycles and vans among
+            arrivals; the rest are cars. (default: ``(0.1, 0.05, 0.1)``)
+        lane_change_rate (float): Per-evaluation chance (evaluations every 0.2 s per direction) of starting
+            a beneficial discretionary change: the timing of lane changes is random. (default: ``0.3``)
+        max_speed (float): Physical speed cap in m/s. (default: ``45.0``)
+        max_decel (float): Physical braking cap in m/s^2. (default: ``8.0``)
+    """
+    dt: float = 0.1
+    flow: Tuple[float, float] = (0.12, 0.35)
+    ramp_flow: Tuple[float, float] = (0.08, 0.25)
+    exit_probability: Tuple[float, float] = (0.15, 0.45)
+    fork_probability: Tuple[float, float] = (0.3, 0.7)
+    type_mix: Tuple[float, float, float] = (0.1, 0.05, 0.1)
+    lane_change_rate: float = 0.3
+    max_speed: float = 45.0
+    max_decel: float = 8.0
+
+    def validate(self) -> None:
+        """Raise :class:`ValueError` naming the first invalid parameter."""
+        if not (math.isfinite(self.dt) and 0 < self.dt <= 0.5):
+            raise ValueError(f"'dt' must be in (0, 0.5] seconds, got {self.dt}")
+        for name in ("flow", "ramp_flow", "exit_probability", "fork_probability"):
+            lo, hi = getattr(self, name)
+            if not (0 <= lo <= hi) or (name.endswith("probability") and hi > 1):
+                raise ValueError(f"'{name}' must be a range 0 <= low <= high"
+                                 f"{' <= 1' if name.endswith('probability') else ''}, got {getattr(self, name)}")
+        if len(self.type_mix) != 3 or min(self.type_mix) < 0 or sum(self.type_mix) > 1:
+            raise ValueError(f"'type_mix' must be 3 fractions >= 0 summing to <= 1, got {self.type_mix}")
+        if not 0 < self.lane_change_rate <= 1:
+            raise ValueError(f"'lane_change_rate' must be in (0, 1], got {self.lane_change_rate}")
+        for name in ("max_speed", "max_decel"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"'{name}' must be > 0, got {getattr(self, name)}")
+
+
+def _quintic(t: np.ndarray) -> np.ndarray:
+    return t * t * t * (10.0 + t * (-15.0 + 6.0 * t))
+
+
+def _quintic_rate(t: np.ndarray) -> np.ndarray:
+    return 30.0 * t * t * (1.0 - t) ** 2
+
+
+class Network:
+    r"""The roads and lane slots of several maps compiled into flat arrays (global ids)."""
+
+    def __init__(self, maps: Sequence[HighwayMap]):
+        road_rows, ls_rows = [], []
+        xy, heading, kappa = [], [], []
+        sample_off = 0
+        self.map_road_base = []
+        self.map_ls_base = []
+        for m, hmap in enumerate(maps):
+            road_base = len(road_rows)
+            self.map_road_base.append(road_base)
+            self.map_ls_base.append(len(ls_rows))
+            slot_base = {}
+            n = len(ls_rows)
+            for road in hmap.roads:
+                slot_base[road.id] = n
+                n += road.num_slots
+            kind_code = {"main": 0, "on_ramp": 1, "off_ramp": 2, "branch": 3}
+            for road in hmap.roads:
+                g = road_base + road.id
+                road_rows.append((m, road.length, road.width, road.speed_limit, kind_code[road.kind],
+                                  sample_off, len(road.ref.xy), road.ref.ds, road.id))
+                xy.append(road.ref.xy)
+                heading.append(road.ref.heading)
+                kappa.append(road.ref.curvature)
+                sample_off += len(road.ref.xy)
+                for k in range(road.num_slots):
+                    succ = -1
+                    if road.succ_road[k] >= 0:
+                        succ = slot_base[int(road.succ_road[k])] + int(road.succ_slot[k])
+                    ls_rows.append((g, k, float(road.slot_center(k)), road.slot_start[k], road.slot_end[k], succ,
+                                    slot_base[road.id] + k - 1 if k > 0 else -1,
+                                    slot_base[road.id] + k + 1 if k + 1 < road.num_slots else -1))
+        r = np.array(road_rows, dtype=np.float64)
+        self.road_map = r[:, 0].astype(np.int64)
+        self.road_len = r[:, 1]
+        self.road_width = r[:, 2]
+        self.road_vlim = r[:, 3]
+        self.road_kind = r[:, 4].astype(np.int64)
+        self.road_off = r[:, 5].astype(np.int64)
+        self.road_nsamp = r[:, 6].astype(np.int64)
+        self.road_ds = r[:, 7]
+        self.road_local = r[:, 8].astype(np.int64)
+        self.ref_xy = np.concatenate(xy)
+        self.ref_heading = np.concatenate(heading)
+        self.ref_kappa = np.concatenate(kappa)
+        ls = np.array(ls_rows, dtype=np.float64)
+        self.ls_road = ls[:, 0].astype(np.int64)
+        self.ls_k = ls[:, 1].astype(np.int64)
+        self.ls_center = ls[:, 2]
+        self.ls_start = ls[:, 3]
+        self.ls_end = ls[:, 4]
+        self.ls_succ = ls[:, 5].astype(np.int64)
+        self.ls_left = ls[:, 6].astype(np.int64)
+        self.ls_right = ls[:, 7].astype(np.int64)
+        L = len(self.ls_road)
+        self.ls_pred = np.full(L, -1, dtype=np.int64)
+        has = self.ls_succ >= 0
+        self.ls_pred[self.ls_succ[has]] = np.nonzero(has)[0]
+        road_end = self.road_len[self.ls_road]
+        self.ls_dead_end = self.ls_end < road_end - 1e-6
+        self.ls_terminal = (~self.ls_dead_end) & (self.ls_succ < 0)
+        self.ls_succ_road = np.where(has, self.ls_road[np.maximum(self.ls_succ, 0)], -1)
+        # Diverging roads: two distinct successor roads. Option 1 is the ramp / right branch.
+        R = len(self.road_len)
+        self.road_opt = np.full((R, 2), -1, dtype=np.int64)
+        for g in range(R):
+            succ = np.unique(self.ls_succ_road[(self.ls_road == g) & has & ~self.ls_dead_end])
+            if len(succ) == 2:
+                kinds = self.road_kind[succ]
+                # the off-ramp, or the branch taking the higher slots, is option 1
+                hi_slot = [self.ls_k[(self.ls_road == g) & (self.ls_succ_road == s_)].max() for s_ in succ]
+                order = np.argsort(np.where(kinds == 2, 10, 0) + np.array(hi_slot))
+                self.road_opt[g] = succ[order]
+        # ok[l, c]: slot l leads where choice c (0: stay, 1: ramp/right branch) goes.
+        opt = self.road_opt[self.ls_road]
+        diverging = opt[:, 0] >= 0
+        self.ls_ok = np.zeros((L, 2), dtype=bool)
+        for c in range(2):
+            self.ls_ok[:, c] = ~self.ls_dead_end & (~diverging | (self.ls_succ_road == opt[:, c]))
+        # Mandatory direction: toward the nearest ok slot of the same road (-1 left, +1 right, 0 ok).
+        self.ls_mand = np.zeros((L, 2), dtype=np.int64)
+        for l in range(L):
+            same = np.nonzero(self.ls_road == self.ls_road[l])[0]
+            for c in range(2):
+                if self.ls_ok[l, c]:
+                    continue
+                good = same[self.ls_ok[same, c]]
+                if len(good):
+                    dk = self.ls_k[good] - self.ls_k[l]
+                    self.ls_mand[l, c] = int(np.sign(dk[np.argmin(np.abs(dk) + 0.1 * (dk < 0))]))
+        # Where a change between l and its left/right neighbour must be finished by.
+        self.ls_lc_end = np.zeros((L, 2))
+        for side, nb in enumerate((self.ls_left, self.ls_right)):
+            ok = nb >= 0
+            other = np.maximum(nb, 0)
+            end = np.minimum(self.ls_end, self.ls_end[other])
+            both_through = (~self.ls_dead_end) & (~self.ls_dead_end[other])
+            same_next = self.ls_succ_road == self.ls_succ_road[other]
+            end = np.where(both_through & same_next, np.inf, end)
+            self.ls_lc_end[:, side] = np.where(ok, end, -np.inf)
+        self.entries = np.nonzero((self.ls_pred < 0) & (self.ls_start <= 0)
+                                  & np.isin(self.road_kind[self.ls_road], (0, 1))
+                                  & (self.road_local[self.ls_road] == self._first_main_or_ramp()))[0]
+
+    def _first_main_or_ramp(self) -> np.ndarray:
+        """Local road id per lane slot of roads vehicles may enter on: the first main road (local id 0)
+        and every on-ramp (its own id)."""
+        road = self.ls_road
+        return np.where(self.road_kind[road] == 1, self.road_local[road], 0)
+
+    def curvature(self, road: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Reference curvature ``[V]`` at ``(road, s)`` (nearest sample below)."""
+        i = np.clip((s / self.road_ds[road]).astype(np.int64), 0, self.road_nsamp[road] - 1)
+        return self.ref_kappa[self.road_off[road] + i]
+
+    def sample(self, road: np.ndarray, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Reference point ``[V, 2]``, heading ``[V]``, curvature ``[V]`` and sample index at ``(road, s)``."""
+        t = np.clip(s / self.road_ds[road], 0.0, self.road_nsamp[road] - 1.0)
+        i = np.minimum(t.astype(np.int64), self.road_nsamp[road] - 2)
+        f = t - i
+        j = self.road_off[road] + i
+        p = self.ref_xy[j] * (1 - f)[:, None] + self.ref_xy[j + 1] * f[:, None]
+        th = self.ref_heading[j] * (1 - f) + self.ref_heading[j + 1] * f
+        return p, th, self.ref_kappa[j], j
+
+
+_STATE = ("map", "uid", "type", "length", "width", "road", "ls", "s", "d", "v", "a", "v0", "T", "s0", "amax",
+          "b", "p", "dath", "bias", "lc_T", "coop", "changing", "lc_to", "lc_tau", "d0", "d1", "cool",
+          "mand_lc", "spawn_step")
+
+
+class TrafficSimulator:
+    r"""Simulates the traffic of several maps at once, vectorised over all their vehicles.
+
+    Args:
+        maps (list[HighwayMap]): The maps.
+        keys (list[int]): One integer key per map (its traffic's random seed).
+        config (TrafficConfig, optional): Model parameters. (default: :obj:`TrafficConfig()`)
+    """
+
+    def __init__(self, maps: Sequence[HighwayMap], keys: Sequence[int], config: Optional[TrafficConfig] = None):
+        if len(maps) != len(keys):
+            raise ValueError(f"'keys' must have one key per map, got {len(keys)} keys for {len(maps)} maps")
+        self.cfg = config or TrafficConfig()
+        self.cfg.validate()
+        self.maps = list(maps)
+        self.net = Network(self.maps)
+        self.keys = np.array([int(k) % (2 ** 63) for k in keys], dtype=np.int64)
+        self.step_index = 0
+        net, cfg = self.net, self.cfg
+        M = len(maps)
+        lo, hi = cfg.flow
+        u = uniform(self.keys, 0, _S_SPAWN)
+        map_flow = lo + (hi - lo) * u
+        lo, hi = cfg.ramp_flow
+        map_ramp_flow = lo + (hi - lo) * uniform(self.keys, 1, _S_SPAWN)
+        ent_map = net.road_map[net.ls_road[net.entries]]
+        self.entry_rate = np.where(net.road_kind[net.ls_road[net.entries]] == 1,
+                                   map_ramp_flow[ent_map], map_flow[ent_map])
+        self.entry_local = net.entries - np.asarray(net.map_ls_base)[ent_map]
+        # Route probabilities per diverging road.
+        lo, hi = cfg.exit_probability
+        p_exit = lo + (hi - lo) * uniform(self.keys[net.road_map], net.road_local, 2, _S_ROUTE)
+        lo, hi = cfg.fork_probability
+        p_fork = lo + (hi - lo) * uniform(self.keys[net.road_map], net.road_local, 3, _S_ROUTE)
+        opt1 = np.maximum(net.road_opt[:, 1], 0)
+        self.road_p = np.where(net.road_opt[:, 1] < 0, 0.0, np.where(net.road_kind[opt1] == 2, p_exit, p_fork))
+        self.events: List[Tuple[int, int, int, int, int]] = []  # (step, map, uid, kind, value)
+        self._init_vehicles(map_flow, map_ramp_flow)
+
+    # ------------------------------------------------------------------------------------ drivers
+    def _new_drivers(self, map_idx: np.ndarray, uid: np.ndarray, vlim: np.ndarray) -> Dict[str, np.ndarray]:
+        cfg = self.cfg
+        # all 14 draws of a driver in one call: column i is draw i
+        draws = uniform(self.keys[map_idx][:, None], uid[:, None], np.arange(14)[None, :], _S_PARAM)
+
+        def u(i: int) -> np.ndarray:
+            return draws[:, i]
+
+        ut = u(0)
+        f_truck, f_moto, f_van = cfg.type_mix
+        truck = ut < f_truck
+        moto = (ut >= f_truck) & (ut < f_truck + f_moto)
+        van = (ut >= f_truck + f_moto) & (ut < f_truck + f_moto + f_van)
+        typ = np.where(truck, BUS, np.where(moto, MOTORCYCLIST, VEHICLE))
+        length = np.where(truck, 10.0 + 6.0 * u(1), np.where(moto, 2.0 + 0.3 * u(1),
+                          np.where(van, 5.0 + 0.6 * u(1), 4.2 + 0.7 * u(1))))
+        width = np.where(truck, 2.5 + 0.1 * u(2), np.where(moto, 0.8 + 0.1 * u(2),
+                         np.where(van, 2.0 + 0.1 * u(2), 1.75 + 0.25 * u(2))))
+        vfac = 0.85 + 0.35 * u(3)
+        v0 = np.where(truck, np.minimum(vlim * vfac, 23.0 + 3.0 * u(4)), vlim * np.where(moto, vfac + 0.1, vfac))
+        return dict(
+            type=typ, length=length, width=width, v0=v0,
+            T=np.where(truck, 1.5 + 0.6 * u(5), np.where(moto, 0.8 + 0.6 * u(5), 1.0 + 0.8 * u(5))),
+            s0=np.where(truck, 2.5 + 1.0 * u(6), 1.5 + 1.5 * u(6)),
+            amax=np.where(truck, 0.7 + 0.5 * u(7), np.where(moto, 2.0 + 1.0 * u(7), 1.0 + 1.0 * u(7))),
+            b=np.where(truck, 1.5 + 0.5 * u(8), 1.5 + 1.0 * u(8)),
+            p=np.where(truck, 0.3 + 0.5 * u(9), 0.6 * u(9)),
+            dath=0.1 + 0.2 * u(10),
+            bias=np.where(truck, 0.3 + 0.3 * u(11), 0.05 + 0.3 * u(11)),
+            lc_T=np.where(truck, 4.5 + 1.5 * u(12), np.where(moto, 2.5 + 1.5 * u(12), 3.0 + 2.0 * u(12))),
+            coop=u(13) < 0.6,
+        )
+
+    def _add(self, cols: Dict[str, np.ndarray]) -> None:
+        n = len(cols["uid"])
+        full = dict(a=np.zeros(n), changing=np.zeros(n, bool), lc_to=np.full(n, -1, np.int64),
+                    lc_tau=np.zeros(n), d0=cols["d"].copy(), d1=cols["d"].copy(), cool=np.zeros(n),
+                    mand_lc=np.zeros(n, bool), spawn_step=np.full(n, self.step_index, np.int64))
+        full.update(cols)
+        if not hasattr(self, "uid"):
+            for k in _STATE:
+                setattr(self, k, np.asarray(full[k]))
+        else:
+            for k in _STATE:
+                setattr(self, k, np.concatenate([getattr(self, k), np.asarray(full[k]).astype(getattr(self, k).dtype)]))
+
+    def _keep(self, mask: np.ndarray) -> None:
+        for k in _STATE:
+            setattr(self, k, getattr(self, k)[mask])
+
+    def _init_vehicles(self, map_flow: np.ndarray, map_ramp_flow: np.ndarray) -> None:
+        """Poisson-spaced vehicles on every slot, at 90 % of the speed limit, ids ``0..`` per map."""
+        net = self.net
+        rows = []
+        for l in range(len(net.ls_road)):
+            g = net.ls_road[l]
+            m = net.road_map[g]
+            if net.road_kind[g] == 2 or net.ls_dead_end[l]:
+                continue
+            v = 0.9 * net.road_vlim[g]
+            q = map_ramp_flow[m] if net.road_kind[g] == 1 else map_flow[m]
+            mean_gap = v / max(q, 1e-3)
+            count = int(net.ls_end[l] / 20.0) + 1
+            j = np.arange(count)
+            min_gap = 15.0 + 1.2 * v
+            gaps = min_gap + np.maximum(-np.log1p(-uniform(self.keys[m], l, j, _S_INIT)) * mean_gap - min_gap, 0.0)
+            s = net.ls_start[l] + 10.0 + np.cumsum(gaps) - gaps[0] * uniform(self.keys[m], l, -1, _S_INIT)
+            s = s[s < net.ls_end[l] - 20.0]
+            rows.append((np.full(len(s), m), np.full(len(s), l), s, np.full(len(s), v)))
+        if rows:
+            m = np.concatenate([r[0] for r in rows]).astype(np.int64)
+            l = np.concatenate([r[1] for r in rows]).astype(np.int64)
+            s = np.concatenate([r[2] for r in rows])
+            v = np.concatenate([r[3] for r in rows])
+        else:
+            m = l = np.zeros(0, np.int64)
+            s = v = np.zeros(0)
+        # ids 0.. within each map, in slot order
+        order = np.lexsort((s, l, m))
+        m, l, s, v = m[order], l[order], s[order], v[order]
+        first = np.searchsorted(m, m)
+        uid = np.arange(len(m)) - first
+        g = net.ls_road[l]
+        drv = self._new_drivers(m, uid, net.road_vlim[g])
+        v = np.minimum(v, drv["v0"])
+        self._add(dict(map=m, uid=uid.astype(np.int64), road=g, ls=l, s=s, d=net.ls_center[l], v=v, **drv))
+        # Pull back initial vehicles that would overlap with their predecessor (long trucks).
+        self._fix_initial_overlaps()
+
+    def _fix_initial_overlaps(self) -> None:
+        for _ in range(20):
+            key = self.ls * _KEY + self.s + _KOFF
+            order = np.argsort(key, kind="stable")
+            ls, s, L = self.ls[order], self.s[order], self.length[order]
+            same = ls[1:] == ls[:-1]
+            gap = s[1:] - s[:-1] - 0.5 * (L[1:] + L[:-1])
+            bad = same & (gap < 10.0)
+            if not bad.any():
+                return
+            drop = np.ones(len(order), bool)
+            drop[order[:-1][bad]] = False
+            self._keep(drop)
+
+    # ------------------------------------------------------------------------------------ physics
+    def _idm(self, i: np.ndarray, gap: np.ndarray, v_lead: np.ndarray, v: Optional[np.ndarray] = None) -> np.ndarray:
+        """IDM acceleration of drivers ``i`` (at speed ``v``, default their own) behind a leader at ``gap``."""
+        v = self.v[i] if v is None else v
+        v0 = np.maximum(self.v0[i], 0.1)
+        amax, b = self.amax[i], self.b[i]
+        free = np.maximum(amax * (1.0 - (v / v0) ** 4), -b)
+        s_star = self.s0[i] + np.maximum(0.0, v * self.T[i] + v * (v - v_lead) / (2.0 * np.sqrt(amax * b)))
+        inter = amax * (s_star / np.maximum(gap, 0.1)) ** 2
+        return np.where(gap >= _FREE * 0.5, free, free - inter)
+
+    def _build_entries(self) -> None:
+        net = self.net
+        V = len(self.uid)
+        idx = np.arange(V)
+        ent_v = [idx, idx[self.changing]]
+        ent_l = [self.ls, self.lc_to[self.changing]]
+        ent_s = [self.s, self.s[self.changing]]
+        base_v, base_l, base_s = np.concatenate(ent_v), np.concatenate(ent_l), np.concatenate(ent_s)
+        road_len = net.road_len[net.ls_road[base_l]]
+        pred = net.ls_pred[base_l]
+        cp = (pred >= 0) & (base_s < 250.0)
+        succ = net.ls_succ[base_l]
+        cs = (succ >= 0) & (base_s > road_len - 150.0)
+        pl = pred[cp]
+        self.e_v = np.concatenate([base_v, base_v[cp], base_v[cs]])
+        self.e_l = np.concatenate([base_l, pl, succ[cs]])
+        self.e_s = np.concatenate([base_s, base_s[cp] + net.road_len[net.ls_road[pl]], base_s[cs] - road_len[cs]])
+        key = self.e_l * _KEY + (self.e_s + _KOFF)
+        order = np.argsort(key, kind="stable")
+        self.e_key = key[order]
+        self.e_v, self.e_l, self.e_s = self.e_v[order], self.e_l[order], self.e_s[order]
+
+    def _query(self, lane: np.ndarray, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Vehicle ahead and behind position ``s`` in ``lane``: (index or -1, its s in that lane) each.
+        A vehicle's own entry at exactly ``(lane, s)`` is skipped."""
+        key = lane * _KEY + (s + _KOFF)
+        n = len(self.e_key)
+        hi = np.searchsorted(self.e_key, key, side="right")
+        lo = np.searchsorted(self.e_key, key, side="left") - 1
+        hi_c, lo_c = np.minimum(hi, n - 1), np.maximum(lo, 0)
+        ok_hi = (hi < n) & (self.e_l[hi_c] == lane) if n else np.zeros(len(lane), bool)
+        ok_lo = (lo >= 0) & (self.e_l[lo_c] == lane) if n else np.zeros(len(lane), bool)
+        if n == 0:
+            z = np.full(len(lane), -1)
+            return z, np.zeros(len(lane)), z, np.zeros(len(lane))
+        return (np.where(ok_hi, self.e_v[hi_c], -1), self.e_s[hi_c],
+                np.where(ok_lo, self.e_v[lo_c], -1), self.e_s[lo_c])
+
+    def _gap_ahead(self, i: np.ndarray, j: np.ndarray, sj: np.ndarray, s_i: Optional[np.ndarray] = None):
+        s_i = self.s[i] if s_i is None else s_i
+        has = j >= 0
+        jj = np.maximum(j, 0)
+        gap = np.where(has, sj - s_i - 0.5 * (self.length[jj] + self.length[i]), _FREE)
+        return gap, np.where(has, self.v[jj], 0.0)
+
+    def _accel_in(self, i: np.ndarray, lane: np.ndarray, s_i: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """IDM acceleration of ``i`` if it were in ``lane`` (leader there and the slot's end, if it ends);
+        also returns the leader index and its gap."""
+        net = self.net
+        s_i = self.s[i] if s_i is None else s_i
+        j, sj, _, _ = self._query(lane, s_i)
+        gap, vl = self._gap_ahead(i, j, sj, s_i)
+        acc = self._idm(i, gap, vl)
+        dead = net.ls_dead_end[lane]
+        if dead.any():
+            gap_end = net.ls_end[lane] - s_i - 0.5 * self.length[i]
+            acc = np.where(dead, np.minimum(acc, self._idm(i, np.where(dead, gap_end, _FREE), 0.0)), acc)
+        return acc, j, gap
+
+    def step(self) -> None:
+        """Advance every vehicle by ``dt``."""
+        net, cfg = self.net, self.cfg
+        dt = cfg.dt
+        V = len(self.uid)
+        if V:
+            self._build_entries()
+            idx = np.arange(V)
+            acc, lead, lead_gap = self._accel_in(idx, self.ls)
+            ch = np.nonzero(self.changing)[0]
+            if len(ch):
+                acc2, _, _ = self._accel_in(ch, self.lc_to[ch])
+                acc[ch] = np.minimum(acc[ch], acc2)
+            # Cooperative yielding: follow (gently) a moving merger in the ending slot to the right.
+            right = net.ls_right[self.ls]
+            coop = np.nonzero(self.coop & (right >= 0) & ~self.changing)[0]
+            if len(coop):
+                rl = right[coop]
+                coop = coop[net.ls_dead_end[rl] & (net.ls_start[rl] <= self.s[coop])]
+                if len(coop):
+                    j, sj, _, _ = self._query(right[coop], self.s[coop])
+                    gap, vl = self._gap_ahead(coop, j, sj)
+                    yes = (j >= 0) & (gap > 3.0) & (gap < 60.0) & (vl > 3.0)
+                    a_y = np.maximum(self._idm(coop, gap, vl), -2.0)
+                    acc[coop] = np.where(yes, np.minimum(acc[coop], a_y), acc[coop])
+            acc = np.clip(acc, -cfg.max_decel, None)
+            self.a = acc
+            self._lane_changes(acc, lead, lead_gap)
+            self._integrate(acc)
+        self._spawn()
+        self.step_index += 1
+
+    def _choice(self, i: np.ndarray) -> np.ndarray:
+        """Route choice (0 stay, 1 ramp / right branch) of drivers ``i`` on their current road."""
+        road = self.road[i]
+        u = uniform(self.keys[self.map[i]], self.uid[i], self.net.road_local[road], _S_ROUTE)
+        return (u < self.road_p[road]).astype(np.int64)
+
+    def _lane_changes(self, acc: np.ndarray, lead: np.ndarray, lead_gap: np.ndarray) -> None:
+        net, cfg = self.net, self.cfg
+        direction = -1 if self.step_index % 2 == 0 else 1
+        side = 0 if direction < 0 else 1
+        nb = net.ls_left if direction < 0 else net.ls_right
+        cand = np.nonzero(~self.changing & (self.cool <= 0.0) & (nb[self.ls] >= 0))[0]
+        if len(cand) == 0:
+            return
+        tgt = nb[self.ls[cand]]
+        s = self.s[cand]
+        v = self.v[cand]
+        need = s + np.maximum(v, 5.0) * self.lc_T[cand] * 1.1 + 10.0
+        geo = (net.ls_start[tgt] <= s - 0.5 * self.length[cand]) & (need < net.ls_lc_end[self.ls[cand], side])
+        cand, tgt, s, v = cand[geo], tgt[geo], s[geo], v[geo]
+        if len(cand) == 0:
+            return
+        c = self._choice(cand)
+        cur = self.ls[cand]
+        ok_cur = net.ls_ok[cur, c]
+        ok_tgt = net.ls_ok[tgt, c]
+        mand = ~ok_cur & (net.ls_mand[cur, c] == direction)
+        allowed = mand | (ok_cur & ok_tgt)
+        cand, tgt, s, v, mand = cand[allowed], tgt[allowed], s[allowed], v[allowed], mand[allowed]
+        if len(cand) == 0:
+            return
+        cur = self.ls[cand]
+        a_new, nl, gap_nl = self._accel_in(cand, tgt)
+        _, _, nf, s_nf = self._query(tgt, s)
+        has_nf = nf >= 0
+        nff = np.maximum(nf, 0)
+        gap_nf = np.where(has_nf, s - s_nf - 0.5 * (self.length[cand] + self.length[nff]), _FREE)
+        a_nf_new = np.where(has_nf, self._idm(nff, gap_nf, v), 0.0)
+        a_nf_cur = np.where(has_nf, acc[nff], 0.0)
+        # old follower: behind me in my current lane; afterwards it follows my current leader
+        _, _, of, s_of = self._query(self.ls[cand], s)
+        has_of = of >= 0
+        off = np.maximum(of, 0)
+        my_lead = lead[cand]
+        lg = lead_gap[cand]
+        # its new gap: my leader minus its position, less the two half lengths
+        gap_of_new = np.where(my_lead >= 0, lg + (s - s_of) + 0.5 * (self.length[cand] - self.length[off]), _FREE)
+        a_of_new = np.where(has_of, self._idm(off, gap_of_new, np.where(my_lead >= 0, self.v[np.maximum(my_lead, 0)], 0.0)), 0.0)
+        a_of_cur = np.where(has_of, acc[off], 0.0)
+        # Safety: more daring the closer a mandatory change gets to the end of its chance.
+        left = np.minimum(net.ls_lc_end[cur, side], net.road_len[self.road[cand]] + 400.0) - s
+        urgency = np.clip(1.0 - left / 200.0, 0.0, 1.0) * mand
+        b_safe = np.where(mand, 3.5 + 2.5 * urgency, 3.0)
+        min_gap = np.where(mand, 1.5, 2.5)
+        safe = (gap_nl > min_gap) & (gap_nf > min_gap) & (a_nf_new >= -b_safe) & (a_new >= -b_safe)
+        bias = np.where(direction < 0, -self.bias[cand], self.bias[cand])
+        incentive = (a_new - acc[cand] + self.p[cand] * (a_nf_new - a_nf_cur + a_of_new - a_of_cur)
+                     - self.dath[cand] + bias)
+        u = uniform(self.keys[self.map[cand]], self.uid[cand], self.step_index, _S_LC)
+        rate = np.where(mand, 0.7, cfg.lane_change_rate)
+        start = safe & (mand | (incentive > 0)) & (u < rate)
+        i = cand[start]
+        if len(i) == 0:
+            return
+        self.changing[i] = True
+        self.lc_to[i] = tgt[start]
+        self.lc_tau[i] = 0.0
+        self.d0[i] = self.d[i]
+        self.d1[i] = net.ls_center[tgt[start]]
+        self.mand_lc[i] = mand[start]
+        kind = np.where(net.ls_dead_end[self.ls[i]], 2, np.where(mand[start], 1, 0))  # 2 merge, 1 mandatory
+        for row in zip(self.map[i], self.uid[i], kind, np.full(len(i), direction)):
+            self.events.append((self.step_index, int(row[0]), int(row[1]), 10 + int(row[2]), int(row[3])))
+
+    def _integrate(self, acc: np.ndarray) -> None:
+        net, cfg = self.net, self.cfg
+        dt = cfg.dt
+        v_new = np.clip(self.v + acc * dt, 0.0, cfg.max_speed)
+        stopped = (self.v + acc * dt) < 0
+        ds = np.where(stopped, 0.5 * self.v ** 2 / np.maximum(-acc, 1e-6), 0.5 * (self.v + v_new) * dt)
+        kappa = net.curvature(self.road, self.s)
+        self.s = self.s + ds / np.maximum(1.0 - kappa * self.d, 0.5)
+        self.v = v_new
+        self.cool = self.cool - dt
+        ch = self.changing
+        if ch.any():
+            rate = dt / self.lc_T[ch] * np.clip(self.v[ch] / 8.0, 0.15, 1.0)
+            tau = np.minimum(self.lc_tau[ch] + rate, 1.0)
+            self.lc_tau[ch] = tau
+            self.d[ch] = self.d0[ch] + (self.d1[ch] - self.d0[ch]) * _quintic(tau)
+            done = np.nonzero(ch)[0][tau >= 1.0]
+            if len(done):
+                self.ls[done] = self.lc_to[done]
+                self.d[done] = self.d1[done]
+                self.changing[done] = False
+                self.lc_to[done] = -1
+                self.cool[done] = 2.0 + 3.0 * uniform(self.keys[self.map[done]], self.uid[done], self.step_index,
+                                                      _S_COOL)
+        # Road transitions.
+        over = np.nonzero(self.s >= net.road_len[self.road])[0]
+        if len(over):
+            succ = net.ls_succ[self.ls[over]]
+            gone = over[succ < 0]
+            move = over[succ >= 0]
+            nxt = succ[succ >= 0]
+            if len(move):
+                shift = net.ls_center[nxt] - net.ls_center[self.ls[move]]
+                self.s[move] -= net.road_len[self.road[move]]
+                self.d[move] += shift
+                self.d0[move] += shift
+                self.d1[move] += shift
+                chm = self.changing[move]
+                self.lc_to[move] = np.where(chm, net.ls_succ[np.maximum(self.lc_to[move], 0)], -1)
+                self.ls[move] = nxt
+                self.road[move] = net.ls_road[nxt]
+                kind = net.road_kind[self.road[move]]
+                for m, u, k, r in zip(self.map[move], self.uid[move], kind, net.road_local[self.road[move]]):
+                    if k in (2, 3):  # took an off-ramp / entered a fork branch
+                        self.events.append((self.step_index, int(m), int(u), 20 + int(k), int(r)))
+                    elif k == 0:
+                        self.events.append((self.step_index, int(m), int(u), 20, int(r)))
+            if len(gone):
+                keep = np.ones(len(self.uid), bool)
+                keep[gone] = False
+                self._keep(keep)
+
+    def _spawn(self) -> None:
+        """Poisson arrivals at the entry slots, placed only where IDM leaves room behind the last vehicle."""
+        net, cfg = self.net, self.cfg
+        ent = net.entries
+        if len(ent) == 0:
+            return
+        ent_map = net.road_map[net.ls_road[ent]]
+        u = uniform(self.keys[ent_map], self.entry_local, self.step_index, _S_SPAWN)
+        want = np.nonzero(u < self.entry_rate * cfg.dt)[0]
+        if len(want) == 0:
+            return
+        lanes = ent[want]
+        # The rearmost vehicle of each wanted entry slot (a vehicle changing lanes counts in both).
+        slot_of = np.full(len(net.ls_road), -1)
+        slot_of[lanes] = np.arange(len(lanes))
+        near = self.s < 400.0
+        occ_v = np.concatenate([np.nonzero(near)[0], np.nonzero(near & self.changing)[0]])
+        occ_l = np.concatenate([self.ls[near], self.lc_to[near & self.changing]])
+        hit = slot_of[occ_l] >= 0
+        occ_v, occ_g = occ_v[hit], slot_of[occ_l[hit]]
+        order = np.lexsort((self.s[occ_v], occ_g))
+        occ_v, occ_g = occ_v[order], occ_g[order]
+        first = np.ones(len(occ_g), bool)
+        first[1:] = occ_g[1:] != occ_g[:-1]
+        rear = np.full(len(lanes), -1)
+        rear[occ_g[first]] = occ_v[first]
+        m = ent_map[want]
+        uid = 100000 + self.step_index * 64 + self.entry_local[want]
+        g = net.ls_road[lanes]
+        drv = self._new_drivers(m, uid, net.road_vlim[g])
+        has = rear >= 0
+        jj = np.maximum(rear, 0)
+        safe_len = self.length[jj] if len(self.uid) else np.zeros(len(lanes))
+        v_lead = np.where(has, self.v[jj] if len(self.uid) else 0.0, drv["v0"])
+        v = np.minimum(drv["v0"] * 0.95, v_lead + 1.0)
+        s_new = 0.5 * drv["length"]
+        s_lead = self.s[jj] if len(self.uid) else np.zeros(len(lanes))
+        gap = np.where(has, s_lead - s_new - 0.5 * (safe_len + drv["length"]), _FREE)
+        room = gap > drv["s0"] + v * drv["T"] + 5.0
+        if not room.any():
+            return
+        sel = np.nonzero(room)[0]
+        cols = {k: val[sel] for k, val in drv.items()}
+        cols.update(map=m[sel], uid=uid[sel].astype(np.int64), road=g[sel], ls=lanes[sel], s=s_new[sel],
+                    d=net.ls_center[lanes[sel]], v=v[sel])
+        self._add(cols)
+
+    # ------------------------------------------------------------------------------------ output
+    def poses(self) -> Dict[str, np.ndarray]:
+        """Map-frame state of every vehicle now: ``xy [V, 2]``, ``yaw [V]``, ``velocity [V, 2]``."""
+        net = self.net
+        p, th, kappa, _ = net.sample(self.road, self.s)
+        normal = np.stack([-np.sin(th), np.cos(th)], axis=1)
+        xy = p + self.d[:, None] * normal
+        tangent = np.stack([np.cos(th), np.sin(th)], axis=1)
+        d_dot = np.zeros(len(self.uid))
+        ch = self.changing
+        if ch.any():
+            rate = 1.0 / self.lc_T[ch] * np.clip(self.v[ch] / 8.0, 0.15, 1.0)
+            d_dot[ch] = (self.d1[ch] - self.d0[ch]) * _quintic_rate(self.lc_tau[ch]) * rate
+        vel = self.v[:, None] * tangent + d_dot[:, None] * normal
+        yaw = th + np.arctan2(d_dot, np.maximum(self.v, 0.5))
+        return dict(xy=xy, yaw=np.arctan2(np.sin(yaw), np.cos(yaw)), velocity=vel)
+
+    def run(self, num_steps: int, record_from: int = 0) -> "Recording":
+        """Step ``num_steps`` times; record every step ``>= record_from`` (counted from now)."""
+        rec = Recording()
+        for k in range(num_steps):
+            if k >= record_from:
+                rec.add(self)
+            self.step()
+        rec.add(self)
+        rec.events = np.array(self.events, dtype=np.int64).reshape(-1, 5)
+        return rec
+
+
+class Recording:
+    r"""Per-step vehicle states, concatenated: one row per (step, vehicle)."""
+
+    _FIELDS = ("step", "map", "uid", "type", "length", "width", "road", "ls", "s", "d", "v", "a", "changing",
+               "lc_to", "x", "y", "yaw", "vx", "vy")
+
+    def __init__(self):
+        self._rows: Dict[str, List[np.ndarray]] = {k: [] for k in self._FIELDS}
+        self.events = np.zeros((0, 5), np.int64)
+
+    def add(self, sim: TrafficSimulator) -> None:
+        pose = sim.poses()
+        n = len(sim.uid)
+        vals = dict(step=np.full(n, sim.step_index), x=pose["xy"][:, 0], y=pose["xy"][:, 1], yaw=pose["yaw"],
+                    vx=pose["velocity"][:, 0], vy=pose["velocity"][:, 1])
+        for k in self._FIELDS:
+            self._rows[k].append(vals[k] if k in vals else getattr(sim, k).copy())
+
+    def table(self) -> Dict[str, np.ndarray]:
+        """All rows as a dict of flat arrays."""
+        return {k: np.concatenate(v) if v else np.zeros(0) for k, v in self._rows.items()}

@@ -1,0 +1,151 @@
+import math
+
+import pytest
+import torch
+from torch_geometric.testing import get_random_edge_index, withDevice
+
+from pyg_gorela.geometry import transform_poses
+from pyg_gorela.nn import (
+    PairPose,
+    pair_pose_dim,
+    pair_pose_features,
+    pair_pose_frequencies,
+)
+
+
+def random_poses(num, dtype=torch.float64, scale=50.0, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    xy = (torch.rand(num, 2, generator=gen, dtype=dtype) - 0.5) * 2 * scale
+    yaw = (torch.rand(num, 1, generator=gen, dtype=dtype) - 0.5) * 2 * math.pi
+    return torch.cat([xy, yaw], dim=-1)
+
+
+def test_features_match_hand_computed_geometry():
+    # i at the origin heading east, j at (3, 4) heading north.
+    src = torch.tensor([[0.0, 0.0, 0.0]], dtype=torch.float64)
+    dst = torch.tensor([[3.0, 4.0, math.pi / 2]], dtype=torch.float64)
+    out = pair_pose_features(src, dst, num_freqs=4)
+    assert out.shape == (1, pair_pose_dim(4)) == (1, 12)
+    # alpha = pi/2; v = c_i - c_j = (-3, -4); h_j = (0, 1); d = 5.
+    # sin(beta) = (v x h_j)/d = (-3*1 - (-4)*0)/5, cos(beta) = v.h_j/d = -4/5
+    expected_head = torch.tensor([1.0, 0.0, -0.6, -0.8], dtype=torch.float64)
+    assert torch.allclose(out[0, :4], expected_head, atol=1e-12)
+    freqs = torch.exp(-4.0 * torch.arange(1, 5, dtype=torch.float64) / 4)
+    assert torch.allclose(out[0, 4:8], torch.sin(5 * freqs), atol=1e-12)
+    assert torch.allclose(out[0, 8:], torch.cos(5 * freqs), atol=1e-12)
+
+
+def test_frequency_modes_cover_documented_wavelengths():
+    inverse = 2 * math.pi / pair_pose_frequencies(16, "inverse",
+                                                  torch.float64)
+    assert inverse[0] == pytest.approx(2 * math.pi * math.exp(0.25))  # 8.1 m
+    assert inverse[-1] == pytest.approx(2 * math.pi * math.exp(4.0))  # 343 m
+    paper = 2 * math.pi / pair_pose_frequencies(16, "paper", torch.float64)
+    assert paper[0] == pytest.approx(4.89, abs=0.01)
+    assert paper[-1] == pytest.approx(0.115, abs=0.001)
+    with pytest.raises(ValueError, match="freq_mode"):
+        pair_pose_frequencies(16, "vaswani")
+    with pytest.raises(ValueError, match="num_freqs"):
+        pair_pose_frequencies(0)
+
+
+@pytest.mark.parametrize("freq_mode", ["inverse", "paper"])
+def test_features_are_se2_invariant_float64(freq_mode):
+    pose = random_poses(40)
+    edge_index = get_random_edge_index(40, 40, 200)
+    before = pair_pose_features(pose[edge_index[0]], pose[edge_index[1]],
+                                freq_mode=freq_mode)
+    moved = transform_poses(pose, 2.1, (734.5, -5120.25))
+    after = pair_pose_features(moved[edge_index[0]], moved[edge_index[1]],
+                               freq_mode=freq_mode)
+    assert (before - after).abs().max() < 1e-9
+
+
+def test_module_is_se2_invariant_float32_local_coordinates():
+    torch.manual_seed(0)
+    pose = random_poses(40).float()
+    edge_index = get_random_edge_index(40, 40, 200)
+    layer = PairPose(32)
+    moved = transform_poses(pose, -0.7, (12.5, 30.0))
+    assert (layer(pose, edge_index) - layer(moved, edge_index)).abs().max() \
+        < 1e-4
+
+
+def test_translation_changes_nothing_but_distance_changes_features():
+    pose = random_poses(10)
+    edge_index = get_random_edge_index(10, 10, 30)
+    far = pose.clone()
+    far[0, :2] += 25.0  # move one node: edges touching it must change
+    a = pair_pose_features(pose[edge_index[0]], pose[edge_index[1]])
+    b = pair_pose_features(far[edge_index[0]], far[edge_index[1]])
+    touches = (edge_index == 0).any(dim=0)
+    assert (a[~touches] - b[~touches]).abs().max() < 1e-12
+    assert (a[touches] - b[touches]).abs().amax(dim=-1).min() > 1e-3
+
+
+def test_coincident_and_duplicate_poses_are_finite_with_finite_grads():
+    pose = torch.tensor([[1.0, 2.0, 0.3], [1.0, 2.0, 0.3], [1.0, 2.0, -2.0]],
+                        requires_grad=True)
+    edge_index = torch.tensor([[0, 1, 0, 2], [0, 0, 1, 0]])
+    layer = PairPose(8)
+    out = layer(pose, edge_index)
+    feats = pair_pose_features(pose[edge_index[0]], pose[edge_index[1]])
+    # d = 0: sin(beta) = 0, cos(beta) = 1, sin(d w) = 0, cos(d w) = 1.
+    assert torch.equal(feats[0, 2:4].detach(), torch.tensor([0.0, 1.0]))
+    assert torch.equal(feats[0, 4:20].detach(), torch.zeros(16))
+    assert torch.equal(feats[0, 20:].detach(), torch.ones(16))
+    (out.sum() + feats.sum()).backward()
+    assert torch.isfinite(pose.grad).all()
+
+
+def test_yaw_outside_pi_and_large_coordinates():
+    pose = random_poses(20, seed=3)
+    edge_index = get_random_edge_index(20, 20, 60)
+    wound = pose.clone()
+    wound[:, 2] += 2 * math.pi * torch.arange(-10, 10, dtype=pose.dtype)
+    a = pair_pose_features(pose[edge_index[0]], pose[edge_index[1]])
+    b = pair_pose_features(wound[edge_index[0]], wound[edge_index[1]])
+    assert (a - b).abs().max() < 1e-9
+    huge = pose.clone()
+    huge[:, :2] += 1e7
+    c = pair_pose_features(huge[edge_index[0]].float(),
+                           huge[edge_index[1]].float())
+    assert torch.isfinite(c).all()
+
+
+def test_bipartite_and_repr():
+    src, dst = random_poses(7).float(), random_poses(4, seed=1).float()
+    edge_index = get_random_edge_index(7, 4, 12)
+    layer = PairPose(16, num_freqs=8, num_layers=3)
+    out = layer((src, dst), edge_index)
+    assert out.shape == (12, 16)
+    expected = layer.mlp(pair_pose_features(src[edge_index[0]],
+                                            dst[edge_index[1]], 8))
+    assert torch.allclose(out, expected)
+    assert str(layer) == "PairPose(16, num_freqs=8, freq_mode='inverse')"
+
+
+def test_bad_inputs_get_clear_errors():
+    pose = random_poses(5).float()
+    layer = PairPose(8)
+    with pytest.raises(ValueError, match=r"pose_src must have shape \[N, 3\]"):
+        layer(pose[:, :2], torch.tensor([[0], [1]]))
+    with pytest.raises(ValueError, match="one pose per edge"):
+        pair_pose_features(pose[:3], pose[:4])
+    with pytest.raises(IndexError, match="source index 5 is out of range"):
+        layer(pose, torch.tensor([[5], [0]]))
+    with pytest.raises(IndexError, match="target index 9 is out of range"):
+        layer((pose, pose[:3]), torch.tensor([[0], [9]]))
+    bad = pose.clone()
+    bad[2, 1] = float("nan")
+    with pytest.raises(ValueError, match="1 non-finite"):
+        layer(bad, torch.tensor([[0], [1]]))
+    with pytest.raises(TypeError, match="int64 or int32"):
+        layer(pose, torch.tensor([[0.0], [1.0]]))
+
+
+@withDevice
+def test_runs_on_device(device):
+    pose = random_poses(6).float().to(device)
+    edge_index = get_random_edge_index(6, 6, 10).to(device)
+    assert PairPose(8).to(device)(pose, edge_index).shape == (10, 8)

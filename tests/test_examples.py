@@ -1,0 +1,19 @@
+"""The examples run as a user runs them (small settings)."""
+import importlib.util
+from pathlib import Path
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+def load(name):
+    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_compose_hetero_trains():
+    example = load("compose_hetero")
+    first = example.main(["--steps", "1"])
+    last = example.main(["--steps", "15"])
+    assert last < 0.5 * first
