@@ -88,6 +88,10 @@ class HeteroPairPose(Module):
         present = [e for e in self.edge_types if e in edge_index_dict]
         feats = [self.features(pose_dict, e, edge_index_dict[e])
                  for e in present]
+        # Poses may be float64 (e.g. a map frame kilometres from its origin):
+        # the geometry is computed in their dtype, the MLP in its own.
+        dtype = next(self.parameters()).dtype
+        feats = [f.to(dtype) for f in feats]
         if self.shared:
             if not present:
                 return {}

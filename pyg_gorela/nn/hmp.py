@@ -256,7 +256,8 @@ class HeteroHMP(Module):
             torch.nn.init.zeros_(bias)
 
     def message(self, edge_type: EdgeType, x_src: Tensor, src: Tensor,
-                edge_attr: Optional[Tensor]) -> Tensor:
+                edge_attr: Optional[Tensor],
+                edge_attr_index: Optional[Tensor] = None) -> Tensor:
         r"""Messages ``[E_r, out_channels]`` of one relation."""
         key = _key(edge_type)
         # Project the (few) source nodes with the message bias folded in,
@@ -271,6 +272,10 @@ class HeteroHMP(Module):
                          bias).index_select(0, src)
         if lin_edge is None:
             return x_src
+        if edge_attr_index is not None:
+            # Shared geometry: project each distinct edge once, then gather.
+            edge_term = F.linear(edge_attr, lin_edge.weight)
+            return x_src + edge_term.index_select(0, edge_attr_index)
         return torch.addmm(x_src, edge_attr, lin_edge.weight.t())
 
     def forward(
@@ -278,8 +283,20 @@ class HeteroHMP(Module):
         x_dict: Dict[NodeType, Tensor],
         edge_index_dict: Dict[EdgeType, Tensor],
         edge_attr_dict: Optional[Dict[EdgeType, Tensor]] = None,
+        edge_attr_index_dict: Optional[Dict[EdgeType, Tensor]] = None,
     ) -> Dict[NodeType, Tensor]:
+        r"""
+        Args:
+            x_dict (dict): Node features per node type.
+            edge_index_dict (dict): Edge indices per relation.
+            edge_attr_dict (dict, optional): Edge attributes per relation.
+            edge_attr_index_dict (dict, optional): For relations whose edges
+                share geometry (e.g. the map copies of GoRela's decoder):
+                edge ``k`` uses row ``edge_attr_index[k]`` of
+                ``edge_attr_dict[rel]``, which is projected once per row.
+        """
         edge_attr_dict = edge_attr_dict or {}
+        edge_attr_index_dict = edge_attr_index_dict or {}
         missing = [t for t in self.update_fn if t not in x_dict]
         if missing:
             raise ValueError(f"x_dict has no features for node types "
@@ -295,12 +312,22 @@ class HeteroHMP(Module):
                              x_dict[dst_type].size(0),
                              f"edge_index_dict[{edge_type}]")
             edge_attr = edge_attr_dict.get(edge_type)
-            check_edge_attr(edge_attr, edge_index.size(1),
-                            self.edge_dim[edge_type],
-                            f"edge_attr_dict[{edge_type}]")
+            attr_index = edge_attr_index_dict.get(edge_type)
+            if attr_index is not None:
+                check_edge_attr(edge_attr, -1, self.edge_dim[edge_type],
+                                f"edge_attr_dict[{edge_type}]")
+                if attr_index.shape != (edge_index.size(1), ):
+                    raise ValueError(
+                        f"edge_attr_index_dict[{edge_type}] must have shape "
+                        f"[{edge_index.size(1)}], got "
+                        f"{list(attr_index.shape)}")
+            else:
+                check_edge_attr(edge_attr, edge_index.size(1),
+                                self.edge_dim[edge_type],
+                                f"edge_attr_dict[{edge_type}]")
             messages.setdefault(dst_type, []).append(
                 self.message(edge_type, x_dict[src_type], edge_index[0],
-                             edge_attr))
+                             edge_attr, attr_index))
             targets.setdefault(dst_type, []).append(edge_index[1])
 
         out_dict: Dict[NodeType, Tensor] = {}

@@ -48,7 +48,8 @@ def check_edge_index(edge_index: Tensor, num_src: int, num_dst: int,
 
 def check_edge_attr(edge_attr: Optional[Tensor], num_edges: int,
                     edge_dim: Optional[int], name: str = "edge_attr") -> None:
-    r"""Raises if ``edge_attr`` does not match ``[num_edges, edge_dim]``."""
+    r"""Raises if ``edge_attr`` does not match ``[num_edges, edge_dim]``
+    (``num_edges=-1`` checks the width only)."""
     if edge_dim is None:
         if edge_attr is not None:
             raise ValueError(f"{name} was given but the layer was built with "
@@ -60,6 +61,6 @@ def check_edge_attr(edge_attr: Optional[Tensor], num_edges: int,
     if edge_attr.dim() != 2 or edge_attr.size(1) != edge_dim:
         raise ValueError(f"{name} must have shape [E, {edge_dim}], got "
                          f"{list(edge_attr.shape)}")
-    if edge_attr.size(0) != num_edges:
+    if num_edges >= 0 and edge_attr.size(0) != num_edges:
         raise ValueError(f"{name} has {edge_attr.size(0)} rows but there are "
                          f"{num_edges} edges")

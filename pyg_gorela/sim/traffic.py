@@ -263,6 +263,7 @@ class TrafficSimulator:
         self.entry_rate = np.where(net.road_kind[net.ls_road[net.entries]] == 1,
                                    map_ramp_flow[ent_map], map_flow[ent_map])
         self.entry_local = net.entries - np.asarray(net.map_ls_base)[ent_map]
+        self.pending = np.zeros(len(net.entries), np.int64)
         # Route probabilities per diverging road.
         lo, hi = cfg.exit_probability
         p_exit = lo + (hi - lo) * uniform(self.keys[net.road_map], net.road_local, 2, _S_ROUTE)
@@ -335,11 +336,11 @@ class TrafficSimulator:
                 continue
             v = 0.9 * net.road_vlim[g]
             q = map_ramp_flow[m] if net.road_kind[g] == 1 else map_flow[m]
-            mean_gap = v / max(q, 1e-3)
+            mean_gap = v / max(0.8 * q, 1e-3)  # spawning loses ~20 % of arrivals to the room check
             count = int(net.ls_end[l] / 20.0) + 1
             j = np.arange(count)
             min_gap = 15.0 + 1.2 * v
-            gaps = min_gap + np.maximum(-np.log1p(-uniform(self.keys[m], l, j, _S_INIT)) * mean_gap - min_gap, 0.0)
+            gaps = min_gap - np.log1p(-uniform(self.keys[m], l, j, _S_INIT)) * max(mean_gap - min_gap, 10.0)
             s = net.ls_start[l] + 10.0 + np.cumsum(gaps) - gaps[0] * uniform(self.keys[m], l, -1, _S_INIT)
             s = s[s < net.ls_end[l] - 20.0]
             rows.append((np.full(len(s), m), np.full(len(s), l), s, np.full(len(s), v)))
@@ -613,7 +614,9 @@ class TrafficSimulator:
             return
         ent_map = net.road_map[net.ls_road[ent]]
         u = uniform(self.keys[ent_map], self.entry_local, self.step_index, _S_SPAWN)
-        want = np.nonzero(u < self.entry_rate * cfg.dt)[0]
+        # Arrivals queue (up to 3) at their entry until there is room, so the inflow matches the flow.
+        self.pending = np.minimum(self.pending + (u < self.entry_rate * cfg.dt), 3)
+        want = np.nonzero(self.pending > 0)[0]
         if len(want) == 0:
             return
         lanes = ent[want]
@@ -642,11 +645,14 @@ class TrafficSimulator:
         v = np.minimum(drv["v0"] * 0.95, v_lead + 1.0)
         s_new = 0.5 * drv["length"]
         s_lead = self.s[jj] if len(self.uid) else np.zeros(len(lanes))
-        gap = np.where(has, s_lead - s_new - 0.5 * (safe_len + drv["length"]), _FREE)
-        room = gap > drv["s0"] + v * drv["T"] + 5.0
+        # Room behind the rearmost vehicle, judged for the worst case (a long, cautious truck) so that the
+        # check does not favour short vehicles over long ones and keeps the type mix as configured.
+        rear_gap = np.where(has, s_lead - 0.5 * safe_len, _FREE)
+        room = rear_gap > 16.0 + 3.5 + 2.1 * v + 5.0
         if not room.any():
             return
         sel = np.nonzero(room)[0]
+        self.pending[want[sel]] -= 1
         cols = {k: val[sel] for k, val in drv.items()}
         cols.update(map=m[sel], uid=uid[sel].astype(np.int64), road=g[sel], ls=lanes[sel], s=s_new[sel],
                     d=net.ls_center[lanes[sel]], v=v[sel])

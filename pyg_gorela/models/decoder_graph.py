@@ -1,0 +1,106 @@
+"""GoRela's decoder graph: one connected component per predicted agent."""
+from dataclasses import dataclass
+from typing import Dict, Optional
+
+import torch
+from torch import Tensor
+from torch_geometric.typing import EdgeType
+
+
+@dataclass
+class DecoderGraph:
+    r"""Index arrays of the decoder graph (Sec. IV, "Goal-based decoder").
+
+    Component :math:`p` holds predicted agent :math:`p` and a copy of the
+    lane nodes of its scene; map-map relations are preserved inside each
+    copy and every (agent, copy node) pair is linked both ways. Nothing is
+    materialised but indices: node features of a copy are gathered with
+    :attr:`lane`, and the geometry of copied map-map edges is gathered from
+    the scene's edges with :attr:`edge_id` (it is the same in every copy).
+
+    Attributes:
+        lane (Tensor): ``[M]`` lane node (in the scene batch) of each copy
+            node.
+        owner (Tensor): ``[M]`` predicted agent ``0..P-1`` of each copy node.
+        edge_index_dict (dict): Relations between copy nodes (``'lane'``)
+            and predicted agents (``'agent'``, indexed ``0..P-1``).
+        edge_id_dict (dict): For each copied map-map relation, ``[E']``
+            index of the scene edge each copy edge comes from.
+    """
+    lane: Tensor
+    owner: Tensor
+    edge_index_dict: Dict[EdgeType, Tensor]
+    edge_id_dict: Dict[EdgeType, Tensor]
+
+    @property
+    def num_copies(self) -> int:
+        return self.lane.numel()
+
+
+def _segments(starts: Tensor, counts: Tensor) -> Tensor:
+    """Concatenation of ``arange(starts[i], starts[i] + counts[i])``."""
+    total = int(counts.sum())
+    offsets = torch.cumsum(counts, 0) - counts
+    group = torch.repeat_interleave(torch.arange(counts.numel(),
+                                                 device=counts.device), counts,
+                                    output_size=total)
+    return starts[group] + torch.arange(total, device=counts.device) - \
+        offsets[group]
+
+
+def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
+                        lane_edge_index_dict: Dict[EdgeType, Tensor],
+                        keep: Optional[Tensor] = None) -> DecoderGraph:
+    r"""Builds :class:`DecoderGraph` for a batch of scenes.
+
+    Args:
+        lane_ptr (Tensor): ``[B + 1]`` CSR pointer of lane nodes per scene
+            (``data['lane'].ptr``; ``[0, N]`` for a single scene).
+        agent_scene (Tensor): ``[P]`` scene of each predicted agent.
+        lane_edge_index_dict (dict): The scene batch's map-map relations;
+            edges of scene :math:`b` must connect lane nodes of scene
+            :math:`b` (as PyG batching guarantees).
+        keep (Tensor, optional): ``[M]`` bool mask over the full copies
+            (ordered by agent, then by lane node) restricting each agent's
+            copy, e.g. to nodes it can reach within the horizon.
+            (default: :obj:`None`, the paper's full copies)
+    """
+    device = lane_ptr.device
+    num_lanes = lane_ptr[1:] - lane_ptr[:-1]  # [B]
+    counts = num_lanes[agent_scene]  # [P]
+    lane = _segments(lane_ptr[agent_scene], counts)
+    owner = torch.repeat_interleave(torch.arange(agent_scene.numel(),
+                                                 device=device), counts)
+    # Copy node of (agent p, lane n) = copy_start[p] + n - lane_ptr[b(p)].
+    copy_start = torch.cumsum(counts, 0) - counts
+    if keep is not None:
+        if keep.shape != lane.shape:
+            raise ValueError(f"keep must have shape [{lane.numel()}], got "
+                             f"{list(keep.shape)}")
+        new_id = torch.cumsum(keep.long(), 0) - 1
+        new_id[~keep] = -1
+        lane, owner = lane[keep], owner[keep]
+
+    scene_of_lane = torch.repeat_interleave(
+        torch.arange(num_lanes.numel(), device=device), num_lanes)
+    edge_index_dict, edge_id_dict = {}, {}
+    for edge_type, edge_index in lane_edge_index_dict.items():
+        edge_scene = scene_of_lane[edge_index[0]]
+        edge_counts = torch.bincount(edge_scene, minlength=num_lanes.numel())
+        edge_ptr = torch.cumsum(edge_counts, 0) - edge_counts
+        per_agent = edge_counts[agent_scene]
+        edge_id = _segments(edge_ptr[agent_scene], per_agent)
+        edge_owner = torch.repeat_interleave(
+            torch.arange(agent_scene.numel(), device=device), per_agent)
+        shift = copy_start[edge_owner] - lane_ptr[agent_scene[edge_owner]]
+        copied = edge_index[:, edge_id] + shift
+        if keep is not None:
+            copied = new_id[copied]
+            valid = (copied >= 0).all(dim=0)
+            copied, edge_id = copied[:, valid], edge_id[valid]
+        edge_index_dict[edge_type] = copied
+        edge_id_dict[edge_type] = edge_id
+    nodes = torch.arange(lane.numel(), device=device)
+    edge_index_dict[("agent", "to_lane", "lane")] = torch.stack([owner, nodes])
+    edge_index_dict[("lane", "to_agent", "agent")] = torch.stack([nodes, owner])
+    return DecoderGraph(lane, owner, edge_index_dict, edge_id_dict)

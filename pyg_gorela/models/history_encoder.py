@@ -1,0 +1,74 @@
+"""GoRela's agent history encoder: a residual 1D CNN followed by a GRU."""
+import torch
+from torch import Tensor
+from torch.nn import GRU, Conv1d, GroupNorm, Module, ModuleList
+
+
+class ResidualConvBlock(Module):
+    r"""Two 1D convolutions over time with GroupNorm, ReLU and a skip."""
+    def __init__(self, channels: int, kernel_size: int = 3):
+        super().__init__()
+        pad = kernel_size // 2
+        self.conv1 = Conv1d(channels, channels, kernel_size, padding=pad)
+        self.conv2 = Conv1d(channels, channels, kernel_size, padding=pad)
+        self.norm1 = GroupNorm(1, channels)
+        self.norm2 = GroupNorm(1, channels)
+
+    def reset_parameters(self):
+        for module in self.children():
+            module.reset_parameters()
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = torch.relu(self.norm1(self.conv1(x)))
+        return torch.relu(x + self.norm2(self.conv2(h)))
+
+
+class AgentHistoryEncoder(Module):
+    r"""Embeds each agent's past (Sec. IV, "Agent history encoder"): per
+    timestep inputs (e.g. PairPose of the pose at :math:`t` against the
+    current pose) go through a 1D CNN with residual connections over time,
+    then a GRU; the GRU's final hidden state is the agent embedding. All
+    agents of all scenes are encoded in one batched call.
+
+    Args:
+        in_channels (int): Width of the per-step inputs.
+        hidden_channels (int): Width of the embedding.
+        num_blocks (int, optional): Residual CNN blocks. (default: :obj:`2`)
+        num_types (int, optional): Object types; each gets a learned vector
+            added to the embedding. (default: :obj:`10`)
+
+    Shapes:
+        - **input:** history :math:`(A, T_h, F_{in})`, types :math:`(A)`
+        - **output:** :math:`(A, F_{hidden})`
+    """
+    def __init__(self, in_channels: int, hidden_channels: int,
+                 num_blocks: int = 2, num_types: int = 10):
+        super().__init__()
+        self.in_channels = in_channels
+        self.hidden_channels = hidden_channels
+        self.input = Conv1d(in_channels, hidden_channels, 1)
+        self.blocks = ModuleList(
+            ResidualConvBlock(hidden_channels) for _ in range(num_blocks))
+        self.gru = GRU(hidden_channels, hidden_channels, batch_first=True)
+        self.type_embedding = torch.nn.Embedding(num_types, hidden_channels)
+
+    def reset_parameters(self):
+        self.input.reset_parameters()
+        for block in self.blocks:
+            block.reset_parameters()
+        self.gru.reset_parameters()
+        self.type_embedding.reset_parameters()
+
+    def forward(self, history: Tensor, object_type: Tensor) -> Tensor:
+        if history.dim() != 3 or history.size(-1) != self.in_channels:
+            raise ValueError(f"history must have shape [A, T_h, "
+                             f"{self.in_channels}], got {list(history.shape)}")
+        h = self.input(history.transpose(1, 2))  # [A, C, T]
+        for block in self.blocks:
+            h = block(h)
+        _, last = self.gru(h.transpose(1, 2))
+        return last[0] + self.type_embedding(object_type)
+
+    def __repr__(self) -> str:
+        return (f"{self.__class__.__name__}({self.in_channels}, "
+                f"{self.hidden_channels}, num_blocks={len(self.blocks)})")

@@ -1,0 +1,184 @@
+import os
+import os.path as osp
+
+import pytest
+import torch
+from torch_geometric.data import Batch
+
+from pyg_gorela.data import build_lane_graph, build_scene_graph
+from pyg_gorela.data.synthetic import crossing_map, crossing_tracks
+from pyg_gorela.models import GoRela, GoRelaConfig
+from pyg_gorela.models.decoder_graph import build_decoder_graph
+from pyg_gorela.models.gorela import LANE_EDGE_TYPES, VARIANTS
+from pyg_gorela.testing import assert_se2_invariant, se2_invariance_error
+
+SMALL = dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
+             num_scene_layers=2, num_decoder_layers=2)
+
+
+@pytest.fixture(scope="module")
+def lane_graph():
+    return build_lane_graph(crossing_map(), spacing=3.0)
+
+
+@pytest.fixture(scope="module")
+def scene(lane_graph):
+    return build_scene_graph(lane_graph,
+                             crossing_tracks(num_history=20, num_future=30))
+
+
+@pytest.fixture(scope="module")
+def av2_scene():
+    here = osp.dirname(osp.abspath(__file__))
+    root = os.environ.get("PYG_GORELA_AV2_DIR",
+                          osp.join(here, "..", "..", "..", "shared", "data",
+                                   "av2"))
+    dirs = sorted(d for d in os.listdir(root)
+                  if osp.isdir(osp.join(root, d))) if osp.isdir(root) else []
+    if not dirs:
+        pytest.skip(f"real AV2 scenario not found under {root!r} "
+                    f"(set PYG_GORELA_AV2_DIR)")
+    from pyg_gorela.datasets.argoverse2 import build_av2_scene
+    return build_av2_scene(osp.join(root, dirs[0]))
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_every_variant_forwards_and_trains(name, scene):
+    torch.manual_seed(0)
+    model = GoRela.variant(name, **SMALL)
+    out = model(scene)
+    num_pred = int(scene["agent"].predict.sum())
+    assert out.trajectories.shape == (num_pred, 6, 30, 2)
+    assert torch.allclose(out.probabilities.sum(-1), torch.ones(num_pred),
+                          atol=1e-5)
+    assert torch.equal(out.agent_index,
+                       scene["agent"].predict.nonzero().view(-1))
+    losses = model.loss(scene)
+    assert set(losses) == {"goal_cls", "goal_reg", "traj", "total"}
+    assert torch.isfinite(losses["total"])
+    losses["total"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0
+               for p in model.history_encoder.parameters())
+
+
+def test_gradients_reach_every_parameter(scene):
+    torch.manual_seed(0)
+    model = GoRela(**SMALL)
+    model.loss(scene)["total"].backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None]
+    assert not missing, missing
+
+
+def test_overfits_a_scene(scene):
+    torch.manual_seed(0)
+    model = GoRela(**SMALL)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(40):
+        optimizer.zero_grad()
+        loss = model.loss(scene)["total"]
+        loss.backward()
+        optimizer.step()
+        first = first if first is not None else loss.item()
+    assert loss.item() < 0.3 * first
+
+
+def test_invariant_on_synthetic_scene_and_m4_is_not(scene):
+    torch.manual_seed(0)
+    for name in ("gorela", "gatv2", "heat", "m1", "m2", "m3"):
+        model = GoRela.variant(name, **SMALL).eval()
+        assert_se2_invariant(model, scene, atol=1e-3)
+    m4 = GoRela.variant("m4", **SMALL).eval()
+    with pytest.raises(AssertionError, match="not SE\\(2\\) invariant"):
+        assert_se2_invariant(m4, scene, atol=1e-3)
+
+
+def test_invariant_on_real_av2_scenario_in_float32(av2_scene):
+    torch.manual_seed(0)
+    model = GoRela(hidden_channels=64, num_lane_layers=2, num_scene_layers=2,
+                   num_decoder_layers=2).eval()
+    error = assert_se2_invariant(model, av2_scene, atol=1e-3)
+    assert error < 1e-3
+    m4 = GoRela.variant("m4", hidden_channels=64, num_lane_layers=2,
+                        num_scene_layers=2, num_decoder_layers=2).eval()
+    assert se2_invariance_error(m4, av2_scene) > 0.05
+
+
+def test_map_cache_gives_identical_predictions(lane_graph, scene):
+    torch.manual_seed(0)
+    model = GoRela(**SMALL).eval()
+    with torch.no_grad():
+        # Encoded once from the map-frame lane graph (float64 poses) ...
+        cache = model.encode_map(lane_graph)
+        assert torch.allclose(cache, model.encode_map(scene), atol=1e-5)
+        # ... saved, loaded and reused by the forward.
+        buffer = __import__("io").BytesIO()
+        torch.save(cache, buffer)
+        buffer.seek(0)
+        loaded = torch.load(buffer)
+        a = model(scene)
+        b = model(scene, map_embedding=loaded)
+    assert torch.allclose(a.trajectories, b.trajectories, atol=1e-4)
+    assert torch.allclose(a.probabilities, b.probabilities, atol=1e-5)
+    with pytest.raises(ValueError, match="map_embedding must have shape"):
+        model(scene, map_embedding=cache[:-1])
+
+
+def test_batch_equals_scenes_one_by_one(lane_graph, scene):
+    other = build_scene_graph(lane_graph, crossing_tracks(20, 30, seed=3))
+    torch.manual_seed(0)
+    model = GoRela(**SMALL).eval()
+    batch = Batch.from_data_list([scene, other])
+    with torch.no_grad():
+        joint = model(batch)
+        alone = [model(scene), model(other)]
+    expected = torch.cat([f.trajectories for f in alone])
+    assert torch.allclose(joint.trajectories, expected, atol=1e-4)
+    assert joint.batch.tolist() == [0] * alone[0].num_agents + \
+        [1] * alone[1].num_agents
+    # Losses also batch: the mean over agents of both scenes.
+    assert torch.isfinite(model.loss(batch)["total"])
+
+
+def test_decoder_graph_copies_the_map_per_agent(scene):
+    lane_ptr = torch.tensor([0, 5, 9])  # scene 0: 5 lanes, scene 1: 4 lanes
+    chain = torch.tensor([[0, 1, 2, 3, 5, 6, 7], [1, 2, 3, 4, 6, 7, 8]])
+    graph = build_decoder_graph(lane_ptr, torch.tensor([0, 1, 0]),
+                                {LANE_EDGE_TYPES[0]: chain})
+    assert graph.lane.tolist() == [0, 1, 2, 3, 4, 5, 6, 7, 8, 0, 1, 2, 3, 4]
+    assert graph.owner.tolist() == [0] * 5 + [1] * 4 + [2] * 5
+    copied = graph.edge_index_dict[LANE_EDGE_TYPES[0]]
+    # Every copied edge joins copies of the scene edge it comes from.
+    src = chain[:, graph.edge_id_dict[LANE_EDGE_TYPES[0]]]
+    assert torch.equal(graph.lane[copied], src)
+    assert torch.equal(graph.owner[copied[0]], graph.owner[copied[1]])
+    assert copied.size(1) == 4 + 3 + 4
+    a2l = graph.edge_index_dict[("agent", "to_lane", "lane")]
+    assert torch.equal(a2l[0], graph.owner) and a2l.size(1) == 14
+    # Restricted copies keep only the masked nodes and the edges among them.
+    keep = torch.ones(14, dtype=torch.bool)
+    keep[[2, 11]] = False
+    small = build_decoder_graph(lane_ptr, torch.tensor([0, 1, 0]),
+                                {LANE_EDGE_TYPES[0]: chain}, keep)
+    assert small.num_copies == 12
+    assert small.edge_index_dict[LANE_EDGE_TYPES[0]].size(1) == 11 - 4
+
+
+def test_restricted_decoder_runs(scene):
+    torch.manual_seed(0)
+    model = GoRela(**SMALL, decoder_radius=30.0).eval()
+    out = model(scene)
+    assert torch.isfinite(out.trajectories).all()
+
+
+def test_bad_configuration_and_inputs(scene):
+    with pytest.raises(ValueError, match="unknown variant"):
+        GoRela.variant("m5")
+    with pytest.raises(ValueError, match="layer must be one of"):
+        GoRelaConfig(layer="gcn")
+    with pytest.raises(ValueError, match="num_modes must be >= 1"):
+        GoRelaConfig(num_modes=0)
+    unlabeled = scene.clone()
+    del unlabeled["agent"].y
+    with pytest.raises(ValueError, match="has no 'y'"):
+        GoRela(**SMALL).loss(unlabeled)
