@@ -27,6 +27,8 @@ plugins:
 nav:
   - Home: index.md
   - Layers: layers.md
+  - HighwaySim: highway_sim.md
+  - Metrics and losses: metrics.md
   - Benchmarks: benchmarks.md
   - API reference:
       - pyg_gorela.nn: api/nn.md

@@ -46,18 +46,8 @@ def make_graph(channels: int, edge_dim: int, seed: int = 0) -> HeteroData:
     return data
 
 
-def median_ms(step, warmup: int, repeats: int) -> float:
-    for _ in range(warmup):
-        step()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
-
-
-def measure(run, params, warmup, repeats):
+def steps_of(run, params):
+    """Forward (no grad) and forward+backward steps of one layer."""
     def forward():
         with torch.no_grad():
             run()
@@ -68,8 +58,22 @@ def measure(run, params, warmup, repeats):
         for p in params:
             p.grad = None
 
-    return (median_ms(forward, warmup, repeats),
-            median_ms(forward_backward, warmup, repeats))
+    return forward, forward_backward
+
+
+def interleaved_median_ms(steps, warmup: int, repeats: int):
+    """Median milliseconds of each step, timed round-robin so that machine
+    load affects all peers alike (their ratios stay meaningful)."""
+    for _ in range(warmup):
+        for step in steps:
+            step()
+    times = [[] for _ in steps]
+    for _ in range(repeats):
+        for step, bucket in zip(steps, times):
+            start = time.perf_counter()
+            step()
+            bucket.append(time.perf_counter() - start)
+    return [1e3 * statistics.median(bucket) for bucket in times]
 
 
 def main():
@@ -98,22 +102,25 @@ def main():
 
     x_dict, ei_dict = data.x_dict, data.edge_index_dict
     ea_dict = data.edge_attr_dict
-    rows = {
-        "HeteroHMP (exact)": measure(
-            lambda: hmp(x_dict, ei_dict, ea_dict).values(),
-            list(hmp.parameters()), args.warmup, args.repeats),
-        "HeteroConv(GATv2Conv)": measure(
+    runs = {
+        "HeteroHMP (exact)": (
+            lambda: hmp(x_dict, ei_dict, ea_dict).values(), hmp),
+        "HeteroConv(GATv2Conv)": (
             lambda: gat(x_dict, ei_dict, edge_attr_dict=ea_dict).values(),
-            list(gat.parameters()), args.warmup, args.repeats),
-        "HEATConv (homogeneous)": measure(
+            gat),
+        "HEATConv (homogeneous)": (
             lambda: [heat(homo.x, homo.edge_index, homo.node_type,
-                          homo.edge_type, homo.edge_attr)],
-            list(heat.parameters()), args.warmup, args.repeats),
+                          homo.edge_type, homo.edge_attr)], heat),
     }
+    steps = [step for run, module in runs.values()
+             for step in steps_of(run, list(module.parameters()))]
+    medians = interleaved_median_ms(steps, args.warmup, args.repeats)
+    rows = {name: (medians[2 * i], medians[2 * i + 1])
+            for i, name in enumerate(runs)}
     num_edges = sum(RELATIONS.values())
     print(f"graph: {sum(NUM_NODES.values())} nodes, {num_edges} edges, "
           f"{len(RELATIONS)} relations, hidden {c}, edge_dim {d}, "
-          f"{args.threads} threads, median of {args.repeats}")
+          f"{args.threads} threads, median of {args.repeats} interleaved runs")
     print(f"| layer | forward ms | forward+backward ms |")
     print(f"|---|---:|---:|")
     for name, (fwd, fwd_bwd) in rows.items():

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
 import os
 import os.path as osp
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -264,6 +265,10 @@ def _progress(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, disable=not enabled)
 
 
+def _init_worker() -> None:
+    torch.set_num_threads(1)
+
+
 def _process_one(args: Tuple[str, str, float, Dict[str, Any], Optional[Callable], Optional[Callable]]
                  ) -> Tuple[str, Optional[str]]:
     """Worker: build one scenario and save it atomically. Returns ``(scenario_id, error or None)``."""
@@ -367,7 +372,11 @@ class Argoverse2(Dataset):
         bar = _progress(len(jobs), f"Processing AV2 {self.split}", self.log)
         errors: Dict[str, str] = {}
         if self.num_workers > 0 and len(jobs) > 1:
-            with ProcessPoolExecutor(max_workers=min(self.num_workers, len(jobs))) as pool:
+            # spawn, not fork: a forked child of a process that already ran torch ops can deadlock in
+            # the OpenMP runtime; spawned workers start clean (one thread each)
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=min(self.num_workers, len(jobs)), mp_context=ctx,
+                                     initializer=_init_worker) as pool:
                 futures = {pool.submit(_process_one, job): job for job in jobs}
                 for fut in as_completed(futures):
                     try:

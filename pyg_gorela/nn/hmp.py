@@ -8,6 +8,7 @@ from torch.nn import GRUCell, Identity, LayerNorm, Linear, Module, ModuleDict
 from torch_geometric.nn.conv import MessagePassing
 from torch_geometric.typing import EdgeType, NodeType
 
+from pyg_gorela.nn.fused_max import RelationMessages, fused_message_max
 from pyg_gorela.nn.scatter_max import scatter_max
 from pyg_gorela.nn.validation import check_edge_attr, check_edge_index
 
@@ -301,8 +302,7 @@ class HeteroHMP(Module):
         if missing:
             raise ValueError(f"x_dict has no features for node types "
                              f"{missing}")
-        messages: Dict[NodeType, List[Tensor]] = {}
-        targets: Dict[NodeType, List[Tensor]] = {}
+        relations: Dict[NodeType, List[RelationMessages]] = {}
         for edge_type in self.edge_types:
             if edge_type not in edge_index_dict:
                 continue  # relations absent from this graph send nothing
@@ -325,22 +325,36 @@ class HeteroHMP(Module):
                 check_edge_attr(edge_attr, edge_index.size(1),
                                 self.edge_dim[edge_type],
                                 f"edge_attr_dict[{edge_type}]")
-            messages.setdefault(dst_type, []).append(
-                self.message(edge_type, x_dict[src_type], edge_index[0],
-                             edge_attr, attr_index))
-            targets.setdefault(dst_type, []).append(edge_index[1])
+            relations.setdefault(dst_type, []).append(
+                self._relation(edge_type, x_dict[src_type], edge_index,
+                               edge_attr, attr_index))
 
         out_dict: Dict[NodeType, Tensor] = {}
         for node_type, update in self.update_fn.items():
             x = x_dict[node_type]
-            if node_type in messages:
+            if node_type in relations:
                 # The one max over all incoming relations.
-                aggr = scatter_max(torch.cat(messages[node_type]),
-                                   torch.cat(targets[node_type]), x.size(0))
+                aggr = fused_message_max(relations[node_type], x.size(0))
             else:
                 aggr = x.new_zeros(x.size(0), self.out_channels)
             out_dict[node_type] = update(aggr, x)
         return out_dict
+
+    def _relation(self, edge_type: EdgeType, x_src: Tensor,
+                  edge_index: Tensor, edge_attr: Optional[Tensor],
+                  edge_attr_index: Optional[Tensor]) -> RelationMessages:
+        # The message's linear layer on [x_src || e] split in two: sources
+        # are projected once (with the bias folded in), edges once per
+        # distinct attribute row; fused_message_max gathers and adds.
+        key = _key(edge_type)
+        if self.edge_dim[edge_type] is None:
+            source = F.linear(x_src, self.lin_src[key].weight, self.bias[key])
+            return RelationMessages(source, edge_index[0], edge_index[1])
+        lin_edge = self.lin_edge[key]
+        source = F.linear(x_src, self.lin_src[key].weight, lin_edge.bias)
+        edge = F.linear(edge_attr, lin_edge.weight)
+        return RelationMessages(source, edge_index[0], edge_index[1], edge,
+                                edge_attr_index)
 
     def __repr__(self) -> str:
         return (f"{self.__class__.__name__}({self.out_channels}, "

@@ -190,7 +190,6 @@ class HighwayMap:
         solid at the edges), neighbours, successors/predecessors, width and speed limit."""
         segs = self.slot_segments()
         index = {(r, k, round(s0, 6)): i for i, (r, k, s0, _) in enumerate(segs)}
-        by_end = {(r, k, round(s1, 6)): i for i, (r, k, _, s1) in enumerate(segs)}
         lanes = []
         for i, (r, k, s0, s1) in enumerate(segs):
             road = self.roads[r]
@@ -220,7 +219,6 @@ class HighwayMap:
         for lane in lanes:
             for j in lane.successors:
                 lanes[j].predecessors.append(lane.id)
-        del by_end
         return MapElements(lanes=lanes)
 
 

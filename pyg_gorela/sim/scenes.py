@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -168,6 +168,3 @@ def extract_scenes(rec: Recording, sim: TrafficSimulator, current: np.ndarray, s
             out.append(SimScene(map_index=m, scene_index=j, tracks=tracks, stats=stats))
     return out
 
-
-def protocol_dict(protocol: SceneProtocol) -> Dict[str, float]:
-    return asdict(protocol)

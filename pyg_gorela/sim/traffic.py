@@ -213,10 +213,14 @@ class Network:
         road = self.ls_road
         return np.where(self.road_kind[road] == 1, self.road_local[road], 0)
 
-    def curvature(self, road: np.ndarray, s: np.ndarray) -> np.ndarray:
-        """Reference curvature ``[V]`` at ``(road, s)`` (nearest sample below)."""
-        i = np.clip((s / self.road_ds[road]).astype(np.int64), 0, self.road_nsamp[road] - 1)
-        return self.ref_kappa[self.road_off[road] + i]
+    def heading(self, road: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """Reference heading ``[V]`` at ``(road, s)``, linear between samples (exact on arcs), extrapolated
+        past the road's end along its last heading."""
+        t = np.clip(s / self.road_ds[road], 0.0, self.road_nsamp[road] - 1.0)
+        i = np.minimum(t.astype(np.int64), self.road_nsamp[road] - 2)
+        f = t - i
+        j = self.road_off[road] + i
+        return self.ref_heading[j] * (1 - f) + self.ref_heading[j + 1] * f
 
     def sample(self, road: np.ndarray, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Reference point ``[V, 2]``, heading ``[V]``, curvature ``[V]`` and sample index at ``(road, s)``."""
@@ -304,7 +308,7 @@ class TrafficSimulator:
             p=np.where(truck, 0.3 + 0.5 * u(9), 0.6 * u(9)),
             dath=0.1 + 0.2 * u(10),
             bias=np.where(truck, 0.3 + 0.3 * u(11), 0.05 + 0.3 * u(11)),
-            lc_T=np.where(truck, 4.5 + 1.5 * u(12), np.where(moto, 2.5 + 1.5 * u(12), 3.0 + 2.0 * u(12))),
+            lc_T=np.where(truck, 4.5 + 1.5 * u(12), np.where(moto, 3.0 + 1.0 * u(12), 3.0 + 2.0 * u(12))),
             coop=u(13) < 0.6,
         )
 
@@ -339,9 +343,10 @@ class TrafficSimulator:
             mean_gap = v / max(0.8 * q, 1e-3)  # spawning loses ~20 % of arrivals to the room check
             count = int(net.ls_end[l] / 20.0) + 1
             j = np.arange(count)
+            local = l - net.map_ls_base[m]  # per-map slot index: draws must not depend on the batch
             min_gap = 15.0 + 1.2 * v
-            gaps = min_gap - np.log1p(-uniform(self.keys[m], l, j, _S_INIT)) * max(mean_gap - min_gap, 10.0)
-            s = net.ls_start[l] + 10.0 + np.cumsum(gaps) - gaps[0] * uniform(self.keys[m], l, -1, _S_INIT)
+            gaps = min_gap - np.log1p(-uniform(self.keys[m], local, j, _S_INIT)) * max(mean_gap - min_gap, 10.0)
+            s = net.ls_start[l] + 10.0 + np.cumsum(gaps) - gaps[0] * uniform(self.keys[m], local, -1, _S_INIT)
             s = s[s < net.ls_end[l] - 20.0]
             rows.append((np.full(len(s), m), np.full(len(s), l), s, np.full(len(s), v)))
         if rows:
@@ -560,8 +565,13 @@ class TrafficSimulator:
         v_new = np.clip(self.v + acc * dt, 0.0, cfg.max_speed)
         stopped = (self.v + acc * dt) < 0
         ds = np.where(stopped, 0.5 * self.v ** 2 / np.maximum(-acc, 1e-6), 0.5 * (self.v + v_new) * dt)
-        kappa = net.curvature(self.road, self.s)
-        self.s = self.s + ds / np.maximum(1.0 - kappa * self.d, 0.5)
+        # Arc length of the lane at offset d is s - d * heading(s): solve s_new - d * heading(s_new) =
+        # s - d * heading(s) + ds by fixed point (d * curvature << 1), exact across curvature changes.
+        th0 = net.heading(self.road, self.s)
+        s_new = self.s + ds
+        for _ in range(2):
+            s_new = self.s + ds + self.d * (net.heading(self.road, s_new) - th0)
+        self.s = s_new
         self.v = v_new
         self.cool = self.cool - dt
         ch = self.changing
@@ -587,7 +597,16 @@ class TrafficSimulator:
             nxt = succ[succ >= 0]
             if len(move):
                 shift = net.ls_center[nxt] - net.ls_center[self.ls[move]]
-                self.s[move] -= net.road_len[self.road[move]]
+                # The overshoot past the end is lane arc length (the heading is constant there); re-solve it
+                # on the next road at the new offset (see the arc-length note above).
+                over = self.s[move] - net.road_len[self.road[move]]
+                new_road = net.ls_road[nxt]
+                d_new = self.d[move] + shift
+                th0 = net.heading(new_road, np.zeros(len(move)))
+                s_b = over.copy()
+                for _ in range(2):
+                    s_b = over + d_new * (net.heading(new_road, s_b) - th0)
+                self.s[move] = s_b
                 self.d[move] += shift
                 self.d0[move] += shift
                 self.d1[move] += shift

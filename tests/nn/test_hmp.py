@@ -292,3 +292,37 @@ def test_runs_on_device(device):
                       edge_dim=4).to(device)
     out = layer(data.x_dict, data.edge_index_dict, data.edge_attr_dict)
     assert out["agent"].device.type == torch.device(device).type
+
+
+def test_fused_message_max_matches_concatenated_scatter_and_gradcheck():
+    from pyg_gorela.nn.fused_max import RelationMessages, fused_message_max
+    torch.manual_seed(0)
+    kw = dict(dtype=torch.float64, requires_grad=True)
+    src_a, src_b = torch.randn(6, 3, **kw), torch.randn(4, 3, **kw)
+    edge_a, shared_b = torch.randn(10, 3, **kw), torch.randn(2, 3, **kw)
+    ei_a, ei_b = get_random_edge_index(6, 7, 10), get_random_edge_index(4, 7, 9)
+    ei_c = get_random_edge_index(4, 7, 5)
+    share = torch.randint(0, 2, (9, ))
+
+    def fused(src_a, src_b, edge_a, shared_b):
+        return fused_message_max([
+            RelationMessages(src_a, ei_a[0], ei_a[1], edge_a),
+            RelationMessages(src_b, ei_b[0], ei_b[1], shared_b, share),
+            RelationMessages(src_b, ei_c[0], ei_c[1]),
+        ], 8)
+
+    def reference(src_a, src_b, edge_a, shared_b):
+        msgs = torch.cat([src_a[ei_a[0]] + edge_a,
+                          src_b[ei_b[0]] + shared_b[share], src_b[ei_c[0]]])
+        dst = torch.cat([ei_a[1], ei_b[1], ei_c[1]])
+        return scatter(msgs, dst, 0, 8, reduce="max")
+
+    inputs = (src_a, src_b, edge_a, shared_b)
+    out = fused(*inputs)
+    assert torch.equal(out, reference(*inputs))
+    assert torch.equal(out[7], torch.zeros(3, dtype=torch.float64))
+    assert torch.autograd.gradcheck(fused, inputs)
+    grads = torch.autograd.grad(fused(*inputs).sum(), inputs)
+    expected = torch.autograd.grad(reference(*inputs).sum(), inputs)
+    for g, e in zip(grads, expected):
+        assert torch.allclose(g, e)

@@ -1,0 +1,158 @@
+"""HMP's messages and their max, fused: gather + add + max in one autograd
+node whose backward touches O(nodes), not O(edges), where it can."""
+from typing import List, NamedTuple, Optional
+
+import torch
+from torch import Tensor
+
+
+class RelationMessages(NamedTuple):
+    r"""The messages of one relation:
+    ``source[src] + edge`` (``edge`` given per edge) or
+    ``source[src] + edge[edge_index]`` (``edge`` shared by several edges)
+    or ``source[src]`` (no edge term).
+
+    Attributes:
+        source (Tensor): ``[N_src, C]`` projected source nodes.
+        src (Tensor): ``[E]`` source node of each edge.
+        dst (Tensor): ``[E]`` destination node of each edge.
+        edge (Tensor, optional): ``[E, C]``, or ``[U, C]`` with
+            ``edge_index``.
+        edge_index (Tensor, optional): ``[E]`` row of ``edge`` per edge.
+    """
+    source: Tensor
+    src: Tensor
+    dst: Tensor
+    edge: Optional[Tensor] = None
+    edge_index: Optional[Tensor] = None
+
+
+def _winners(msgs: Tensor, dst: Tensor, dim_size: int):
+    num_edges, channels = msgs.shape
+    expanded = dst.view(-1, 1).expand(num_edges, channels)
+    out = msgs.new_zeros(dim_size, channels).scatter_reduce_(
+        0, expanded, msgs, "amax", include_self=False)
+    # 1-based id of one winning edge per (node, channel), 0 = no message;
+    # float ids because the float amax scatter is far faster than integer
+    # ones on CPU (exact up to 2**24 edges in float32, float64 beyond).
+    id_dtype = torch.float32 if num_edges < 2**24 else torch.float64
+    edge_id = torch.arange(1, num_edges + 1, dtype=id_dtype,
+                           device=msgs.device).view(-1, 1)
+    winner = (msgs == out.index_select(0, dst)) * edge_id
+    argmax = torch.zeros(dim_size, channels, dtype=id_dtype,
+                         device=msgs.device)
+    argmax = argmax.scatter_reduce_(0, expanded, winner, "amax").long()
+    return out, argmax
+
+
+def _grad_of_gathered(grad_out: Tensor, argmax: Tensor, rows: Tensor,
+                      num_rows: int) -> Tensor:
+    """Gradient of a table gathered by ``rows`` (global edge -> table row,
+    ``-1`` = not used; index 0 is the 'no message' sentinel)."""
+    row = rows.index_select(0, argmax.view(-1)).view_as(argmax)
+    row = torch.where(row >= 0, row, num_rows)
+    grad = grad_out.new_zeros(num_rows + 1, grad_out.size(1))
+    return grad.scatter_add_(0, row, grad_out)[:-1]
+
+
+class _FusedMax(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, dim_size: int, plan: list, *tables: Tensor) -> Tensor:
+        # plan[r] = (num_edges, src, source_table, edge_table, edge_index)
+        channels = tables[0].size(1)
+        total = sum(p[0] for p in plan)
+        msgs = tables[0].new_empty(total, channels)
+        dst = torch.cat([p[5] for p in plan])
+        offset = 0
+        for num, src, source_id, edge_id, edge_index, _ in plan:
+            view = msgs[offset:offset + num]
+            torch.index_select(tables[source_id], 0, src, out=view)
+            if edge_id is not None:
+                edge = tables[edge_id]
+                view.add_(edge if edge_index is None else edge.index_select(
+                    0, edge_index))
+            offset += num
+        out, argmax = _winners(msgs, dst, dim_size)
+        ctx.save_for_backward(argmax)
+        ctx.plan, ctx.num_tables, ctx.total = plan, len(tables), total
+        ctx.table_rows = [t.size(0) for t in tables]
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        (argmax, ) = ctx.saved_tensors
+        plan, rows = ctx.plan, ctx.table_rows
+        grads: List[Optional[Tensor]] = [None] * ctx.num_tables
+        device = grad_out.device
+        # Gathered tables (source projections and shared edge terms): one
+        # [N, C] scatter-add over a virtual concatenation of each kind.
+        for slot in ("source", "shared"):
+            ids, starts, global_rows = [], [], []
+            base, offset = 0, 0
+            lookup = torch.full((ctx.total + 1, ), -1, dtype=torch.long,
+                                device=device)
+            for num, src, source_id, edge_id, edge_index, _ in plan:
+                table, index = ((source_id, src) if slot == "source" else
+                                (edge_id, edge_index))
+                if table is not None and index is not None:
+                    if table not in ids:
+                        ids.append(table)
+                        starts.append(base)
+                        base += rows[table]
+                    start = starts[ids.index(table)]
+                    lookup[1 + offset:1 + offset + num] = index + start
+                offset += num
+            if not ids:
+                continue
+            grad = _grad_of_gathered(grad_out, argmax, lookup, base)
+            for table, start in zip(ids, starts):
+                part = grad[start:start + rows[table]]
+                grads[table] = part if grads[table] is None else \
+                    grads[table] + part
+        # Edge terms given per edge: the dense message gradient, sliced.
+        if any(p[3] is not None and p[4] is None for p in plan):
+            dense = grad_out.new_zeros(ctx.total + 1, grad_out.size(1))
+            dense.scatter_(0, argmax, grad_out)
+            offset = 1
+            for num, _, _, edge_id, edge_index, _ in plan:
+                if edge_id is not None and edge_index is None:
+                    part = dense[offset:offset + num]
+                    grads[edge_id] = part if grads[edge_id] is None else \
+                        grads[edge_id] + part
+                offset += num
+        return (None, None, *grads)
+
+
+def fused_message_max(relations: List[RelationMessages],
+                      dim_size: int) -> Tensor:
+    r"""``[dim_size, C]`` maximum over all messages of all ``relations``
+    arriving at each destination node (0 where none arrive), where the
+    messages of a relation are described by :class:`RelationMessages`.
+
+    Equal to ``scatter(torch.cat(messages), torch.cat(dsts), reduce="max")``
+    but without materialising autograd copies: messages are written once
+    into one buffer, and the backward routes each output gradient to one
+    maximising edge (ties: the highest edge id), so the gradients of the
+    gathered tables are a single ``[dim_size, C]`` scatter-add instead of
+    ``[E, C]`` ones.
+    """
+    if not relations:
+        raise ValueError("fused_message_max needs at least one relation")
+    tables: List[Tensor] = []
+    ids = {}
+
+    def table_id(t: Tensor) -> int:
+        key = id(t)
+        if key not in ids:
+            ids[key] = len(tables)
+            tables.append(t)
+        return ids[key]
+
+    plan = []
+    for rel in relations:
+        edge_id = table_id(rel.edge) if rel.edge is not None else None
+        plan.append((rel.src.numel(), rel.src, table_id(rel.source), edge_id,
+                     rel.edge_index, rel.dst))
+    if sum(p[0] for p in plan) == 0:  # no message at all: the max is 0
+        return tables[0].new_zeros(dim_size, tables[0].size(1))
+    return _FusedMax.apply(dim_size, plan, *tables)

@@ -1,0 +1,117 @@
+import numpy as np
+import pytest
+
+from pyg_gorela.sim import TrafficConfig, TrafficSimulator, generate_highway_map
+from pyg_gorela.sim.checks import boxes_overlap, find_overlaps, tracks_by_vehicle
+
+SEEDS = [0, 1, 4, 5, 7, 11]
+STEPS = 400
+
+
+@pytest.fixture(scope="module")
+def run():
+    maps = [generate_highway_map(s) for s in SEEDS]
+    sim = TrafficSimulator(maps, [100 + s for s in SEEDS])
+    rec = sim.run(STEPS, record_from=100)
+    return maps, sim, rec, rec.table()
+
+
+def test_box_overlap_detector():
+    c = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    other = np.array([[4.0, 0.0], [5.0, 0.0], [3.0, 2.5]])
+    size = np.array([[4.5, 2.0]] * 3)
+    yaw = np.zeros(3)
+    # touching boxes 4 m apart overlap, 5 m apart do not; rotated by 90 deg the third one reaches in
+    hit = boxes_overlap(c, yaw, size, other, np.array([0.0, 0.0, np.pi / 2]), size)
+    assert hit.tolist() == [True, False, True]
+    tab = dict(map=np.zeros(2, np.int64), step=np.zeros(2, np.int64), x=np.array([0.0, 3.0]),
+               y=np.zeros(2), yaw=np.zeros(2), length=np.full(2, 4.5), width=np.full(2, 2.0))
+    assert len(find_overlaps(tab)) == 1
+
+
+def test_no_overlaps(run):
+    _, _, _, tab = run
+    assert len(tab["x"]) > 10000
+    assert len(find_overlaps(tab)) == 0
+
+
+def test_physical_bounds(run):
+    _, sim, _, tab = run
+    assert tab["v"].min() >= 0.0 and tab["v"].max() <= 45.0
+    assert tab["a"].min() >= -sim.cfg.max_decel - 1e-9 and tab["a"].max() <= 3.5
+    for rows in tracks_by_vehicle(tab):
+        if len(rows) < 3:
+            continue
+        xy = np.stack([tab["x"][rows], tab["y"][rows]], 1)
+        speed = np.linalg.norm(np.diff(xy, axis=0), axis=1) / sim.cfg.dt
+        assert np.abs(speed - tab["v"][rows][1:]).max() < 1.5  # positions move at the reported speed
+        acc = np.diff(speed) / sim.cfg.dt
+        assert np.abs(acc).max() < 12.0
+        # heading follows the direction of travel
+        moving = speed > 2.0
+        heading = np.arctan2(np.diff(xy[:, 1]), np.diff(xy[:, 0]))
+        err = np.angle(np.exp(1j * (heading - tab["yaw"][rows][:-1])))
+        assert np.abs(err[moving]).max() < 0.1
+
+
+def test_lane_changes_take_seconds(run):
+    _, sim, _, tab = run
+    net = sim.net
+    durations = []
+    for rows in tracks_by_vehicle(tab):
+        ch = tab["changing"][rows].astype(int)
+        edges = np.diff(np.concatenate([[0], ch, [0]]))
+        starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+        for a, b in zip(starts, ends):
+            if a == 0 or b >= len(rows):
+                continue  # cut by the recording window or by the vehicle leaving
+            durations.append((b - a) * sim.cfg.dt)
+            d = tab["d"][rows][a - 1:b + 1]
+            same_road = np.diff(tab["road"][rows][a - 1:b + 1]) == 0  # d is relative to the road's reference
+            lat = np.abs(np.diff(d))[same_road] / sim.cfg.dt
+            assert lat.max() < 2.5  # a smooth lateral motion, never a jump
+        # the lateral offset is always a lane centre or between two
+    assert len(durations) > 50
+    assert min(durations) >= 2.9
+    steady = ~tab["changing"].astype(bool)
+    assert np.allclose(tab["d"][steady], net.ls_center[tab["ls"][steady]])
+
+
+def test_vehicles_stay_on_the_road(run):
+    maps, _, _, tab = run
+    for m, hmap in enumerate(maps):
+        me = hmap.to_map_elements(point_spacing=1.0)
+        lanes = np.concatenate([l.centerline for l in me.lanes])
+        sel = np.flatnonzero(tab["map"] == m)[::7]
+        xy = np.stack([tab["x"][sel], tab["y"][sel]], 1)
+        d = np.min(np.linalg.norm(xy[:, None] - lanes[None], axis=-1), axis=1)
+        assert d.max() <= 0.5 * hmap.roads[0].width + 0.3
+
+
+def test_traffic_is_interactive(run):
+    _, _, rec, tab = run
+    kinds, counts = np.unique(rec.events[:, 3], return_counts=True)
+    ev = dict(zip(kinds.tolist(), counts.tolist()))
+    assert ev.get(10, 0) > 20       # discretionary lane changes
+    assert ev.get(11, 0) > 5        # mandatory ones (routes)
+    assert ev.get(12, 0) > 0        # merges from acceleration lanes
+    assert ev.get(22, 0) + ev.get(23, 0) > 0  # exits / fork branches taken
+    assert {0, 2, 4} <= set(np.unique(tab["type"]).tolist())  # cars, motorcycles, trucks
+
+
+def test_batch_independent():
+    """A map's traffic is the same simulated alone or together with other maps (counter-based RNG)."""
+    maps = [generate_highway_map(s) for s in (3, 9)]
+    together = TrafficSimulator(maps, [1, 2]).run(150).table()
+    alone = TrafficSimulator(maps[1:], [2]).run(150).table()
+    sel = together["map"] == 1
+    for k in ("uid", "step", "x", "y", "yaw", "v"):
+        assert np.array_equal(together[k][sel], alone[k]), k
+
+
+@pytest.mark.parametrize("kwargs, name", [(dict(dt=0.0), "dt"), (dict(flow=(-0.1, 0.2)), "flow"),
+                                          (dict(exit_probability=(0.2, 1.5)), "exit_probability"),
+                                          (dict(type_mix=(0.5, 0.5, 0.5)), "type_mix")])
+def test_bad_config(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        TrafficSimulator([generate_highway_map(0)], [0], TrafficConfig(**kwargs))
