@@ -14,7 +14,6 @@ import os.path as osp
 import statistics
 import time
 
-import numpy as np
 import torch
 
 from pyg_gorela.data import build_lane_graph, build_scene_graph

@@ -98,9 +98,10 @@ class GraphStack(Module):
         edge_index_dict = {e: v for e, v in edge_index_dict.items()
                            if e in self.edge_types}
         if self.kind == "hmp":
-            for layer in self.layers:
+            for i, layer in enumerate(self.layers):
+                # The graph does not change between layers: check it once.
                 x_dict = layer(x_dict, edge_index_dict, edge_attr_dict,
-                               edge_attr_index_dict)
+                               edge_attr_index_dict, validate=i == 0)
             return x_dict
         edge_attr_dict = _expand(edge_attr_dict, edge_attr_index_dict)
         if self.kind == "gatv2":

@@ -5,14 +5,19 @@ from torch.nn import GRU, Conv1d, GroupNorm, Module, ModuleList
 
 
 class ResidualConvBlock(Module):
-    r"""Two 1D convolutions over time with GroupNorm, ReLU and a skip."""
-    def __init__(self, channels: int, kernel_size: int = 3):
+    r"""Two 1D convolutions over time with GroupNorm, ReLU and a skip; with
+    ``stride=2`` the block also halves the time axis (its skip is a strided
+    1x1 convolution)."""
+    def __init__(self, channels: int, kernel_size: int = 3, stride: int = 1):
         super().__init__()
         pad = kernel_size // 2
-        self.conv1 = Conv1d(channels, channels, kernel_size, padding=pad)
+        self.conv1 = Conv1d(channels, channels, kernel_size, stride=stride,
+                            padding=pad)
         self.conv2 = Conv1d(channels, channels, kernel_size, padding=pad)
         self.norm1 = GroupNorm(1, channels)
         self.norm2 = GroupNorm(1, channels)
+        self.skip = (Conv1d(channels, channels, 1, stride=stride)
+                     if stride > 1 else None)
 
     def reset_parameters(self):
         for module in self.children():
@@ -20,15 +25,18 @@ class ResidualConvBlock(Module):
 
     def forward(self, x: Tensor) -> Tensor:
         h = torch.relu(self.norm1(self.conv1(x)))
-        return torch.relu(x + self.norm2(self.conv2(h)))
+        skip = x if self.skip is None else self.skip(x)
+        return torch.relu(skip + self.norm2(self.conv2(h)))
 
 
 class AgentHistoryEncoder(Module):
     r"""Embeds each agent's past (Sec. IV, "Agent history encoder"): per
     timestep inputs (e.g. PairPose of the pose at :math:`t` against the
     current pose) go through a 1D CNN with residual connections over time,
-    then a GRU; the GRU's final hidden state is the agent embedding. All
-    agents of all scenes are encoded in one batched call.
+    then a GRU; the GRU's final hidden state is the agent embedding. Every
+    block after the first halves the time axis, so the (sequential) GRU runs
+    over fewer steps. All agents of all scenes are encoded in one batched
+    call.
 
     Args:
         in_channels (int): Width of the per-step inputs.
@@ -48,7 +56,8 @@ class AgentHistoryEncoder(Module):
         self.hidden_channels = hidden_channels
         self.input = Conv1d(in_channels, hidden_channels, 1)
         self.blocks = ModuleList(
-            ResidualConvBlock(hidden_channels) for _ in range(num_blocks))
+            ResidualConvBlock(hidden_channels, stride=1 if i == 0 else 2)
+            for i in range(num_blocks))
         self.gru = GRU(hidden_channels, hidden_channels, batch_first=True)
         self.type_embedding = torch.nn.Embedding(num_types, hidden_channels)
 

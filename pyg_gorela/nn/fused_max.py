@@ -1,6 +1,6 @@
 """HMP's messages and their max, fused: gather + add + max in one autograd
 node whose backward touches O(nodes), not O(edges), where it can."""
-from typing import List, NamedTuple, Optional
+from typing import List, NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -55,26 +55,35 @@ def _grad_of_gathered(grad_out: Tensor, argmax: Tensor, rows: Tensor,
     return grad.scatter_add_(0, row, grad_out)[:-1]
 
 
+def _messages(plan: list, tables) -> Tuple[Tensor, Tensor]:
+    """All messages written once into one ``[E, C]`` buffer, and their
+    destinations."""
+    channels = tables[0].size(1)
+    total = sum(p[0] for p in plan)
+    msgs = tables[0].new_empty(total, channels)
+    dst = torch.cat([p[5] for p in plan])
+    offset = 0
+    for num, src, source_id, edge_id, edge_index, _ in plan:
+        view = msgs[offset:offset + num]
+        torch.index_select(tables[source_id], 0, src, out=view)
+        if edge_id is not None:
+            edge = tables[edge_id]
+            view.add_(edge if edge_index is None else edge.index_select(
+                0, edge_index))
+        offset += num
+    return msgs, dst
+
+
 class _FusedMax(torch.autograd.Function):
     @staticmethod
     def forward(ctx, dim_size: int, plan: list, *tables: Tensor) -> Tensor:
-        # plan[r] = (num_edges, src, source_table, edge_table, edge_index)
-        channels = tables[0].size(1)
-        total = sum(p[0] for p in plan)
-        msgs = tables[0].new_empty(total, channels)
-        dst = torch.cat([p[5] for p in plan])
-        offset = 0
-        for num, src, source_id, edge_id, edge_index, _ in plan:
-            view = msgs[offset:offset + num]
-            torch.index_select(tables[source_id], 0, src, out=view)
-            if edge_id is not None:
-                edge = tables[edge_id]
-                view.add_(edge if edge_index is None else edge.index_select(
-                    0, edge_index))
-            offset += num
+        # plan[r] = (num_edges, src, source_table, edge_table, edge_index,
+        #            dst)
+        msgs, dst = _messages(plan, tables)
         out, argmax = _winners(msgs, dst, dim_size)
         ctx.save_for_backward(argmax)
-        ctx.plan, ctx.num_tables, ctx.total = plan, len(tables), total
+        ctx.plan, ctx.num_tables = plan, len(tables)
+        ctx.total = msgs.size(0)
         ctx.table_rows = [t.size(0) for t in tables]
         return out
 
@@ -155,4 +164,10 @@ def fused_message_max(relations: List[RelationMessages],
                      rel.edge_index, rel.dst))
     if sum(p[0] for p in plan) == 0:  # no message at all: the max is 0
         return tables[0].new_zeros(dim_size, tables[0].size(1))
+    if not (torch.is_grad_enabled() and any(t.requires_grad for t in tables)):
+        # Inference: no winners to remember for a backward.
+        msgs, dst = _messages(plan, tables)
+        expanded = dst.view(-1, 1).expand_as(msgs)
+        return msgs.new_zeros(dim_size, msgs.size(1)).scatter_reduce_(
+            0, expanded, msgs, "amax", include_self=False)
     return _FusedMax.apply(dim_size, plan, *tables)

@@ -285,6 +285,7 @@ class HeteroHMP(Module):
         edge_index_dict: Dict[EdgeType, Tensor],
         edge_attr_dict: Optional[Dict[EdgeType, Tensor]] = None,
         edge_attr_index_dict: Optional[Dict[EdgeType, Tensor]] = None,
+        validate: bool = True,
     ) -> Dict[NodeType, Tensor]:
         r"""
         Args:
@@ -295,6 +296,9 @@ class HeteroHMP(Module):
                 share geometry (e.g. the map copies of GoRela's decoder):
                 edge ``k`` uses row ``edge_attr_index[k]`` of
                 ``edge_attr_dict[rel]``, which is projected once per row.
+            validate (bool, optional): Check edge indices against the node
+                counts (one reduction per relation); a stack can check in
+                its first layer only. (default: :obj:`True`)
         """
         edge_attr_dict = edge_attr_dict or {}
         edge_attr_index_dict = edge_attr_index_dict or {}
@@ -308,9 +312,10 @@ class HeteroHMP(Module):
                 continue  # relations absent from this graph send nothing
             src_type, _, dst_type = edge_type
             edge_index = edge_index_dict[edge_type]
-            check_edge_index(edge_index, x_dict[src_type].size(0),
-                             x_dict[dst_type].size(0),
-                             f"edge_index_dict[{edge_type}]")
+            if validate:
+                check_edge_index(edge_index, x_dict[src_type].size(0),
+                                 x_dict[dst_type].size(0),
+                                 f"edge_index_dict[{edge_type}]")
             edge_attr = edge_attr_dict.get(edge_type)
             attr_index = edge_attr_index_dict.get(edge_type)
             if attr_index is not None:

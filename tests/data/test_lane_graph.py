@@ -130,8 +130,9 @@ def test_crosswalk_nodes(cmap):
     assert ((pose[:, 0] > 20) & (pose[:, 0] < 23) & (pose[:, 1] > -4) & (pose[:, 1] < 4)).all()
     assert torch.allclose(torch.sin(pose[:, 2]).abs(), torch.ones(3, dtype=torch.float64))  # along the long edge
     assert (data["lane"].entity[cw] == len(cmap.lanes)).all() and (data["lane"].map_id[cw] == 7).all()
-    assert (data["lane"].x[cw, COL["is_crosswalk"]] == 1).all() and (data["lane"].x[~cw, COL["is_crosswalk"]] == 0).all()
-    # a thin sliver still yields one node, at its centroid
+    assert (data["lane"].x[cw, COL["is_crosswalk"]] == 1).all()
+    assert (data["lane"].x[~cw, COL["is_crosswalk"]] == 0).all()
+    # a sliver smaller than the grid pitch still yields one node
     m = MapElements([Lane(1, straight((0, 0), (10, 0)))], [Crosswalk(0, [[0, 50], [1, 50], [0.5, 50.2]])])
     d = build_lane_graph(m)
     assert d["lane"].is_crosswalk.sum() == 1

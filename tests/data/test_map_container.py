@@ -2,9 +2,9 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from pyg_gorela.data import Crosswalk, Lane, MapElements
+from pyg_gorela.data import Lane, MapElements
 
-from pyg_gorela.data.synthetic import crossing_map, straight
+from pyg_gorela.data.synthetic import straight
 
 
 def test_lane_coerces_and_measures():

@@ -5,7 +5,7 @@ import pytest
 import torch
 from torch_geometric.loader import DataLoader
 
-from pyg_gorela.data import (AgentTracks, agent_history_features, build_lane_graph, build_scene_graph,
+from pyg_gorela.data import (agent_history_features, build_lane_graph, build_scene_graph,
                              global_goal_node, history_feature_dim)
 from pyg_gorela.nn.pair_pose import pair_pose_features
 

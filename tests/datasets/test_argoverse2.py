@@ -2,7 +2,6 @@
 import json
 import os
 import os.path as osp
-import shutil
 import sys
 
 import numpy as np

@@ -1,0 +1,187 @@
+"""Runtime scaling of GoRela's shared scene encoding vs per-agent encoding,
+and full-model inference latency of an AV2-sized scene.
+
+Part 1, encoder (history + lane-graph + scene encoder) milliseconds versus
+the number of agents (map fixed at about 250 lane nodes) and versus the
+number of lane nodes (40 agents), for
+
+* shared: GoRela encodes the scene once for all agents (viewpoint
+  invariant), and
+* per-agent: the scene re-encoded in each agent's frame (what a
+  non-invariant, agent-centric model must do), as one batch of A copies,
+
+printed as ratios to the smallest case (paper, appendix: shared nearly
+flat, per-agent about 7x at 40 agents). Part 2: the full model (encoders,
+decoder, sampler, completion) on an AV2-sized scene with 30 predicted agents
+and about 600 lane nodes, with the paper-faithful decoder (a map copy per
+agent) and with copies restricted to the lane nodes within
+``--decoder-radius`` metres. Run::
+
+    python benchmarks/bench_runtime_scaling.py --threads 2
+"""
+import argparse
+import math
+import statistics
+import time
+
+import numpy as np
+import torch
+from torch_geometric.data import Batch
+
+from pyg_gorela.data import AgentTracks, Lane, MapElements, build_lane_graph
+from pyg_gorela.data import build_scene_graph
+from pyg_gorela.models import GoRela
+from pyg_gorela.testing import transform_scene
+
+
+def make_scene(num_lane_nodes: int, num_agents: int, num_predicted: int,
+               spacing: float = 3.0, seed: int = 0):
+    """Parallel straight lanes (3.5 m apart, 60 m long) holding about
+    ``num_lane_nodes`` nodes, with agents driving along them."""
+    rng = np.random.default_rng(seed)
+    per_lane = 20  # 60 m at 3 m spacing
+    num_lanes = max(1, round(num_lane_nodes / per_lane))
+    length = min(60.0, spacing * num_lane_nodes)
+    lanes = []
+    for i in range(num_lanes):
+        y = 3.5 * i
+        lanes.append(Lane(i, np.array([[0.0, y], [length, y]]),
+                          left_neighbor=i + 1 if i + 1 < num_lanes else None,
+                          right_neighbor=i - 1 if i > 0 else None))
+    lane_graph = build_lane_graph(MapElements(lanes), spacing=spacing)
+    T, F = 50, 60
+    lane_of = rng.integers(0, num_lanes, num_agents)
+    x0 = rng.uniform(0, length, num_agents)
+    speed = rng.uniform(2, 15, num_agents)
+    t = (np.arange(T) - (T - 1)) * 0.1
+    tf = np.arange(1, F + 1) * 0.1
+    hist = np.stack([x0[:, None] + speed[:, None] * t,
+                     np.broadcast_to(3.5 * lane_of[:, None], (num_agents, T))],
+                    -1)
+    fut = np.stack([x0[:, None] + speed[:, None] * tf,
+                    np.broadcast_to(3.5 * lane_of[:, None], (num_agents, F))],
+                   -1)
+    velocity = np.zeros_like(hist)
+    velocity[..., 0] = speed[:, None]
+    predict = np.zeros(num_agents, dtype=bool)
+    predict[:num_predicted] = True
+    tracks = AgentTracks(
+        track_ids=[str(i) for i in range(num_agents)],
+        object_type=np.zeros(num_agents, dtype=np.int64),
+        history_position=hist, history_yaw=np.zeros((num_agents, T)),
+        history_velocity=velocity,
+        history_observed=np.ones((num_agents, T), dtype=bool),
+        size=np.tile([4.5, 2.0], (num_agents, 1)), predict=predict,
+        future_position=fut, future_valid=np.ones((num_agents, F), bool))
+    return build_scene_graph(lane_graph, tracks)
+
+
+def per_agent_batch(scene):
+    """The scene in each agent's frame (origin at the agent, x along its
+    heading), as one batch of A copies."""
+    copies = []
+    pose = scene["agent"].pose.double()
+    for a in range(pose.size(0)):
+        angle = -float(pose[a, 2])
+        moved = transform_scene(scene, angle)
+        shift = -transform_scene(scene, angle)["agent"].pose[a, :2]
+        for node_type, key in (("lane", "pose"), ("agent", "pose"),
+                               ("agent", "history_pose")):
+            value = moved[node_type][key].clone()
+            value[..., :2] += shift
+            moved[node_type][key] = value
+        copies.append(moved)
+    return Batch.from_data_list(copies)
+
+
+def median_ms(fn, warmup: int, repeats: int) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def encoder_times(shared_model, per_agent_model, scene, warmup, repeats):
+    batch = per_agent_batch(scene)
+    with torch.no_grad():
+        shared = median_ms(lambda: shared_model.encode_scene(scene), warmup,
+                           repeats)
+        per_agent = median_ms(lambda: per_agent_model.encode_scene(batch),
+                              warmup, repeats)
+    return shared, per_agent
+
+
+def print_table(title, key, rows):
+    print(f"\n{title}")
+    print(f"| {key} | shared ms | per-agent ms | shared ratio | "
+          f"per-agent ratio |")
+    print("|---:|---:|---:|---:|---:|")
+    base_s, base_p = rows[0][1], rows[0][2]
+    for value, shared, per_agent in rows:
+        print(f"| {value} | {shared:.1f} | {per_agent:.1f} | "
+              f"{shared / base_s:.2f}x | {per_agent / base_p:.2f}x |")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--hidden", type=int, default=128)
+    parser.add_argument("--agents", type=int, nargs="+",
+                        default=[1, 5, 10, 20, 40])
+    parser.add_argument("--lane-nodes", type=int, nargs="+",
+                        default=[10, 100, 250, 500, 1000])
+    parser.add_argument("--decoder-radius", type=float, default=60.0)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--skip-scaling", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    shared_model = GoRela(hidden_channels=args.hidden).eval()
+    # The per-agent variant: the same encoders fed agent-centric inputs.
+    per_agent_model = GoRela.variant("m4", hidden_channels=args.hidden).eval()
+    print(f"GoRela hidden {args.hidden}, {args.threads} threads, median of "
+          f"{args.repeats}")
+    if not args.skip_scaling:
+        rows = []
+        for num_agents in args.agents:
+            scene = make_scene(250, num_agents, num_agents)
+            rows.append((num_agents, *encoder_times(
+                shared_model, per_agent_model, scene, args.warmup,
+                args.repeats)))
+        print_table("Encoder runtime vs agents (250 lane nodes)", "agents",
+                    rows)
+        rows = []
+        for num_nodes in args.lane_nodes:
+            scene = make_scene(num_nodes, 40, 40)
+            rows.append((scene["lane"].num_nodes, *encoder_times(
+                shared_model, per_agent_model, scene, args.warmup,
+                args.repeats)))
+        print_table("Encoder runtime vs lane nodes (40 agents)", "lane nodes",
+                    rows)
+
+    scene = make_scene(600, 60, 30)
+    print(f"\nFull-model inference, AV2-sized scene: "
+          f"{scene['lane'].num_nodes} lane nodes, "
+          f"{scene['agent'].num_nodes} agents, 30 predicted")
+    print("| decoder | map copies | ms |")
+    print("|---|---:|---:|")
+    for label, radius in (("faithful (full map copy per agent)", None),
+                          (f"restricted ({args.decoder_radius:g} m)",
+                           args.decoder_radius)):
+        model = GoRela(hidden_channels=args.hidden,
+                       decoder_radius=radius).eval()
+        model.load_state_dict(shared_model.state_dict())
+        with torch.no_grad():
+            agents = model.predicted_agents(scene)
+            copies = model.build_decoder_graph(scene, agents).num_copies
+            ms = median_ms(lambda: model(scene), args.warmup, args.repeats)
+        print(f"| {label} | {copies} | {ms:.1f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,27 @@
+r"""Training and evaluation with PyTorch Lightning (the ``train`` extra: ``pip install pyg-gorela[train]``).
+
+- :class:`ForecastingModule`: a LightningModule around any GoRela variant (Adam + StepLR, scale augmentation,
+  AV2 metrics reduced exactly over processes).
+- :class:`ForecastingDataModule`: HighwaySim (generated on first use) or Argoverse 2, DDP-sharded.
+- :func:`evaluate`, :func:`metrics_table`: evaluation without Lightning.
+- :func:`train`, :class:`TrainConfig`: the main job (``gorela train``).
+"""
+from pyg_gorela.training.evaluation import (HIGHWAY_TABLE_COLUMNS, TABLE_COLUMNS, evaluate, metrics_table,
+                                            update_metrics)
+
+try:
+    import lightning  # noqa: F401
+except ImportError as e:  # pragma: no cover - exercised only without the extra
+    _missing = e
+
+    def __getattr__(name):
+        raise ImportError(f"pyg_gorela.training.{name} needs PyTorch Lightning: pip install "
+                          f"'pyg-gorela[train]' (or pip install lightning)") from _missing
+else:
+    from pyg_gorela.training.datamodule import ForecastingDataModule
+    from pyg_gorela.training.module import MODEL_NAMES, ForecastingModule, build_model
+    from pyg_gorela.training.run import FULL, SMALL, SMOKE, TrainConfig, TrainResult, make_trainer, train
+
+__all__ = ["ForecastingModule", "ForecastingDataModule", "build_model", "MODEL_NAMES", "evaluate",
+           "update_metrics", "metrics_table", "TABLE_COLUMNS", "HIGHWAY_TABLE_COLUMNS", "TrainConfig",
+           "TrainResult", "SMALL", "FULL", "SMOKE", "train", "make_trainer"]

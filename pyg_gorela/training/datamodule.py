@@ -1,0 +1,185 @@
+r"""The LightningDataModule over HighwaySim (generated on first use) or a processed Argoverse 2 folder."""
+from __future__ import annotations
+
+import os.path as osp
+from typing import Any, Callable, Dict, Optional
+
+import lightning.pytorch as L
+from torch.utils.data import Dataset, DistributedSampler, Subset
+from torch_geometric.loader import DataLoader
+
+__all__ = ["ForecastingDataModule", "DATASETS", "DEFAULT_HIGHWAY_ROOT"]
+
+DATASETS = ("highway", "av2")
+#: Where HighwaySim is generated when no ``root`` is given (relative to the working directory).
+DEFAULT_HIGHWAY_ROOT = osp.join("data", "highway_sim")
+# HighwaySim's recording protocol (its defaults: 0.5 s of history at 10 Hz, 6 s of future at 2 Hz).
+_HIGHWAY_PROTOCOL = {"history_dt": 0.1, "future_seconds": 6.0, "future_dt": 0.5}
+
+
+class ForecastingDataModule(L.LightningDataModule):
+    r"""Train / val / test scene graphs for :class:`~pyg_gorela.training.ForecastingModule`.
+
+    ``dataset="highway"`` generates :class:`~pyg_gorela.datasets.HighwaySim` splits of ``num_train`` /
+    ``num_val`` / ``num_test`` scenes under ``root`` on first use (in :meth:`prepare_data`, once per
+    machine; later runs load them). ``dataset="av2"`` reads :class:`~pyg_gorela.datasets.Argoverse2` from
+    ``root/<split>/<scenario_id>/`` (processed files under ``processed_root/<split>``, default
+    ``root/processed/<split>``); ``num_*`` then cap the split sizes (``None``: all).
+
+    Under DDP every process gets a disjoint shard: training uses a
+    :class:`~torch.utils.data.DistributedSampler` (shuffled per epoch from ``seed``, the same in a single
+    process, so runs are reproducible and resumable), evaluation an unrepeated sampler, so every scene is
+    evaluated exactly once and the metrics equal the single-process ones.
+
+    Args:
+        dataset (str): ``"highway"`` or ``"av2"``. (default: ``"highway"``)
+        root (str, optional): Data folder. (default: :obj:`DEFAULT_HIGHWAY_ROOT` for highway; required for
+            av2)
+        batch_size (int): Scenes per batch and process (the paper: 64 in total over 16 GPUs, i.e. 4 per
+            GPU). (default: ``8``)
+        eval_batch_size (int, optional): Scenes per evaluation batch. (default: ``batch_size``)
+        num_train, num_val, num_test (int, optional): Split sizes. (defaults: ``512``, ``64``, ``0``)
+        train_fraction (float): Use only the first ``train_fraction`` of the training split (sample
+            efficiency experiments). (default: ``1.0``)
+        num_workers (int): DataLoader workers. (default: ``0``)
+        seed (int): Seed of HighwaySim and of the training shuffle. (default: ``0``)
+        train_split, val_split, test_split (str): AV2 split folder names. (defaults: ``"train"``,
+            ``"val"``, ``"test"``)
+        processed_root (str, optional): AV2 processed files go to ``processed_root/<split>``.
+        highway_kwargs (dict, optional): More :class:`~pyg_gorela.datasets.HighwaySim` arguments.
+        eval_transform (callable, optional): Transform of the val / test scenes (e.g. a rotation).
+    """
+
+    def __init__(self, dataset: str = "highway", root: Optional[str] = None, batch_size: int = 8,
+                 eval_batch_size: Optional[int] = None, num_train: Optional[int] = 512,
+                 num_val: Optional[int] = 64, num_test: Optional[int] = 0, train_fraction: float = 1.0,
+                 num_workers: int = 0, seed: int = 0, train_split: str = "train", val_split: str = "val",
+                 test_split: str = "test", processed_root: Optional[str] = None,
+                 highway_kwargs: Optional[Dict[str, Any]] = None,
+                 eval_transform: Optional[Callable] = None) -> None:
+        super().__init__()
+        if dataset not in DATASETS:
+            raise ValueError(f"'dataset' must be one of {DATASETS}, got {dataset!r}")
+        if dataset == "av2" and root is None:
+            raise ValueError("dataset='av2' needs 'root': the folder holding '<split>/<scenario_id>/'")
+        if isinstance(batch_size, bool) or int(batch_size) < 1:
+            raise ValueError(f"'batch_size' must be an integer >= 1, got {batch_size}")
+        if not 0 < train_fraction <= 1:
+            raise ValueError(f"'train_fraction' must be in (0, 1], got {train_fraction}")
+        for name, n in (("num_train", num_train), ("num_val", num_val), ("num_test", num_test)):
+            if n is not None and (isinstance(n, bool) or int(n) < 0):
+                raise ValueError(f"'{name}' must be an integer >= 0 or None, got {n}")
+        if dataset == "highway" and (num_train is None or num_val is None or num_test is None):
+            raise ValueError("HighwaySim needs explicit 'num_train', 'num_val' and 'num_test' sizes")
+        self.save_hyperparameters(ignore=["eval_transform"])
+        self.dataset_name = dataset
+        self.root = root if root is not None else DEFAULT_HIGHWAY_ROOT
+        self.batch_size = int(batch_size)
+        self.eval_batch_size = int(eval_batch_size or batch_size)
+        self.num_train, self.num_val, self.num_test = num_train, num_val, num_test
+        self.train_fraction = float(train_fraction)
+        self.num_workers = int(num_workers)
+        self.seed = int(seed)
+        self.splits = {"train": train_split, "val": val_split, "test": test_split}
+        self.processed_root = processed_root
+        self.highway_kwargs = dict(highway_kwargs or {})
+        self.eval_transform = eval_transform
+        self.train_set: Optional[Dataset] = None
+        self.val_set: Optional[Dataset] = None
+        self.test_set: Optional[Dataset] = None
+
+    # protocol ------------------------------------------------------------------------------------
+    @property
+    def num_future_steps(self) -> int:
+        """:math:`T_f` of the scenes (known before any data is generated)."""
+        if self.dataset_name == "av2":
+            return 60
+        p = {**_HIGHWAY_PROTOCOL, **self.highway_kwargs}
+        return int(round(p["future_seconds"] / p["future_dt"]))
+
+    @property
+    def future_dt(self) -> float:
+        return 0.1 if self.dataset_name == "av2" else float(
+            self.highway_kwargs.get("future_dt", _HIGHWAY_PROTOCOL["future_dt"]))
+
+    @property
+    def history_dt(self) -> float:
+        return 0.1 if self.dataset_name == "av2" else float(
+            self.highway_kwargs.get("history_dt", _HIGHWAY_PROTOCOL["history_dt"]))
+
+    @property
+    def along_cross_track(self) -> bool:
+        """ATE / CTE are reported on the highway, as in the paper."""
+        return self.dataset_name == "highway"
+
+    # datasets ------------------------------------------------------------------------------------
+    def _sizes(self) -> Dict[str, Optional[int]]:
+        return {"train": self.num_train, "val": self.num_val, "test": self.num_test}
+
+    def make_dataset(self, split: str, log: bool = True, transform: Optional[Callable] = None) -> Dataset:
+        r"""The (full-size) dataset of ``split`` (``"train"``, ``"val"`` or ``"test"``)."""
+        n = self._sizes()[split]
+        if self.dataset_name == "highway":
+            from pyg_gorela.datasets import HighwaySim
+            kwargs = {"seed": self.seed, **self.highway_kwargs}
+            return HighwaySim(self.root, split=split, num_scenes=int(n), log=log, transform=transform, **kwargs)
+        from pyg_gorela.datasets import Argoverse2
+        folder = self.splits[split]
+        processed = None if self.processed_root is None else osp.join(self.processed_root, folder)
+        ds = Argoverse2(self.root, split=folder, processed_dir=processed, log=log, transform=transform)
+        if n is not None and n < len(ds):
+            ds = Subset(ds, range(n))
+        return ds
+
+    def prepare_data(self) -> None:
+        # Generation / processing, once per machine (Lightning calls this on local rank 0 only).
+        for split, n in self._sizes().items():
+            if n != 0:
+                self.make_dataset(split)
+
+    def setup(self, stage: Optional[str] = None) -> None:
+        sizes = self._sizes()
+        if stage in (None, "fit") and self.train_set is None and sizes["train"] != 0:
+            ds = self.make_dataset("train", log=False)
+            if self.train_fraction < 1:
+                ds = Subset(ds, range(max(1, int(round(self.train_fraction * len(ds))))))
+            self.train_set = ds
+        if stage in (None, "fit", "validate") and self.val_set is None and sizes["val"] != 0:
+            self.val_set = self.make_dataset("val", log=False, transform=self.eval_transform)
+        if stage in (None, "test") and self.test_set is None and sizes["test"] != 0:
+            self.test_set = self.make_dataset("test", log=False, transform=self.eval_transform)
+
+    # loaders -------------------------------------------------------------------------------------
+    def _world(self):
+        trainer = self.trainer
+        if trainer is None:
+            return 1, 0
+        return trainer.world_size, trainer.global_rank
+
+    def train_dataloader(self) -> DataLoader:
+        if self.train_set is None:
+            raise RuntimeError("no training split: call setup('fit') with num_train > 0")
+        world, rank = self._world()
+        sampler = DistributedSampler(self.train_set, num_replicas=world, rank=rank, shuffle=True,
+                                     seed=self.seed, drop_last=False)
+        return DataLoader(self.train_set, batch_size=self.batch_size, sampler=sampler,
+                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+
+    def _eval_loader(self, ds: Optional[Dataset], name: str) -> DataLoader:
+        if ds is None:
+            raise RuntimeError(f"no {name} split: set num_{name} > 0")
+        world, rank = self._world()
+        from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
+        sampler = UnrepeatedDistributedSampler(ds, num_replicas=world, rank=rank, shuffle=False)
+        return DataLoader(ds, batch_size=self.eval_batch_size, sampler=sampler, num_workers=self.num_workers)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._eval_loader(self.val_set, "val")
+
+    def test_dataloader(self) -> DataLoader:
+        return self._eval_loader(self.test_set, "test")
+
+    def eval_loader(self, split: str = "val", transform: Optional[Callable] = None) -> DataLoader:
+        r"""A plain (single-process) loader over a split, for :func:`~pyg_gorela.training.evaluate`."""
+        ds = self.make_dataset(split, log=False, transform=transform)
+        return DataLoader(ds, batch_size=self.eval_batch_size, shuffle=False, num_workers=self.num_workers)

@@ -1,0 +1,57 @@
+r"""Load a training checkpoint (model and data settings) and evaluate it on a split."""
+from __future__ import annotations
+
+from typing import Any, Dict, Optional, Tuple
+
+import torch
+
+from pyg_gorela.training.datamodule import ForecastingDataModule
+from pyg_gorela.training.evaluation import HIGHWAY_TABLE_COLUMNS, TABLE_COLUMNS, evaluate, metrics_table
+from pyg_gorela.training.module import ForecastingModule, build_model
+
+__all__ = ["load_checkpoint", "datamodule_from_checkpoint", "evaluate_checkpoint"]
+
+
+def load_checkpoint(path: str, map_location: str = "cpu") -> ForecastingModule:
+    r"""The :class:`~pyg_gorela.training.ForecastingModule` of a checkpoint, in eval mode."""
+    module = ForecastingModule.load_from_checkpoint(path, map_location=map_location)
+    return module.eval()
+
+
+def datamodule_from_checkpoint(path: str, **overrides: Any) -> ForecastingDataModule:
+    r"""The data settings a checkpoint was trained with (its saved datamodule hyper-parameters), with
+    ``overrides`` (those that are not :obj:`None`)."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    hp = dict(ckpt.get("datamodule_hyper_parameters", {}))
+    hp.update({k: v for k, v in overrides.items() if v is not None})
+    return ForecastingDataModule(**hp)
+
+
+def evaluate_checkpoint(path: str, split: str = "val", dataset: Optional[str] = None, root: Optional[str] = None,
+                        processed_root: Optional[str] = None, split_folder: Optional[str] = None,
+                        num_scenes: Optional[int] = None, batch_size: int = 8, baseline: bool = True,
+                        transform=None) -> Tuple[Dict[str, Dict[str, float]], str]:
+    r"""Metrics of a checkpoint (and of constant velocity) on ``split``.
+
+    Returns ``(rows, table)``: ``rows[model_name] = metrics`` and the Markdown table."""
+    module = load_checkpoint(path)
+    over: Dict[str, Any] = {"dataset": dataset, "root": root, "processed_root": processed_root,
+                            "eval_batch_size": batch_size}
+    if split_folder is not None:
+        over[f"{split}_split"] = split_folder
+    if num_scenes is not None:
+        over[f"num_{split}"] = num_scenes
+    dm = datamodule_from_checkpoint(path, **over)
+    if dm.num_future_steps != module.hparams.num_future_steps:
+        raise ValueError(f"the checkpoint predicts {module.hparams.num_future_steps} steps but the data has "
+                         f"{dm.num_future_steps}")
+    if dm._sizes()[split] == 0:
+        raise ValueError(f"the '{split}' split has no scenes in this configuration: pass num_scenes")
+    loader = dm.eval_loader(split, transform=transform)
+    act = dm.along_cross_track
+    rows = {module.hparams.model: evaluate(module.model, loader, along_cross_track=act)}
+    if baseline:
+        cv = build_model("constant_velocity", dm.num_future_steps, dm.future_dt, dm.history_dt)
+        rows["constant_velocity"] = evaluate(cv, loader, along_cross_track=act)
+    table = metrics_table(rows, HIGHWAY_TABLE_COLUMNS if act else TABLE_COLUMNS)
+    return rows, table

@@ -1,0 +1,225 @@
+r"""The main job as a function: train a model variant, validate it against constant velocity, print the table.
+
+:func:`train` is what ``gorela train`` and ``examples/train_gorela.py`` run. :class:`TrainConfig` holds every
+option; :data:`SMALL` is the default (a CPU-sized run, about 10 minutes on 2 cores) and :data:`FULL` the
+paper-sized one (``--full``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import os.path as osp
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
+
+import torch
+
+from pyg_gorela.training.datamodule import ForecastingDataModule
+from pyg_gorela.training.evaluation import HIGHWAY_TABLE_COLUMNS, TABLE_COLUMNS, evaluate, metrics_table
+from pyg_gorela.training.module import PAPER_LR, ForecastingModule, build_model
+
+__all__ = ["TrainConfig", "SMALL", "FULL", "SMOKE", "train", "make_trainer", "TrainResult"]
+
+
+@dataclass
+class TrainConfig:
+    r"""Every option of a training run (the fields of ``gorela train --help``).
+
+    Model: ``model`` (a variant name), ``hidden_channels``, ``num_layers`` (of each of the lane, scene and
+    decoder stacks), ``max_train_agents`` (decoded agents per training scene, ``None``: all, the paper),
+    ``decoder_radius`` (each agent's map copy in the goal decoder holds the lane nodes within this many
+    metres; ``None``: the whole map, the paper; HighwaySim goals lie at most ~220 m away).
+    Data: ``dataset`` (``"highway"`` / ``"av2"``), ``root``, ``num_train`` / ``num_val``, ``train_fraction``,
+    ``batch_size`` (per process), ``num_workers``. Optimiser (the paper's): ``lr`` (5e-4), ``lr_step_size``
+    (15 epochs), ``lr_gamma`` (0.25), ``scale_augment`` (0.8, 1.2). Trainer: ``max_epochs``, ``max_steps``,
+    ``accelerator``, ``devices``, ``num_nodes``, ``strategy``, ``precision``, ``out`` (run folder: logs,
+    checkpoints, ``metrics.json``), ``resume`` (a checkpoint path, or ``"last"`` for ``out/checkpoints/
+    last.ckpt``), ``seed``, ``val_every`` (validate every that many epochs during training; ``None``: only
+    once at the end), ``checkpoint_every_steps``, ``threads`` (torch CPU threads).
+    """
+    model: str = "gorela"
+    dataset: str = "highway"
+    root: Optional[str] = None
+    processed_root: Optional[str] = None
+    train_split: str = "train"
+    val_split: str = "val"
+    hidden_channels: int = 64
+    num_layers: int = 2
+    max_train_agents: Optional[int] = 4
+    decoder_radius: Optional[float] = 250.0
+    num_train: Optional[int] = 384
+    num_val: Optional[int] = 64
+    train_fraction: float = 1.0
+    batch_size: int = 8
+    num_workers: int = 0
+    lr: float = PAPER_LR
+    lr_step_size: int = 15
+    lr_gamma: float = 0.25
+    scale_augment: Optional[List[float]] = field(default_factory=lambda: [0.8, 1.2])
+    max_epochs: int = 8
+    max_steps: int = -1
+    accelerator: str = "auto"
+    devices: Any = 1
+    num_nodes: int = 1
+    strategy: str = "auto"
+    precision: Optional[str] = None
+    out: str = osp.join("runs", "gorela")
+    resume: Optional[str] = None
+    seed: int = 0
+    val_every: Optional[int] = None
+    checkpoint_every_steps: Optional[int] = None
+    threads: Optional[int] = None
+    compare_constant_velocity: bool = True
+    progress: bool = True
+    model_kwargs: Dict[str, Any] = field(default_factory=dict)
+
+    def model_config(self) -> Dict[str, Any]:
+        return {"hidden_channels": self.hidden_channels, "num_lane_layers": self.num_layers,
+                "num_scene_layers": self.num_layers, "num_decoder_layers": self.num_layers,
+                "decoder_radius": self.decoder_radius, **self.model_kwargs}
+
+
+#: The default: HighwaySim 384 / 64 scenes, hidden 64, 2 layers per stack, 4 decoded agents per training
+#: scene, decoder copies of 250 m, batch 8, 8 epochs (384 steps); about 10 minutes on 2 shared CPU cores,
+#: generation and evaluation included.
+SMALL = TrainConfig()
+#: The paper's configuration (Sec. IV, appendix): hidden 128, 3 layers, every agent decoded, total batch 64,
+#: 17 epochs, HighwaySim at the paper's size (70,000 frames: 60,000 train / 5,000 val here).
+FULL = dataclasses.replace(SMALL, hidden_channels=128, num_layers=3, max_train_agents=None, decoder_radius=None,
+                           num_train=60000,
+                           num_val=5000, batch_size=64, max_epochs=17, num_workers=4, out=osp.join("runs", "full"))
+#: Seconds-sized (tests, CI): 16 / 8 scenes, hidden 16, 1 layer, 2 steps per epoch.
+SMOKE = dataclasses.replace(SMALL, hidden_channels=16, num_layers=1, max_train_agents=2, num_train=16, num_val=8,
+                            batch_size=8, max_epochs=2, out=osp.join("runs", "smoke"), progress=False)
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns: the best-effort final checkpoint, the validation metrics of the trained
+    model (``Trainer.validate`` over all processes, reduced exactly), the constant-velocity baseline's (one
+    process), the table and timings."""
+    checkpoint: Optional[str]
+    metrics: Dict[str, float]
+    baseline: Optional[Dict[str, float]]
+    table: str
+    global_step: int
+    seconds: Dict[str, float]
+
+
+def make_datamodule(cfg: TrainConfig) -> ForecastingDataModule:
+    return ForecastingDataModule(dataset=cfg.dataset, root=cfg.root, batch_size=cfg.batch_size,
+                                 num_train=cfg.num_train, num_val=cfg.num_val, num_test=0,
+                                 train_fraction=cfg.train_fraction, num_workers=cfg.num_workers, seed=cfg.seed,
+                                 train_split=cfg.train_split, val_split=cfg.val_split,
+                                 processed_root=cfg.processed_root)
+
+
+def make_module(cfg: TrainConfig, dm: ForecastingDataModule) -> ForecastingModule:
+    return ForecastingModule(model=cfg.model, num_future_steps=dm.num_future_steps,
+                             model_kwargs=cfg.model_config(), lr=cfg.lr, lr_step_size=cfg.lr_step_size,
+                             lr_gamma=cfg.lr_gamma, scale_augment=cfg.scale_augment,
+                             max_train_agents=cfg.max_train_agents, along_cross_track=dm.along_cross_track,
+                             seed=cfg.seed)
+
+
+def _loggers(out: str):
+    from lightning.pytorch.loggers import CSVLogger
+    loggers = [CSVLogger(out, name="logs")]
+    try:  # TensorBoard when it is installed
+        import tensorboard  # noqa: F401
+        from lightning.pytorch.loggers import TensorBoardLogger
+        loggers.append(TensorBoardLogger(out, name="tensorboard"))
+    except ImportError:
+        pass
+    return loggers
+
+
+def make_trainer(cfg: TrainConfig, **overrides: Any):
+    r"""The :class:`lightning.pytorch.Trainer` of a run: CSV (+ TensorBoard) logs and checkpoints under
+    ``cfg.out`` (``checkpoints/last.ckpt`` after every epoch, and every ``checkpoint_every_steps``), DDP
+    (gloo on CPU, NCCL on GPU) when ``devices * num_nodes > 1``."""
+    import lightning.pytorch as L
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
+    from lightning.pytorch.strategies import DDPStrategy
+    ckpt_dir = osp.join(cfg.out, "checkpoints")
+    callbacks = [ModelCheckpoint(dirpath=ckpt_dir, filename="epoch{epoch:03d}-step{step}", save_last=True,
+                                 save_top_k=1, monitor=None, auto_insert_metric_name=False,
+                                 every_n_train_steps=cfg.checkpoint_every_steps),
+                 LearningRateMonitor(logging_interval="epoch")]
+    strategy: Any = cfg.strategy
+    devices = cfg.devices
+    world = (int(devices) if str(devices).isdigit() else 1) * cfg.num_nodes
+    if strategy in ("auto", "ddp") and world > 1:
+        # Some ablations own parameters outside the loss (M1 bypasses the scene encoder).
+        strategy = DDPStrategy(find_unused_parameters=True)
+    kwargs = dict(max_epochs=cfg.max_epochs, max_steps=cfg.max_steps, accelerator=cfg.accelerator,
+                  devices=devices, num_nodes=cfg.num_nodes, strategy=strategy, logger=_loggers(cfg.out),
+                  callbacks=callbacks, check_val_every_n_epoch=cfg.val_every or cfg.max_epochs + 1, default_root_dir=cfg.out,
+                  use_distributed_sampler=False, enable_progress_bar=cfg.progress, num_sanity_val_steps=0,
+                  log_every_n_steps=10, enable_model_summary=cfg.progress)
+    if cfg.precision is not None:
+        kwargs["precision"] = cfg.precision
+    kwargs.update(overrides)
+    return L.Trainer(**kwargs)
+
+
+def _resume_path(cfg: TrainConfig) -> Optional[str]:
+    if cfg.resume is None:
+        return None
+    path = osp.join(cfg.out, "checkpoints", "last.ckpt") if cfg.resume == "last" else cfg.resume
+    if not osp.isfile(path):
+        raise FileNotFoundError(f"'resume': no checkpoint at '{path}'")
+    return path
+
+
+def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainResult]:
+    r"""Runs the main job: (generate the data,) train ``cfg.model``, validate it and constant velocity on
+    the validation split, print the metrics table and write ``cfg.out/metrics.json``.
+
+    Returns the :class:`TrainResult` on the global-zero process (:obj:`None` on the others under DDP).
+    """
+    import lightning.pytorch as L
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+    warnings.filterwarnings("ignore", message=".*LeafSpec.*")
+    L.seed_everything(cfg.seed, workers=True, verbose=False)
+    t0 = time.perf_counter()
+    dm = make_datamodule(cfg)
+    module = make_module(cfg, dm)
+    trainer = make_trainer(cfg)
+    t_data = time.perf_counter()
+    trainer.fit(module, datamodule=dm, ckpt_path=_resume_path(cfg))
+    t_fit = time.perf_counter()
+    # Validation over all processes (the reduced metrics), then the table on one process.
+    dist_metrics = trainer.validate(module, datamodule=dm, verbose=False)[0] if cfg.num_val else {}
+    dist_metrics = {k.split("/", 1)[1]: float(v) for k, v in dist_metrics.items() if k.startswith("val/")}
+    if not trainer.is_global_zero:
+        return None
+    ckpt = trainer.checkpoint_callback.last_model_path if trainer.checkpoint_callback else None
+    ks, act = (1, 6), dm.along_cross_track
+    metrics = dict(dist_metrics)
+    rows = {cfg.model: metrics}
+    baseline = None
+    if cfg.compare_constant_velocity:
+        cv = build_model("constant_velocity", dm.num_future_steps, dm.future_dt, dm.history_dt)
+        baseline = evaluate(cv, dm.eval_loader("val"), ks=ks, along_cross_track=act)
+        rows["constant_velocity"] = baseline
+    t_eval = time.perf_counter()
+    columns = HIGHWAY_TABLE_COLUMNS if act else TABLE_COLUMNS
+    table = metrics_table(rows, columns)
+    seconds = {"setup": t_data - t0, "fit": t_fit - t_data, "eval": t_eval - t_fit, "total": t_eval - t0}
+    result = TrainResult(ckpt, metrics, baseline, table, int(trainer.global_step), seconds)
+    os.makedirs(cfg.out, exist_ok=True)
+    with open(osp.join(cfg.out, "metrics.json"), "w") as f:
+        json.dump({"config": dataclasses.asdict(cfg), **dataclasses.asdict(result)}, f, indent=1, default=str)
+    if print_table:
+        n = int(metrics["num_agents"])
+        print(f"\nValidation ({cfg.dataset}, {n} agents; {trainer.global_step} training steps, "
+              f"{seconds['total'] / 60:.1f} min):\n{table}\n"
+              f"(minADE/minFDE/ATE/CTE in metres; MR: miss rate at 2 m; brier adds (1 - p)^2 of the best mode)\n"
+              f"checkpoint: {ckpt}")
+    return result
