@@ -27,6 +27,8 @@ plugins:
 nav:
   - Home: index.md
   - Layers: layers.md
+  - Data and graph schema: data.md
+  - Model, baselines, ablations: model.md
   - HighwaySim: highway_sim.md
   - Metrics and losses: metrics.md
   - Benchmarks: benchmarks.md

@@ -12,8 +12,8 @@ number of lane nodes (40 agents), for
 
 printed as ratios to the smallest case (paper, appendix: shared nearly
 flat, per-agent about 7x at 40 agents). Part 2: the full model (encoders,
-decoder, sampler, completion) on an AV2-sized scene with 30 predicted agents
-and about 600 lane nodes, with the paper-faithful decoder (a map copy per
+decoder, sampler, completion) on an AV2-sized scene (a 200 m x 200 m road
+grid with about 600 lane nodes, 60 agents, 30 predicted), with the paper-faithful decoder (a map copy per
 agent) and with copies restricted to the lane nodes within
 ``--decoder-radius`` metres. Run::
 
@@ -35,41 +35,44 @@ from pyg_gorela.testing import transform_scene
 
 
 def make_scene(num_lane_nodes: int, num_agents: int, num_predicted: int,
-               spacing: float = 3.0, seed: int = 0):
-    """Parallel straight lanes (3.5 m apart, 60 m long) holding about
-    ``num_lane_nodes`` nodes, with agents driving along them."""
+               extent: float = 60.0, spacing: float = 3.0, seed: int = 0):
+    """A grid of straight roads (half east-west, half north-south) spanning
+    ``extent`` metres and holding about ``num_lane_nodes`` lane nodes, with
+    agents driving along them at 2-15 m/s."""
     rng = np.random.default_rng(seed)
-    per_lane = 20  # 60 m at 3 m spacing
-    num_lanes = max(1, round(num_lane_nodes / per_lane))
-    length = min(60.0, spacing * num_lane_nodes)
-    lanes = []
-    for i in range(num_lanes):
-        y = 3.5 * i
-        lanes.append(Lane(i, np.array([[0.0, y], [length, y]]),
-                          left_neighbor=i + 1 if i + 1 < num_lanes else None,
-                          right_neighbor=i - 1 if i > 0 else None))
+    per_road = max(1, round(extent / spacing))
+    num_roads = max(1, round(num_lane_nodes / per_road))
+    length = min(extent, spacing * num_lane_nodes)
+    gap = extent / max(1, (num_roads + 1) // 2)
+    roads = []  # (start, direction)
+    for i in range(num_roads):
+        offset = gap * (i // 2) + (0.5 * gap if i % 2 else 0.0)
+        roads.append(((0.0, offset), (1.0, 0.0)) if i % 2 == 0 else
+                     ((offset, 0.0), (0.0, 1.0)))
+    lanes = [Lane(i, np.array([start, np.add(start, np.multiply(d, length))]))
+             for i, (start, d) in enumerate(roads)]
     lane_graph = build_lane_graph(MapElements(lanes), spacing=spacing)
     T, F = 50, 60
-    lane_of = rng.integers(0, num_lanes, num_agents)
-    x0 = rng.uniform(0, length, num_agents)
+    road = rng.integers(0, num_roads, num_agents)
+    s0 = rng.uniform(0, length, num_agents)
     speed = rng.uniform(2, 15, num_agents)
-    t = (np.arange(T) - (T - 1)) * 0.1
-    tf = np.arange(1, F + 1) * 0.1
-    hist = np.stack([x0[:, None] + speed[:, None] * t,
-                     np.broadcast_to(3.5 * lane_of[:, None], (num_agents, T))],
-                    -1)
-    fut = np.stack([x0[:, None] + speed[:, None] * tf,
-                    np.broadcast_to(3.5 * lane_of[:, None], (num_agents, F))],
-                   -1)
-    velocity = np.zeros_like(hist)
-    velocity[..., 0] = speed[:, None]
+    start = np.array([roads[r][0] for r in road])
+    direction = np.array([roads[r][1] for r in road])
+
+    def along(t):  # [A, len(t), 2]
+        arc = s0[:, None] + speed[:, None] * t[None]
+        return start[:, None] + arc[..., None] * direction[:, None]
+
+    hist = along((np.arange(T) - (T - 1)) * 0.1)
+    fut = along(np.arange(1, F + 1) * 0.1)
+    velocity = speed[:, None, None] * direction[:, None] * np.ones((1, T, 1))
+    yaw = np.arctan2(direction[:, 1], direction[:, 0])[:, None].repeat(T, 1)
     predict = np.zeros(num_agents, dtype=bool)
     predict[:num_predicted] = True
     tracks = AgentTracks(
         track_ids=[str(i) for i in range(num_agents)],
         object_type=np.zeros(num_agents, dtype=np.int64),
-        history_position=hist, history_yaw=np.zeros((num_agents, T)),
-        history_velocity=velocity,
+        history_position=hist, history_yaw=yaw, history_velocity=velocity,
         history_observed=np.ones((num_agents, T), dtype=bool),
         size=np.tile([4.5, 2.0], (num_agents, 1)), predict=predict,
         future_position=fut, future_valid=np.ones((num_agents, F), bool))
@@ -134,7 +137,7 @@ def main():
                         default=[1, 5, 10, 20, 40])
     parser.add_argument("--lane-nodes", type=int, nargs="+",
                         default=[10, 100, 250, 500, 1000])
-    parser.add_argument("--decoder-radius", type=float, default=60.0)
+    parser.add_argument("--decoder-radius", type=float, default=50.0)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--skip-scaling", action="store_true")
@@ -164,7 +167,7 @@ def main():
         print_table("Encoder runtime vs lane nodes (40 agents)", "lane nodes",
                     rows)
 
-    scene = make_scene(600, 60, 30)
+    scene = make_scene(600, 60, 30, extent=200.0)
     print(f"\nFull-model inference, AV2-sized scene: "
           f"{scene['lane'].num_nodes} lane nodes, "
           f"{scene['agent'].num_nodes} agents, 30 predicted")

@@ -118,8 +118,6 @@ def evaluate_main(argv: Optional[List[str]] = None):
     p.add_argument("--processed-root")
     p.add_argument("--split-folder", help="av2: the folder name of the split (default: the checkpoint's)")
     p.add_argument("--num-scenes", type=_opt_int, help="scenes of the split (default: the checkpoint's)")
-    p.add_argument("--decoder-radius", type=lambda v: None if v.lower() in ("none", "all") else float(v),
-                   help=f"metres of map in each agent's decoder copy, 'all' = paper (default: {d.decoder_radius})")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--json", help="also write the metrics to this JSON file")
     p.add_argument("--no-baseline", action="store_true")
@@ -147,8 +145,6 @@ def submit_main(argv: Optional[List[str]] = None):
     p.add_argument("--output", default="submission.parquet")
     p.add_argument("--tracks", choices=["focal", "scored"], default="focal",
                    help="focal: the single-agent leaderboard (default); scored: focal + scored tracks")
-    p.add_argument("--decoder-radius", type=lambda v: None if v.lower() in ("none", "all") else float(v),
-                   help=f"metres of map in each agent's decoder copy, 'all' = paper (default: {d.decoder_radius})")
     p.add_argument("--batch-size", type=int, default=8)
     args = p.parse_args(argv)
     from pyg_gorela.datasets.av2_submission import submission_from_checkpoint

@@ -80,15 +80,30 @@ def _point_polyline_distance(points: np.ndarray, point_group: np.ndarray,
     seg_start = np.cumsum(m) - m
     a = np.concatenate(seg_a)
     b = np.concatenate(seg_b)
+    # per-segment terms once, then per (point, segment) pair on 1-D components: the same operations
+    # in the same order as the [pairs, 2] formulation, so the same bits, with far fewer temporaries
+    ax, ay = a[:, 0].copy(), a[:, 1].copy()
+    abx, aby = b[:, 0] - ax, b[:, 1] - ay
+    denom = abx * abx + aby * aby
+    denom = np.where(denom > 0, denom, 1.0)
     reps = m[point_group]
-    owner = np.repeat(np.arange(len(points)), reps)
-    pos = np.arange(int(reps.sum())) - np.repeat(np.cumsum(reps) - reps, reps) + np.repeat(seg_start[point_group], reps)
-    p = points[owner]
-    ab = b[pos] - a[pos]
-    denom = (ab * ab).sum(1)
-    t = np.clip(((p - a[pos]) * ab).sum(1) / np.where(denom > 0, denom, 1.0), 0.0, 1.0)
-    d = np.linalg.norm(p - (a[pos] + t[:, None] * ab), axis=1)
     starts = np.cumsum(reps) - reps
+    owner = np.repeat(np.arange(len(points)), reps)
+    pos = np.arange(int(reps.sum())) + np.repeat(seg_start[point_group] - starts, reps)
+    px, py = points[:, 0][owner], points[:, 1][owner]
+    pax, pay = px - ax[pos], py - ay[pos]
+    sx, sy = abx[pos], aby[pos]
+    t = pax * sx
+    t += pay * sy
+    t /= denom[pos]
+    np.clip(t, 0.0, 1.0, out=t)
+    # p - (a + t * ab), squared norm, square root
+    dx = px - (ax[pos] + t * sx)
+    dy = py - (ay[pos] + t * sy)
+    dx *= dx
+    dy *= dy
+    dx += dy
+    d = np.sqrt(dx, out=dx)
     return np.minimum.reduceat(d, starts)
 
 
@@ -298,11 +313,13 @@ def build_lane_graph(map: MapElements, spacing: float = 3.0, crosswalk_spacing: 
         s = first_node[lp[pair_of, 0]] + w // nb[pair_of]
         t = first_node[lp[pair_of, 1]] + w % nb[pair_of]
         d = np.linalg.norm(ln["pos"][s] - ln["pos"][t], axis=1)
-        o = np.lexsort((t, d, s))
-        s, t = s[o], t[o]
-        first = np.ones(len(s), dtype=bool)
-        first[1:] = s[1:] != s[:-1]
-        edges[side] = _unique_edges(s[first], t[first], n)
+        # per node s (its candidates t are contiguous, t ascending): the nearest t, ties to the lower t
+        group = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
+        dmin = np.minimum.reduceat(d, group)
+        size = np.diff(np.r_[group, len(s)])
+        hit = np.flatnonzero(d == np.repeat(dmin, size))
+        hit = hit[np.r_[True, s[hit[1:]] != s[hit[:-1]]]]
+        edges[side] = _unique_edges(s[hit], t[hit], n)
 
     pos = np.concatenate([ln["pos"], cw["pos"]])
     yaw = np.concatenate([ln["yaw"], cw["yaw"]])

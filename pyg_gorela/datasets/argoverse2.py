@@ -307,8 +307,11 @@ class Argoverse2(Dataset):
         processed_dir (str, optional): Where to store processed files. (default: ``root/processed/split``)
         num_workers (int, optional): Worker processes for processing; ``0`` processes in this process.
             (default: ``min(8, os.cpu_count())``)
-        transform, pre_transform, pre_filter (callable, optional): As in
-            :class:`torch_geometric.data.Dataset` (``pre_*`` must be picklable when ``num_workers > 0``).
+        transform (callable, optional): As in :class:`torch_geometric.data.Dataset`.
+        pre_transform (callable, optional): As in :class:`torch_geometric.data.Dataset`; must be
+            picklable when ``num_workers > 0``.
+        pre_filter (callable, optional): As in :class:`torch_geometric.data.Dataset`; must be picklable
+            when ``num_workers > 0``.
         log (bool, optional): Show the progress bar and the skip summary. (default: :obj:`True`)
     """
 

@@ -27,6 +27,13 @@ from pyg_gorela.sim.traffic import TrafficConfig
 #: Split names and the seed-sequence branch each one draws from: no two splits share a seed or a map.
 SPLITS: Dict[str, int] = {"train": 0, "val": 1, "test": 2}
 
+#: A worker process costs seconds to start (a fresh interpreter importing torch): by default each worker
+#: gets at least this many scenes, and fewer scenes are generated in the calling process.
+SCENES_PER_WORKER: int = 1024
+#: The simulator is vectorised over all vehicles of a batch: its per-step cost is mostly numpy call
+#: overhead up to about this many maps, so batches are made this large unless workers need more batches.
+MAX_MAPS_PER_BATCH: int = 128
+
 
 def map_seeds(seed: int, split: str, num_maps: int) -> np.ndarray:
     """``[num_maps, 2]`` uint64: (map seed, traffic key) of each map of ``split``, from
@@ -71,9 +78,10 @@ class HighwaySim(Dataset):
         map_config (HighwayMapConfig, optional): Map generator parameters.
         traffic_config (TrafficConfig, optional): Traffic model parameters.
         scene_kwargs (dict, optional): More arguments of :func:`~pyg_gorela.data.build_scene_graph`.
-        maps_per_batch (int): Maps simulated together in one vectorised run. (default: ``32``)
+        maps_per_batch (int, optional): Maps simulated together in one vectorised run; it changes the
+            speed, never the scenes. (default: as many as give each worker one batch, at most ``128``)
         num_workers (int, optional): Worker processes; ``0`` generates in this process. (default: one per
-            CPU, but ``0`` below 256 scenes)
+            :obj:`SCENES_PER_WORKER` (1024) scenes, at most one per CPU, and ``0`` instead of ``1``)
         cache_size (int): Map files kept in memory by :meth:`get`. (default: ``16``)
         transform, pre_transform (callable, optional): As in :class:`torch_geometric.data.Dataset`
             (``pre_transform`` must be picklable when ``num_workers > 0``).
@@ -85,7 +93,7 @@ class HighwaySim(Dataset):
                  future_dt: float = 0.5, warmup_seconds: float = 20.0, scenes_per_map: int = 4,
                  scene_interval: float = 6.5, lane_spacing: float = 10.0,
                  map_config: Optional[HighwayMapConfig] = None, traffic_config: Optional[TrafficConfig] = None,
-                 scene_kwargs: Optional[Dict[str, Any]] = None, maps_per_batch: int = 32,
+                 scene_kwargs: Optional[Dict[str, Any]] = None, maps_per_batch: Optional[int] = None,
                  num_workers: Optional[int] = None, cache_size: int = 16, transform: Optional[Callable] = None,
                  pre_transform: Optional[Callable] = None, log: bool = True) -> None:
         if split not in SPLITS:
@@ -111,12 +119,15 @@ class HighwaySim(Dataset):
             raise ValueError(f"'lane_spacing' must be a finite number > 0, got {lane_spacing!r}")
         self.lane_spacing = float(lane_spacing)
         self.scene_kwargs = dict(scene_kwargs or {})
-        self.maps_per_batch = _check_int("maps_per_batch", maps_per_batch, 1)
         self.cache_size = _check_int("cache_size", cache_size, 0)
         if num_workers is None:
-            num_workers = 0 if num_scenes < 256 else (os.cpu_count() or 1)
+            num_workers = min(os.cpu_count() or 1, self.num_scenes // SCENES_PER_WORKER)
+            num_workers = 0 if num_workers < 2 else num_workers
         self.num_workers = _check_int("num_workers", num_workers, 0)
         self.num_maps = -(-self.num_scenes // self.protocol.scenes_per_map)
+        if maps_per_batch is None:
+            maps_per_batch = max(1, min(MAX_MAPS_PER_BATCH, -(-self.num_maps // max(1, self.num_workers))))
+        self.maps_per_batch = _check_int("maps_per_batch", maps_per_batch, 1)
         self._cache: "OrderedDict[int, List[HeteroData]]" = OrderedDict()
         super().__init__(osp.expanduser(root), transform, pre_transform, None, log=log)
 
@@ -250,7 +261,17 @@ class HighwaySim(Dataset):
 def _generate_batch(job: Tuple[List[int], List[Tuple[int, int]], List[int], List[str], Dict[str, Any]]
                     ) -> Dict[int, List[Dict[str, float]]]:
     """Worker: simulate one batch of maps together and write one file per map (atomically)."""
+    # small tensors: intra-op threads only add overhead (restored for the caller when run in-process)
+    threads = torch.get_num_threads()
     torch.set_num_threads(1)
+    try:
+        return _generate(job)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _generate(job: Tuple[List[int], List[Tuple[int, int]], List[int], List[str], Dict[str, Any]]
+              ) -> Dict[int, List[Dict[str, float]]]:
     index, seeds, counts, paths, cfg = job
     maps = [generate_highway_map(s, cfg["map_config"]) for s, _ in seeds]
     scenes = simulate_scenes(maps, [k for _, k in seeds], cfg["protocol"], cfg["traffic_config"], counts)

@@ -14,12 +14,19 @@ _G = np.uint64(0x9E3779B97F4A7C15)
 
 
 def _mix(x: np.ndarray) -> np.ndarray:
-    """splitmix64 finaliser (bijective on uint64); numpy wraps array arithmetic modulo 2**64."""
-    x = x ^ (x >> np.uint64(30))
-    x = x * _M1
-    x = x ^ (x >> np.uint64(27))
-    x = x * _M2
-    return x ^ (x >> np.uint64(31))
+    """splitmix64 finaliser (bijective on uint64); numpy wraps array arithmetic modulo 2**64. Works in place
+    on ``x`` when it is an array (the hash owns its buffers)."""
+    if not isinstance(x, np.ndarray) or x.ndim == 0:
+        x = np.atleast_1d(np.asarray(x, dtype=np.uint64)).copy()
+    x ^= x >> _S30
+    x *= _M1
+    x ^= x >> _S27
+    x *= _M2
+    x ^= x >> _S31
+    return x
+
+
+_S30, _S27, _S31 = np.uint64(30), np.uint64(27), np.uint64(31)
 
 
 def hash64(*parts) -> np.ndarray:
@@ -27,9 +34,16 @@ def hash64(*parts) -> np.ndarray:
     arrays = [np.asarray(p, dtype=np.int64).view(np.uint64) if np.ndim(p) else np.uint64(int(p) % 2 ** 64)
               for p in parts]
     shape = np.broadcast_shapes(*[np.shape(a) for a in arrays])
-    h = np.zeros(shape if shape else (1,), dtype=np.uint64)  # arrays wrap modulo 2**64 without warnings
-    for p in arrays:
-        h = _mix(h * _G + p + _G)
+    out_shape = shape if shape else (1,)
+    # the first round on h = 0 is mix(p + G): skip the multiplication by zero (same bits)
+    h = np.empty(out_shape, dtype=np.uint64)
+    np.add(arrays[0], _G, out=h, casting="unsafe")
+    h = _mix(h)
+    for p in arrays[1:]:
+        h *= _G
+        h += p
+        h += _G
+        h = _mix(h)
     return h if shape else h[0]
 
 

@@ -99,8 +99,12 @@ def simulate_scenes(maps: Sequence[HighwayMap], keys: Sequence[int], protocol: O
     current = st["warmup"] + st["interval"] * np.arange(spm)
     first = int(current[0]) - (st["num_history"] - 1) * st["history_stride"]
     last = int(current[-1]) + st["num_future"] * st["future_stride"]
+    # only the steps scenes read: their history and future samples
+    hist_off = -(st["num_history"] - 1 - np.arange(st["num_history"])) * st["history_stride"]
+    fut_off = (np.arange(st["num_future"]) + 1) * st["future_stride"]
+    needed = np.unique((current[:, None] + np.concatenate([hist_off, fut_off])[None, :]).reshape(-1))
     sim = TrafficSimulator(maps, keys, traffic)
-    rec = sim.run(last, record_from=first)
+    rec = sim.run(last, record_steps=needed)
     return extract_scenes(rec, sim, current, st, num_scenes)
 
 

@@ -326,8 +326,9 @@ class TrafficSimulator:
                 setattr(self, k, np.concatenate([getattr(self, k), np.asarray(full[k]).astype(getattr(self, k).dtype)]))
 
     def _keep(self, mask: np.ndarray) -> None:
+        keep = np.flatnonzero(mask)  # one nonzero for all the state arrays
         for k in _STATE:
-            setattr(self, k, getattr(self, k)[mask])
+            setattr(self, k, getattr(self, k)[keep])
 
     def _init_vehicles(self, map_flow: np.ndarray, map_ramp_flow: np.ndarray) -> None:
         """Poisson-spaced vehicles on every slot, at 90 % of the speed limit, ids ``0..`` per map."""
@@ -419,16 +420,25 @@ class TrafficSimulator:
     def _query(self, lane: np.ndarray, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Vehicle ahead and behind position ``s`` in ``lane``: (index or -1, its s in that lane) each.
         A vehicle's own entry at exactly ``(lane, s)`` is skipped."""
-        key = lane * _KEY + (s + _KOFF)
         n = len(self.e_key)
-        hi = np.searchsorted(self.e_key, key, side="right")
-        lo = np.searchsorted(self.e_key, key, side="left") - 1
-        hi_c, lo_c = np.minimum(hi, n - 1), np.maximum(lo, 0)
-        ok_hi = (hi < n) & (self.e_l[hi_c] == lane) if n else np.zeros(len(lane), bool)
-        ok_lo = (lo >= 0) & (self.e_l[lo_c] == lane) if n else np.zeros(len(lane), bool)
         if n == 0:
             z = np.full(len(lane), -1)
             return z, np.zeros(len(lane)), z, np.zeros(len(lane))
+        key = lane * _KEY + (s + _KOFF)
+        # one binary search: the left insertion point, then step over the entries equal to the key
+        # (the querying vehicle's own entry), which is what a second, right-sided search would return
+        lo = np.searchsorted(self.e_key, key, side="left")
+        hi = lo.copy()
+        eq = np.flatnonzero(self.e_key[np.minimum(hi, n - 1)] == key)
+        while len(eq):
+            eq = eq[hi[eq] < n]
+            hi[eq] += 1
+            eq = eq[self.e_key[np.minimum(hi[eq], n - 1)] == key[eq]]
+        lo -= 1
+        hi_c, lo_c = np.minimum(hi, n - 1), np.maximum(lo, 0)
+        e_l = self.e_l
+        ok_hi = (hi < n) & (e_l[hi_c] == lane)
+        ok_lo = (lo >= 0) & (e_l[lo_c] == lane)
         return (np.where(ok_hi, self.e_v[hi_c], -1), self.e_s[hi_c],
                 np.where(ok_lo, self.e_v[lo_c], -1), self.e_s[lo_c])
 
@@ -460,8 +470,8 @@ class TrafficSimulator:
         V = len(self.uid)
         if V:
             self._build_entries()
-            idx = np.arange(V)
-            acc, lead, lead_gap = self._accel_in(idx, self.ls)
+            # a slice, not arange(V): the per-driver parameters are then views, not gathered copies
+            acc, lead, lead_gap = self._accel_in(slice(None), self.ls)
             ch = np.nonzero(self.changing)[0]
             if len(ch):
                 acc2, _, _ = self._accel_in(ch, self.lc_to[ch])
@@ -694,14 +704,26 @@ class TrafficSimulator:
         yaw = th + np.arctan2(d_dot, np.maximum(self.v, 0.5))
         return dict(xy=xy, yaw=np.arctan2(np.sin(yaw), np.cos(yaw)), velocity=vel)
 
-    def run(self, num_steps: int, record_from: int = 0) -> "Recording":
-        """Step ``num_steps`` times; record every step ``>= record_from`` (counted from now)."""
+    def run(self, num_steps: int, record_from: int = 0, record_steps: Optional[Sequence[int]] = None
+            ) -> "Recording":
+        """Step ``num_steps`` times; record every step ``>= record_from`` (counted from now), or only the
+        steps in ``record_steps`` (counted from now, ``0..num_steps``) when given: scene cutting needs a
+        few dozen of the steps, and recording is a good part of the cost of a step."""
         rec = Recording()
+        if record_steps is None:
+            wanted = np.arange(num_steps + 1) >= record_from
+        else:
+            wanted = np.zeros(num_steps + 1, bool)
+            steps = np.asarray(record_steps, dtype=np.int64)
+            if steps.size and (steps.min() < 0 or steps.max() > num_steps):
+                raise ValueError(f"'record_steps' must lie in [0, num_steps={num_steps}]")
+            wanted[steps] = True
         for k in range(num_steps):
-            if k >= record_from:
+            if wanted[k]:
                 rec.add(self)
             self.step()
-        rec.add(self)
+        if wanted[num_steps]:
+            rec.add(self)
         rec.events = np.array(self.events, dtype=np.int64).reshape(-1, 5)
         return rec
 

@@ -186,6 +186,9 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
         torch.set_num_threads(int(cfg.threads))
     warnings.filterwarnings("ignore", message=".*does not have many workers.*")
     warnings.filterwarnings("ignore", message=".*LeafSpec.*")
+    warnings.filterwarnings("ignore", message=".*smaller than the logging interval.*")
+    warnings.filterwarnings("ignore", message=".*exists and is not empty.*")  # resuming into the same folder
+    warnings.filterwarnings("ignore", message=".*litlogger.*")
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     t0 = time.perf_counter()
     dm = make_datamodule(cfg)

@@ -1,0 +1,81 @@
+"""Sample efficiency (paper appendix, Fig. 7): GoRela and M4 (no PairPose) trained on 10 %, 25 %, 50 % and
+100 % of the HighwaySim training split with the same number of optimiser steps, brier-minFDE (K=6) on the
+full validation split.
+
+    python examples/experiments/sample_efficiency.py --smoke
+    python examples/experiments/sample_efficiency.py --docs
+    python examples/experiments/sample_efficiency.py --full
+"""
+import argparse
+import dataclasses
+import math
+import os.path as osp
+import sys
+
+sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
+
+from common import (add_common_args, base_config, constant_velocity_metrics, datamodule, train_or_load,  # noqa: E402
+                    write_results)
+
+FRACTIONS = [0.1, 0.25, 0.5, 1.0]
+MODELS = {"gorela": "GoRela", "m4": "M4 (no PairPose)"}
+
+
+def figure(curves, fractions, cv, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for name, vals in curves.items():
+        ax.plot([100 * f for f in fractions], vals, marker="o", label=name)
+    ax.axhline(cv, color="gray", ls="--", lw=1, label="constant velocity")
+    ax.set_xscale("log")
+    ax.set_xticks([100 * f for f in fractions])
+    ax.set_xticklabels([f"{100 * f:g}%" for f in fractions])
+    ax.set_xlabel("fraction of the training split")
+    ax.set_ylabel("brier-minFDE (K=6), m")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_args(p, osp.join("results", "sample_efficiency"))
+    p.add_argument("--fractions", nargs="+", type=float, default=FRACTIONS)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args(argv)
+    cfg = base_config(args)
+    # the same budget for every fraction: as many steps as the full split's epochs take
+    steps = cfg.max_epochs * math.ceil(cfg.num_train / cfg.batch_size)
+    cfg = dataclasses.replace(cfg, max_epochs=10 ** 6, max_steps=steps)
+    curves, rows = {label: [] for label in MODELS.values()}, []
+    for frac in args.fractions:
+        for key, label in MODELS.items():
+            out = osp.join(args.out, f"{key}_frac{frac:g}_seed{args.seed}")
+            _, m = train_or_load(cfg, key, args.seed, out, train_fraction=frac)
+            curves[label].append(m["brier_minFDE_6"])
+            rows.append((label, frac, m))
+            print(f"{label} {frac:g}: brier_minFDE_6 {m['brier_minFDE_6']:.3f}", flush=True)
+    cv = constant_velocity_metrics(cfg, datamodule(cfg).eval_loader("val"))["brier_minFDE_6"]
+    head = ("| model | " + " | ".join(f"{100 * f:g}% ({max(1, round(f * cfg.num_train))} scenes)"
+                                      for f in args.fractions) + " |")
+    lines = [head, "|---" * (len(args.fractions) + 1) + "|"]
+    for name, vals in curves.items():
+        lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
+    lines.append(f"| constant velocity | " + " | ".join(f"{cv:.2f}" for _ in args.fractions) + " |")
+    table = "\n".join(lines)
+    fig = osp.join(args.out, "sample_efficiency.png")
+    figure(curves, args.fractions, cv, fig)
+    intro = (f"GoRela and M4 are trained on the first 10-100 % of the training split, each for the same "
+             f"{steps} optimiser steps (so a smaller split is seen for more epochs), and evaluated on the whole "
+             f"validation split. Cells: brier-minFDE at K=6 (m).")
+    write_results(args.out, "sample_efficiency", table, {"curves": curves, "fractions": args.fractions,
+                                                          "constant_velocity": cv, "steps": steps}, fig,
+                  "Sample efficiency", intro, cfg, args.docs, scale_note=f"{steps} steps per run.")
+    return curves
+
+
+if __name__ == "__main__":
+    main()

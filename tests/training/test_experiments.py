@@ -1,0 +1,96 @@
+"""Every experiment script and the CLI run end to end at smoke scale (seconds each)."""
+import importlib.util
+import json
+import os.path as osp
+
+import pytest
+
+pytest.importorskip("lightning")
+pytest.importorskip("matplotlib")
+
+REPO = osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__))))
+
+
+def load(path):
+    name = osp.splitext(osp.basename(path))[0]
+    spec = importlib.util.spec_from_file_location(f"exp_{name}", osp.join(REPO, path))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("highway"))
+
+
+@pytest.fixture(scope="module")
+def compare(root, tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("compare"))
+    mean = load("examples/experiments/compare_models.py").main(["--smoke", "--root", root, "--out", out])
+    return out, mean
+
+
+def test_compare_models(compare):
+    out, mean = compare
+    assert len(mean) == 8  # 7 variants + constant velocity
+    assert osp.isfile(osp.join(out, "compare_models.png")) and osp.isfile(osp.join(out, "table.md"))
+    table = open(osp.join(out, "table.md")).read()
+    assert "M4: no PairPose" in table and "constant velocity" in table
+    for row in mean.values():
+        assert row["brier_minFDE_6"] >= row["minFDE_6"] >= 0
+
+
+def test_viewpoint_sensitivity(compare, root, tmp_path):
+    out, _ = compare
+    per_bucket = load("examples/experiments/viewpoint_sensitivity.py").main(
+        ["--smoke", "--root", root, "--out", str(tmp_path), "--checkpoints", out])
+    assert set(per_bucket) == {"GoRela", "M4 (no PairPose)", "constant velocity"}
+    assert all(len(v) == 8 for v in per_bucket.values())
+    # the invariant models do not care about the rotation; M4 does
+    for name in ("GoRela", "constant velocity"):
+        assert max(per_bucket[name]) - min(per_bucket[name]) < 1e-2, name
+    m4 = per_bucket["M4 (no PairPose)"]
+    assert max(m4) - min(m4) > 1e-2
+    assert osp.isfile(osp.join(str(tmp_path), "viewpoint_sensitivity.png"))
+
+
+def test_qualitative(compare, root, tmp_path):
+    out, _ = compare
+    shown = load("examples/experiments/qualitative.py").main(
+        ["--smoke", "--root", root, "--out", str(tmp_path), "--checkpoints", out, "--scenes", "2"])
+    assert len(shown) == 2 and osp.isfile(osp.join(str(tmp_path), "qualitative.png"))
+
+
+def test_sample_efficiency(root, tmp_path):
+    curves = load("examples/experiments/sample_efficiency.py").main(
+        ["--smoke", "--root", root, "--out", str(tmp_path), "--fractions", "0.5", "1.0"])
+    assert set(curves) == {"GoRela", "M4 (no PairPose)"} and all(len(v) == 2 for v in curves.values())
+    res = json.load(open(osp.join(str(tmp_path), "results.json")))
+    assert res["steps"] == 4  # 2 epochs x 16 / 8 of the full split, for every fraction
+    # the 50 % run saw 8 scenes only (its own record says so)
+    rec = json.load(open(osp.join(str(tmp_path), "gorela_frac0.5_seed0", "metrics.json")))
+    assert rec["config"]["train_fraction"] == 0.5 and rec["global_step"] == 4
+
+
+def test_cli_train_and_evaluate(root, tmp_path, capsys):
+    from pyg_gorela import cli
+    out = str(tmp_path / "run")
+    assert cli.main(["train", "--smoke", "--root", root, "--out", out]) == 0
+    printed = capsys.readouterr().out
+    assert "| gorela |" in printed and "| constant_velocity |" in printed
+    ckpt = osp.join(out, "checkpoints", "last.ckpt")
+    rows = cli.evaluate_main([ckpt, "--json", str(tmp_path / "m.json")])
+    saved = json.load(open(osp.join(out, "metrics.json")))
+    # the checkpoint evaluated alone gives the numbers the training run printed
+    assert rows["gorela"]["brier_minFDE_6"] == pytest.approx(saved["metrics"]["brier_minFDE_6"], rel=1e-5)
+    assert rows["constant_velocity"] == pytest.approx(saved["baseline"])
+    assert cli.main(["nonsense"]) == 2
+
+
+def test_runtime_scaling_plot(tmp_path):
+    tables = load("examples/experiments/runtime_scaling.py").main(
+        ["--smoke", "--out", str(tmp_path), "--threads", "1"])
+    assert [len(rows) for rows in tables.values()] == [2, 2]
+    assert all(r[1] > 0 and r[2] > 0 for rows in tables.values() for r in rows)
+    assert osp.isfile(osp.join(str(tmp_path), "runtime_scaling.png"))
