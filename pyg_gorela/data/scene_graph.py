@@ -190,7 +190,13 @@ def build_scene_graph(lane_graph: HeteroData, tracks: AgentTracks, origin: Optio
     keep = qi != pj
     data["agent", "to_agent", "agent"].edge_index = torch.from_numpy(np.stack([pj[keep], qi[keep]]))
     lane_xy = lane_np[:, :2]
-    near, near_d = nearest(cur_pos, lane_xy)
+    # the nearest lane node of each current position and of each goal in one query (results are per
+    # query point, so batching them changes nothing)
+    goal_pts = np.zeros((0, 2))
+    if tracks.future_position is not None:
+        goal_pts = tracks.future_position[tracks.future_valid[:, -1], -1]
+    near_all, near_d_all = nearest(np.concatenate([cur_pos, goal_pts]), lane_xy)
+    near, near_d = near_all[:tracks.num_agents], near_d_all[:tracks.num_agents]
     ar = np.arange(tracks.num_agents)
     data["agent", "to_lane", "lane"].edge_index = torch.from_numpy(np.stack([ar, near]))
     data["lane", "to_agent", "agent"].edge_index = torch.from_numpy(np.stack([near, ar]))
@@ -207,7 +213,7 @@ def build_scene_graph(lane_graph: HeteroData, tracks: AgentTracks, origin: Optio
         has_goal = valid[:, -1]
         if has_goal.any():
             g = fut[has_goal, -1]
-            gn, _ = nearest(g, lane_xy)
+            gn = near_all[tracks.num_agents:]
             goal_node[has_goal] = gn
             d = g - lane_xy[gn]
             c, s = np.cos(lane_np[gn, 2]), np.sin(lane_np[gn, 2])
@@ -220,9 +226,13 @@ def build_scene_graph(lane_graph: HeteroData, tracks: AgentTracks, origin: Optio
         if len(cand):
             pts = fut[cand][valid[cand]]
             owner = np.repeat(cand, valid[cand].sum(1))
-            _, dist = nearest(pts, lane_xy, search_radius=supervise_radius, exact=False)
+            # a point is near when some lane node is closer than supervise_radius (what nearest() with
+            # exact=False reports as a finite distance): the pairs themselves suffice, no sorting needed
+            qi, _, _ = radius_pairs(pts, lane_xy, supervise_radius)
+            near_pt = np.zeros(len(pts), dtype=bool)
+            near_pt[qi] = True
             far = np.zeros(tracks.num_agents, dtype=bool)
-            far[owner[dist > supervise_radius]] = True
+            far[owner[~near_pt]] = True
             supervise &= ~far
         agent.supervise = torch.from_numpy(supervise)
     data.origin = torch.from_numpy(origin_np.reshape(1, 2).copy())

@@ -5,6 +5,8 @@ from typing import List, NamedTuple, Optional, Tuple
 import torch
 from torch import Tensor
 
+from pyg_gorela.nn.scatter_max import max_with_argmax, scatter_max
+
 
 class RelationMessages(NamedTuple):
     r"""The messages of one relation:
@@ -25,24 +27,6 @@ class RelationMessages(NamedTuple):
     dst: Tensor
     edge: Optional[Tensor] = None
     edge_index: Optional[Tensor] = None
-
-
-def _winners(msgs: Tensor, dst: Tensor, dim_size: int):
-    num_edges, channels = msgs.shape
-    expanded = dst.view(-1, 1).expand(num_edges, channels)
-    out = msgs.new_zeros(dim_size, channels).scatter_reduce_(
-        0, expanded, msgs, "amax", include_self=False)
-    # 1-based id of one winning edge per (node, channel), 0 = no message;
-    # float ids because the float amax scatter is far faster than integer
-    # ones on CPU (exact up to 2**24 edges in float32, float64 beyond).
-    id_dtype = torch.float32 if num_edges < 2**24 else torch.float64
-    edge_id = torch.arange(1, num_edges + 1, dtype=id_dtype,
-                           device=msgs.device).view(-1, 1)
-    winner = (msgs == out.index_select(0, dst)) * edge_id
-    argmax = torch.zeros(dim_size, channels, dtype=id_dtype,
-                         device=msgs.device)
-    argmax = argmax.scatter_reduce_(0, expanded, winner, "amax").long()
-    return out, argmax
 
 
 def _grad_of_gathered(grad_out: Tensor, argmax: Tensor, rows: Tensor,
@@ -80,7 +64,7 @@ class _FusedMax(torch.autograd.Function):
         # plan[r] = (num_edges, src, source_table, edge_table, edge_index,
         #            dst)
         msgs, dst = _messages(plan, tables)
-        out, argmax = _winners(msgs, dst, dim_size)
+        out, argmax = max_with_argmax(msgs, dst, dim_size)
         ctx.save_for_backward(argmax)
         ctx.plan, ctx.num_tables = plan, len(tables)
         ctx.total = msgs.size(0)
@@ -167,7 +151,5 @@ def fused_message_max(relations: List[RelationMessages],
     if not (torch.is_grad_enabled() and any(t.requires_grad for t in tables)):
         # Inference: no winners to remember for a backward.
         msgs, dst = _messages(plan, tables)
-        expanded = dst.view(-1, 1).expand_as(msgs)
-        return msgs.new_zeros(dim_size, msgs.size(1)).scatter_reduce_(
-            0, expanded, msgs, "amax", include_self=False)
+        return scatter_max(msgs, dst, dim_size)
     return _FusedMax.apply(dim_size, plan, *tables)

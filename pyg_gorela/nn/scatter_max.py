@@ -1,29 +1,39 @@
 """Max aggregation whose backward costs O(nodes), not O(edges)."""
+from typing import Tuple
+
 import torch
 from torch import Tensor
+
+
+def max_with_argmax(src: Tensor, index: Tensor,
+                    dim_size: int) -> Tuple[Tensor, Tensor]:
+    r"""Row-wise maximum ``[dim_size, C]`` of ``src`` ``[E, C]`` grouped by
+    ``index``, and the 1-based id of one maximising edge per (node, channel)
+    (``0`` where no message arrives; ties: the highest edge id)."""
+    num_edges, channels = src.shape
+    expanded = index.view(-1, 1).expand(num_edges, channels)
+    # include_self=False leaves rows without any message at 0.
+    out = src.new_zeros(dim_size, channels).scatter_reduce_(
+        0, expanded, src, "amax", include_self=False)
+    # Ids travel as floats because the float amax scatter is ~20x faster
+    # than the integer ones on CPU; float32 holds ids exactly up to 2**24
+    # edges, float64 beyond.
+    id_dtype = torch.float32 if num_edges < 2**24 else torch.float64
+    edge_id = torch.arange(1, num_edges + 1, dtype=id_dtype,
+                           device=src.device).view(-1, 1)
+    winner = (src == out.index_select(0, index)) * edge_id
+    argmax = torch.zeros(dim_size, channels, dtype=id_dtype,
+                         device=src.device)
+    argmax = argmax.scatter_reduce_(0, expanded, winner, "amax").long()
+    return out, argmax
 
 
 class _ScatterMax(torch.autograd.Function):
     @staticmethod
     def forward(ctx, src: Tensor, index: Tensor, dim_size: int) -> Tensor:
-        num_edges, channels = src.shape
-        expanded = index.view(-1, 1).expand(num_edges, channels)
-        # include_self=False leaves rows without any message at 0.
-        out = src.new_zeros(dim_size, channels).scatter_reduce_(
-            0, expanded, src, "amax", include_self=False)
-        # Remember one winning edge per (node, channel) as a 1-based id
-        # (0 = no message). Ids travel as floats because the float amax
-        # scatter is ~20x faster than the integer amin one on CPU; float32
-        # holds ids exactly up to 2**24 edges, float64 beyond.
-        id_dtype = torch.float32 if num_edges < 2**24 else torch.float64
-        edge_id = torch.arange(1, num_edges + 1, dtype=id_dtype,
-                               device=src.device).view(-1, 1)
-        winner = (src == out.index_select(0, index)) * edge_id
-        argmax = torch.zeros(dim_size, channels, dtype=id_dtype,
-                             device=src.device)
-        argmax = argmax.scatter_reduce_(0, expanded, winner, "amax").long()
+        out, argmax = max_with_argmax(src, index, dim_size)
         ctx.save_for_backward(argmax)
-        ctx.num_edges = num_edges
+        ctx.num_edges = src.size(0)
         return out
 
     @staticmethod

@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Callable, Dict, Iterable, List, Mapping, Optional, Sequence
 
 import torch
-from torch import Tensor
 from torch_geometric.data import HeteroData
 
 from pyg_gorela.metrics import ForecastMetrics
@@ -95,6 +94,3 @@ def metrics_table(rows: Mapping[str, Mapping[str, float]], columns: Optional[Seq
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
-
-def _to_float(d: Mapping[str, Tensor | float]) -> Dict[str, float]:
-    return {k: float(v) for k, v in d.items()}
