@@ -65,6 +65,19 @@ def test_deterministic_and_cached(splits, tmp_path, monkeypatch):
     HighwaySim(str(root), "train", num_scenes=6, **SMALL)
 
 
+def test_default_workers_and_batches(tmp_path):
+    ds = HighwaySim(str(tmp_path), "train", num_scenes=4, **SMALL)
+    assert ds.num_workers == 0 and ds.maps_per_batch == ds.num_maps == 2
+    # generating in this process leaves the caller's torch thread count alone
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        HighwaySim(str(tmp_path), "train", num_scenes=2, seed=5, **SMALL)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_transform_does_not_touch_the_cache(splits):
     _, (train, _) = splits
     d = train[1]

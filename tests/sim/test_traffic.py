@@ -109,6 +109,20 @@ def test_batch_independent():
         assert np.array_equal(together[k][sel], alone[k]), k
 
 
+def test_record_steps_is_a_subset_of_the_full_recording():
+    """Recording only some steps records exactly those rows of a full recording (the same traffic)."""
+    maps = [generate_highway_map(3)]
+    full = TrafficSimulator(maps, [1]).run(60).table()
+    steps = [0, 7, 33, 60]
+    some = TrafficSimulator(maps, [1]).run(60, record_steps=steps).table()
+    sel = np.isin(full["step"], steps)
+    assert sorted(set(some["step"].tolist())) == steps
+    for k in ("uid", "step", "x", "y", "yaw", "v", "vx"):
+        assert np.array_equal(full[k][sel], some[k]), k
+    with pytest.raises(ValueError, match="record_steps"):
+        TrafficSimulator(maps, [1]).run(10, record_steps=[11])
+
+
 @pytest.mark.parametrize("kwargs, name", [(dict(dt=0.0), "dt"), (dict(flow=(-0.1, 0.2)), "flow"),
                                           (dict(exit_probability=(0.2, 1.5)), "exit_probability"),
                                           (dict(type_mix=(0.5, 0.5, 0.5)), "type_mix")])
