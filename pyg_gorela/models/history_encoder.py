@@ -1,4 +1,6 @@
 """GoRela's agent history encoder: a residual 1D CNN followed by a GRU."""
+from typing import Optional
+
 import torch
 from torch import Tensor
 from torch.nn import GRU, Conv1d, GroupNorm, Module, ModuleList
@@ -34,8 +36,9 @@ class AgentHistoryEncoder(Module):
     timestep inputs (e.g. PairPose of the pose at :math:`t` against the
     current pose) go through a 1D CNN with residual connections over time,
     then a GRU; the GRU's final hidden state is the agent embedding. Every
-    block after the first halves the time axis, so the (sequential) GRU runs
-    over fewer steps. All agents of all scenes are encoded in one batched
+    block halves the time axis (AV2's 50 steps reach the GRU as 13), so the
+    sequential GRU, which dominated the cost of crowded scenes, runs over
+    fewer steps. All agents of all scenes are encoded in one batched
     call.
 
     Args:
@@ -44,21 +47,27 @@ class AgentHistoryEncoder(Module):
         num_blocks (int, optional): Residual CNN blocks. (default: :obj:`2`)
         num_types (int, optional): Object types; each gets a learned vector
             added to the embedding. (default: :obj:`10`)
+        conv_channels (int, optional): Width of the CNN; :obj:`None` uses
+            ``hidden_channels // 2`` (the CNN runs at every time step and
+            dominates the cost of crowded scenes; the GRU state keeps the
+            full width). (default: :obj:`None`)
 
     Shapes:
         - **input:** history :math:`(A, T_h, F_{in})`, types :math:`(A)`
         - **output:** :math:`(A, F_{hidden})`
     """
     def __init__(self, in_channels: int, hidden_channels: int,
-                 num_blocks: int = 2, num_types: int = 10):
+                 num_blocks: int = 2, num_types: int = 10,
+                 conv_channels: Optional[int] = None):
         super().__init__()
         self.in_channels = in_channels
         self.hidden_channels = hidden_channels
-        self.input = Conv1d(in_channels, hidden_channels, 1)
+        conv_channels = conv_channels or max(1, hidden_channels // 2)
+        self.input = Conv1d(in_channels, conv_channels, 1)
         self.blocks = ModuleList(
-            ResidualConvBlock(hidden_channels, stride=1 if i == 0 else 2)
-            for i in range(num_blocks))
-        self.gru = GRU(hidden_channels, hidden_channels, batch_first=True)
+            ResidualConvBlock(conv_channels, stride=2)
+            for _ in range(num_blocks))
+        self.gru = GRU(conv_channels, hidden_channels, batch_first=True)
         self.type_embedding = torch.nn.Embedding(num_types, hidden_channels)
 
     def reset_parameters(self):

@@ -1,5 +1,5 @@
 """PairPose edge embeddings for every relation of a heterogeneous graph."""
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -64,43 +64,59 @@ class HeteroPairPose(Module):
         for module in self.children():
             module.reset_parameters()
 
-    def features(self, pose_dict: Dict[NodeType, Tensor],
-                 edge_type: EdgeType, edge_index: Tensor) -> Tensor:
-        r"""The raw invariant features :math:`\mathbf{g}` of one relation."""
+    def _endpoints(self, pose_dict: Dict[NodeType, Tensor],
+                   edge_type: EdgeType,
+                   edge_index: Tensor) -> Tuple[Tensor, Tensor]:
+        """Checked source and target poses of one relation's edges."""
         src, _, dst = edge_type
         for node_type in (src, dst):
             if node_type not in pose_dict:
                 raise ValueError(f"pose_dict has no poses for node type "
                                  f"'{node_type}' of relation {edge_type}")
-            check_poses(pose_dict[node_type], f"pose_dict['{node_type}']")
         check_edge_index(edge_index, pose_dict[src].size(0),
                          pose_dict[dst].size(0),
                          f"edge_index_dict[{edge_type}]")
+        return (pose_dict[src].index_select(0, edge_index[0]),
+                pose_dict[dst].index_select(0, edge_index[1]))
+
+    def features(self, pose_dict: Dict[NodeType, Tensor],
+                 edge_type: EdgeType, edge_index: Tensor) -> Tensor:
+        r"""The raw invariant features :math:`\mathbf{g}` of one relation."""
+        for node_type, pose in pose_dict.items():
+            check_poses(pose, f"pose_dict['{node_type}']")
         encoder = self.encoder if self.shared else self.encoders["__".join(
             edge_type)]
-        return pair_pose_features(pose_dict[src].index_select(
-            0, edge_index[0]), pose_dict[dst].index_select(0, edge_index[1]),
+        return pair_pose_features(*self._endpoints(pose_dict, edge_type,
+                                                   edge_index),
                                   encoder.num_freqs, encoder.freq_mode)
 
     def forward(self, pose_dict: Dict[NodeType, Tensor],
                 edge_index_dict: Dict[EdgeType, Tensor]
                 ) -> Dict[EdgeType, Tensor]:
         present = [e for e in self.edge_types if e in edge_index_dict]
-        feats = [self.features(pose_dict, e, edge_index_dict[e])
-                 for e in present]
+        if not present:
+            return {}
+        for node_type, pose in pose_dict.items():
+            check_poses(pose, f"pose_dict['{node_type}']")
         # Poses may be float64 (e.g. a map frame kilometres from its origin):
         # the geometry is computed in their dtype, the MLP in its own.
         dtype = next(self.parameters()).dtype
-        feats = [f.to(dtype) for f in feats]
-        if self.shared:
-            if not present:
-                return {}
-            out = self.encoder.mlp(torch.cat(feats))
-            return dict(zip(present, out.split([f.size(0) for f in feats])))
-        return {
-            e: self.encoders["__".join(e)].mlp(f)
-            for e, f in zip(present, feats)
-        }
+        if not self.shared:
+            return {
+                e: self.encoders["__".join(e)].mlp(
+                    self.features(pose_dict, e, edge_index_dict[e]).to(dtype))
+                for e in present
+            }
+        # One feature computation and one MLP call over the edges of all
+        # relations: many small relations cost kernel launches, not FLOPs.
+        ends = [self._endpoints(pose_dict, e, edge_index_dict[e])
+                for e in present]
+        feats = pair_pose_features(torch.cat([s for s, _ in ends]),
+                                   torch.cat([d for _, d in ends]),
+                                   self.encoder.num_freqs,
+                                   self.encoder.freq_mode)
+        out = self.encoder.mlp(feats.to(dtype))
+        return dict(zip(present, out.split([s.size(0) for s, _ in ends])))
 
     def __repr__(self) -> str:
         return (f"{self.__class__.__name__}({self.out_channels}, "
