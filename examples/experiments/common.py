@@ -29,6 +29,7 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--max-epochs", type=int, default=None, help="epochs per training run")
     p.add_argument("--num-train", type=int, default=None)
     p.add_argument("--num-val", type=int, default=None)
+    p.add_argument("--hidden-channels", type=int, default=None, help="model width")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--accelerator", default=None)
     p.add_argument("--docs", action="store_true", help="also write docs/experiments/<name>.md and docs/img/")
@@ -38,22 +39,22 @@ def base_config(args: argparse.Namespace) -> TrainConfig:
     from pyg_gorela.training import FULL
     cfg = SMOKE if args.smoke else FULL if args.full else SMALL
     changes = {k: getattr(args, k) for k in ("root", "max_epochs", "num_train", "num_val", "threads",
-                                             "accelerator") if getattr(args, k, None) is not None}
+                                             "accelerator", "hidden_channels") if getattr(args, k, None) is not None}
     return dataclasses.replace(cfg, compare_constant_velocity=False, progress=False, **changes)
 
 
-def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, **changes):
-    """Trains ``model`` with ``seed`` into ``out`` (or loads ``out/checkpoints/last.ckpt`` if that run already
-    finished with the same configuration). Returns ``(torch model, validation metrics)``."""
+def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model: bool = True, **changes):
+    """Trains ``model`` with ``seed`` into ``out`` (or reuses that run if it already finished with the same
+    configuration). Returns ``(torch model or None when not need_model, validation metrics)``."""
     cfg = dataclasses.replace(cfg, model=model, seed=seed, out=out, **changes)
     done = osp.join(out, "metrics.json")
     if osp.isfile(done):
         with open(done) as f:
             saved = json.load(f)
         if saved.get("config") == json.loads(json.dumps(dataclasses.asdict(cfg), default=str)):
-            return load_checkpoint(saved["checkpoint"]).model, saved["metrics"]
+            return (load_checkpoint(saved["checkpoint"]).model if need_model else None), saved["metrics"]
     result = train(cfg, print_table=False)
-    return load_checkpoint(result.checkpoint).model, result.metrics
+    return (load_checkpoint(result.checkpoint).model if need_model else None), result.metrics
 
 
 def datamodule(cfg: TrainConfig) -> ForecastingDataModule:
@@ -84,7 +85,8 @@ def command_line() -> str:
 def scale_label(cfg: TrainConfig, extra: str = "") -> str:
     agents = "all" if cfg.max_train_agents is None else cfg.max_train_agents
     return (f"HighwaySim {cfg.num_train} train / {cfg.num_val} val scenes; hidden {cfg.hidden_channels}, "
-            f"{cfg.num_layers} layers per stack, {agents} decoded agents per training scene, batch "
+            f"{cfg.num_layers} layers per stack, {agents} decoded agents per training scene, decoder map copies "
+            f"{'whole map' if cfg.decoder_radius is None else f'{cfg.decoder_radius:g} m'}, batch "
             f"{cfg.batch_size}, {cfg.max_epochs} epochs, Adam {cfg.lr:g} + StepLR(15, 0.25), scale augmentation "
             f"{cfg.scale_augment}{extra}")
 

@@ -56,7 +56,8 @@ def main(argv=None):
     runs = {}
     for model in args.models:
         for seed in args.seeds:
-            _, metrics = train_or_load(cfg, model, seed, osp.join(args.out, f"{model}_seed{seed}"))
+            _, metrics = train_or_load(cfg, model, seed, osp.join(args.out, f"{model}_seed{seed}"),
+                                       need_model=False)
             runs.setdefault(model, []).append(metrics)
             print(f"{model} seed {seed}: brier_minFDE_6 = {metrics['brier_minFDE_6']:.3f}", flush=True)
     mean, std = {}, {}
@@ -67,15 +68,22 @@ def main(argv=None):
     table = metrics_table(mean, HIGHWAY_TABLE_COLUMNS, spread=std if len(args.seeds) > 1 else None)
     fig = osp.join(args.out, "compare_models.png")
     figure(mean, std, fig)
-    seeds = f"{len(args.seeds)} seed(s) ({', '.join(map(str, args.seeds))})"
+    if len(args.seeds) > 1:
+        seeds = f"{len(args.seeds)} seeds ({', '.join(map(str, args.seeds))}); cells are mean ± standard deviation"
+    else:
+        seeds = f"one seed ({args.seeds[0]}): no spread is measured, small differences are within seed noise"
     intro = ("Every variant is trained on the same HighwaySim split with the same budget (steps, batch, "
              "optimiser) and evaluated on the same validation scenes. The HEAT and GATv2 rows swap the graph "
              "layer of the scene encoder and goal decoder (paper Table III); M1-M4 are the paper's ablations "
              "(Table II): M1 bypasses the scene encoder, M2 replaces the goal decoder by an MLP, M3 replaces "
              "the greedy goal sampler by top-k, M4 removes PairPose (geometry as global-frame node features). "
-             f"Cells are mean ± standard deviation over {seeds} where there are several.")
+             "M3 differs from GoRela only at inference (the sampler is not trained), so with the same seed it has "
+             "the same weights and the same K=1 columns.")
+    ranked = sorted(mean.items(), key=lambda kv: kv[1]["brier_minFDE_6"])
+    reading = ("Ranking by brier-minFDE (K=6) at this budget: " +
+               ", ".join(f"{name} {vals['brier_minFDE_6']:.2f}" for name, vals in ranked) + ".")
     write_results(args.out, "compare_models", table, {"mean": mean, "std": std, "runs": runs}, fig,
-                  "Model comparison and ablations", intro, cfg, args.docs, scale_note=seeds + ".")
+                  "Model comparison and ablations", intro, cfg, args.docs, scale_note=seeds + ". " + reading)
     return mean
 
 

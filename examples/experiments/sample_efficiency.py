@@ -8,6 +8,7 @@ full validation split.
 """
 import argparse
 import dataclasses
+import json
 import math
 import os.path as osp
 import sys
@@ -45,16 +46,32 @@ def main(argv=None):
     add_common_args(p, osp.join("results", "sample_efficiency"))
     p.add_argument("--fractions", nargs="+", type=float, default=FRACTIONS)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--full-split-runs", default=None,
+                   help="compare_models.py results folder: take the 100 %% points from its <model>_seed<s> runs "
+                        "(the same training when its epochs x steps per epoch equal this budget)")
     args = p.parse_args(argv)
     cfg = base_config(args)
     # the same budget for every fraction: as many steps as the full split's epochs take
     steps = cfg.max_epochs * math.ceil(cfg.num_train / cfg.batch_size)
+    label_cfg = cfg  # "N epochs" of the full split, for the docs
     cfg = dataclasses.replace(cfg, max_epochs=10 ** 6, max_steps=steps)
     curves, rows = {label: [] for label in MODELS.values()}, []
     for frac in args.fractions:
         for key, label in MODELS.items():
             out = osp.join(args.out, f"{key}_frac{frac:g}_seed{args.seed}")
-            _, m = train_or_load(cfg, key, args.seed, out, train_fraction=frac)
+            # StepLR counts epochs, and an epoch of a fraction is shorter: scale the period so that the
+            # learning rate decays after the same number of steps for every fraction
+            step_size = max(1, round(cfg.lr_step_size / frac))
+            reuse = osp.join(args.full_split_runs or "", f"{key}_seed{args.seed}", "metrics.json")
+            if frac == 1.0 and args.full_split_runs and osp.isfile(reuse):
+                with open(reuse) as f:
+                    saved = json.load(f)
+                if saved["global_step"] != steps or saved["config"]["train_fraction"] != 1.0:
+                    raise ValueError(f"{reuse} is not a {steps}-step run on the whole split")
+                m = saved["metrics"]
+            else:
+                _, m = train_or_load(cfg, key, args.seed, out, train_fraction=frac, lr_step_size=step_size,
+                                     need_model=False)
             curves[label].append(m["brier_minFDE_6"])
             rows.append((label, frac, m))
             print(f"{label} {frac:g}: brier_minFDE_6 {m['brier_minFDE_6']:.3f}", flush=True)
@@ -69,11 +86,13 @@ def main(argv=None):
     fig = osp.join(args.out, "sample_efficiency.png")
     figure(curves, args.fractions, cv, fig)
     intro = (f"GoRela and M4 are trained on the first 10-100 % of the training split, each for the same "
-             f"{steps} optimiser steps (so a smaller split is seen for more epochs), and evaluated on the whole "
-             f"validation split. Cells: brier-minFDE at K=6 (m).")
+             f"{steps} optimiser steps (so a smaller split is seen for more epochs; the StepLR period, 15 epochs of "
+             f"the full split, is stretched to 15 / fraction epochs so that the learning rate follows the same "
+             f"schedule in steps), and evaluated on the whole validation split. Cells: brier-minFDE at K=6 (m).")
     write_results(args.out, "sample_efficiency", table, {"curves": curves, "fractions": args.fractions,
                                                           "constant_velocity": cv, "steps": steps}, fig,
-                  "Sample efficiency", intro, cfg, args.docs, scale_note=f"{steps} steps per run.")
+                  "Sample efficiency", intro, label_cfg, args.docs,
+                  scale_note=f"{steps} steps per run (the epochs above are those of the full split).")
     return curves
 
 

@@ -11,6 +11,7 @@ they are trained here with the same configuration.
 """
 import argparse
 import math
+import os
 import os.path as osp
 import sys
 
@@ -71,6 +72,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     cfg = base_config(args)
+    os.makedirs(args.out, exist_ok=True)
     dm = datamodule(cfg)
     models = {}
     for key, label in MODELS.items():

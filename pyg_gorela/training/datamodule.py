@@ -38,13 +38,16 @@ class ForecastingDataModule(L.LightningDataModule):
         batch_size (int): Scenes per batch and process (the paper: 64 in total over 16 GPUs, i.e. 4 per
             GPU). (default: ``8``)
         eval_batch_size (int, optional): Scenes per evaluation batch. (default: ``batch_size``)
-        num_train, num_val, num_test (int, optional): Split sizes. (defaults: ``512``, ``64``, ``0``)
+        num_train (int, optional): Training scenes. (default: ``512``)
+        num_val (int, optional): Validation scenes. (default: ``64``)
+        num_test (int, optional): Test scenes. (default: ``0``)
         train_fraction (float): Use only the first ``train_fraction`` of the training split (sample
             efficiency experiments). (default: ``1.0``)
         num_workers (int): DataLoader workers. (default: ``0``)
         seed (int): Seed of HighwaySim and of the training shuffle. (default: ``0``)
-        train_split, val_split, test_split (str): AV2 split folder names. (defaults: ``"train"``,
-            ``"val"``, ``"test"``)
+        train_split (str): AV2 training split folder. (default: ``"train"``)
+        val_split (str): AV2 validation split folder. (default: ``"val"``)
+        test_split (str): AV2 test split folder. (default: ``"test"``)
         processed_root (str, optional): AV2 processed files go to ``processed_root/<split>``.
         highway_kwargs (dict, optional): More :class:`~pyg_gorela.datasets.HighwaySim` arguments.
         eval_transform (callable, optional): Transform of the val / test scenes (e.g. a rotation).

@@ -94,3 +94,17 @@ def test_runtime_scaling_plot(tmp_path):
     assert [len(rows) for rows in tables.values()] == [2, 2]
     assert all(r[1] > 0 and r[2] > 0 for rows in tables.values() for r in rows)
     assert osp.isfile(osp.join(str(tmp_path), "runtime_scaling.png"))
+
+
+def test_cli_train_on_real_av2_scenario(av2_scenario_dir, tmp_path, capsys):
+    """The same command with a path trains on Argoverse 2 (here: the one real scenario as both splits)."""
+    from pyg_gorela import cli
+    root, split = osp.split(osp.dirname(av2_scenario_dir))
+    out = str(tmp_path / "av2run")
+    cli.main(["train", "--smoke", "--dataset", "av2", "--root", root, "--train-split", split, "--val-split", split,
+              "--processed-root", str(tmp_path / "processed"), "--num-train", "all", "--num-val", "all",
+              "--out", out])
+    printed = capsys.readouterr().out
+    assert "Validation (av2" in printed and "brier_minFDE_6" in printed and "minCTE" not in printed
+    saved = json.load(open(osp.join(out, "metrics.json")))
+    assert saved["metrics"]["num_agents"] >= 1 and saved["global_step"] == 2

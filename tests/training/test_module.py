@@ -39,7 +39,7 @@ def test_paper_optimiser():
     assert sched.step_size == 15 and sched.gamma == 0.25 and conf["lr_scheduler"]["interval"] == "epoch"
 
 
-@pytest.mark.filterwarnings("ignore:You are trying to `self.log\(\)`")
+@pytest.mark.filterwarnings("ignore:You are trying to `self.log")
 def test_prepare_batch_is_reproducible_and_augments():
     module = ForecastingModule(num_future_steps=30, model_kwargs={"hidden_channels": 16}, max_train_agents=1)
     batch = _batch()
