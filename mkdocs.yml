@@ -26,12 +26,20 @@ plugins:
             merge_init_into_class: true
 nav:
   - Home: index.md
+  - Getting started: getting_started.md
   - Layers: layers.md
   - Data and graph schema: data.md
   - Model, baselines, ablations: model.md
   - HighwaySim: highway_sim.md
   - Metrics and losses: metrics.md
+  - Experiments:
+      - Overview: experiments.md
+      - Model comparison: experiments/compare_models.md
+      - Viewpoint sensitivity: experiments/viewpoint_sensitivity.md
+      - Sample efficiency: experiments/sample_efficiency.md
+      - Qualitative results: experiments/qualitative.md
   - Benchmarks: benchmarks.md
   - API reference:
       - pyg_gorela.nn: api/nn.md
       - pyg_gorela.geometry: api/geometry.md
+      - pyg_gorela.training: api/training.md

@@ -71,9 +71,14 @@ class HighwaySim(Dataset):
         split (str): ``"train"``, ``"val"`` or ``"test"``. (default: ``"train"``)
         num_scenes (int): Number of scenes. (default: ``1000``)
         seed (int): Base seed of the whole dataset (all splits). (default: ``0``)
-        history_seconds, history_dt, future_seconds, future_dt, warmup_seconds, scenes_per_map,
-            scene_interval: The recording protocol, see :class:`~pyg_gorela.sim.SceneProtocol`.
-            (defaults: ``0.5``, ``0.1``, ``6.0``, ``0.5``, ``20.0``, ``4``, ``6.5``)
+        history_seconds (float): Seconds of history (protocol, see
+            :class:`~pyg_gorela.sim.SceneProtocol`). (default: ``0.5``)
+        history_dt (float): Seconds between history steps. (default: ``0.1``)
+        future_seconds (float): Seconds of future. (default: ``6.0``)
+        future_dt (float): Seconds between future steps. (default: ``0.5``)
+        warmup_seconds (float): Simulated seconds before the first recorded scene. (default: ``20.0``)
+        scenes_per_map (int): Scenes cut from each simulated map. (default: ``4``)
+        scene_interval (float): Seconds between consecutive scenes of a map. (default: ``6.5``)
         lane_spacing (float): Lane graph node spacing in metres. (default: ``10.0``)
         map_config (HighwayMapConfig, optional): Map generator parameters.
         traffic_config (TrafficConfig, optional): Traffic model parameters.
@@ -83,8 +88,9 @@ class HighwaySim(Dataset):
         num_workers (int, optional): Worker processes; ``0`` generates in this process. (default: one per
             :obj:`SCENES_PER_WORKER` (1024) scenes, at most one per CPU, and ``0`` instead of ``1``)
         cache_size (int): Map files kept in memory by :meth:`get`. (default: ``16``)
-        transform, pre_transform (callable, optional): As in :class:`torch_geometric.data.Dataset`
-            (``pre_transform`` must be picklable when ``num_workers > 0``).
+        transform (callable, optional): As in :class:`torch_geometric.data.Dataset`.
+        pre_transform (callable, optional): As in :class:`torch_geometric.data.Dataset`; must be
+            picklable when ``num_workers > 0``.
         log (bool): Show a progress bar while generating. (default: :obj:`True`)
     """
 

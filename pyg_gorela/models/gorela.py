@@ -163,10 +163,11 @@ class GoRela(Module):
                                        node_types=["lane"])
         self.history_encoder = AgentHistoryEncoder(hist_dim, c,
                                                    config.num_history_blocks)
-        self.scene_pair_pose = pair_pose(SCENE_EDGE_TYPES)
-        self.scene_encoder = (GraphStack(config.layer, c, SCENE_EDGE_TYPES,
-                                         config.num_scene_layers, edge_dim)
-                              if config.scene_encoder else None)
+        self.scene_pair_pose, self.scene_encoder = None, None
+        if config.scene_encoder:  # M1 has none (and no unused parameters)
+            self.scene_pair_pose = pair_pose(SCENE_EDGE_TYPES)
+            self.scene_encoder = GraphStack(config.layer, c, SCENE_EDGE_TYPES,
+                                            config.num_scene_layers, edge_dim)
         steps = 2 * config.num_future_steps
         if config.decoder == "goal":
             self.decoder_pair_pose = pair_pose(DECODER_EDGE_TYPES)

@@ -1,6 +1,3 @@
-import os
-import os.path as osp
-
 import pytest
 import torch
 from torch_geometric.data import Batch
@@ -28,18 +25,9 @@ def scene(lane_graph):
 
 
 @pytest.fixture(scope="module")
-def av2_scene():
-    here = osp.dirname(osp.abspath(__file__))
-    root = os.environ.get("PYG_GORELA_AV2_DIR",
-                          osp.join(here, "..", "..", "..", "shared", "data",
-                                   "av2"))
-    dirs = sorted(d for d in os.listdir(root)
-                  if osp.isdir(osp.join(root, d))) if osp.isdir(root) else []
-    if not dirs:
-        pytest.skip(f"real AV2 scenario not found under {root!r} "
-                    f"(set PYG_GORELA_AV2_DIR)")
+def av2_scene(av2_scenario_dir):
     from pyg_gorela.datasets.argoverse2 import build_av2_scene
-    return build_av2_scene(osp.join(root, dirs[0]))
+    return build_av2_scene(av2_scenario_dir)
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))
