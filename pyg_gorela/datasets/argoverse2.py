@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch_geometric.data import Dataset, HeteroData
 
-from pyg_gorela.data.map import Crosswalk, Lane, MapElements
+from pyg_gorela.data.map import Crosswalk, Lane, MapElements, resample_polyline_count
 from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
 
 log = logging.getLogger(__name__)
@@ -58,16 +58,6 @@ def _xy(points: Any, what: str, z: bool = False) -> np.ndarray:
     return arr.reshape(-1, 3 if z else 2)
 
 
-def _interp_arc(num: int, points: np.ndarray) -> np.ndarray:
-    """``num`` points equally spaced in arc length (what av2's ``interp_arc`` computes)."""
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= 0:
-        return np.repeat(points[:1], num, axis=0)
-    t = np.linspace(0.0, s[-1], num)
-    return np.stack([np.interp(t, s, points[:, 0]), np.interp(t, s, points[:, 1])], axis=1)
-
-
 def centerline_from_boundaries(left: np.ndarray, right: np.ndarray,
                                num_points: int = NUM_CENTERLINE_INTERP_PTS) -> np.ndarray:
     """The centerline the av2 API derives from two lane boundaries (``compute_midpoint_line``): both
@@ -76,7 +66,7 @@ def centerline_from_boundaries(left: np.ndarray, right: np.ndarray,
     ``[P, 2]`` or ``[P, 3]`` (av2 measures arc length in 3-D); returns ``[num_points, 2]``."""
     if len(left) == 1 or len(right) == 1:
         return ((left + right) / 2.0)[:, :2]
-    return ((_interp_arc(num_points, left) + _interp_arc(num_points, right)) / 2.0)[:, :2]
+    return ((resample_polyline_count(left, num_points) + resample_polyline_count(right, num_points)) / 2.0)[:, :2]
 
 
 def parse_av2_map(raw: Dict[str, Any], source: str = "map") -> Tuple[MapElements, int]:
