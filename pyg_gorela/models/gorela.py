@@ -71,6 +71,10 @@ class GoRelaConfig:
         decoder_radius (float, optional): Restrict each agent's map copy in
             the decoder to lane nodes within this many metres of it
             (:obj:`None`: the paper's full copies).
+        goal_interpolation (bool): The completion MLP predicts the residual
+            from the straight line to the goal, ``(t / T_f) * goal``, instead
+            of absolute waypoints, so that the trajectory starts out ending at
+            its goal. (default: :obj:`True`)
     """
     hidden_channels: int = 128
     num_freqs: int = 16
@@ -90,6 +94,7 @@ class GoRelaConfig:
     downweight_radius: float = 4.0
     downweight_factor: float = 10.0
     decoder_radius: Optional[float] = None
+    goal_interpolation: bool = True
 
     def __post_init__(self):
         for name in ("hidden_channels", "num_freqs", "num_future_steps",
@@ -315,13 +320,19 @@ class GoRela(Module):
         r"""Trajectory completion: ``[P, hidden]`` agent embeddings and
         ``[P, K, 2]`` goals in the agent's frame -> ``[P, K, T_f, 2]``
         waypoints in the agent's frame, all goals in parallel."""
-        num_modes = goal_local.size(1)
+        num_modes, steps = goal_local.size(1), self.config.num_future_steps
         inputs = torch.cat([
             agent.unsqueeze(1).expand(-1, num_modes, -1),
             goal_local / GOAL_SCALE
         ], dim=-1)
-        return self.completion(inputs).view(agent.size(0), num_modes,
-                                            self.config.num_future_steps, 2)
+        out = self.completion(inputs).view(agent.size(0), num_modes, steps, 2)
+        if not self.config.goal_interpolation:
+            return out
+        # Residual from the straight line to the goal: a 100-m waypoint is
+        # not something an MLP should have to learn to reach in small steps.
+        frac = torch.arange(1, steps + 1, dtype=out.dtype,
+                            device=out.device) / steps
+        return out + frac.view(1, 1, -1, 1) * goal_local.unsqueeze(2)
 
     def sample_goals(self, goals: Dict[str, Tensor],
                      num_agents: int) -> Tuple[Tensor, Tensor]:
