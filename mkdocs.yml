@@ -38,6 +38,7 @@ nav:
       - Viewpoint sensitivity: experiments/viewpoint_sensitivity.md
       - Sample efficiency: experiments/sample_efficiency.md
       - Qualitative results: experiments/qualitative.md
+      - Runtime scaling: experiments/runtime_scaling.md
   - Benchmarks: benchmarks.md
   - API reference:
       - pyg_gorela.nn: api/nn.md

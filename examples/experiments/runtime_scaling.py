@@ -47,7 +47,7 @@ def figure(tables, path):
         x = [r[0] for r in rows]
         base_s, base_p = rows[0][1], rows[0][2]
         # the paper normalises the node plot by the shared model's smallest case, the agent plot per model
-        by_nodes = "lane nodes" in title
+        by_nodes = title.startswith("Encoder runtime vs lane nodes")
         ax.plot(x, [r[1] / base_s for r in rows], marker="o", label="shared scene encoding (GoRela)")
         ax.plot(x, [r[2] / (base_s if by_nodes else base_p) for r in rows], marker="s",
                 label="per-agent scene encoding")
