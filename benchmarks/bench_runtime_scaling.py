@@ -87,7 +87,7 @@ def per_agent_batch(scene):
     for a in range(pose.size(0)):
         angle = -float(pose[a, 2])
         moved = transform_scene(scene, angle)
-        shift = -transform_scene(scene, angle)["agent"].pose[a, :2]
+        shift = -moved["agent"].pose[a, :2].clone()
         for node_type, key in (("lane", "pose"), ("agent", "pose"),
                                ("agent", "history_pose")):
             value = moved[node_type][key].clone()
