@@ -46,17 +46,18 @@ def radius_pairs(query: np.ndarray, points: np.ndarray, r: float) -> Tuple[np.nd
     order = np.argsort(kp, kind="stable")
     kp_sorted = kp[order]
     kq = cq[:, 0] * ny + cq[:, 1]
-    offsets = (np.arange(-1, 2)[:, None] * ny + np.arange(-1, 2)[None, :]).reshape(-1)
-    keys = (kq[:, None] + offsets[None, :]).reshape(-1)                    # [Q * 9]
-    start = np.searchsorted(kp_sorted, keys, side="left")
-    stop = np.searchsorted(kp_sorted, keys, side="right")
+    # The three cells (x + dx, y - 1 .. y + 1) are consecutive keys: one range per column, three per query.
+    keys = (kq[:, None] + (np.arange(-1, 2) * ny)[None, :]).reshape(-1)          # [Q * 3]
+    start = np.searchsorted(kp_sorted, keys - 1, side="left")
+    stop = np.searchsorted(kp_sorted, keys + 1, side="right")
     owner, pos = _expand_ranges(start, stop)
-    qi = owner // len(offsets)
+    qi = owner // 3
     pi = order[pos]
     d = np.linalg.norm(query[qi] - points[pi], axis=1)
     keep = d < r
     qi, pi, d = qi[keep], pi[keep], d[keep]
-    srt = np.lexsort((pi, qi))
+    # qi is already ascending; order p within each q with one sort of a combined key
+    srt = np.argsort(qi * len(points) + pi)
     return qi[srt], pi[srt], d[srt]
 
 
@@ -79,12 +80,14 @@ def nearest(query: np.ndarray, points: np.ndarray, search_radius: float = 25.0,
         return idx, dist
     qi, pi, d = radius_pairs(query, points, search_radius)
     if len(qi):
-        srt = np.lexsort((pi, d, qi))
-        qi, pi, d = qi[srt], pi[srt], d[srt]
-        first = np.ones(len(qi), dtype=bool)
-        first[1:] = qi[1:] != qi[:-1]
-        idx[qi[first]] = pi[first]
-        dist[qi[first]] = d[first]
+        # pairs come sorted by q then p: per q, the first pair at the minimum distance is the nearest
+        # point with ties to the lower index (no sort needed)
+        group = np.flatnonzero(np.r_[True, qi[1:] != qi[:-1]])
+        dmin = np.minimum.reduceat(d, group)
+        hit = np.flatnonzero(d == np.repeat(dmin, np.diff(np.r_[group, len(qi)])))
+        hit = hit[np.r_[True, qi[hit[1:]] != qi[hit[:-1]]]]
+        idx[qi[hit]] = pi[hit]
+        dist[qi[hit]] = d[hit]
     missing = np.flatnonzero(idx < 0) if exact else np.zeros(0, dtype=np.int64)
     for s in range(0, len(missing), chunk):
         m = missing[s:s + chunk]

@@ -301,9 +301,11 @@ class GoRela(Module):
             edge_attr.update(self.decoder_pair_pose(
                 {"agent": pred_pose, "lane": lane_pose[graph.lane]}, cross))
             attr_index = graph.edge_id_dict
-        x = {"agent": x_dict["agent"][agent_index],
-             "lane": x_dict["lane"][graph.lane]}
-        out = self.decoder(x, graph.edge_index_dict, edge_attr, attr_index)
+        # Every copy node starts as its lane node's scene embedding: the first
+        # layer works on the scene's rows and gathers (x_index_dict).
+        x = {"agent": x_dict["agent"][agent_index], "lane": x_dict["lane"]}
+        out = self.decoder(x, graph.edge_index_dict, edge_attr, attr_index,
+                           x_index_dict={"lane": graph.lane})
         head = self.goal_head(out["lane"])
         offset = head[:, 1:]
         node_frame = self._frames(lane_pose[graph.lane])

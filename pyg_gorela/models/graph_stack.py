@@ -92,17 +92,25 @@ class GraphStack(Module):
         edge_index_dict: Dict[EdgeType, Tensor],
         edge_attr_dict: Optional[Dict[EdgeType, Tensor]] = None,
         edge_attr_index_dict: Optional[Dict[EdgeType, Tensor]] = None,
+        x_index_dict: Optional[Dict[NodeType, Tensor]] = None,
     ) -> Dict[NodeType, Tensor]:
+        r"""As :meth:`~pyg_gorela.nn.HeteroHMP.forward`; ``x_index_dict``
+        (nodes that are copies of feature rows) is used by the first HMP
+        layer and gathered up front for the baselines."""
         edge_attr_dict = edge_attr_dict or {}
         edge_attr_index_dict = edge_attr_index_dict or {}
+        x_index_dict = x_index_dict or {}
         edge_index_dict = {e: v for e, v in edge_index_dict.items()
                            if e in self.edge_types}
         if self.kind == "hmp":
             for i, layer in enumerate(self.layers):
                 # The graph does not change between layers: check it once.
                 x_dict = layer(x_dict, edge_index_dict, edge_attr_dict,
-                               edge_attr_index_dict, validate=i == 0)
+                               edge_attr_index_dict, validate=i == 0,
+                               x_index_dict=x_index_dict if i == 0 else None)
             return x_dict
+        x_dict = {t: x.index_select(0, x_index_dict[t]) if t in x_index_dict
+                  else x for t, x in x_dict.items()}
         edge_attr_dict = _expand(edge_attr_dict, edge_attr_index_dict)
         if self.kind == "gatv2":
             for layer, norms in zip(self.layers, self.norms):

@@ -10,7 +10,8 @@ from torch_geometric.typing import EdgeType, NodeType
 
 from pyg_gorela.nn.fused_max import RelationMessages, fused_message_max
 from pyg_gorela.nn.scatter_max import scatter_max
-from pyg_gorela.nn.validation import check_edge_attr, check_edge_index
+from pyg_gorela.nn.validation import (check_edge_attr, check_edge_index,
+                                      check_index)
 
 
 class HMPUpdate(Module):
@@ -46,9 +47,46 @@ class HMPUpdate(Module):
             if hasattr(module, "reset_parameters"):
                 module.reset_parameters()
 
-    def forward(self, aggr: Tensor, x: Tensor) -> Tensor:
-        fused = self.lin_fuse(torch.cat([aggr, self.lin_dst(x)], dim=-1))
-        return self.gru(torch.relu(self.norm(fused)), self.lin_state(x))
+    def forward(self, aggr: Tensor, x: Tensor,
+                index: Optional[Tensor] = None) -> Tensor:
+        r"""``aggr`` ``[M, C]`` aggregated messages; ``x`` the previous
+        features, ``[M, F]``, or with ``index`` ``[M]`` the nodes are the rows
+        ``x[index]`` (copies of few distinct rows): everything that depends on
+        ``x`` alone is then computed once per row of ``x`` and gathered."""
+        c = self.lin_fuse.out_features
+        w_aggr, w_x = self.lin_fuse.weight[:, :c], self.lin_fuse.weight[:, c:]
+        # W_f [m || W_d x + b_d] + b_f = W_f,m m + (W_f,x W_d) x + const: the
+        # destination projection folds into the fuse layer (one GEMM of the
+        # nodes less) wherever the nodes outnumber the input width.
+        if x.size(0) > x.size(1):
+            x_term = F.linear(
+                x, w_x @ self.lin_dst.weight,
+                torch.addmv(self.lin_fuse.bias, w_x, self.lin_dst.bias))
+        else:
+            x_term = F.linear(self.lin_dst(x), w_x, self.lin_fuse.bias)
+        state = self.lin_state(x)
+        if index is None:
+            fused = torch.addmm(x_term, aggr, w_aggr.t())
+            return self.gru(torch.relu(self.norm(fused)), state)
+        fused = torch.addmm(x_term.index_select(0, index), aggr, w_aggr.t())
+        return _gru_cell_gathered_state(self.gru, torch.relu(self.norm(fused)),
+                                        state, index)
+
+
+def _gru_cell_gathered_state(cell: GRUCell, input: Tensor, state: Tensor,
+                             index: Tensor) -> Tensor:
+    r"""``cell(input, state[index])`` with the hidden-side projection
+    computed once per row of ``state`` (PyTorch's GRUCell gate order r, z,
+    n)."""
+    gi = F.linear(input, cell.weight_ih, cell.bias_ih)
+    gh = F.linear(state, cell.weight_hh, cell.bias_hh).index_select(0, index)
+    i_r, i_z, i_n = gi.chunk(3, dim=1)
+    h_r, h_z, h_n = gh.chunk(3, dim=1)
+    r = torch.sigmoid(i_r + h_r)
+    z = torch.sigmoid(i_z + h_z)
+    n = torch.tanh(i_n + r * h_n)
+    h = state.index_select(0, index)
+    return n + z * (h - n)  # (1 - z) * n + z * h
 
 
 class HMPConv(MessagePassing):
@@ -286,6 +324,7 @@ class HeteroHMP(Module):
         edge_attr_dict: Optional[Dict[EdgeType, Tensor]] = None,
         edge_attr_index_dict: Optional[Dict[EdgeType, Tensor]] = None,
         validate: bool = True,
+        x_index_dict: Optional[Dict[NodeType, Tensor]] = None,
     ) -> Dict[NodeType, Tensor]:
         r"""
         Args:
@@ -299,13 +338,31 @@ class HeteroHMP(Module):
             validate (bool, optional): Check edge indices against the node
                 counts (one reduction per relation); a stack can check in
                 its first layer only. (default: :obj:`True`)
+            x_index_dict (dict, optional): For node types whose nodes are
+                copies of a few distinct feature rows (e.g. the map copies
+                of GoRela's decoder): node ``k`` of type ``t`` has features
+                ``x_dict[t][x_index_dict[t][k]]``. The result equals passing
+                the gathered features, but the source projections and every
+                part of the update that depends on the features alone are
+                computed once per distinct row. The output has one row per
+                node (``x_index_dict[t].numel()`` rows).
         """
         edge_attr_dict = edge_attr_dict or {}
         edge_attr_index_dict = edge_attr_index_dict or {}
+        x_index_dict = x_index_dict or {}
         missing = [t for t in self.update_fn if t not in x_dict]
         if missing:
             raise ValueError(f"x_dict has no features for node types "
                              f"{missing}")
+        num_nodes = {t: x.size(0) for t, x in x_dict.items()}
+        for node_type, index in x_index_dict.items():
+            if node_type not in x_dict:
+                raise ValueError(f"x_index_dict has node type {node_type!r} "
+                                 f"that x_dict lacks")
+            if validate:
+                check_index(index, num_nodes[node_type],
+                            f"x_index_dict[{node_type!r}]")
+            num_nodes[node_type] = index.numel()
         relations: Dict[NodeType, List[RelationMessages]] = {}
         for edge_type in self.edge_types:
             if edge_type not in edge_index_dict:
@@ -313,8 +370,8 @@ class HeteroHMP(Module):
             src_type, _, dst_type = edge_type
             edge_index = edge_index_dict[edge_type]
             if validate:
-                check_edge_index(edge_index, x_dict[src_type].size(0),
-                                 x_dict[dst_type].size(0),
+                check_edge_index(edge_index, num_nodes[src_type],
+                                 num_nodes[dst_type],
                                  f"edge_index_dict[{edge_type}]")
             edge_attr = edge_attr_dict.get(edge_type)
             attr_index = edge_attr_index_dict.get(edge_type)
@@ -330,35 +387,41 @@ class HeteroHMP(Module):
                 check_edge_attr(edge_attr, edge_index.size(1),
                                 self.edge_dim[edge_type],
                                 f"edge_attr_dict[{edge_type}]")
+            src_index = x_index_dict.get(src_type)
             relations.setdefault(dst_type, []).append(
                 self._relation(edge_type, x_dict[src_type], edge_index,
-                               edge_attr, attr_index))
+                               edge_attr, attr_index, src_index))
 
         out_dict: Dict[NodeType, Tensor] = {}
         for node_type, update in self.update_fn.items():
-            x = x_dict[node_type]
+            x, n = x_dict[node_type], num_nodes[node_type]
             if node_type in relations:
                 # The one max over all incoming relations.
-                aggr = fused_message_max(relations[node_type], x.size(0))
+                aggr = fused_message_max(relations[node_type], n)
             else:
-                aggr = x.new_zeros(x.size(0), self.out_channels)
-            out_dict[node_type] = update(aggr, x)
+                aggr = x.new_zeros(n, self.out_channels)
+            out_dict[node_type] = update(aggr, x, x_index_dict.get(node_type))
         return out_dict
 
     def _relation(self, edge_type: EdgeType, x_src: Tensor,
                   edge_index: Tensor, edge_attr: Optional[Tensor],
-                  edge_attr_index: Optional[Tensor]) -> RelationMessages:
+                  edge_attr_index: Optional[Tensor],
+                  src_index: Optional[Tensor] = None) -> RelationMessages:
         # The message's linear layer on [x_src || e] split in two: sources
-        # are projected once (with the bias folded in), edges once per
-        # distinct attribute row; fused_message_max gathers and adds.
+        # are projected once per distinct feature row (with the bias folded
+        # in), edges once per distinct attribute row; fused_message_max
+        # gathers and adds.
         key = _key(edge_type)
+        src = edge_index[0]
+        if src_index is not None:
+            src = src_index.index_select(0, src)
         if self.edge_dim[edge_type] is None:
             source = F.linear(x_src, self.lin_src[key].weight, self.bias[key])
-            return RelationMessages(source, edge_index[0], edge_index[1])
+            return RelationMessages(source, src, edge_index[1])
         lin_edge = self.lin_edge[key]
         source = F.linear(x_src, self.lin_src[key].weight, lin_edge.bias)
         edge = F.linear(edge_attr, lin_edge.weight)
-        return RelationMessages(source, edge_index[0], edge_index[1], edge,
+        return RelationMessages(source, src, edge_index[1], edge,
                                 edge_attr_index)
 
     def __repr__(self) -> str:

@@ -19,6 +19,18 @@ def check_poses(pose: Tensor, name: str = "pose") -> None:
         raise ValueError(f"{name} holds {bad} non-finite (NaN or inf) poses")
 
 
+def check_index(index: Tensor, size: int, name: str) -> None:
+    r"""Raises if ``index`` is not a 1-D integer tensor with values in
+    ``[0, size)``."""
+    if not isinstance(index, Tensor):
+        raise TypeError(f"{name} must be a tensor, got {type(index).__name__}")
+    if index.dim() != 1 or index.dtype not in (torch.long, torch.int32):
+        raise ValueError(f"{name} must be a 1-D int64 or int32 tensor, got "
+                         f"shape {list(index.shape)} and {index.dtype}")
+    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= size):
+        raise IndexError(f"{name} holds indices outside [0, {size})")
+
+
 def check_edge_index(edge_index: Tensor, num_src: int, num_dst: int,
                      name: str = "edge_index") -> None:
     r"""Raises if ``edge_index`` is not a ``[2, E]`` integer tensor whose

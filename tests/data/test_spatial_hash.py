@@ -34,3 +34,14 @@ def test_nearest_matches_brute_force_including_far_queries():
     assert (idx2[200:] == -1).all() and np.isinf(dist2[200:]).all()
     with pytest.raises(ValueError, match="empty"):
         nearest(q, np.zeros((0, 2)))
+
+
+def test_nearest_breaks_ties_towards_the_lower_index():
+    # duplicated points (and equidistant ones) must resolve like argmin: the lowest index wins
+    p = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [1.0, 0.0], [5.0, 5.0], [5.0, 5.0]])
+    q = np.array([[0.0, 0.0], [1.0, 0.0], [5.0, 5.0], [3.0, 3.0]])
+    idx, dist = nearest(q, p, search_radius=2.0)
+    dd = np.linalg.norm(q[:, None] - p[None], axis=-1)
+    np.testing.assert_array_equal(idx, dd.argmin(1))
+    np.testing.assert_array_equal(idx, [0, 0, 4, 4])
+    np.testing.assert_allclose(dist, dd.min(1))

@@ -9,6 +9,7 @@ from torch_geometric.utils import scatter
 
 from pyg_gorela.geometry import transform_poses
 from pyg_gorela.nn import HeteroHMP, HeteroPairPose, HMPConv, scatter_max
+from pyg_gorela.nn.hmp import HMPUpdate
 
 EDGE_TYPES = [("lane", "succ", "lane"), ("lane", "left", "lane"),
               ("agent", "to_lane", "lane"), ("lane", "to_agent", "agent"),
@@ -326,3 +327,51 @@ def test_fused_message_max_matches_concatenated_scatter_and_gradcheck():
     expected = torch.autograd.grad(reference(*inputs).sum(), inputs)
     for g, e in zip(grads, expected):
         assert torch.allclose(g, e)
+
+
+def test_update_folds_the_destination_projection_exactly():
+    # The fused layer folds W_d into W_f when nodes outnumber the input
+    # width; both branches are the paper's update.
+    torch.manual_seed(0)
+    update = HMPUpdate(6, 5).double()
+    for num in (3, 40):  # below and above the input width
+        aggr, x = torch.randn(num, 5).double(), torch.randn(num, 6).double()
+        out = update(aggr, x)
+        expected = torch.stack([reference_update(update, aggr[j], x[j])
+                                for j in range(num)])
+        torch.testing.assert_close(out, expected, atol=1e-12, rtol=0)
+
+
+def test_x_index_dict_equals_gathered_copies_with_gradients():
+    # Nodes given as copies of a few rows (GoRela's decoder map copies):
+    # same outputs and gradients as the gathered features, in float64.
+    torch.manual_seed(0)
+    data = make_scene(torch.float64)
+    layer = HeteroHMP({"lane": 8, "agent": 6}, 7, EDGE_TYPES,
+                      edge_dim=4).double()
+    base = data["lane"].x[:5].clone().requires_grad_()
+    index = torch.tensor([0, 1, 1, 2, 3, 4, 4, 4, 0, 2, 3, 1])  # 12 copies
+    agent = data["agent"].x
+    shared = layer({"lane": base, "agent": agent}, data.edge_index_dict,
+                   data.edge_attr_dict, x_index_dict={"lane": index})
+    loss = sum((v * v.detach().sin()).sum() for v in shared.values())
+    grads = torch.autograd.grad(loss, [base, *layer.parameters()],
+                                allow_unused=True)
+    gathered = layer({"lane": base[index], "agent": agent},
+                     data.edge_index_dict, data.edge_attr_dict)
+    for t in shared:
+        torch.testing.assert_close(shared[t], gathered[t], atol=1e-12, rtol=0)
+    loss = sum((v * v.detach().sin()).sum() for v in gathered.values())
+    expected = torch.autograd.grad(loss, [base, *layer.parameters()],
+                                   allow_unused=True)
+    for g, e in zip(grads, expected):
+        if e is None:
+            assert g is None
+        else:
+            torch.testing.assert_close(g, e, atol=1e-10, rtol=0)
+    with pytest.raises(IndexError, match=r"x_index_dict\['lane'\]"):
+        layer({"lane": base, "agent": agent}, data.edge_index_dict,
+              data.edge_attr_dict, x_index_dict={"lane": index + 1})
+    with pytest.raises(ValueError, match="x_dict lacks"):
+        layer({"lane": base, "agent": agent}, data.edge_index_dict,
+              data.edge_attr_dict, x_index_dict={"road": index})
