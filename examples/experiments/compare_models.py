@@ -2,13 +2,15 @@
 layer swaps, the ablations M1-M4, and constant velocity; same data, same budget, several seeds, mean ± std.
 
     python examples/experiments/compare_models.py --smoke                       # seconds (CI)
-    python examples/experiments/compare_models.py --seeds 0 1 2 --docs          # the CPU-sized run in the docs
+    python examples/experiments/compare_models.py --max-epochs 4 --threads 1 --seeds 0 1 2 --one-seed m4 --docs
+                                                                                # the CPU-sized run in the docs
     python examples/experiments/compare_models.py --full --seeds 0 1 2          # the paper-sized run (GPU)
 
 Checkpoints land in OUT/<model>_seed<s>/ (reused by viewpoint_sensitivity.py and qualitative.py, and by a
 rerun with the same configuration).
 """
 import argparse
+import dataclasses
 import os.path as osp
 import sys
 
@@ -17,7 +19,7 @@ sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 from common import (add_common_args, base_config, constant_velocity_metrics, datamodule, mean_std,  # noqa: E402
                     train_or_load, write_results)
 
-from pyg_gorela.training import HIGHWAY_TABLE_COLUMNS, metrics_table  # noqa: E402
+from pyg_gorela.training import HIGHWAY_TABLE_COLUMNS, evaluate, metrics_table  # noqa: E402
 
 MODELS = ["gorela", "heat", "gatv2", "m1", "m2", "m3", "m4"]
 LABELS = {"gorela": "GoRela (HMP)", "heat": "HEAT layers", "gatv2": "GATv2 layers", "m1": "M1: no scene encoder",
@@ -46,24 +48,37 @@ def figure(mean, std, path):
     plt.close(fig)
 
 
+def topk_of_gorela(cfg, seed, out, dm):
+    """M3 = GoRela's trained weights with the top-k goal sampler (the sampler is not trained): the GoRela
+    run of the same seed is evaluated again instead of training an identical model twice."""
+    model, _ = train_or_load(cfg, "gorela", seed, osp.join(out, f"gorela_seed{seed}"))
+    model.config = dataclasses.replace(model.config, sampler="topk")
+    return evaluate(model, dm.eval_loader("val"), along_cross_track=dm.along_cross_track)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, osp.join("results", "compare_models"))
     p.add_argument("--models", nargs="+", default=MODELS, choices=MODELS)
     p.add_argument("--seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--one-seed", nargs="*", default=[], choices=MODELS, metavar="MODEL",
+                   help="models trained with the first seed only (their gap to the others is far beyond seed noise)")
     args = p.parse_args(argv)
     cfg = base_config(args)
+    dm = datamodule(cfg)
     runs = {}
     for model in args.models:
-        for seed in args.seeds:
-            _, metrics = train_or_load(cfg, model, seed, osp.join(args.out, f"{model}_seed{seed}"),
-                                       need_model=False)
+        for seed in args.seeds[:1] if model in args.one_seed else args.seeds:
+            if model == "m3":
+                metrics = topk_of_gorela(cfg, seed, args.out, dm)
+            else:
+                _, metrics = train_or_load(cfg, model, seed, osp.join(args.out, f"{model}_seed{seed}"),
+                                           need_model=False)
             runs.setdefault(model, []).append(metrics)
             print(f"{model} seed {seed}: brier_minFDE_6 = {metrics['brier_minFDE_6']:.3f}", flush=True)
     mean, std = {}, {}
     for model, r in runs.items():
         mean[LABELS[model]], std[LABELS[model]] = mean_std(r)
-    dm = datamodule(cfg)
     mean[LABELS["constant_velocity"]] = constant_velocity_metrics(cfg, dm.eval_loader("val"))
     table = metrics_table(mean, HIGHWAY_TABLE_COLUMNS, spread=std if len(args.seeds) > 1 else None)
     fig = osp.join(args.out, "compare_models.png")
@@ -77,8 +92,8 @@ def main(argv=None):
              "layer of the scene encoder and goal decoder (paper Table III); M1-M4 are the paper's ablations "
              "(Table II): M1 bypasses the scene encoder, M2 replaces the goal decoder by an MLP, M3 replaces "
              "the greedy goal sampler by top-k, M4 removes PairPose (geometry as global-frame node features). "
-             "M3 differs from GoRela only at inference (the sampler is not trained), so with the same seed it has "
-             "the same weights and the same K=1 columns.")
+             "M3 differs from GoRela only at inference (the sampler is not trained): it is each GoRela run "
+             "evaluated with the top-k sampler, so it has the same weights and the same K=1 columns.")
     ranked = sorted(mean.items(), key=lambda kv: kv[1]["brier_minFDE_6"])
     reading = ("Ranking by brier-minFDE (K=6) at this budget: " +
                ", ".join(f"{name} {vals['brier_minFDE_6']:.2f}" for name, vals in ranked) + ".")

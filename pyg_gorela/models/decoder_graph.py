@@ -44,8 +44,9 @@ def _segments(starts: Tensor, counts: Tensor) -> Tensor:
     group = torch.repeat_interleave(torch.arange(counts.numel(),
                                                  device=counts.device), counts,
                                     output_size=total)
-    return starts[group] + torch.arange(total, device=counts.device) - \
-        offsets[group]
+    # index_select, not advanced indexing: several times faster on CPU
+    return (starts - offsets).index_select(0, group) + \
+        torch.arange(total, device=counts.device)
 
 
 def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
@@ -79,25 +80,28 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
                              f"{list(keep.shape)}")
         new_id = torch.cumsum(keep.long(), 0) - 1
         new_id[~keep] = -1
-        lane, owner = lane[keep], owner[keep]
+        kept = keep.nonzero().view(-1)
+        lane, owner = lane.index_select(0, kept), owner.index_select(0, kept)
 
     scene_of_lane = torch.repeat_interleave(
         torch.arange(num_lanes.numel(), device=device), num_lanes)
     edge_index_dict, edge_id_dict = {}, {}
     for edge_type, edge_index in lane_edge_index_dict.items():
-        edge_scene = scene_of_lane[edge_index[0]]
+        edge_scene = scene_of_lane.index_select(0, edge_index[0])
         edge_counts = torch.bincount(edge_scene, minlength=num_lanes.numel())
         edge_ptr = torch.cumsum(edge_counts, 0) - edge_counts
         per_agent = edge_counts[agent_scene]
         edge_id = _segments(edge_ptr[agent_scene], per_agent)
         edge_owner = torch.repeat_interleave(
             torch.arange(agent_scene.numel(), device=device), per_agent)
-        shift = copy_start[edge_owner] - lane_ptr[agent_scene[edge_owner]]
-        copied = edge_index[:, edge_id] + shift
+        shift = (copy_start - lane_ptr.index_select(0, agent_scene)) \
+            .index_select(0, edge_owner)
+        copied = edge_index.index_select(1, edge_id) + shift
         if keep is not None:
-            copied = new_id[copied]
-            valid = (copied >= 0).all(dim=0)
-            copied, edge_id = copied[:, valid], edge_id[valid]
+            copied = new_id.index_select(0, copied.view(-1)).view(2, -1)
+            valid = ((copied[0] >= 0) & (copied[1] >= 0)).nonzero().view(-1)
+            copied = copied.index_select(1, valid)
+            edge_id = edge_id.index_select(0, valid)
         edge_index_dict[edge_type] = copied
         edge_id_dict[edge_type] = edge_id
     nodes = torch.arange(lane.numel(), device=device)

@@ -16,6 +16,7 @@ from pyg_gorela.geometry import to_global, to_local
 from pyg_gorela.losses import (GoRelaLoss, goal_candidate_index, goal_softmax,
                                trajectory_loss)
 from pyg_gorela.models.decoder_graph import DecoderGraph, build_decoder_graph
+from pyg_gorela.models.decoder_region import current_speed, decoder_copy_mask
 from pyg_gorela.models.forecast import Forecast
 from pyg_gorela.models.goal_sampler import greedy_goal_sample, topk_goal_sample
 from pyg_gorela.models.graph_stack import GraphStack
@@ -71,6 +72,18 @@ class GoRelaConfig:
         decoder_radius (float, optional): Restrict each agent's map copy in
             the decoder to lane nodes within this many metres of it
             (:obj:`None`: the paper's full copies).
+        decoder_reach (float, optional): Restrict each agent's map copy to
+            the lane nodes it can reach within this many seconds (set it to
+            the horizon): travel distance along the lane graph (downstream
+            and lane changes, from the nodes within ``decoder_reach_margin``)
+            of at most :math:`v T + a T^2 / 2 + \text{margin}` with
+            :math:`v` the agent's current speed and :math:`a` =
+            ``decoder_reach_accel``. Combines with ``decoder_radius`` (both
+            apply). See :func:`~pyg_gorela.models.decoder_region.
+            decoder_region`. (:obj:`None`: the paper's full copies)
+        decoder_reach_accel (float): :math:`a` in m/s². (default: 3)
+        decoder_reach_margin (float): Metres around the agent always kept and
+            where its travel starts. (default: 10)
         goal_interpolation (bool): The completion MLP predicts the residual
             from the straight line to the goal, ``(t / T_f) * goal``, instead
             of absolute waypoints, so that the trajectory starts out ending at
@@ -94,6 +107,9 @@ class GoRelaConfig:
     downweight_radius: float = 4.0
     downweight_factor: float = 10.0
     decoder_radius: Optional[float] = None
+    decoder_reach: Optional[float] = None
+    decoder_reach_accel: float = 3.0
+    decoder_reach_margin: float = 10.0
     goal_interpolation: bool = True
 
     def __post_init__(self):
@@ -108,6 +124,14 @@ class GoRelaConfig:
                               ("freq_mode", ("inverse", "paper"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got "
+                                 f"{getattr(self, name)!r}")
+        for name in ("decoder_radius", "decoder_reach"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be > 0 or None, got {value!r}")
+        for name in ("decoder_reach_accel", "decoder_reach_margin"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got "
                                  f"{getattr(self, name)!r}")
         if self.layer == "heat" and not self.relative:
             raise ValueError("layer='heat' needs edge attributes, which the "
@@ -274,11 +298,19 @@ class GoRela(Module):
         ei = {e: data[e].edge_index for e in LANE_EDGE_TYPES
               if e in data.edge_types}
         keep = None
-        if self.config.decoder_radius is not None:
-            full = build_decoder_graph(ptr, scene, {})
-            agent_xy = data["agent"].pose[agent_index][full.owner, :2]
-            dist = (lane.pose[full.lane, :2] - agent_xy).norm(dim=-1)
-            keep = dist <= self.config.decoder_radius
+        cfg = self.config
+        if cfg.decoder_radius is not None or cfg.decoder_reach is not None:
+            reach = None
+            if cfg.decoder_reach is not None:
+                t = cfg.decoder_reach
+                speed = current_speed(data["agent"].x[agent_index],
+                                      cfg.num_freqs)
+                reach = (speed * t + 0.5 * cfg.decoder_reach_accel * t * t +
+                         cfg.decoder_reach_margin)
+            keep = decoder_copy_mask(lane.pose[:, :2], ptr,
+                                  data["agent"].pose[agent_index, :2], scene,
+                                  ei, cfg.decoder_radius, reach,
+                                  cfg.decoder_reach_margin)
         return build_decoder_graph(ptr, scene, ei, keep)
 
     def decode_goals(self, data: HeteroData, x_dict: Dict[str, Tensor],

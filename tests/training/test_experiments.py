@@ -39,6 +39,10 @@ def test_compare_models(compare):
     assert "M4: no PairPose" in table and "constant velocity" in table
     for row in mean.values():
         assert row["brier_minFDE_6"] >= row["minFDE_6"] >= 0
+    # M3 is GoRela's weights with the top-k sampler: identical single-mode columns
+    gorela, m3 = mean["GoRela (HMP)"], mean["M3: top-k sampler"]
+    assert gorela["minFDE_1"] == m3["minFDE_1"] and gorela["minADE_1"] == m3["minADE_1"]
+    assert not osp.exists(osp.join(out, "m3_seed0"))
 
 
 def test_viewpoint_sensitivity(compare, root, tmp_path):

@@ -1,0 +1,111 @@
+"""Which lane nodes each predicted agent's decoder copy holds: all of them (the
+paper), those within a radius, or those it can reach within the horizon."""
+from typing import Dict, Optional
+
+import torch
+from torch import Tensor
+from torch_geometric.typing import EdgeType
+
+from pyg_gorela.models.decoder_graph import build_decoder_graph
+
+#: Relations a vehicle can travel along: downstream (the dilated successors
+#: make the search take few rounds) and lane changes.
+REACH_RELATIONS = tuple([f"successor_{k}" for k in range(1, 6)] +
+                        ["left", "right"])
+
+
+def current_speed(agent_x: Tensor, num_freqs: int = 16) -> Tensor:
+    r"""``[A]`` speed (m/s) at the current (last) history step, read from the
+    history inputs of :func:`~pyg_gorela.data.agent_history_features`
+    ``[A, T, F]`` (its velocity in the agent's own frame)."""
+    start = 2 * (4 + 2 * num_freqs)
+    return agent_x[:, -1, start:start + 2].norm(dim=-1)
+
+
+def decoder_copy_mask(lane_xy: Tensor, lane_ptr: Tensor, agent_xy: Tensor,
+                   agent_scene: Tensor,
+                   lane_edge_index_dict: Dict[EdgeType, Tensor],
+                   radius: Optional[float] = None,
+                   reach: Optional[Tensor] = None,
+                   margin: float = 10.0) -> Tensor:
+    r"""``[M]`` bool mask over the full decoder copies (ordered by agent,
+    then lane node, as :func:`build_decoder_graph` lays them out) keeping:
+
+    * with ``radius``: the lane nodes within ``radius`` metres of the agent;
+    * with ``reach`` ``[P]`` (metres, per agent): the lane nodes whose travel
+      distance from the agent is at most ``reach``: the straight line from
+      the agent to a lane node within ``margin``, then along the
+      :obj:`REACH_RELATIONS` (downstream and lane changes), each edge costing
+      its chord length (never more than the arc: the region errs on the
+      large side);
+    * both: the intersection.
+
+    Each agent's nearest lane node is always kept, so no copy is empty (an
+    agent off the map still decodes a goal).
+
+    Args:
+        lane_xy (Tensor): ``[N, 2]`` lane node positions of the scene batch.
+        lane_ptr (Tensor): ``[B + 1]`` lane nodes per scene.
+        agent_xy (Tensor): ``[P, 2]`` positions of the predicted agents.
+        agent_scene (Tensor): ``[P]`` scene of each predicted agent.
+        lane_edge_index_dict (dict): The batch's lane relations (those in
+            :obj:`REACH_RELATIONS` are used).
+        radius (float, optional): Euclidean radius in metres.
+        reach (Tensor, optional): ``[P]`` travel budget in metres.
+        margin (float, optional): Start region for ``reach``. (default: 10 m)
+    """
+    full = build_decoder_graph(lane_ptr, agent_scene, {})
+    dist = (lane_xy.index_select(0, full.lane) -
+            agent_xy.index_select(0, full.owner)).norm(dim=-1)
+    nearest = dist == dist.new_full((agent_xy.size(0), ), float("inf")) \
+        .scatter_reduce(0, full.owner, dist, reduce="amin") \
+        .index_select(0, full.owner)
+    keep = torch.ones_like(nearest)
+    if radius is not None:
+        keep &= dist <= radius
+    if reach is None:
+        return keep | nearest
+    # Travel is never shorter than the straight line: only nodes within
+    # the reach as the crow flies can be reachable (exact pruning).
+    limit = reach.index_select(0, full.owner)
+    keep &= dist <= limit
+    keep |= nearest
+    relations = {e: v for e, v in lane_edge_index_dict.items()
+                 if e[1] in REACH_RELATIONS}
+    travel = _travel_distance(lane_ptr, agent_scene, lane_xy, relations,
+                              keep, dist[keep], nearest[keep], limit[keep],
+                              margin)
+    keep[keep.clone()] = (travel <= limit[keep]) | nearest[keep]
+    return keep
+
+
+def _travel_distance(lane_ptr, agent_scene, lane_xy, relations, keep, dist,
+                     nearest, limit, margin) -> Tensor:
+    """Shortest travel distance of the copies in ``keep``, cut off at the
+    agent's reach (Bellman-Ford rounds over all agents at once; inf beyond
+    the reach)."""
+    inf = float("inf")
+    best = torch.where((dist <= margin) | nearest, dist, inf)
+    best = torch.where(best <= limit, best, inf)
+    if not relations:
+        return best
+    graph = build_decoder_graph(lane_ptr, agent_scene, relations, keep)
+    src = torch.cat([graph.edge_index_dict[e][0] for e in relations])
+    dst = torch.cat([graph.edge_index_dict[e][1] for e in relations])
+    cost = torch.cat([
+        (lane_xy.index_select(0, ei[0]) - lane_xy.index_select(0, ei[1]))
+        .norm(dim=-1).index_select(0, graph.edge_id_dict[e])
+        for e, ei in relations.items()])
+    # an edge whose own cost exceeds its target's reach never helps
+    useful = (cost <= limit.index_select(0, dst)).nonzero().view(-1)
+    src, dst = src.index_select(0, useful), dst.index_select(0, useful)
+    cost = cost.index_select(0, useful)
+    limit_dst = limit.index_select(0, dst)
+    for _ in range(best.numel()):  # converges in about reach / hop length
+        cand = best.index_select(0, src) + cost
+        cand = torch.where(cand <= limit_dst, cand, inf)
+        new = best.scatter_reduce(0, dst, cand, reduce="amin")
+        if torch.equal(new, best):
+            break
+        best = new
+    return best

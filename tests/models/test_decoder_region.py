@@ -1,0 +1,101 @@
+import pytest
+import torch
+
+from pyg_gorela.data import build_lane_graph, build_scene_graph
+from pyg_gorela.data.synthetic import crossing_map, crossing_tracks
+from pyg_gorela.models import GoRela, GoRelaConfig, decoder_copy_mask
+from pyg_gorela.models.decoder_region import current_speed
+from pyg_gorela.testing import se2_invariance_error
+
+SMALL = dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
+             num_scene_layers=2, num_decoder_layers=2)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return build_scene_graph(build_lane_graph(crossing_map(), spacing=3.0),
+                             crossing_tracks(num_history=20, num_future=30))
+
+
+def two_lanes():
+    """Two parallel lanes along +x, nodes every 5 m (0..100 m), lane 1 at
+    y = 4 left of lane 0; successors 1 and 2 hops, left/right links."""
+    x = torch.arange(21, dtype=torch.float64) * 5.0
+    xy = torch.cat([torch.stack([x, torch.zeros_like(x)], 1),
+                    torch.stack([x, torch.full_like(x, 4.0)], 1)])
+    n = torch.arange(21)
+    succ = {k: torch.cat([torch.stack([n[:-k], n[k:]]),
+                          torch.stack([n[:-k], n[k:]]) + 21], 1)
+            for k in (1, 2)}
+    edges = {("lane", f"successor_{k}", "lane"): v for k, v in succ.items()}
+    edges[("lane", "left", "lane")] = torch.stack([n, n + 21])
+    edges[("lane", "right", "lane")] = torch.stack([n + 21, n])
+    return xy, edges
+
+
+def test_reach_keeps_what_can_be_travelled_to():
+    xy, edges = two_lanes()
+    ptr = torch.tensor([0, 42])
+    agent = torch.tensor([[20.0, 0.0]], dtype=torch.float64)
+    keep = decoder_copy_mask(xy, ptr, agent, torch.tensor([0]), edges,
+                             reach=torch.tensor([30.0], dtype=torch.float64),
+                             margin=10.0)
+    kept = set(keep.nonzero().view(-1).tolist())
+    # own lane: the start nodes within the 10 m margin (x = 10..30), then up
+    # to 30 m of travel ahead (x = 50); nothing further behind
+    own = {k for k in range(21) if 10 <= 5 * k <= 50}
+    # left lane (4 m aside): x = 45 is 4 + 25 m of travel away; x = 10 is a
+    # lane change (4 m) from the start node x = 10 (10 m); x = 5 is not
+    left = {21 + k for k in range(21) if 10 <= 5 * k <= 45}
+    assert kept == own | left
+    # the radius alone is a disk; both together intersect
+    disk = decoder_copy_mask(xy, ptr, agent, torch.tensor([0]), edges,
+                             radius=12.0)
+    assert set(disk.nonzero().view(-1).tolist()) == {
+        i for i in range(42) if (xy[i] - agent[0]).norm() <= 12.0}
+    both = decoder_copy_mask(xy, ptr, agent, torch.tensor([0]), edges,
+                             radius=12.0, reach=torch.tensor([30.0]).double())
+    assert torch.equal(both, disk & keep)
+
+
+def test_reach_is_per_scene_in_a_batch_and_never_empty():
+    xy, edges = two_lanes()
+    # two copies of the map as two scenes; agent 0 in scene 1, agent 1 far
+    # off the map in scene 0 (only its nearest node survives)
+    xy2 = torch.cat([xy, xy])
+    edges2 = {e: torch.cat([v, v + 42], 1) for e, v in edges.items()}
+    ptr = torch.tensor([0, 42, 84])
+    agents = torch.tensor([[20.0, 0.0], [500.0, 500.0]], dtype=torch.float64)
+    keep = decoder_copy_mask(xy2, ptr, agents, torch.tensor([1, 0]), edges2,
+                             reach=torch.tensor([30.0, 30.0]).double())
+    single = decoder_copy_mask(xy, torch.tensor([0, 42]), agents[:1],
+                               torch.tensor([0]), edges,
+                               reach=torch.tensor([30.0]).double())
+    assert torch.equal(keep[:42], single)
+    assert keep[42:].sum() == 1 and keep[42 + 41]  # nearest: (100, 4)
+
+
+def test_gorela_with_reach_is_invariant_and_smaller(scene):
+    torch.manual_seed(0)
+    full = GoRela(**SMALL).eval()
+    model = GoRela(**SMALL, decoder_reach=3.0).eval()
+    model.load_state_dict(full.state_dict())
+    agents = model.predicted_agents(scene)
+    n_full = full.build_decoder_graph(scene, agents).num_copies
+    n_reach = model.build_decoder_graph(scene, agents).num_copies
+    assert 0 < n_reach < n_full
+    out = model(scene)
+    assert torch.isfinite(out.trajectories).all()
+    assert se2_invariance_error(
+        model, scene, transforms=[(2.0, (3000.0, -700.0))]) < 1e-3
+    speed = current_speed(scene["agent"].x, 16)
+    assert speed.shape == (scene["agent"].num_nodes, ) and (speed > 0).any()
+
+
+def test_bad_region_configuration():
+    with pytest.raises(ValueError, match="decoder_reach must be > 0"):
+        GoRelaConfig(decoder_reach=0.0)
+    with pytest.raises(ValueError, match="decoder_radius must be > 0"):
+        GoRelaConfig(decoder_radius=-1.0)
+    with pytest.raises(ValueError, match="decoder_reach_accel must be >= 0"):
+        GoRelaConfig(decoder_reach_accel=-1.0)
