@@ -21,6 +21,8 @@ agent) and with copies restricted to the lane nodes within
 """
 import argparse
 import math
+import os
+import os.path as osp
 import statistics
 import time
 
@@ -138,6 +140,8 @@ def main():
     parser.add_argument("--lane-nodes", type=int, nargs="+",
                         default=[10, 100, 250, 500, 1000])
     parser.add_argument("--decoder-radius", type=float, default=50.0)
+    parser.add_argument("--decoder-reach", type=float, default=6.0,
+                        help="seconds (the AV2 horizon)")
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--skip-scaling", action="store_true")
@@ -167,24 +171,49 @@ def main():
         print_table("Encoder runtime vs lane nodes (40 agents)", "lane nodes",
                     rows)
 
-    scene = make_scene(600, 60, 30, extent=200.0)
-    print(f"\nFull-model inference, AV2-sized scene: "
-          f"{scene['lane'].num_nodes} lane nodes, "
-          f"{scene['agent'].num_nodes} agents, 30 predicted")
-    print("| decoder | map copies | ms |")
-    print("|---|---:|---:|")
-    for label, radius in (("faithful (full map copy per agent)", None),
-                          (f"restricted ({args.decoder_radius:g} m)",
-                           args.decoder_radius)):
-        model = GoRela(hidden_channels=args.hidden,
-                       decoder_radius=radius).eval()
-        model.load_state_dict(shared_model.state_dict())
-        with torch.no_grad():
-            agents = model.predicted_agents(scene)
-            copies = model.build_decoder_graph(scene, agents).num_copies
-            ms = median_ms(lambda: model(scene), args.warmup, args.repeats)
-        print(f"| {label} | {copies} | {ms:.1f} |")
+    scenes = {"synthetic grid": make_scene(600, 60, 30, extent=200.0)}
+    av2 = av2_scene(30)
+    if av2 is not None:
+        scenes["real AV2 scenario"] = av2
+    print("\nFull-model inference (AV2-sized scenes, 30 predicted agents)")
+    print("| scene | lane nodes | agents | decoder | map copies | ms |")
+    print("|---|---:|---:|---|---:|---:|")
+    decoders = (("faithful (full map copy per agent)", {}),
+                (f"decoder_radius={args.decoder_radius:g}",
+                 dict(decoder_radius=args.decoder_radius)),
+                (f"decoder_reach={args.decoder_reach:g}",
+                 dict(decoder_reach=args.decoder_reach)))
+    for name, scene in scenes.items():
+        for label, kwargs in decoders:
+            model = GoRela(hidden_channels=args.hidden, **kwargs).eval()
+            model.load_state_dict(shared_model.state_dict())
+            with torch.no_grad():
+                agents = model.predicted_agents(scene)
+                copies = model.build_decoder_graph(scene, agents).num_copies
+                ms = median_ms(lambda: model(scene), args.warmup, args.repeats)
+            print(f"| {name} | {scene['lane'].num_nodes} | "
+                  f"{scene['agent'].num_nodes} | {label} | {copies} | "
+                  f"{ms:.1f} |")
 
+
+def av2_scene(num_predicted: int):
+    """The real AV2 scenario (``PYG_GORELA_AV2_DIR``, default
+    ``<repo>/../shared/data/av2``) with its first ``num_predicted`` agents
+    predicted, or None when it is not there."""
+    root = os.environ.get("PYG_GORELA_AV2_DIR", osp.join(
+        osp.dirname(osp.abspath(__file__)), "..", "..", "shared", "data",
+        "av2"))
+    if not osp.isdir(root):
+        return None
+    dirs = sorted(d for d in os.listdir(root) if osp.isdir(osp.join(root, d)))
+    if not dirs:
+        return None
+    from pyg_gorela.datasets.argoverse2 import build_av2_scene
+    scene = build_av2_scene(osp.join(root, dirs[0]))
+    predict = torch.zeros(scene["agent"].num_nodes, dtype=torch.bool)
+    predict[:num_predicted] = True
+    scene["agent"].predict = predict
+    return scene
 
 if __name__ == "__main__":
     main()

@@ -415,11 +415,19 @@ class HeteroHMP(Module):
         src = edge_index[0]
         if src_index is not None:
             src = src_index.index_select(0, src)
+        bias = (self.bias[key] if self.edge_dim[edge_type] is None else
+                self.lin_edge[key].bias)
+        if src.numel() < x_src.size(0):
+            # Fewer edges than source rows (lateral, cross-type relations):
+            # project only the rows that send.
+            source = F.linear(x_src.index_select(0, src),
+                              self.lin_src[key].weight, bias)
+            src = torch.arange(src.numel(), device=src.device)
+        else:
+            source = F.linear(x_src, self.lin_src[key].weight, bias)
         if self.edge_dim[edge_type] is None:
-            source = F.linear(x_src, self.lin_src[key].weight, self.bias[key])
             return RelationMessages(source, src, edge_index[1])
         lin_edge = self.lin_edge[key]
-        source = F.linear(x_src, self.lin_src[key].weight, lin_edge.bias)
         edge = F.linear(edge_attr, lin_edge.weight)
         return RelationMessages(source, src, edge_index[1], edge,
                                 edge_attr_index)
