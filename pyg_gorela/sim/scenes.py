@@ -124,15 +124,22 @@ def extract_scenes(rec: Recording, sim: TrafficSimulator, current: np.ndarray, s
     h_span = (st["num_history"] - 1) * st["history_stride"]
     f_span = st["num_future"] * st["future_stride"]
     out: List[SimScene] = []
-    at_step = {int(c): np.flatnonzero(tab["step"] == c) for c in current}
+    # rows of each cut step ordered by (map, uid), events by map: per scene a slice, not a scan
+    at_step, at_step_map = {}, {}
+    for c in current:
+        rows = np.flatnonzero(tab["step"] == c)
+        rows = rows[np.lexsort((tab["uid"][rows], tab["map"][rows]))]
+        at_step[int(c)], at_step_map[int(c)] = rows, tab["map"][rows]
+    ev = ev[np.argsort(ev[:, 1], kind="stable")]
+    ev_bounds = np.searchsorted(ev[:, 1], np.arange(len(sim.maps) + 1))
     for m in range(len(sim.maps)):
         keep = len(current) if num_scenes is None else int(num_scenes[m])
+        ev_m = ev[ev_bounds[m]:ev_bounds[m + 1]]
         for j, c in enumerate(current[:keep]):
-            rows = at_step[int(c)]
-            rows = rows[tab["map"][rows] == m]
+            rows, row_map = at_step[int(c)], at_step_map[int(c)]
+            rows = rows[np.searchsorted(row_map, m):np.searchsorted(row_map, m, side="right")]
             if len(rows) == 0:
                 continue
-            rows = rows[np.argsort(tab["uid"][rows], kind="stable")]
             v = vid[rows]
             h = grid[v][:, c - step0 + hist_off]
             f = grid[v][:, np.minimum(c - step0 + fut_off, n_steps - 1)]
@@ -155,8 +162,8 @@ def extract_scenes(rec: Recording, sim: TrafficSimulator, current: np.ndarray, s
                 history_dt=st["history_stride"] * sim.cfg.dt, future_position=fp, future_valid=fv,
                 future_dt=st["future_stride"] * sim.cfg.dt, focal=focal)
             # window statistics: events of this scene's agents between its first and last step
-            sel = (ev[:, 1] == m) & (ev[:, 0] >= c - h_span) & (ev[:, 0] < c + f_span) & np.isin(ev[:, 2], uids)
-            e = ev[sel]
+            sel = (ev_m[:, 0] >= c - h_span) & (ev_m[:, 0] < c + f_span) & np.isin(ev_m[:, 2], uids)
+            e = ev_m[sel]
             fut = e[:, 0] >= c
             stats = dict(
                 num_agents=int(len(rows)),

@@ -233,6 +233,7 @@ class Network:
         return p, th, self.ref_kappa[j], j
 
 
+_REORDER_EVERY = 10  # steps between re-sorts of the vehicle storage (see TrafficSimulator._sort_vehicles)
 _STATE = ("map", "uid", "type", "length", "width", "road", "ls", "s", "d", "v", "a", "v0", "T", "s0", "amax",
           "b", "p", "dath", "bias", "lc_T", "coop", "changing", "lc_to", "lc_tau", "d0", "d1", "cool",
           "mand_lc", "spawn_step")
@@ -326,9 +327,17 @@ class TrafficSimulator:
                 setattr(self, k, np.concatenate([getattr(self, k), np.asarray(full[k]).astype(getattr(self, k).dtype)]))
 
     def _keep(self, mask: np.ndarray) -> None:
-        keep = np.flatnonzero(mask)  # one nonzero for all the state arrays
+        self._take(np.flatnonzero(mask))  # one nonzero for all the state arrays
+
+    def _take(self, index: np.ndarray) -> None:
         for k in _STATE:
-            setattr(self, k, getattr(self, k)[keep])
+            setattr(self, k, getattr(self, k)[index])
+
+    def _sort_vehicles(self) -> None:
+        """Store vehicles in (lane slot, s) order. Nothing depends on the storage order (every draw is
+        keyed by map, uid and step); it only keeps the per-step sort of :meth:`_build_entries` on nearly
+        sorted keys, which a stable sort (timsort) finishes in a fraction of the time."""
+        self._take(np.argsort(self.ls * _KEY + (self.s + _KOFF), kind="stable"))
 
     def _init_vehicles(self, map_flow: np.ndarray, map_ramp_flow: np.ndarray) -> None:
         """Poisson-spaced vehicles on every slot, at 90 % of the speed limit, ids ``0..`` per map."""
@@ -416,6 +425,10 @@ class TrafficSimulator:
         order = np.argsort(key, kind="stable")
         self.e_key = key[order]
         self.e_v, self.e_l, self.e_s = self.e_v[order], self.e_l[order], self.e_s[order]
+        # sorted position of every entry: vehicle v's own entry is v, the target-lane entry of the
+        # j-th vehicle changing lanes is V + j
+        self.e_pos = np.empty(len(order), dtype=np.int64)
+        self.e_pos[order] = np.arange(len(order))
 
     def _query(self, lane: np.ndarray, s: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Vehicle ahead and behind position ``s`` in ``lane``: (index or -1, its s in that lane) each.
@@ -428,13 +441,36 @@ class TrafficSimulator:
         # one binary search: the left insertion point, then step over the entries equal to the key
         # (the querying vehicle's own entry), which is what a second, right-sided search would return
         lo = np.searchsorted(self.e_key, key, side="left")
-        hi = lo.copy()
+        hi = self._past_equal(lo.copy(), key)
+        return self._neighbours(lane, lo - 1, hi)
+
+    def _query_entries(self, entry: np.ndarray) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_query` at the lane and position of the given entries (see :meth:`_build_entries`),
+        without a search: their sorted positions are known."""
+        pos = self.e_pos[entry]
+        key = self.e_key[pos]
+        hi = self._past_equal(pos + 1, key)
+        # the first of a run of equal keys (rare): where a left-sided search would land
+        lo = pos.copy()
+        eq = np.flatnonzero((lo > 0) & (self.e_key[np.maximum(lo - 1, 0)] == key))
+        while len(eq):
+            lo[eq] -= 1
+            eq = eq[(lo[eq] > 0) & (self.e_key[np.maximum(lo[eq] - 1, 0)] == key[eq])]
+        return self._neighbours(self.e_l[pos], lo - 1, hi)
+
+    def _past_equal(self, hi: np.ndarray, key: np.ndarray) -> np.ndarray:
+        """Step ``hi`` over the sorted entries equal to ``key``."""
+        n = len(self.e_key)
         eq = np.flatnonzero(self.e_key[np.minimum(hi, n - 1)] == key)
         while len(eq):
             eq = eq[hi[eq] < n]
             hi[eq] += 1
             eq = eq[self.e_key[np.minimum(hi[eq], n - 1)] == key[eq]]
-        lo -= 1
+        return hi
+
+    def _neighbours(self, lane: np.ndarray, lo: np.ndarray, hi: np.ndarray
+                    ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        n = len(self.e_key)
         hi_c, lo_c = np.minimum(hi, n - 1), np.maximum(lo, 0)
         e_l = self.e_l
         ok_hi = (hi < n) & (e_l[hi_c] == lane)
@@ -449,12 +485,13 @@ class TrafficSimulator:
         gap = np.where(has, sj - s_i - 0.5 * (self.length[jj] + self.length[i]), _FREE)
         return gap, np.where(has, self.v[jj], 0.0)
 
-    def _accel_in(self, i: np.ndarray, lane: np.ndarray, s_i: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """IDM acceleration of ``i`` if it were in ``lane`` (leader there and the slot's end, if it ends);
-        also returns the leader index and its gap."""
+    def _accel_in(self, i: np.ndarray, lane: np.ndarray, query: Tuple[np.ndarray, ...]
+                  ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """IDM acceleration of ``i`` if it were in ``lane`` (leader there and the slot's end, if it ends),
+        given ``query`` = :meth:`_query` at ``(lane, s[i])``; also returns the leader index and its gap."""
         net = self.net
-        s_i = self.s[i] if s_i is None else s_i
-        j, sj, _, _ = self._query(lane, s_i)
+        s_i = self.s[i]
+        j, sj, _, _ = query
         gap, vl = self._gap_ahead(i, j, sj, s_i)
         acc = self._idm(i, gap, vl)
         dead = net.ls_dead_end[lane]
@@ -469,12 +506,14 @@ class TrafficSimulator:
         dt = cfg.dt
         V = len(self.uid)
         if V:
+            if self.step_index % _REORDER_EVERY == 0:
+                self._sort_vehicles()
             self._build_entries()
             # a slice, not arange(V): the per-driver parameters are then views, not gathered copies
-            acc, lead, lead_gap = self._accel_in(slice(None), self.ls)
+            acc, lead, lead_gap = self._accel_in(slice(None), self.ls, self._query_entries(np.arange(V)))
             ch = np.nonzero(self.changing)[0]
             if len(ch):
-                acc2, _, _ = self._accel_in(ch, self.lc_to[ch])
+                acc2, _, _ = self._accel_in(ch, self.lc_to[ch], self._query_entries(V + np.arange(len(ch))))
                 acc[ch] = np.minimum(acc[ch], acc2)
             # Cooperative yielding: follow (gently) a moving merger in the ending slot to the right.
             right = net.ls_right[self.ls]
@@ -527,15 +566,16 @@ class TrafficSimulator:
         if len(cand) == 0:
             return
         cur = self.ls[cand]
-        a_new, nl, gap_nl = self._accel_in(cand, tgt)
-        _, _, nf, s_nf = self._query(tgt, s)
+        in_tgt = self._query(tgt, s)
+        a_new, nl, gap_nl = self._accel_in(cand, tgt, in_tgt)
+        _, _, nf, s_nf = in_tgt
         has_nf = nf >= 0
         nff = np.maximum(nf, 0)
         gap_nf = np.where(has_nf, s - s_nf - 0.5 * (self.length[cand] + self.length[nff]), _FREE)
         a_nf_new = np.where(has_nf, self._idm(nff, gap_nf, v), 0.0)
         a_nf_cur = np.where(has_nf, acc[nff], 0.0)
         # old follower: behind me in my current lane; afterwards it follows my current leader
-        _, _, of, s_of = self._query(self.ls[cand], s)
+        _, _, of, s_of = self._query_entries(cand)
         has_of = of >= 0
         off = np.maximum(of, 0)
         my_lead = lead[cand]
