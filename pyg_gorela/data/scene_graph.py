@@ -7,6 +7,7 @@ origin lose no precision.
 """
 from __future__ import annotations
 
+import copy
 import math
 from typing import Optional, Sequence
 
@@ -76,6 +77,12 @@ def agent_history_features(position: Tensor, yaw: Tensor, velocity: Tensor, obse
     v_local = torch.stack([cos * vel[..., 0] + sin * vel[..., 1], -sin * vel[..., 0] + cos * vel[..., 1]], -1)
     box = size.to(position.dtype).unsqueeze(1).expand(a, t, 2)
     return torch.cat([e, de, v_local * obs, box * obs, obs], dim=-1)
+
+
+def _only_lanes_and_edge_index(lane_graph: HeteroData) -> bool:
+    """True when a shallow copy of ``lane_graph`` holds exactly what a scene takes from it."""
+    return (lane_graph.node_types == ["lane"] and len(lane_graph._global_store) == 0
+            and all(list(lane_graph[et].keys()) == ["edge_index"] for et in lane_graph.edge_types))
 
 
 def global_goal_node(batch: HeteroData) -> Tensor:
@@ -156,11 +163,14 @@ def build_scene_graph(lane_graph: HeteroData, tracks: AgentTracks, origin: Optio
             raise ValueError(f"'origin' must be two finite numbers (x, y), got {origin!r}")
     shift = np.array([origin_np[0], origin_np[1], 0.0])
 
-    data = HeteroData()
-    for key, value in lane_graph["lane"].items():
-        data["lane"][key] = value
-    for et in lane_graph.edge_types:
-        data[et].edge_index = lane_graph[et].edge_index
+    if _only_lanes_and_edge_index(lane_graph):
+        data = copy.copy(lane_graph)  # the same stores, several times faster than re-assigning them
+    else:
+        data = HeteroData()
+        for key, value in lane_graph["lane"].items():
+            data["lane"][key] = value
+        for et in lane_graph.edge_types:
+            data[et].edge_index = lane_graph[et].edge_index
     lane_np = lane_pose64.numpy()
     data["lane"].pose = torch.from_numpy(lane_np - shift).float()
 

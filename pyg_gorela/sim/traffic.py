@@ -342,31 +342,25 @@ class TrafficSimulator:
     def _init_vehicles(self, map_flow: np.ndarray, map_ramp_flow: np.ndarray) -> None:
         """Poisson-spaced vehicles on every slot, at 90 % of the speed limit, ids ``0..`` per map."""
         net = self.net
-        rows = []
-        for l in range(len(net.ls_road)):
-            g = net.ls_road[l]
-            m = net.road_map[g]
-            if net.road_kind[g] == 2 or net.ls_dead_end[l]:
-                continue
-            v = 0.9 * net.road_vlim[g]
-            q = map_ramp_flow[m] if net.road_kind[g] == 1 else map_flow[m]
-            mean_gap = v / max(0.8 * q, 1e-3)  # spawning loses ~20 % of arrivals to the room check
-            count = int(net.ls_end[l] / 20.0) + 1
-            j = np.arange(count)
-            local = l - net.map_ls_base[m]  # per-map slot index: draws must not depend on the batch
-            min_gap = 15.0 + 1.2 * v
-            gaps = min_gap - np.log1p(-uniform(self.keys[m], local, j, _S_INIT)) * max(mean_gap - min_gap, 10.0)
-            s = net.ls_start[l] + 10.0 + np.cumsum(gaps) - gaps[0] * uniform(self.keys[m], local, -1, _S_INIT)
-            s = s[s < net.ls_end[l] - 20.0]
-            rows.append((np.full(len(s), m), np.full(len(s), l), s, np.full(len(s), v)))
-        if rows:
-            m = np.concatenate([r[0] for r in rows]).astype(np.int64)
-            l = np.concatenate([r[1] for r in rows]).astype(np.int64)
-            s = np.concatenate([r[2] for r in rows])
-            v = np.concatenate([r[3] for r in rows])
-        else:
-            m = l = np.zeros(0, np.int64)
-            s = v = np.zeros(0)
+        # every eligible slot at once; draws j of slot l are the same pure function of (map, slot, j)
+        l = np.flatnonzero((net.road_kind[net.ls_road] != 2) & ~net.ls_dead_end)
+        g = net.ls_road[l]
+        m = net.road_map[g]
+        v = 0.9 * net.road_vlim[g]
+        q = np.where(net.road_kind[g] == 1, map_ramp_flow[m], map_flow[m])
+        mean_gap = v / np.maximum(0.8 * q, 1e-3)  # spawning loses ~20 % of arrivals to the room check
+        count = (net.ls_end[l] / 20.0).astype(np.int64) + 1
+        local = l - np.asarray(net.map_ls_base)[m]  # per-map slot index: draws must not depend on the batch
+        min_gap = 15.0 + 1.2 * v
+        j = np.arange(int(count.max()) if len(l) else 0)
+        gaps = (min_gap[:, None] - np.log1p(-uniform(self.keys[m][:, None], local[:, None], j[None, :], _S_INIT))
+                * np.maximum(mean_gap - min_gap, 10.0)[:, None])
+        # row-wise cumsum: the same sequential sums per slot as one slot at a time (padding comes after)
+        s = (net.ls_start[l][:, None] + 10.0 + np.cumsum(gaps, axis=1)
+             - (gaps[:, 0] * uniform(self.keys[m], local, -1, _S_INIT))[:, None])
+        ok = (j[None, :] < count[:, None]) & (s < (net.ls_end[l] - 20.0)[:, None])
+        slot, _ = np.nonzero(ok)
+        m, l, s, v = m[slot].astype(np.int64), l[slot].astype(np.int64), s[ok], v[slot]
         # ids 0.. within each map, in slot order
         order = np.lexsort((s, l, m))
         m, l, s, v = m[order], l[order], s[order], v[order]
