@@ -12,10 +12,13 @@ number of lane nodes (40 agents), for
 
 printed as ratios to the smallest case (paper, appendix: shared nearly
 flat, per-agent about 7x at 40 agents). Part 2: the full model (encoders,
-decoder, sampler, completion) on an AV2-sized scene (a 200 m x 200 m road
-grid with about 600 lane nodes, 60 agents, 30 predicted), with the paper-faithful decoder (a map copy per
-agent) and with copies restricted to the lane nodes within
-``--decoder-radius`` metres. Run::
+decoder, sampler, completion) on AV2-sized scenes: a 200 m x 200 m road grid
+with about 600 lane nodes, 60 agents, 30 predicted, and the real AV2
+scenario (``PYG_GORELA_AV2_DIR``, default ``<repo>/../shared/data/av2``; its
+agents all predicted) when present, with the paper-faithful decoder (a map
+copy per agent), copies restricted to the lane nodes within
+``--decoder-radius`` metres, and to those reachable within
+``--decoder-reach`` seconds. Run::
 
     python benchmarks/bench_runtime_scaling.py --threads 2
 """
@@ -99,25 +102,36 @@ def per_agent_batch(scene):
     return Batch.from_data_list(copies)
 
 
-def median_ms(fn, warmup: int, repeats: int) -> float:
+def interleaved_median_ms(fns, warmup: int, repeats: int):
+    """Median milliseconds of each callable, timed round-robin (every
+    callable once, then again) so that a change of machine load affects all
+    rows of a table alike and their ratios stay meaningful."""
     for _ in range(warmup):
-        fn()
-    times = []
+        for fn in fns:
+            fn()
+    times = [[] for _ in fns]
     for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e3 * statistics.median(times)
+        for fn, bucket in zip(fns, times):
+            start = time.perf_counter()
+            fn()
+            bucket.append(time.perf_counter() - start)
+    return [1e3 * statistics.median(t) for t in times]
 
 
-def encoder_times(shared_model, per_agent_model, scene, warmup, repeats):
-    batch = per_agent_batch(scene)
+def encoder_rows(shared_model, per_agent_model, scenes, warmup, repeats):
+    """(shared ms, per-agent ms) per scene. The shared rows are timed
+    interleaved with each other, then the per-agent rows with each other
+    (an allocation-heavy per-agent batch right before a light shared call
+    would slow the latter down)."""
+    batches = [per_agent_batch(scene) for scene in scenes]
     with torch.no_grad():
-        shared = median_ms(lambda: shared_model.encode_scene(scene), warmup,
-                           repeats)
-        per_agent = median_ms(lambda: per_agent_model.encode_scene(batch),
-                              warmup, repeats)
-    return shared, per_agent
+        shared = interleaved_median_ms(
+            [lambda s=s: shared_model.encode_scene(s) for s in scenes],
+            warmup, repeats)
+        per_agent = interleaved_median_ms(
+            [lambda b=b: per_agent_model.encode_scene(b) for b in batches],
+            warmup, repeats)
+    return list(zip(shared, per_agent))
 
 
 def print_table(title, key, rows):
@@ -154,22 +168,16 @@ def main():
     print(f"GoRela hidden {args.hidden}, {args.threads} threads, median of "
           f"{args.repeats}")
     if not args.skip_scaling:
-        rows = []
-        for num_agents in args.agents:
-            scene = make_scene(250, num_agents, num_agents)
-            rows.append((num_agents, *encoder_times(
-                shared_model, per_agent_model, scene, args.warmup,
-                args.repeats)))
+        scenes = [make_scene(250, n, n) for n in args.agents]
+        rows = encoder_rows(shared_model, per_agent_model, scenes,
+                            args.warmup, args.repeats)
         print_table("Encoder runtime vs agents (250 lane nodes)", "agents",
-                    rows)
-        rows = []
-        for num_nodes in args.lane_nodes:
-            scene = make_scene(num_nodes, 40, 40)
-            rows.append((scene["lane"].num_nodes, *encoder_times(
-                shared_model, per_agent_model, scene, args.warmup,
-                args.repeats)))
+                    [(n, *r) for n, r in zip(args.agents, rows)])
+        scenes = [make_scene(n, 40, 40) for n in args.lane_nodes]
+        rows = encoder_rows(shared_model, per_agent_model, scenes,
+                            args.warmup, args.repeats)
         print_table("Encoder runtime vs lane nodes (40 agents)", "lane nodes",
-                    rows)
+                    [(s["lane"].num_nodes, *r) for s, r in zip(scenes, rows)])
 
     scenes = {"synthetic grid": make_scene(600, 60, 30, extent=200.0)}
     av2 = av2_scene(30)
@@ -183,6 +191,7 @@ def main():
                  dict(decoder_radius=args.decoder_radius)),
                 (f"decoder_reach={args.decoder_reach:g}",
                  dict(decoder_reach=args.decoder_reach)))
+    runs = []
     for name, scene in scenes.items():
         for label, kwargs in decoders:
             model = GoRela(hidden_channels=args.hidden, **kwargs).eval()
@@ -190,11 +199,14 @@ def main():
             with torch.no_grad():
                 agents = model.predicted_agents(scene)
                 copies = model.build_decoder_graph(scene, agents).num_copies
-                ms = median_ms(lambda: model(scene), args.warmup, args.repeats)
-            print(f"| {name} | {scene['lane'].num_nodes} | "
-                  f"{scene['agent'].num_nodes} | {label} | {copies} | "
-                  f"{ms:.1f} |")
-
+            runs.append((name, scene, label, copies,
+                         lambda m=model, s=scene: m(s)))
+    with torch.no_grad():
+        ms = interleaved_median_ms([r[-1] for r in runs], args.warmup,
+                                   args.repeats)
+    for (name, scene, label, copies, _), t in zip(runs, ms):
+        print(f"| {name} | {scene['lane'].num_nodes} | "
+              f"{scene['agent'].num_nodes} | {label} | {copies} | {t:.1f} |")
 
 def av2_scene(num_predicted: int):
     """The real AV2 scenario (``PYG_GORELA_AV2_DIR``, default

@@ -48,11 +48,13 @@ def figure(mean, std, path):
     plt.close(fig)
 
 
-def topk_of_gorela(cfg, seed, out, dm):
+def topk_of_gorela(cfg, seed, out):
     """M3 = GoRela's trained weights with the top-k goal sampler (the sampler is not trained): the GoRela
-    run of the same seed is evaluated again instead of training an identical model twice."""
+    run of the same seed is evaluated again, on that seed's validation scenes, instead of training an
+    identical model twice."""
     model, _ = train_or_load(cfg, "gorela", seed, osp.join(out, f"gorela_seed{seed}"))
     model.config = dataclasses.replace(model.config, sampler="topk")
+    dm = datamodule(dataclasses.replace(cfg, seed=seed))
     return evaluate(model, dm.eval_loader("val"), along_cross_track=dm.along_cross_track)
 
 
@@ -65,26 +67,32 @@ def main(argv=None):
                    help="models trained with the first seed only (their gap to the others is far beyond seed noise)")
     args = p.parse_args(argv)
     cfg = base_config(args)
-    dm = datamodule(cfg)
     runs = {}
     for model in args.models:
         for seed in args.seeds[:1] if model in args.one_seed else args.seeds:
             if model == "m3":
-                metrics = topk_of_gorela(cfg, seed, args.out, dm)
+                metrics = topk_of_gorela(cfg, seed, args.out)
             else:
                 _, metrics = train_or_load(cfg, model, seed, osp.join(args.out, f"{model}_seed{seed}"),
                                            need_model=False)
             runs.setdefault(model, []).append(metrics)
             print(f"{model} seed {seed}: brier_minFDE_6 = {metrics['brier_minFDE_6']:.3f}", flush=True)
+    # The seed also draws the HighwaySim splits (data and initialisation vary together): every model of a
+    # seed sees the same scenes, and constant velocity is scored on each seed's validation scenes too.
+    runs["constant_velocity"] = []
+    for seed in args.seeds:
+        cfg_s = dataclasses.replace(cfg, seed=seed)
+        runs["constant_velocity"].append(constant_velocity_metrics(cfg_s, datamodule(cfg_s).eval_loader("val")))
     mean, std = {}, {}
     for model, r in runs.items():
         mean[LABELS[model]], std[LABELS[model]] = mean_std(r)
-    mean[LABELS["constant_velocity"]] = constant_velocity_metrics(cfg, dm.eval_loader("val"))
     table = metrics_table(mean, HIGHWAY_TABLE_COLUMNS, spread=std if len(args.seeds) > 1 else None)
     fig = osp.join(args.out, "compare_models.png")
     figure(mean, std, fig)
     if len(args.seeds) > 1:
-        seeds = f"{len(args.seeds)} seeds ({', '.join(map(str, args.seeds))}); cells are mean ± standard deviation"
+        seeds = (f"{len(args.seeds)} seeds ({', '.join(map(str, args.seeds))}); a seed draws both the HighwaySim "
+                 f"splits and the initialisation, every model of a seed sees the same scenes; cells are mean ± "
+                 f"standard deviation over seeds")
     else:
         seeds = f"one seed ({args.seeds[0]}): no spread is measured, small differences are within seed noise"
     intro = ("Every variant is trained on the same HighwaySim split with the same budget (steps, batch, "
