@@ -23,11 +23,11 @@ def current_speed(agent_x: Tensor, num_freqs: int = 16) -> Tensor:
 
 
 def decoder_copy_mask(lane_xy: Tensor, lane_ptr: Tensor, agent_xy: Tensor,
-                   agent_scene: Tensor,
-                   lane_edge_index_dict: Dict[EdgeType, Tensor],
-                   radius: Optional[float] = None,
-                   reach: Optional[Tensor] = None,
-                   margin: float = 10.0) -> Tensor:
+                      agent_scene: Tensor,
+                      lane_edge_index_dict: Dict[EdgeType, Tensor],
+                      radius: Optional[float] = None,
+                      reach: Optional[Tensor] = None,
+                      margin: float = 10.0) -> Tensor:
     r"""``[M]`` bool mask over the full decoder copies (ordered by agent,
     then lane node, as :func:`build_decoder_graph` lays them out) keeping:
 
