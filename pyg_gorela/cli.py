@@ -51,6 +51,8 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
                    help=f"decoded agents per training scene, 'all' = paper (default: {d.max_train_agents})")
     p.add_argument("--decoder-radius", type=lambda v: None if v.lower() in ("none", "all") else float(v),
                    help=f"metres of map in each agent's decoder copy, 'all' = paper (default: {d.decoder_radius})")
+    p.add_argument("--decoder-reach", type=float, metavar="SECONDS",
+                   help="also keep only the lane nodes each agent can reach in this time (e.g. the horizon)")
     p.add_argument("--batch-size", type=int, help=f"scenes per batch and process (default: {d.batch_size}; "
                    "paper: 64 in total)")
     p.add_argument("--lr", type=float, help="Adam learning rate (default: 5e-4, the paper's main text; its "

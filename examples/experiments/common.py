@@ -51,7 +51,11 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
     if osp.isfile(done):
         with open(done) as f:
             saved = json.load(f)
-        if saved.get("config") == json.loads(json.dumps(dataclasses.asdict(cfg), default=str)):
+        current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+        # options added since that run count as their defaults (a new option must not orphan old runs)
+        defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig()), default=str))
+        if {**{k: defaults[k] for k in current if k not in saved.get("config", {})}, **saved.get("config", {})} \
+                == current:
             return (load_checkpoint(saved["checkpoint"]).model if need_model else None), saved["metrics"]
     result = train(cfg, print_table=False)
     return (load_checkpoint(result.checkpoint).model if need_model else None), result.metrics

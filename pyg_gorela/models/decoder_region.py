@@ -96,8 +96,10 @@ def _travel_distance(lane_ptr, agent_scene, lane_xy, relations, keep, dist,
         (lane_xy.index_select(0, ei[0]) - lane_xy.index_select(0, ei[1]))
         .norm(dim=-1).index_select(0, graph.edge_id_dict[e])
         for e, ei in relations.items()])
-    # an edge whose own cost exceeds its target's reach never helps
-    useful = (cost <= limit.index_select(0, dst)).nonzero().view(-1)
+    # travel to a node is at least its straight-line distance: an edge that
+    # exceeds its target's reach even from there never helps
+    useful = (dist.index_select(0, src) + cost <=
+              limit.index_select(0, dst)).nonzero().view(-1)
     src, dst = src.index_select(0, useful), dst.index_select(0, useful)
     cost = cost.index_select(0, useful)
     limit_dst = limit.index_select(0, dst)

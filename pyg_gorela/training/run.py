@@ -31,7 +31,9 @@ class TrainConfig:
     Model: ``model`` (a variant name), ``hidden_channels``, ``num_layers`` (of each of the lane, scene and
     decoder stacks), ``max_train_agents`` (decoded agents per training scene, ``None``: all, the paper),
     ``decoder_radius`` (each agent's map copy in the goal decoder holds the lane nodes within this many
-    metres; ``None``: the whole map, the paper; HighwaySim goals lie at most ~220 m away).
+    metres; ``None``: the whole map, the paper; HighwaySim goals lie at most ~220 m away), ``decoder_reach``
+    (seconds: also restrict the copy to the lane nodes the agent can reach in that time, see
+    :class:`~pyg_gorela.models.GoRelaConfig`; ``None``: off).
     Data: ``dataset`` (``"highway"`` / ``"av2"``), ``root``, ``num_train`` / ``num_val``, ``train_fraction``,
     ``batch_size`` (per process), ``num_workers``. Optimiser (the paper's): ``lr`` (5e-4), ``lr_step_size``
     (15 epochs), ``lr_gamma`` (0.25), ``scale_augment`` (0.8, 1.2). Trainer: ``max_epochs``, ``max_steps``,
@@ -50,6 +52,7 @@ class TrainConfig:
     num_layers: int = 2
     max_train_agents: Optional[int] = 4
     decoder_radius: Optional[float] = 250.0
+    decoder_reach: Optional[float] = None
     num_train: Optional[int] = 384
     num_val: Optional[int] = 64
     train_fraction: float = 1.0
@@ -79,7 +82,7 @@ class TrainConfig:
     def model_config(self) -> Dict[str, Any]:
         return {"hidden_channels": self.hidden_channels, "num_lane_layers": self.num_layers,
                 "num_scene_layers": self.num_layers, "num_decoder_layers": self.num_layers,
-                "decoder_radius": self.decoder_radius, **self.model_kwargs}
+                "decoder_radius": self.decoder_radius, "decoder_reach": self.decoder_reach, **self.model_kwargs}
 
 
 #: The default: HighwaySim 384 / 64 scenes, hidden 64, 2 layers per stack, 4 decoded agents per training

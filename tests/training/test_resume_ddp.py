@@ -86,3 +86,13 @@ def test_ddp_two_cpu_processes(data_root, tmp_path):
     assert ddp["num_agents"] == single["num_agents"]
     for key, value in single.items():
         assert ddp[key] == pytest.approx(value, rel=1e-5, abs=1e-5), key
+
+
+def test_training_with_a_reachable_decoder_region(data_root, tmp_path):
+    # decoder_reach flows from the run configuration into the model and its checkpoint
+    cfg = dataclasses.replace(SMOKE, root=data_root, out=str(tmp_path), decoder_reach=6.0, progress=False,
+                              compare_constant_velocity=False)
+    result = train(cfg, print_table=False)
+    model = load_checkpoint(result.checkpoint).model
+    assert model.config.decoder_reach == 6.0
+    assert all(torch.isfinite(torch.tensor(v)) for v in result.metrics.values())
