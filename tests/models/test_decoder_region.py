@@ -99,3 +99,36 @@ def test_bad_region_configuration():
         GoRelaConfig(decoder_radius=-1.0)
     with pytest.raises(ValueError, match="decoder_reach_accel must be >= 0"):
         GoRelaConfig(decoder_reach_accel=-1.0)
+
+
+def test_decoder_graph_matches_a_loop_reference():
+    from pyg_gorela.models.decoder_graph import build_decoder_graph
+    gen = torch.Generator().manual_seed(0)
+    lane_ptr = torch.tensor([0, 7, 12, 20])
+    agent_scene = torch.tensor([2, 0, 0, 1, 2])
+    relations = {}
+    for r in ("a", "b", "c"):
+        parts = []
+        for s in range(3):
+            lo, hi = int(lane_ptr[s]), int(lane_ptr[s + 1])
+            parts.append(torch.randint(lo, hi, (2, int(torch.randint(0, 9, (1, ), generator=gen))),
+                                       generator=gen))
+        relations[("lane", r, "lane")] = torch.cat(parts, 1)
+    copies = [(p, n) for p, s in enumerate(agent_scene.tolist())
+              for n in range(int(lane_ptr[s]), int(lane_ptr[s + 1]))]
+    for keep in (None, torch.rand(len(copies), generator=gen) > 0.3):
+        graph = build_decoder_graph(lane_ptr, agent_scene, relations, keep)
+        kept = [c for i, c in enumerate(copies) if keep is None or keep[i]]
+        new_id = {c: i for i, c in enumerate(kept)}
+        assert graph.lane.tolist() == [n for _, n in kept]
+        assert graph.owner.tolist() == [p for p, _ in kept]
+        for r, ei in relations.items():
+            want, want_id = [], []
+            for p, s in enumerate(agent_scene.tolist()):
+                for e in range(ei.size(1)):
+                    u, v = ei[:, e].tolist()
+                    if lane_ptr[s] <= u < lane_ptr[s + 1] and (p, u) in new_id and (p, v) in new_id:
+                        want.append((new_id[(p, u)], new_id[(p, v)]))
+                        want_id.append(e)
+            assert graph.edge_index_dict[r].t().tolist() == [list(w) for w in want], r
+            assert graph.edge_id_dict[r].tolist() == want_id, r
