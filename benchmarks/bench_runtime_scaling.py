@@ -201,6 +201,12 @@ def main():
                 copies = model.build_decoder_graph(scene, agents).num_copies
             runs.append((name, scene, label, copies,
                          lambda m=model, s=scene: m(s)))
+        # Deployment on a known map: the lane-graph encoding is cached
+        # offline (encode_map) and the forward skips the lane encoder.
+        with torch.no_grad():
+            emb = model.encode_map(scene)
+        runs.append((name, scene, f"{label} + cached map embedding", copies,
+                     lambda m=model, s=scene, e=emb: m(s, map_embedding=e)))
     with torch.no_grad():
         ms = interleaved_median_ms([r[-1] for r in runs], args.warmup,
                                    args.repeats)
