@@ -21,7 +21,9 @@ def max_with_argmax(src: Tensor, index: Tensor,
     id_dtype = torch.float32 if num_edges < 2**24 else torch.float64
     edge_id = torch.arange(1, num_edges + 1, dtype=id_dtype,
                            device=src.device).view(-1, 1)
-    winner = (src == out.index_select(0, index)) * edge_id
+    # in place on the converted mask: a bool * float product with
+    # broadcasting is about 1.7x slower on CPU
+    winner = (src == out.index_select(0, index)).to(id_dtype).mul_(edge_id)
     argmax = torch.zeros(dim_size, channels, dtype=id_dtype,
                          device=src.device)
     argmax = argmax.scatter_reduce_(0, expanded, winner, "amax").long()
