@@ -19,6 +19,10 @@ def current_speed(agent_x: Tensor, num_freqs: int = 16) -> Tensor:
     history inputs of :func:`~pyg_gorela.data.agent_history_features`
     ``[A, T, F]`` (its velocity in the agent's own frame)."""
     start = 2 * (4 + 2 * num_freqs)
+    if agent_x.dim() != 3 or agent_x.size(-1) < start + 2:
+        raise ValueError(f"agent features must be [A, T, F] history inputs "
+                         f"with F >= {start + 2} (num_freqs={num_freqs}) to "
+                         f"read the speed, got {list(agent_x.shape)}")
     return agent_x[:, -1, start:start + 2].norm(dim=-1)
 
 

@@ -99,6 +99,8 @@ def test_bad_region_configuration():
         GoRelaConfig(decoder_radius=-1.0)
     with pytest.raises(ValueError, match="decoder_reach_accel must be >= 0"):
         GoRelaConfig(decoder_reach_accel=-1.0)
+    with pytest.raises(ValueError, match=r"F >= 74 \(num_freqs=16\)"):
+        current_speed(torch.zeros(3, 5, 40))
 
 
 def test_decoder_graph_matches_a_loop_reference():
