@@ -2,8 +2,8 @@
 layer swaps, the ablations M1-M4, and constant velocity; same data, same budget, several seeds, mean ± std.
 
     python examples/experiments/compare_models.py --smoke                       # seconds (CI)
-    python examples/experiments/compare_models.py --max-epochs 4 --threads 1 --seeds 0 1 2 --one-seed m4 --docs
-                                                                                # the CPU-sized run in the docs
+    python examples/experiments/compare_models.py --max-epochs 4 --threads 1 --seeds 0 1 2 --docs
+                                                   # the CPU-sized run in the docs (--one-seed m4: M4 once)
     python examples/experiments/compare_models.py --full --seeds 0 1 2          # the paper-sized run (GPU)
 
 Checkpoints land in OUT/<model>_seed<s>/ (reused by viewpoint_sensitivity.py and qualitative.py, and by a

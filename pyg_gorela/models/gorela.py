@@ -79,8 +79,9 @@ class GoRelaConfig:
             of at most :math:`v T + a T^2 / 2 + \text{margin}` with
             :math:`v` the agent's current speed and :math:`a` =
             ``decoder_reach_accel``. Combines with ``decoder_radius`` (both
-            apply). See :func:`~pyg_gorela.models.decoder_region.
-            decoder_region`. (:obj:`None`: the paper's full copies)
+            apply); the mask is
+            :func:`~pyg_gorela.models.decoder_region.decoder_copy_mask`.
+            (:obj:`None`: the paper's full copies)
         decoder_reach_accel (float): :math:`a` in m/s². (default: 3)
         decoder_reach_margin (float): Metres around the agent always kept and
             where its travel starts. (default: 10)
