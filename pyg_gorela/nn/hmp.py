@@ -297,25 +297,16 @@ class HeteroHMP(Module):
     def message(self, edge_type: EdgeType, x_src: Tensor, src: Tensor,
                 edge_attr: Optional[Tensor],
                 edge_attr_index: Optional[Tensor] = None) -> Tensor:
-        r"""Messages ``[E_r, out_channels]`` of one relation."""
-        key = _key(edge_type)
-        # Project the (few) source nodes with the message bias folded in,
-        # gather per edge and add the edge term inside one addmm: neither
-        # [x_src || e] nor an extra [E, C] sum is ever built.
-        if self.edge_dim[edge_type] is None:
-            bias, lin_edge = self.bias[key], None
-        else:
-            lin_edge = self.lin_edge[key]
-            bias = lin_edge.bias
-        x_src = F.linear(x_src, self.lin_src[key].weight,
-                         bias).index_select(0, src)
-        if lin_edge is None:
-            return x_src
-        if edge_attr_index is not None:
-            # Shared geometry: project each distinct edge once, then gather.
-            edge_term = F.linear(edge_attr, lin_edge.weight)
-            return x_src + edge_term.index_select(0, edge_attr_index)
-        return torch.addmm(x_src, edge_attr, lin_edge.weight.t())
+        r"""Messages ``[E_r, out_channels]`` of one relation, materialised
+        (the forward never builds them per relation: see
+        :func:`~pyg_gorela.nn.fused_max.fused_message_max`)."""
+        source, src, edge = self._projections(edge_type, x_src, src,
+                                              edge_attr)
+        out = source.index_select(0, src)
+        if edge is None:
+            return out
+        return out + (edge if edge_attr_index is None else
+                      edge.index_select(0, edge_attr_index))
 
     def forward(
         self,
@@ -407,14 +398,25 @@ class HeteroHMP(Module):
                   edge_index: Tensor, edge_attr: Optional[Tensor],
                   edge_attr_index: Optional[Tensor],
                   src_index: Optional[Tensor] = None) -> RelationMessages:
-        # The message's linear layer on [x_src || e] split in two: sources
-        # are projected once per distinct feature row (with the bias folded
-        # in), edges once per distinct attribute row; fused_message_max
-        # gathers and adds.
-        key = _key(edge_type)
         src = edge_index[0]
         if src_index is not None:
             src = src_index.index_select(0, src)
+        source, src, edge = self._projections(edge_type, x_src, src,
+                                              edge_attr)
+        return RelationMessages(source, src, edge_index[1], edge,
+                                edge_attr_index if edge is not None else None)
+
+    def _projections(self, edge_type: EdgeType, x_src: Tensor, src: Tensor,
+                     edge_attr: Optional[Tensor]
+                     ) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
+        r"""The message's linear layer on :math:`[\mathbf x_i \oplus
+        \mathbf e_{ij}]` split in two: ``(source, src, edge)`` with the
+        messages ``source[src] + edge`` (``edge`` per attribute row, or
+        :obj:`None`). Sources are projected once per distinct feature row
+        with the bias folded in, edges once per attribute row; neither
+        :math:`[\mathbf x_i \oplus \mathbf e_{ij}]` nor a per-edge product
+        is built here."""
+        key = _key(edge_type)
         bias = (self.bias[key] if self.edge_dim[edge_type] is None else
                 self.lin_edge[key].bias)
         if src.numel() < x_src.size(0):
@@ -426,11 +428,8 @@ class HeteroHMP(Module):
         else:
             source = F.linear(x_src, self.lin_src[key].weight, bias)
         if self.edge_dim[edge_type] is None:
-            return RelationMessages(source, src, edge_index[1])
-        lin_edge = self.lin_edge[key]
-        edge = F.linear(edge_attr, lin_edge.weight)
-        return RelationMessages(source, src, edge_index[1], edge,
-                                edge_attr_index)
+            return source, src, None
+        return source, src, F.linear(edge_attr, self.lin_edge[key].weight)
 
     def __repr__(self) -> str:
         return (f"{self.__class__.__name__}({self.out_channels}, "
