@@ -7,14 +7,14 @@ HMP/GATv2 and HMP/HEAT, all measured in the same run::
     python benchmarks/bench_layers.py --threads 2
 """
 import argparse
-import statistics
-import time
 
 import torch
 from torch_geometric.data import HeteroData
 from torch_geometric.nn import GATv2Conv, HEATConv, HeteroConv
 
 from pyg_gorela.nn import HeteroHMP
+
+from timing import interleaved_median_ms
 
 # (relation, number of edges): 12,600 edges over 8 relations on 1,200 lane
 # and 60 agent nodes, roughly an AV2 scene at 3 m spacing.
@@ -59,21 +59,6 @@ def steps_of(run, params):
             p.grad = None
 
     return forward, forward_backward
-
-
-def interleaved_median_ms(steps, warmup: int, repeats: int):
-    """Median milliseconds of each step, timed round-robin so that machine
-    load affects all peers alike (their ratios stay meaningful)."""
-    for _ in range(warmup):
-        for step in steps:
-            step()
-    times = [[] for _ in steps]
-    for _ in range(repeats):
-        for step, bucket in zip(steps, times):
-            start = time.perf_counter()
-            step()
-            bucket.append(time.perf_counter() - start)
-    return [1e3 * statistics.median(bucket) for bucket in times]
 
 
 def main():

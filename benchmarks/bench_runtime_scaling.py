@@ -26,8 +26,6 @@ import argparse
 import math
 import os
 import os.path as osp
-import statistics
-import time
 
 import numpy as np
 import torch
@@ -37,6 +35,8 @@ from pyg_gorela.data import AgentTracks, Lane, MapElements, build_lane_graph
 from pyg_gorela.data import build_scene_graph
 from pyg_gorela.models import GoRela
 from pyg_gorela.testing import transform_scene
+
+from timing import interleaved_median_ms
 
 
 def make_scene(num_lane_nodes: int, num_agents: int, num_predicted: int,
@@ -100,22 +100,6 @@ def per_agent_batch(scene):
             moved[node_type][key] = value
         copies.append(moved)
     return Batch.from_data_list(copies)
-
-
-def interleaved_median_ms(fns, warmup: int, repeats: int):
-    """Median milliseconds of each callable, timed round-robin (every
-    callable once, then again) so that a change of machine load affects all
-    rows of a table alike and their ratios stay meaningful."""
-    for _ in range(warmup):
-        for fn in fns:
-            fn()
-    times = [[] for _ in fns]
-    for _ in range(repeats):
-        for fn, bucket in zip(fns, times):
-            start = time.perf_counter()
-            fn()
-            bucket.append(time.perf_counter() - start)
-    return [1e3 * statistics.median(t) for t in times]
 
 
 def encoder_rows(shared_model, per_agent_model, scenes, warmup, repeats):
