@@ -76,10 +76,11 @@ def decoder_copy_mask(lane_xy: Tensor, lane_ptr: Tensor, agent_xy: Tensor,
     keep |= nearest
     relations = {e: v for e, v in lane_edge_index_dict.items()
                  if e[1] in REACH_RELATIONS}
+    kept = keep.nonzero().view(-1)
+    near_kept, limit_kept = nearest[kept], limit[kept]
     travel = _travel_distance(lane_ptr, agent_scene, lane_xy, relations,
-                              keep, dist[keep], nearest[keep], limit[keep],
-                              margin)
-    keep[keep.clone()] = (travel <= limit[keep]) | nearest[keep]
+                              keep, dist[kept], near_kept, limit_kept, margin)
+    keep[kept] = (travel <= limit_kept) | near_kept
     return keep
 
 
