@@ -14,7 +14,7 @@ import torch
 from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.map import LANE_TYPES, MARK_TYPES, MapElements
-from pyg_gorela.data.spatial import radius_pairs
+from pyg_gorela.data.spatial import first_minimum_per_group, radius_pairs
 
 #: Lane-lane relations, each stored as ``('lane', name, 'lane')``, in this order.
 #: ``successor_k``: edge ``i -> j`` when ``j`` is reached from ``i`` in ``k`` successor hops;
@@ -314,11 +314,7 @@ def build_lane_graph(map: MapElements, spacing: float = 3.0, crosswalk_spacing: 
         t = first_node[lp[pair_of, 1]] + w % nb[pair_of]
         d = np.linalg.norm(ln["pos"][s] - ln["pos"][t], axis=1)
         # per node s (its candidates t are contiguous, t ascending): the nearest t, ties to the lower t
-        group = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
-        dmin = np.minimum.reduceat(d, group)
-        size = np.diff(np.r_[group, len(s)])
-        hit = np.flatnonzero(d == np.repeat(dmin, size))
-        hit = hit[np.r_[True, s[hit[1:]] != s[hit[:-1]]]]
+        hit = first_minimum_per_group(s, d)
         edges[side] = _unique_edges(s[hit], t[hit], n)
 
     pos = np.concatenate([ln["pos"], cw["pos"]])

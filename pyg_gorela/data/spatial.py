@@ -20,6 +20,15 @@ def _expand_ranges(lo: np.ndarray, hi: np.ndarray) -> Tuple[np.ndarray, np.ndarr
     return owner, pos
 
 
+def first_minimum_per_group(group: np.ndarray, value: np.ndarray) -> np.ndarray:
+    """Position of the first minimum of ``value`` in each run of equal ``group`` (``group`` sorted, so each
+    group is contiguous): with candidates in ascending order inside a group, ties go to the lower one."""
+    start = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
+    vmin = np.minimum.reduceat(value, start)
+    hit = np.flatnonzero(value == np.repeat(vmin, np.diff(np.r_[start, len(group)])))
+    return hit[np.r_[True, group[hit[1:]] != group[hit[:-1]]]]
+
+
 def radius_pairs(query: np.ndarray, points: np.ndarray, r: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All pairs ``(q, p)`` with ``|query[q] - points[p]| < r``.
 
@@ -82,10 +91,7 @@ def nearest(query: np.ndarray, points: np.ndarray, search_radius: float = 25.0,
     if len(qi):
         # pairs come sorted by q then p: per q, the first pair at the minimum distance is the nearest
         # point with ties to the lower index (no sort needed)
-        group = np.flatnonzero(np.r_[True, qi[1:] != qi[:-1]])
-        dmin = np.minimum.reduceat(d, group)
-        hit = np.flatnonzero(d == np.repeat(dmin, np.diff(np.r_[group, len(qi)])))
-        hit = hit[np.r_[True, qi[hit[1:]] != qi[hit[:-1]]]]
+        hit = first_minimum_per_group(qi, d)
         idx[qi[hit]] = pi[hit]
         dist[qi[hit]] = d[hit]
     missing = np.flatnonzero(idx < 0) if exact else np.zeros(0, dtype=np.int64)
