@@ -23,7 +23,6 @@ copy per agent), copies restricted to the lane nodes within
     python benchmarks/bench_runtime_scaling.py --threads 2
 """
 import argparse
-import math
 import os
 import os.path as osp
 

@@ -8,7 +8,6 @@ from torch import Tensor
 from torch.nn import Linear, Module
 from torch_geometric.data import HeteroData
 from torch_geometric.nn import MLP
-from torch_geometric.typing import EdgeType
 
 from pyg_gorela.data.lane_graph import LANE_FEATURE_DIM, LANE_RELATIONS
 from pyg_gorela.data.scene_graph import global_goal_node, history_feature_dim

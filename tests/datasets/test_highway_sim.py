@@ -1,7 +1,6 @@
 import hashlib
 import os
 
-import numpy as np
 import pytest
 import torch
 from torch_geometric.loader import DataLoader

@@ -1,7 +1,6 @@
 """AV2 leaderboard export on the real scenario."""
 import copy
 import os.path as osp
-import shutil
 import subprocess
 
 import numpy as np

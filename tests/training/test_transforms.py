@@ -1,7 +1,6 @@
 """Scale augmentation and agent sub-sampling (pyg_gorela.transforms)."""
 import dataclasses
 
-import numpy as np
 import pytest
 import torch
 from torch_geometric.data import Batch
