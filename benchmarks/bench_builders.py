@@ -9,7 +9,6 @@ synthetic maps made of ``k`` translated copies of its map (k = 1, 2, 5, 10), wit
 from __future__ import annotations
 
 import argparse
-import os
 import os.path as osp
 import statistics
 import time
@@ -20,14 +19,14 @@ from pyg_gorela.data import build_lane_graph, build_scene_graph
 from pyg_gorela.data.synthetic import tiled_map
 from pyg_gorela.datasets.argoverse2 import read_av2_scenario
 
+from bench_support import av2_scenario_dirs
+
 
 def av2_dir() -> str:
-    root = os.environ.get("PYG_GORELA_AV2_DIR",
-                          osp.join(osp.dirname(osp.abspath(__file__)), "..", "..", "shared", "data", "av2"))
-    dirs = sorted(d for d in os.listdir(root) if osp.isdir(osp.join(root, d)))
+    dirs = av2_scenario_dirs()
     if not dirs:
-        raise SystemExit(f"no AV2 scenario under {root}")
-    return osp.join(root, dirs[0])
+        raise SystemExit("no AV2 scenario under $PYG_GORELA_AV2_DIR or <repo>/../shared/data/av2")
+    return dirs[0]
 
 
 def timeit(fn, repeats: int):

@@ -12,8 +12,6 @@ the real Argoverse 2 scenario (``PYG_GORELA_AV2_DIR``, default
     python benchmarks/bench_decoder_region.py [--num-scenes 64] [--radius 50] [--reach 6]
 """
 import argparse
-import os
-import os.path as osp
 import tempfile
 
 import torch
@@ -21,15 +19,12 @@ import torch
 from pyg_gorela.datasets import HighwaySim
 from pyg_gorela.models import GoRela
 
+from bench_support import av2_scenario_dirs
+
 
 def av2_scenes():
-    root = os.environ.get("PYG_GORELA_AV2_DIR", osp.join(
-        osp.dirname(osp.abspath(__file__)), "..", "..", "shared", "data", "av2"))
-    if not osp.isdir(root):
-        return []
     from pyg_gorela.datasets.argoverse2 import build_av2_scene
-    return [build_av2_scene(osp.join(root, d)) for d in sorted(os.listdir(root))
-            if osp.isdir(osp.join(root, d))]
+    return [build_av2_scene(d) for d in av2_scenario_dirs()]
 
 
 def region_stats(model: GoRela, scenes):

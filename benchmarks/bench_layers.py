@@ -14,7 +14,7 @@ from torch_geometric.nn import GATv2Conv, HEATConv, HeteroConv
 
 from pyg_gorela.nn import HeteroHMP
 
-from timing import interleaved_median_ms
+from bench_support import interleaved_median_ms
 
 # (relation, number of edges): 12,600 edges over 8 relations on 1,200 lane
 # and 60 agent nodes, roughly an AV2 scene at 3 m spacing.

@@ -23,8 +23,6 @@ copy per agent), copies restricted to the lane nodes within
     python benchmarks/bench_runtime_scaling.py --threads 2
 """
 import argparse
-import os
-import os.path as osp
 
 import numpy as np
 import torch
@@ -35,7 +33,7 @@ from pyg_gorela.data import build_scene_graph
 from pyg_gorela.models import GoRela
 from pyg_gorela.testing import transform_scene
 
-from timing import interleaved_median_ms
+from bench_support import av2_scenario_dirs, interleaved_median_ms
 
 
 def make_scene(num_lane_nodes: int, num_agents: int, num_predicted: int,
@@ -201,16 +199,11 @@ def av2_scene(num_predicted: int):
     """The real AV2 scenario (``PYG_GORELA_AV2_DIR``, default
     ``<repo>/../shared/data/av2``) with its first ``num_predicted`` agents
     predicted, or None when it is not there."""
-    root = os.environ.get("PYG_GORELA_AV2_DIR", osp.join(
-        osp.dirname(osp.abspath(__file__)), "..", "..", "shared", "data",
-        "av2"))
-    if not osp.isdir(root):
-        return None
-    dirs = sorted(d for d in os.listdir(root) if osp.isdir(osp.join(root, d)))
+    dirs = av2_scenario_dirs()
     if not dirs:
         return None
     from pyg_gorela.datasets.argoverse2 import build_av2_scene
-    scene = build_av2_scene(osp.join(root, dirs[0]))
+    scene = build_av2_scene(dirs[0])
     predict = torch.zeros(scene["agent"].num_nodes, dtype=torch.bool)
     predict[:num_predicted] = True
     scene["agent"].predict = predict
