@@ -18,11 +18,13 @@ scenario (``PYG_GORELA_AV2_DIR``, default ``<repo>/../shared/data/av2``; its
 agents all predicted) when present, with the paper-faithful decoder (a map
 copy per agent), copies restricted to the lane nodes within
 ``--decoder-radius`` metres, and to those reachable within
-``--decoder-reach`` seconds. Run::
+``--decoder-reach`` seconds; the last also with a cached map embedding and
+with bfloat16 weights (``model.to(torch.bfloat16)``). Run::
 
     python benchmarks/bench_runtime_scaling.py --threads 2
 """
 import argparse
+import copy
 
 import numpy as np
 import torch
@@ -188,6 +190,15 @@ def main():
             emb = model.encode_map(scene)
         runs.append((name, scene, f"{label} + cached map embedding", copies,
                      lambda m=model, s=scene, e=emb: m(s, map_embedding=e)))
+        # bfloat16 weights (the scene and the outputs stay float32).
+        low = copy.deepcopy(model).to(torch.bfloat16)
+        with torch.no_grad():
+            low_emb = low.encode_map(scene)
+        runs.append((name, scene, f"{label}, bfloat16", copies,
+                     lambda m=low, s=scene: m(s)))
+        runs.append((name, scene, f"{label}, bfloat16 + cached map embedding",
+                     copies, lambda m=low, s=scene, e=low_emb:
+                     m(s, map_embedding=e)))
     with torch.no_grad():
         ms = interleaved_median_ms([r[-1] for r in runs], args.warmup,
                                    args.repeats)

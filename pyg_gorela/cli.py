@@ -123,12 +123,17 @@ def evaluate_main(argv: Optional[List[str]] = None):
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--json", help="also write the metrics to this JSON file")
     p.add_argument("--no-baseline", action="store_true")
+    p.add_argument("--bf16", action="store_true", help="run the model's weights in bfloat16 (geometry and "
+                   "outputs stay float32): faster inference on CPUs with AVX512-BF16 or AMX")
     args = p.parse_args(argv)
+    import torch
+
     from pyg_gorela.training.evaluate_checkpoint import evaluate_checkpoint
     rows, table = evaluate_checkpoint(args.checkpoint, split=args.split, dataset=args.dataset, root=args.root,
                                       processed_root=args.processed_root, split_folder=args.split_folder,
                                       num_scenes=args.num_scenes, batch_size=args.batch_size,
-                                      baseline=not args.no_baseline)
+                                      baseline=not args.no_baseline,
+                                      dtype=torch.bfloat16 if args.bf16 else None)
     print(table)
     if args.json:
         with open(args.json, "w") as f:

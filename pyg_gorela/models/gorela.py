@@ -338,7 +338,9 @@ class GoRela(Module):
         x = {"agent": x_dict["agent"][agent_index], "lane": x_dict["lane"]}
         out = self.decoder(x, graph.edge_index_dict, edge_attr, attr_index,
                            x_index_dict={"lane": graph.lane})
-        head = self.goal_head(out["lane"])
+        # Goal probabilities, offsets and the sampler at the geometry's
+        # precision, also when the layers run in reduced precision (autocast).
+        head = self.goal_head(out["lane"]).to(lane_pose.dtype)
         offset = head[:, 1:]
         node_frame = self._frames(lane_pose[graph.lane])
         return {
@@ -357,9 +359,11 @@ class GoRela(Module):
         num_modes, steps = goal_local.size(1), self.config.num_future_steps
         inputs = torch.cat([
             agent.unsqueeze(1).expand(-1, num_modes, -1),
-            goal_local / GOAL_SCALE
+            (goal_local / GOAL_SCALE).to(agent.dtype)
         ], dim=-1)
-        out = self.completion(inputs).view(agent.size(0), num_modes, steps, 2)
+        # waypoints at the goals' precision whatever the layers' dtype
+        out = self.completion(inputs).to(goal_local.dtype).view(
+            agent.size(0), num_modes, steps, 2)
         if not self.config.goal_interpolation:
             return out
         # Residual from the straight line to the goal: a 100-m waypoint is
@@ -400,7 +404,8 @@ class GoRela(Module):
         frame = self._frames(data["agent"].pose[agent_index])
         if self.config.decoder == "mlp":
             traj_local, logits = self._mlp_decode(x_dict["agent"][agent_index])
-            prob = torch.softmax(logits, dim=-1)
+            traj_local = traj_local.to(frame.dtype)
+            prob = torch.softmax(logits.to(frame.dtype), dim=-1)
         else:
             goals = self.decode_goals(data, x_dict, agent_index)
             goal, prob = self.sample_goals(goals, agent_index.numel())

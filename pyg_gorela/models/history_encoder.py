@@ -81,6 +81,8 @@ class AgentHistoryEncoder(Module):
         if history.dim() != 3 or history.size(-1) != self.in_channels:
             raise ValueError(f"history must have shape [A, T_h, "
                              f"{self.in_channels}], got {list(history.shape)}")
+        # inputs in the encoder's dtype (it may run in lower precision)
+        history = history.to(self.input.weight.dtype)
         h = self.input(history.transpose(1, 2))  # [A, C, T]
         for block in self.blocks:
             h = block(h)

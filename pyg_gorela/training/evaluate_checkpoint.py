@@ -30,11 +30,17 @@ def datamodule_from_checkpoint(path: str, **overrides: Any) -> ForecastingDataMo
 def evaluate_checkpoint(path: str, split: str = "val", dataset: Optional[str] = None, root: Optional[str] = None,
                         processed_root: Optional[str] = None, split_folder: Optional[str] = None,
                         num_scenes: Optional[int] = None, batch_size: int = 8, baseline: bool = True,
-                        transform=None) -> Tuple[Dict[str, Dict[str, float]], str]:
+                        transform=None, dtype: Optional[torch.dtype] = None
+                        ) -> Tuple[Dict[str, Dict[str, float]], str]:
     r"""Metrics of a checkpoint (and of constant velocity) on ``split``.
+
+    ``dtype`` (e.g. :obj:`torch.bfloat16`) casts the model's weights; the scenes, the geometry and the
+    forecasts stay float32 (see docs/model.md, "Reduced precision").
 
     Returns ``(rows, table)``: ``rows[model_name] = metrics`` and the Markdown table."""
     module = load_checkpoint(path)
+    if dtype is not None:
+        module.model.to(dtype)
     over: Dict[str, Any] = {"dataset": dataset, "root": root, "processed_root": processed_root,
                             "eval_batch_size": batch_size}
     if split_folder is not None:

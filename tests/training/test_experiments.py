@@ -89,6 +89,10 @@ def test_cli_train_and_evaluate(root, tmp_path, capsys):
     # the checkpoint evaluated alone gives the numbers the training run printed
     assert rows["gorela"]["brier_minFDE_6"] == pytest.approx(saved["metrics"]["brier_minFDE_6"], rel=1e-5)
     assert rows["constant_velocity"] == pytest.approx(saved["baseline"])
+    # bfloat16 weights: the same agents scored, metrics within rounding of float32
+    low = cli.evaluate_main([ckpt, "--bf16", "--no-baseline"])
+    assert low["gorela"]["num_agents"] == rows["gorela"]["num_agents"]
+    assert low["gorela"]["minADE_6"] == pytest.approx(rows["gorela"]["minADE_6"], rel=0.05)
     assert cli.main(["nonsense"]) == 2
 
 
