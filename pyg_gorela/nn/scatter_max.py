@@ -18,12 +18,14 @@ def max_with_argmax(src: Tensor, index: Tensor,
     # Ids travel as floats because the float amax scatter is ~20x faster
     # than the integer ones on CPU; float32 holds ids exactly up to 2**24
     # edges, float64 beyond.
-    id_dtype = torch.float32 if num_edges < 2**24 else torch.float64
+    id_dtype = (torch.float32 if num_edges < 2**24
+                and src.dtype != torch.float64 else torch.float64)
     edge_id = torch.arange(1, num_edges + 1, dtype=id_dtype,
                            device=src.device).view(-1, 1)
-    # in place on the converted mask: a bool * float product with
-    # broadcasting is about 1.7x slower on CPU
-    winner = (src == out.index_select(0, index)).to(id_dtype).mul_(edge_id)
+    # The comparison is written as 0/1 into the gathered maxima themselves
+    # (no bool mask, no conversion): on CPU this is several times faster.
+    winner = out.index_select(0, index)
+    winner = torch.eq(src, winner, out=winner).to(id_dtype).mul_(edge_id)
     argmax = torch.zeros(dim_size, channels, dtype=id_dtype,
                          device=src.device)
     argmax = argmax.scatter_reduce_(0, expanded, winner, "amax").long()
