@@ -19,9 +19,7 @@ agents all predicted) when present, with the paper-faithful decoder (a map
 copy per agent), copies restricted to the lane nodes within
 ``--decoder-radius`` metres, and to those reachable within
 ``--decoder-reach`` seconds; the last also with a cached map embedding and
-with bfloat16 weights (``model.to(torch.bfloat16)``); every row twice,
-the second time after :func:`pyg_gorela.performance.retain_freed_memory`.
-Run::
+with bfloat16 weights (``model.to(torch.bfloat16)``). Run::
 
     python benchmarks/bench_runtime_scaling.py --threads 2
 """
@@ -35,7 +33,6 @@ from torch_geometric.data import Batch
 from pyg_gorela.data import AgentTracks, Lane, MapElements, build_lane_graph
 from pyg_gorela.data import build_scene_graph
 from pyg_gorela.models import GoRela
-from pyg_gorela.performance import retain_freed_memory
 from pyg_gorela.testing import transform_scene
 
 from bench_support import av2_scenario_dirs, interleaved_median_ms
@@ -170,6 +167,8 @@ def main():
     if av2 is not None:
         scenes["real AV2 scenario"] = av2
     print("\nFull-model inference (AV2-sized scenes, 30 predicted agents)")
+    print("| scene | lane nodes | agents | decoder | map copies | ms |")
+    print("|---|---:|---:|---|---:|---:|")
     decoders = (("faithful (full map copy per agent)", {}),
                 (f"decoder_radius={args.decoder_radius:g}",
                  dict(decoder_radius=args.decoder_radius)),
@@ -203,18 +202,9 @@ def main():
     with torch.no_grad():
         ms = interleaved_median_ms([r[-1] for r in runs], args.warmup,
                                    args.repeats)
-        # The same runs again once the process keeps freed memory (no page
-        # faults on reused tensors); this cannot be undone, so it comes last.
-        retained = (interleaved_median_ms([r[-1] for r in runs],
-                                          args.warmup, args.repeats)
-                    if retain_freed_memory() else [float("nan")] * len(runs))
-    print("| scene | lane nodes | agents | decoder | map copies | ms | "
-          "ms, retain_freed_memory() |")
-    print("|---|---:|---:|---|---:|---:|---:|")
-    for (name, scene, label, copies, _), t, r in zip(runs, ms, retained):
+    for (name, scene, label, copies, _), t in zip(runs, ms):
         print(f"| {name} | {scene['lane'].num_nodes} | "
-              f"{scene['agent'].num_nodes} | {label} | {copies} | {t:.1f} | "
-              f"{r:.1f} |")
+              f"{scene['agent'].num_nodes} | {label} | {copies} | {t:.1f} |")
 
 def av2_scene(num_predicted: int):
     """The real AV2 scenario (``PYG_GORELA_AV2_DIR``, default

@@ -18,8 +18,8 @@ def retain_freed_memory(limit: int = 1 << 30) -> bool:
     whenever its free top exceeds a threshold it adapts on the fly. A
     GoRela forward allocates and frees several hundred MB of short-lived
     tensors, so every forward faults tens of MB of fresh pages back in: on
-    the real AV2 scenario in float32 that is about 14,000 page faults and
-    30 ms of system time per forward (see docs/benchmarks.md). This sets
+    the real AV2 scenario in float32 that is 10,700-13,900 page faults and
+    24-34 ms of system time per forward (see docs/benchmarks.md). This sets
     ``M_MMAP_THRESHOLD`` and ``M_TRIM_THRESHOLD`` to ``limit`` (the same as
     ``MALLOC_MMAP_THRESHOLD_=limit MALLOC_TRIM_THRESHOLD_=limit`` in the
     environment), so blocks up to ``limit`` bytes come from the heap and

@@ -339,7 +339,8 @@ class GoRela(Module):
         out = self.decoder(x, graph.edge_index_dict, edge_attr, attr_index,
                            x_index_dict={"lane": graph.lane})
         # Goal probabilities, offsets and the sampler at the geometry's
-        # precision, also when the layers run in reduced precision (autocast).
+        # precision, also when the layers run in bfloat16 (cast weights or
+        # autocast).
         head = self.goal_head(out["lane"]).to(lane_pose.dtype)
         offset = head[:, 1:]
         node_frame = self._frames(lane_pose[graph.lane])

@@ -23,7 +23,7 @@ def max_with_argmax(src: Tensor, index: Tensor,
     edge_id = torch.arange(1, num_edges + 1, dtype=id_dtype,
                            device=src.device).view(-1, 1)
     # The comparison is written as 0/1 into the gathered maxima themselves
-    # (no bool mask, no conversion): on CPU this is several times faster.
+    # (no bool mask to convert): 7 % of bench_layers' HMP forward+backward.
     winner = out.index_select(0, index)
     winner = torch.eq(src, winner, out=winner).to(id_dtype).mul_(edge_id)
     argmax = torch.zeros(dim_size, channels, dtype=id_dtype,

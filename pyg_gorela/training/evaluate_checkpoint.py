@@ -35,7 +35,7 @@ def evaluate_checkpoint(path: str, split: str = "val", dataset: Optional[str] = 
     r"""Metrics of a checkpoint (and of constant velocity) on ``split``.
 
     ``dtype`` (e.g. :obj:`torch.bfloat16`) casts the model's weights; the scenes, the geometry and the
-    forecasts stay float32 (see docs/model.md, "Reduced precision").
+    forecasts stay float32 (see docs/model.md, "Faster CPU inference").
 
     Returns ``(rows, table)``: ``rows[model_name] = metrics`` and the Markdown table."""
     module = load_checkpoint(path)

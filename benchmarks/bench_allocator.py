@@ -1,0 +1,90 @@
+"""Full-model inference latency with glibc's default allocator settings
+versus :func:`pyg_gorela.performance.retain_freed_memory`.
+
+The setting is process-wide and cannot be undone, so the two are measured in
+separate child processes, alternated (default, retained, default, ...) so
+that a drift of the machine's speed affects both alike. Each child times the
+rows below interleaved (GoRela hidden 128, 2 threads)
+on the AV2-sized scenes of ``bench_runtime_scaling.py``; the table gives the
+median over the children of each kind and the ratio. Run::
+
+    python benchmarks/bench_allocator.py --pairs 5
+"""
+import argparse
+import copy
+import json
+import os
+import statistics
+import subprocess
+import sys
+
+import torch
+
+from bench_runtime_scaling import av2_scene, make_scene
+from bench_support import interleaved_median_ms
+
+
+def child(args) -> None:
+    from pyg_gorela.models import GoRela
+    from pyg_gorela.performance import retain_freed_memory
+    if args.retain and not retain_freed_memory():
+        raise SystemExit("retain_freed_memory() needs glibc")
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    scenes = {"synthetic grid": make_scene(600, 60, 30, extent=200.0)}
+    av2 = av2_scene(30)
+    if av2 is not None:
+        scenes["real AV2 scenario"] = av2
+    faithful = GoRela(hidden_channels=128).eval()
+    model = GoRela(hidden_channels=128, decoder_reach=6.0).eval()
+    model.load_state_dict(faithful.state_dict())
+    low = copy.deepcopy(model).to(torch.bfloat16)
+    rows = []
+    with torch.no_grad():
+        for name, scene in scenes.items():
+            emb = model.encode_map(scene)
+            low_emb = low.encode_map(scene)
+            rows += [
+                (name, "faithful decoder", lambda s=scene: faithful(s)),
+                (name, "decoder_reach=6", lambda s=scene: model(s)),
+                (name, "decoder_reach=6 + cached map embedding",
+                 lambda s=scene, e=emb: model(s, map_embedding=e)),
+                (name, "decoder_reach=6, bfloat16 + cached map embedding",
+                 lambda s=scene, e=low_emb: low(s, map_embedding=e)),
+            ]
+        ms = interleaved_median_ms([r[2] for r in rows], 2, args.repeats)
+    print(json.dumps([[r[0], r[1], t] for r, t in zip(rows, ms)]))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--pairs", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=9)
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--retain", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        return child(args)
+    cmd = [sys.executable, os.path.abspath(__file__), "--child", "--threads",
+           str(args.threads), "--repeats", str(args.repeats)]
+    results = {False: [], True: []}
+    for _ in range(args.pairs):
+        for retain in (False, True):
+            out = subprocess.run(cmd + (["--retain"] if retain else []),
+                                 check=True, capture_output=True, text=True)
+            results[retain].append(json.loads(out.stdout.splitlines()[-1]))
+    print(f"{args.pairs} child processes of each kind, alternated; "
+          f"{args.threads} threads, median of {args.repeats} per child")
+    print("| scene | model | ms, default | ms, retain_freed_memory() | "
+          "ratio |")
+    print("|---|---|---:|---:|---:|")
+    for i, (scene, label, _) in enumerate(results[False][0]):
+        default = statistics.median(r[i][2] for r in results[False])
+        retained = statistics.median(r[i][2] for r in results[True])
+        print(f"| {scene} | {label} | {default:.1f} | {retained:.1f} | "
+              f"{retained / default:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()
