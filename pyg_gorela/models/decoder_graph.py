@@ -1,6 +1,6 @@
 """GoRela's decoder graph: one connected component per predicted agent."""
 from dataclasses import dataclass
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -83,28 +83,68 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
         kept = keep.nonzero().view(-1)
         lane, owner = lane.index_select(0, kept), owner.index_select(0, kept)
 
-    scene_of_lane = torch.repeat_interleave(
-        torch.arange(num_lanes.numel(), device=device), num_lanes)
+    # full copy index of lane node n of agent p's scene: shift[p] + n
+    shift = copy_start - lane_ptr.index_select(0, agent_scene)
     edge_index_dict, edge_id_dict = {}, {}
     for edge_type, edge_index in lane_edge_index_dict.items():
-        edge_scene = scene_of_lane.index_select(0, edge_index[0])
-        edge_counts = torch.bincount(edge_scene, minlength=num_lanes.numel())
-        edge_ptr = torch.cumsum(edge_counts, 0) - edge_counts
-        per_agent = edge_counts[agent_scene]
-        edge_id = _segments(edge_ptr[agent_scene], per_agent)
-        edge_owner = torch.repeat_interleave(
-            torch.arange(agent_scene.numel(), device=device), per_agent)
-        shift = (copy_start - lane_ptr.index_select(0, agent_scene)) \
-            .index_select(0, edge_owner)
-        copied = edge_index.index_select(1, edge_id) + shift
-        if keep is not None:
-            copied = new_id.index_select(0, copied.view(-1)).view(2, -1)
-            valid = ((copied[0] >= 0) & (copied[1] >= 0)).nonzero().view(-1)
-            copied = copied.index_select(1, valid)
-            edge_id = edge_id.index_select(0, valid)
+        if keep is None:
+            copied, edge_id = _full_copy_edges(edge_index, lane_ptr,
+                                               agent_scene, shift)
+        else:
+            copied, edge_id = _kept_copy_edges(edge_index, int(lane_ptr[-1]),
+                                               lane, owner, shift, new_id)
         edge_index_dict[edge_type] = copied
         edge_id_dict[edge_type] = edge_id
     nodes = torch.arange(lane.numel(), device=device)
     edge_index_dict[("agent", "to_lane", "lane")] = torch.stack([owner, nodes])
     edge_index_dict[("lane", "to_agent", "agent")] = torch.stack([nodes, owner])
     return DecoderGraph(lane, owner, edge_index_dict, edge_id_dict)
+
+
+def _kept_copy_edges(edge_index: Tensor, num_lanes: int, lane: Tensor,
+                     owner: Tensor, shift: Tensor,
+                     new_id: Tensor) -> Tuple[Tensor, Tensor]:
+    r"""One relation's edges between kept copies, ``([2, E'], [E'])`` (copy
+    indices, scene edge ids), ordered by agent then scene edge like the full
+    copies filtered. ``shift[p]`` maps a lane node of agent ``p``'s scene to
+    its full copy index, ``new_id`` full copies to kept ones (``-1``)."""
+    src, dst = edge_index[0], edge_index[1]
+    # CSR by source node, scene edge order within a node
+    by_src = torch.sort(src, stable=True).indices
+    degree = torch.bincount(src, minlength=num_lanes)
+    start = torch.cumsum(degree, 0) - degree
+    count = degree.index_select(0, lane)
+    copy = torch.repeat_interleave(
+        torch.arange(lane.numel(), device=lane.device), count)
+    edge_id = by_src.index_select(0, _segments(start.index_select(0, lane),
+                                               count))
+    copy_owner = owner.index_select(0, copy)
+    target = new_id.index_select(
+        0, dst.index_select(0, edge_id) + shift.index_select(0, copy_owner))
+    valid = (target >= 0).nonzero().view(-1)
+    copy, target = copy.index_select(0, valid), target.index_select(0, valid)
+    edge_id = edge_id.index_select(0, valid)
+    order = torch.argsort(copy_owner.index_select(0, valid) * src.numel() +
+                          edge_id)
+    return (torch.stack([copy.index_select(0, order),
+                         target.index_select(0, order)]),
+            edge_id.index_select(0, order))
+
+
+def _full_copy_edges(edge_index: Tensor, lane_ptr: Tensor,
+                     agent_scene: Tensor,
+                     shift: Tensor) -> Tuple[Tensor, Tensor]:
+    r"""One relation's edges in every agent's full copy of its scene,
+    ``([2, E'], [E'])``, ordered by agent then scene edge."""
+    num_lanes = lane_ptr[1:] - lane_ptr[:-1]
+    scene_of_lane = torch.repeat_interleave(
+        torch.arange(num_lanes.numel(), device=lane_ptr.device), num_lanes)
+    edge_scene = scene_of_lane.index_select(0, edge_index[0])
+    edge_counts = torch.bincount(edge_scene, minlength=num_lanes.numel())
+    edge_ptr = torch.cumsum(edge_counts, 0) - edge_counts
+    per_agent = edge_counts[agent_scene]
+    edge_id = _segments(edge_ptr[agent_scene], per_agent)
+    edge_owner = torch.repeat_interleave(
+        torch.arange(agent_scene.numel(), device=lane_ptr.device), per_agent)
+    return (edge_index.index_select(1, edge_id) +
+            shift.index_select(0, edge_owner)), edge_id
