@@ -69,3 +69,17 @@ def test_autocast_forward(scene):
     with torch.autocast("cpu", dtype=torch.bfloat16), torch.no_grad():
         out = model(scene)
     _check_forecast(out, int(scene["agent"].predict.sum()))
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_loss_under_autocast(name, scene):
+    # what Lightning's precision="bf16-mixed" runs
+    torch.manual_seed(0)
+    model = GoRela.variant(name, **SMALL)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        losses = model.loss(scene)
+    assert losses["total"].dtype == torch.float32
+    assert torch.isfinite(losses["total"])
+    losses["total"].backward()
+    assert all(p.grad is None or torch.isfinite(p.grad).all()
+               for p in model.parameters())
