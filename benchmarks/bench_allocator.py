@@ -20,7 +20,7 @@ import sys
 
 import torch
 
-from bench_runtime_scaling import av2_scene, make_scene
+from bench_runtime_scaling import latency_scenes
 from bench_support import interleaved_median_ms
 
 
@@ -31,10 +31,7 @@ def child(args) -> None:
         raise SystemExit("retain_freed_memory() needs glibc")
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    scenes = {"synthetic grid": make_scene(600, 60, 30, extent=200.0)}
-    av2 = av2_scene(30)
-    if av2 is not None:
-        scenes["real AV2 scenario"] = av2
+    scenes = latency_scenes()
     faithful = GoRela(hidden_channels=128).eval()
     model = GoRela(hidden_channels=128, decoder_reach=6.0).eval()
     model.load_state_dict(faithful.state_dict())

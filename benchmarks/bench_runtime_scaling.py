@@ -162,10 +162,7 @@ def main():
         print_table("Encoder runtime vs lane nodes (40 agents)", "lane nodes",
                     [(s["lane"].num_nodes, *r) for s, r in zip(scenes, rows)])
 
-    scenes = {"synthetic grid": make_scene(600, 60, 30, extent=200.0)}
-    av2 = av2_scene(30)
-    if av2 is not None:
-        scenes["real AV2 scenario"] = av2
+    scenes = latency_scenes()
     print("\nFull-model inference (AV2-sized scenes, 30 predicted agents)")
     print("| scene | lane nodes | agents | decoder | map copies | ms |")
     print("|---|---:|---:|---|---:|---:|")
@@ -206,6 +203,18 @@ def main():
         print(f"| {name} | {scene['lane'].num_nodes} | "
               f"{scene['agent'].num_nodes} | {label} | {copies} | {t:.1f} |")
 
+
+def latency_scenes():
+    """The AV2-sized scenes of the full-model latency rows: the synthetic grid
+    and, when present, the real AV2 scenario (30 predicted agents each at
+    most)."""
+    scenes = {"synthetic grid": make_scene(600, 60, 30, extent=200.0)}
+    av2 = av2_scene(30)
+    if av2 is not None:
+        scenes["real AV2 scenario"] = av2
+    return scenes
+
+
 def av2_scene(num_predicted: int):
     """The real AV2 scenario (``PYG_GORELA_AV2_DIR``, default
     ``<repo>/../shared/data/av2``) with its first ``num_predicted`` agents
@@ -219,6 +228,7 @@ def av2_scene(num_predicted: int):
     predict[:num_predicted] = True
     scene["agent"].predict = predict
     return scene
+
 
 if __name__ == "__main__":
     main()

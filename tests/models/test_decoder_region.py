@@ -1,20 +1,12 @@
 import pytest
 import torch
 
-from pyg_gorela.data import build_lane_graph, build_scene_graph
-from pyg_gorela.data.synthetic import crossing_map, crossing_tracks
 from pyg_gorela.models import GoRela, GoRelaConfig, decoder_copy_mask
 from pyg_gorela.models.decoder_region import current_speed
 from pyg_gorela.testing import se2_invariance_error
 
 SMALL = dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
              num_scene_layers=2, num_decoder_layers=2)
-
-
-@pytest.fixture(scope="module")
-def scene():
-    return build_scene_graph(build_lane_graph(crossing_map(), spacing=3.0),
-                             crossing_tracks(num_history=20, num_future=30))
 
 
 def two_lanes():

@@ -2,8 +2,8 @@ import pytest
 import torch
 from torch_geometric.data import Batch
 
-from pyg_gorela.data import build_lane_graph, build_scene_graph
-from pyg_gorela.data.synthetic import crossing_map, crossing_tracks
+from pyg_gorela.data import build_scene_graph
+from pyg_gorela.data.synthetic import crossing_tracks
 from pyg_gorela.models import GoRela, GoRelaConfig
 from pyg_gorela.models.decoder_graph import build_decoder_graph
 from pyg_gorela.models.gorela import LANE_EDGE_TYPES, VARIANTS
@@ -11,17 +11,6 @@ from pyg_gorela.testing import assert_se2_invariant, se2_invariance_error
 
 SMALL = dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
              num_scene_layers=2, num_decoder_layers=2)
-
-
-@pytest.fixture(scope="module")
-def lane_graph():
-    return build_lane_graph(crossing_map(), spacing=3.0)
-
-
-@pytest.fixture(scope="module")
-def scene(lane_graph):
-    return build_scene_graph(lane_graph,
-                             crossing_tracks(num_history=20, num_future=30))
 
 
 @pytest.fixture(scope="module")

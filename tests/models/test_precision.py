@@ -5,20 +5,11 @@ import copy
 import pytest
 import torch
 
-from pyg_gorela.data import build_lane_graph, build_scene_graph
-from pyg_gorela.data.synthetic import crossing_map, crossing_tracks
 from pyg_gorela.models import GoRela
 from pyg_gorela.models.gorela import VARIANTS
 
 SMALL = dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
              num_scene_layers=2, num_decoder_layers=2)
-
-
-@pytest.fixture(scope="module")
-def scene():
-    lane_graph = build_lane_graph(crossing_map(), spacing=3.0)
-    return build_scene_graph(lane_graph,
-                             crossing_tracks(num_history=20, num_future=30))
 
 
 def _check_forecast(out, num_pred):

@@ -1,0 +1,16 @@
+"""The small synthetic crossing scene the model tests share."""
+import pytest
+
+from pyg_gorela.data import build_lane_graph, build_scene_graph
+from pyg_gorela.data.synthetic import crossing_map, crossing_tracks
+
+
+@pytest.fixture(scope="module")
+def lane_graph():
+    return build_lane_graph(crossing_map(), spacing=3.0)
+
+
+@pytest.fixture(scope="module")
+def scene(lane_graph):
+    return build_scene_graph(lane_graph,
+                             crossing_tracks(num_history=20, num_future=30))
