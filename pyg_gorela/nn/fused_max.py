@@ -3,6 +3,7 @@ node whose backward touches O(nodes), not O(edges), where it can."""
 from typing import List, NamedTuple, Optional, Tuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from pyg_gorela.nn.scatter_max import max_with_argmax, scatter_max
@@ -12,21 +13,28 @@ class RelationMessages(NamedTuple):
     r"""The messages of one relation:
     ``source[src] + edge`` (``edge`` given per edge) or
     ``source[src] + edge[edge_index]`` (``edge`` shared by several edges)
-    or ``source[src]`` (no edge term).
+    or ``source[src]`` (no edge term). With ``source_weight`` the source
+    term is ``source[src] @ source_weight.T`` instead.
 
     Attributes:
-        source (Tensor): ``[N_src, C]`` projected source nodes.
+        source (Tensor): ``[N_src, C]`` projected source nodes, or
+            ``[N_src, F]`` unprojected ones with ``source_weight``.
         src (Tensor): ``[E]`` source node of each edge.
         dst (Tensor): ``[E]`` destination node of each edge.
         edge (Tensor, optional): ``[E, C]``, or ``[U, C]`` with
             ``edge_index``.
         edge_index (Tensor, optional): ``[E]`` row of ``edge`` per edge.
+        source_weight (Tensor, optional): ``[C, F]``: project the sending
+            rows on the fly, for relations with fewer edges than source
+            rows. Without autograd the product is accumulated straight into
+            the message buffer (no ``[E, C]`` intermediate).
     """
     source: Tensor
     src: Tensor
     dst: Tensor
     edge: Optional[Tensor] = None
     edge_index: Optional[Tensor] = None
+    source_weight: Optional[Tensor] = None
 
 
 def _grad_of_gathered(grad_out: Tensor, argmax: Tensor, rows: Tensor,
@@ -39,22 +47,38 @@ def _grad_of_gathered(grad_out: Tensor, argmax: Tensor, rows: Tensor,
     return grad.scatter_add_(0, row, grad_out)[:-1]
 
 
-def _messages(plan: list, tables) -> Tuple[Tensor, Tensor]:
+def _messages(plan: list, tables, weights=None) -> Tuple[Tensor, Tensor]:
     """All messages written once into one ``[E, C]`` buffer, and their
-    destinations."""
-    channels = tables[0].size(1)
+    destinations. ``weights[r]`` (inference only) is relation ``r``'s
+    ``source_weight``."""
+    weights = weights or [None] * len(plan)
+    channels = (tables[plan[0][2]].size(1) if weights[0] is None else
+                weights[0].size(0))
     total = sum(p[0] for p in plan)
     msgs = tables[0].new_empty(total, channels)
     dst = torch.cat([p[5] for p in plan])
     offset = 0
-    for num, src, source_id, edge_id, edge_index, _ in plan:
+    for r, (num, src, source_id, edge_id, edge_index, _) in enumerate(plan):
         view = msgs[offset:offset + num]
+        offset += num
+        edge = tables[edge_id] if edge_id is not None else None
+        weight = weights[r]
+        if weight is not None:
+            # The source product lands in the buffer by the GEMM itself.
+            rows = tables[source_id].index_select(0, src)
+            if edge is None:
+                torch.mm(rows, weight.t(), out=view)
+                continue
+            if edge_index is None:
+                view.copy_(edge)
+            else:
+                torch.index_select(edge, 0, edge_index, out=view)
+            view.addmm_(rows, weight.t())
+            continue
         torch.index_select(tables[source_id], 0, src, out=view)
-        if edge_id is not None:
-            edge = tables[edge_id]
+        if edge is not None:
             view.add_(edge if edge_index is None else edge.index_select(
                 0, edge_index))
-        offset += num
     return msgs, dst
 
 
@@ -141,15 +165,29 @@ def fused_message_max(relations: List[RelationMessages],
             tables.append(t)
         return ids[key]
 
+    weights = [rel.source_weight for rel in relations]
+    grad = torch.is_grad_enabled() and any(
+        t is not None and t.requires_grad for rel in relations
+        for t in (rel.source, rel.edge, rel.source_weight))
+    if grad and any(w is not None for w in weights):
+        # Under autograd the on-the-fly projections become ordinary tables.
+        relations = [rel if rel.source_weight is None else rel._replace(
+            source=F.linear(rel.source.index_select(0, rel.src),
+                            rel.source_weight),
+            src=torch.arange(rel.src.numel(), device=rel.src.device),
+            source_weight=None) for rel in relations]
+        weights = [None] * len(relations)
     plan = []
     for rel in relations:
         edge_id = table_id(rel.edge) if rel.edge is not None else None
         plan.append((rel.src.numel(), rel.src, table_id(rel.source), edge_id,
                      rel.edge_index, rel.dst))
+    channels = next((w.size(0) for w in weights if w is not None),
+                    tables[0].size(1))
     if sum(p[0] for p in plan) == 0:  # no message at all: the max is 0
-        return tables[0].new_zeros(dim_size, tables[0].size(1))
-    if not (torch.is_grad_enabled() and any(t.requires_grad for t in tables)):
+        return tables[0].new_zeros(dim_size, channels)
+    if not grad:
         # Inference: no winners to remember for a backward.
-        msgs, dst = _messages(plan, tables)
+        msgs, dst = _messages(plan, tables, weights)
         return scatter_max(msgs, dst, dim_size)
     return _FusedMax.apply(dim_size, plan, *tables)

@@ -401,6 +401,19 @@ class HeteroHMP(Module):
         src = edge_index[0]
         if src_index is not None:
             src = src_index.index_select(0, src)
+        key = _key(edge_type)
+        if (not torch.is_grad_enabled() and src.numel() < x_src.size(0)
+                and self.edge_dim[edge_type] is not None
+                and not torch.is_autocast_enabled(x_src.device.type)):
+            # Inference on a relation with fewer edges than source rows: the
+            # bias rides in the edge term and the sending rows are multiplied
+            # straight into the message buffer (under autocast F.linear
+            # picks the precision instead).
+            lin_edge = self.lin_edge[key]
+            return RelationMessages(
+                x_src, src, edge_index[1],
+                F.linear(edge_attr, lin_edge.weight, lin_edge.bias),
+                edge_attr_index, self.lin_src[key].weight)
         source, src, edge = self._projections(edge_type, x_src, src,
                                               edge_attr)
         return RelationMessages(source, src, edge_index[1], edge,

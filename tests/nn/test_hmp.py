@@ -329,6 +329,62 @@ def test_fused_message_max_matches_concatenated_scatter_and_gradcheck():
         assert torch.allclose(g, e)
 
 
+def test_fused_message_max_projects_sending_rows_on_the_fly():
+    # source_weight: the sending rows are projected inside the message
+    # buffer (inference) or as an ordinary table (autograd); both equal the
+    # materialised messages.
+    from pyg_gorela.nn.fused_max import RelationMessages, fused_message_max
+    torch.manual_seed(0)
+    kw = dict(dtype=torch.float64, requires_grad=True)
+    rows, weight = torch.randn(6, 4, **kw), torch.randn(3, 4, **kw)
+    edge, shared = torch.randn(5, 3, **kw), torch.randn(2, 3, **kw)
+    src_b = torch.randn(4, 3, **kw)
+    ei_a, ei_b = get_random_edge_index(6, 7, 5), get_random_edge_index(6, 7, 4)
+    ei_c = get_random_edge_index(4, 7, 6)
+    share = torch.tensor([1, 0, 1, 1])
+
+    def fused(rows, weight, edge, shared, src_b):
+        return fused_message_max([
+            RelationMessages(rows, ei_a[0], ei_a[1], edge,
+                             source_weight=weight),
+            RelationMessages(rows, ei_b[0], ei_b[1], shared, share, weight),
+            RelationMessages(src_b, ei_c[0], ei_c[1]),
+            RelationMessages(rows, ei_c[0], ei_c[1], source_weight=weight),
+        ], 8)
+
+    def reference(rows, weight, edge, shared, src_b):
+        proj = rows @ weight.t()
+        msgs = torch.cat([proj[ei_a[0]] + edge, proj[ei_b[0]] + shared[share],
+                          src_b[ei_c[0]], proj[ei_c[0]]])
+        dst = torch.cat([ei_a[1], ei_b[1], ei_c[1], ei_c[1]])
+        return scatter(msgs, dst, 0, 8, reduce="max")
+
+    inputs = (rows, weight, edge, shared, src_b)
+    expected = reference(*inputs)
+    with torch.no_grad():
+        torch.testing.assert_close(fused(*inputs), expected, atol=1e-12,
+                                   rtol=0)
+    torch.testing.assert_close(fused(*inputs), expected, atol=1e-12, rtol=0)
+    assert torch.autograd.gradcheck(fused, inputs)
+
+
+def test_inference_forward_equals_the_autograd_forward():
+    # Without autograd, relations with fewer edges than source rows project
+    # only their sending rows, straight into the message buffer.
+    torch.manual_seed(0)
+    data = make_scene(torch.float64)
+    layer = HeteroHMP({"lane": 8, "agent": 6}, 7, EDGE_TYPES,
+                      edge_dim=4).double()
+    for edge_type in EDGE_TYPES[:2]:  # fewer edges than source rows
+        data[edge_type].edge_index = data[edge_type].edge_index[:, :4]
+        data[edge_type].edge_attr = data[edge_type].edge_attr[:4]
+    with torch.no_grad():
+        fast = layer(data.x_dict, data.edge_index_dict, data.edge_attr_dict)
+    slow = layer(data.x_dict, data.edge_index_dict, data.edge_attr_dict)
+    for t in slow:
+        torch.testing.assert_close(fast[t], slow[t], atol=1e-12, rtol=0)
+
+
 def test_update_folds_the_destination_projection_exactly():
     # The fused layer folds W_d into W_f when nodes outnumber the input
     # width; both branches are the paper's update.
