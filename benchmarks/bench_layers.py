@@ -14,7 +14,7 @@ from torch_geometric.nn import GATv2Conv, HEATConv, HeteroConv
 
 from pyg_gorela.nn import HeteroHMP
 
-from bench_support import interleaved_median_ms
+from bench_support import gemm_gmacs, interleaved_median_ms
 
 # (relation, number of edges): 12,600 edges over 8 relations on 1,200 lane
 # and 60 agent nodes, roughly an AV2 scene at 3 m spacing.
@@ -105,7 +105,8 @@ def main():
     num_edges = sum(RELATIONS.values())
     print(f"graph: {sum(NUM_NODES.values())} nodes, {num_edges} edges, "
           f"{len(RELATIONS)} relations, hidden {c}, edge_dim {d}, "
-          f"{args.threads} threads, median of {args.repeats} interleaved runs")
+          f"{args.threads} threads, median of {args.repeats} interleaved runs; "
+          f"float32 GEMM speed {gemm_gmacs():.0f} GMAC/s")
     print(f"| layer | forward ms | forward+backward ms |")
     print(f"|---|---:|---:|")
     for name, (fwd, fwd_bwd) in rows.items():

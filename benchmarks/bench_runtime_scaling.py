@@ -35,7 +35,7 @@ from pyg_gorela.data import build_scene_graph
 from pyg_gorela.models import GoRela
 from pyg_gorela.testing import transform_scene
 
-from bench_support import av2_scenario_dirs, interleaved_median_ms
+from bench_support import av2_scenario_dirs, gemm_gmacs, interleaved_median_ms
 
 
 def make_scene(num_lane_nodes: int, num_agents: int, num_predicted: int,
@@ -149,7 +149,7 @@ def main():
     # The per-agent variant: the same encoders fed agent-centric inputs.
     per_agent_model = GoRela.variant("m4", hidden_channels=args.hidden).eval()
     print(f"GoRela hidden {args.hidden}, {args.threads} threads, median of "
-          f"{args.repeats}")
+          f"{args.repeats}; float32 GEMM speed {gemm_gmacs():.0f} GMAC/s")
     if not args.skip_scaling:
         scenes = [make_scene(250, n, n) for n in args.agents]
         rows = encoder_rows(shared_model, per_agent_model, scenes,
@@ -202,6 +202,8 @@ def main():
     for (name, scene, label, copies, _), t in zip(runs, ms):
         print(f"| {name} | {scene['lane'].num_nodes} | "
               f"{scene['agent'].num_nodes} | {label} | {copies} | {t:.1f} |")
+    print(f"float32 GEMM speed after the latency rows: {gemm_gmacs():.0f} "
+          f"GMAC/s")
 
 
 def latency_scenes():

@@ -1,5 +1,5 @@
 """What the benchmark scripts share (imported as ``bench_support``: the scripts run from this folder):
-an interleaved timer and where the real Argoverse 2 data is."""
+an interleaved timer, a probe of the machine's speed, and where the real Argoverse 2 data is."""
 import os
 import os.path as osp
 import statistics
@@ -20,6 +20,16 @@ def interleaved_median_ms(fns: Sequence[Callable[[], object]], warmup: int, repe
             fn()
             bucket.append(time.perf_counter() - start)
     return [1e3 * statistics.median(bucket) for bucket in times]
+
+
+def gemm_gmacs(repeats: int = 50) -> float:
+    """This machine's float32 matrix-multiply speed right now, in GMAC/s (median of a 3386 x 128 x 384 product,
+    the size of a GRU gate GEMM of GoRela's decoder), printed next to timings so that runs taken while the
+    virtual machine is slow can be told apart."""
+    import torch
+    a, b = torch.randn(3386, 128), torch.randn(128, 384)
+    (ms, ) = interleaved_median_ms([lambda: torch.mm(a, b)], 5, repeats)
+    return 3386 * 128 * 384 / ms / 1e6
 
 
 def av2_scenario_dirs() -> List[str]:
