@@ -125,6 +125,8 @@ def evaluate_main(argv: Optional[List[str]] = None):
     p.add_argument("--no-baseline", action="store_true")
     p.add_argument("--bf16", action="store_true", help="run the model's weights in bfloat16 (geometry and "
                    "outputs stay float32): faster inference on CPUs with AVX512-BF16 or AMX")
+    p.add_argument("--invariance", action="store_true", help="also report how far each agent's forecast moves "
+                   "when every scene is rotated by 2 rad and shifted by (3, -7) km (modes matched as a set)")
     args = p.parse_args(argv)
     import torch
 
@@ -133,7 +135,7 @@ def evaluate_main(argv: Optional[List[str]] = None):
                                       processed_root=args.processed_root, split_folder=args.split_folder,
                                       num_scenes=args.num_scenes, batch_size=args.batch_size,
                                       baseline=not args.no_baseline,
-                                      dtype=torch.bfloat16 if args.bf16 else None)
+                                      dtype=torch.bfloat16 if args.bf16 else None, invariance=args.invariance)
     print(table)
     if args.json:
         with open(args.json, "w") as f:

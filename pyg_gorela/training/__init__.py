@@ -3,11 +3,12 @@ r"""Training and evaluation with PyTorch Lightning (the ``train`` extra: ``pip i
 - :class:`ForecastingModule`: a LightningModule around any GoRela variant (Adam + StepLR, scale augmentation,
   AV2 metrics reduced exactly over processes).
 - :class:`ForecastingDataModule`: HighwaySim (generated on first use) or Argoverse 2, DDP-sharded.
-- :func:`evaluate`, :func:`metrics_table`: evaluation without Lightning.
+- :func:`evaluate`, :func:`metrics_table`: evaluation without Lightning; :func:`invariance_summary`: how far
+  forecasts move under a rigid motion of the map frame.
 - :func:`train`, :class:`TrainConfig`: the main job (``gorela train``).
 """
-from pyg_gorela.training.evaluation import (HIGHWAY_TABLE_COLUMNS, TABLE_COLUMNS, evaluate, metrics_table,
-                                            update_metrics)
+from pyg_gorela.training.evaluation import (HIGHWAY_TABLE_COLUMNS, INVARIANCE_TRANSFORM, TABLE_COLUMNS, evaluate,
+                                            invariance_summary, invariance_table, metrics_table, update_metrics)
 
 try:
     import lightning  # noqa: F401
@@ -23,5 +24,5 @@ else:
     from pyg_gorela.training.run import FULL, SMALL, SMOKE, TrainConfig, TrainResult, make_trainer, train
 
 __all__ = ["ForecastingModule", "ForecastingDataModule", "build_model", "MODEL_NAMES", "evaluate",
-           "update_metrics", "metrics_table", "TABLE_COLUMNS", "HIGHWAY_TABLE_COLUMNS", "TrainConfig",
+           "update_metrics", "metrics_table", "invariance_summary", "invariance_table", "INVARIANCE_TRANSFORM", "TABLE_COLUMNS", "HIGHWAY_TABLE_COLUMNS", "TrainConfig",
            "TrainResult", "SMALL", "FULL", "SMOKE", "train", "make_trainer"]

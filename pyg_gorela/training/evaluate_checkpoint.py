@@ -6,7 +6,8 @@ from typing import Any, Dict, Optional, Tuple
 import torch
 
 from pyg_gorela.training.datamodule import ForecastingDataModule
-from pyg_gorela.training.evaluation import HIGHWAY_TABLE_COLUMNS, TABLE_COLUMNS, evaluate, metrics_table
+from pyg_gorela.training.evaluation import (HIGHWAY_TABLE_COLUMNS, INVARIANCE_TRANSFORM, TABLE_COLUMNS, evaluate,
+                                           invariance_summary, invariance_table, metrics_table)
 from pyg_gorela.training.module import ForecastingModule, build_model
 
 __all__ = ["load_checkpoint", "datamodule_from_checkpoint", "evaluate_checkpoint"]
@@ -30,12 +31,14 @@ def datamodule_from_checkpoint(path: str, **overrides: Any) -> ForecastingDataMo
 def evaluate_checkpoint(path: str, split: str = "val", dataset: Optional[str] = None, root: Optional[str] = None,
                         processed_root: Optional[str] = None, split_folder: Optional[str] = None,
                         num_scenes: Optional[int] = None, batch_size: int = 8, baseline: bool = True,
-                        transform=None, dtype: Optional[torch.dtype] = None
+                        transform=None, dtype: Optional[torch.dtype] = None, invariance: bool = False
                         ) -> Tuple[Dict[str, Dict[str, float]], str]:
     r"""Metrics of a checkpoint (and of constant velocity) on ``split``.
 
     ``dtype`` (e.g. :obj:`torch.bfloat16`) casts the model's weights; the scenes, the geometry and the
-    forecasts stay float32 (see docs/model.md, "Faster CPU inference").
+    forecasts stay float32 (see docs/model.md, "Faster CPU inference"). ``invariance`` adds, per model, the
+    :func:`~pyg_gorela.training.evaluation.invariance_summary` of the split (its keys join the model's row)
+    and a second table.
 
     Returns ``(rows, table)``: ``rows[model_name] = metrics`` and the Markdown table."""
     module = load_checkpoint(path)
@@ -60,4 +63,15 @@ def evaluate_checkpoint(path: str, split: str = "val", dataset: Optional[str] = 
         cv = build_model("constant_velocity", dm.num_future_steps, dm.future_dt, dm.history_dt)
         rows["constant_velocity"] = evaluate(cv, loader, along_cross_track=act)
     table = metrics_table(rows, HIGHWAY_TABLE_COLUMNS if act else TABLE_COLUMNS)
+    if invariance:
+        angle, shift = INVARIANCE_TRANSFORM
+        models = {module.hparams.model: module.model}
+        if baseline:
+            models["constant_velocity"] = cv
+        found = {name: invariance_summary(m, loader) for name, m in models.items()}
+        for name, summary in found.items():
+            rows[name].update(summary)
+        table += (f"\n\nViewpoint invariance: how far each agent's forecast moves (modes matched as a set) when "
+                  f"every scene is rotated by {angle:g} rad and shifted by ({shift[0] / 1000:g}, "
+                  f"{shift[1] / 1000:g}) km\n\n" + invariance_table(found))
     return rows, table

@@ -93,6 +93,17 @@ def test_cli_train_and_evaluate(root, tmp_path, capsys):
     low = cli.evaluate_main([ckpt, "--bf16", "--no-baseline"])
     assert low["gorela"]["num_agents"] == rows["gorela"]["num_agents"]
     assert low["gorela"]["minADE_6"] == pytest.approx(rows["gorela"]["minADE_6"], rel=0.05)
+    # viewpoint invariance of the checkpoint: float32 forecasts move by rounding only
+    moved = cli.evaluate_main([ckpt, "--invariance"])
+    printed = capsys.readouterr().out
+    assert "Viewpoint invariance" in printed and "| constant_velocity |" in printed
+    for name in ("gorela", "constant_velocity"):
+        summary = moved[name]
+        # every predicted agent, also those the metrics do not score
+        assert summary["se2_agents"] >= rows["gorela"]["num_agents"] > 0
+        assert summary["se2_median_m"] < 1e-3 and 0.0 <= summary["se2_over_1m"] <= 1.0
+        assert summary["se2_max_m"] >= summary["se2_median_m"]
+    assert moved["gorela"]["minADE_6"] == rows["gorela"]["minADE_6"]
     assert cli.main(["nonsense"]) == 2
 
 
