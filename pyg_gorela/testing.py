@@ -122,6 +122,7 @@ def se2_invariance_distances(
     angle: float,
     translation: Sequence[float] = (0.0, 0.0),
     match_modes: bool = True,
+    reference: Optional[Forecast] = None,
 ) -> Tensor:
     r"""``[P]`` per predicted agent, how far a model's forecast moves when
     the scene is seen after the rigid motion ``(angle, translation)`` of the
@@ -138,9 +139,11 @@ def se2_invariance_distances(
             (default: :obj:`(0, 0)`)
         match_modes (bool, optional): See :func:`mode_set_distance`.
             (default: :obj:`True`)
+        reference (Forecast, optional): ``model(data)`` if already computed.
     """
     with torch.no_grad():
-        reference = model(data)
+        if reference is None:
+            reference = model(data)
         moved = transform_scene(data, angle, translation)
         forecast = model(moved)
     city = _city_trajectories(forecast, moved)
@@ -187,10 +190,13 @@ def se2_invariance_error(
             angle = float(torch.rand(1, generator=gen)) * 2 * math.pi
             t = (torch.rand(2, generator=gen, dtype=torch.float64) - 0.5) * 2
             transforms.append((angle, (t * scale).tolist()))
+    with torch.no_grad():
+        reference = model(data)
     errors = [torch.zeros(1, dtype=torch.float64)]
     for angle, translation in transforms:
         errors.append(se2_invariance_distances(model, data, angle,
-                                               translation, match_modes))
+                                               translation, match_modes,
+                                               reference))
     # torch's max propagates NaN (Python's max would drop it)
     return float(torch.cat(errors).max())
 
