@@ -35,7 +35,7 @@ from pyg_gorela.data import build_scene_graph
 from pyg_gorela.models import GoRela
 from pyg_gorela.testing import transform_scene
 
-from bench_support import av2_scenario_dirs, gemm_gmacs, interleaved_median_ms
+from bench_support import av2_scenario_dirs, gemm_gmacs, gemm_macs, interleaved_median_ms
 
 
 def make_scene(num_lane_nodes: int, num_agents: int, num_predicted: int,
@@ -164,8 +164,9 @@ def main():
 
     scenes = latency_scenes()
     print("\nFull-model inference (AV2-sized scenes, 30 predicted agents)")
-    print("| scene | lane nodes | agents | decoder | map copies | ms |")
-    print("|---|---:|---:|---|---:|---:|")
+    print("| scene | lane nodes | agents | decoder | map copies | GEMM GMAC "
+          "| ms |")
+    print("|---|---:|---:|---|---:|---:|---:|")
     decoders = (("faithful (full map copy per agent)", {}),
                 (f"decoder_radius={args.decoder_radius:g}",
                  dict(decoder_radius=args.decoder_radius)),
@@ -199,9 +200,11 @@ def main():
     with torch.no_grad():
         ms = interleaved_median_ms([r[-1] for r in runs], args.warmup,
                                    args.repeats)
-    for (name, scene, label, copies, _), t in zip(runs, ms):
+        gmacs = [gemm_macs(r[-1]) / 1e9 for r in runs]
+    for (name, scene, label, copies, _), t, g in zip(runs, ms, gmacs):
         print(f"| {name} | {scene['lane'].num_nodes} | "
-              f"{scene['agent'].num_nodes} | {label} | {copies} | {t:.1f} |")
+              f"{scene['agent'].num_nodes} | {label} | {copies} | {g:.2f} | "
+              f"{t:.1f} |")
     print(f"float32 GEMM speed after the latency rows: {gemm_gmacs():.0f} "
           f"GMAC/s")
 

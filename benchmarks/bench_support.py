@@ -32,6 +32,38 @@ def gemm_gmacs(repeats: int = 50) -> float:
     return 3386 * 128 * 384 / ms / 1e6
 
 
+def gemm_macs(fn: Callable[[], object]) -> int:
+    """Multiply-accumulates of the matrix products (``mm``, ``addmm``, ``addmm_``, ``bmm``) and oneDNN
+    convolutions that one call of ``fn`` runs, counted from ``torch.profiler`` input shapes: the work no
+    implementation of the same model can skip, whatever the machine."""
+    from torch.profiler import profile
+    with profile(record_shapes=True) as prof:
+        fn()
+    total = 0
+    for event in prof.events():
+        shapes, name = event.input_shapes, event.name
+        if name == "aten::mm":
+            (m, k), (_, n) = shapes[0], shapes[1]
+            total += m * k * n
+        elif name in ("aten::addmm", "aten::addmm_"):
+            (m, k), (_, n) = shapes[1], shapes[2]
+            total += m * k * n
+        elif name == "aten::bmm":
+            (b, m, k), (_, _, n) = shapes[0], shapes[1]
+            total += b * m * k * n
+        elif name == "aten::mkldnn_convolution":
+            x, w = shapes[0], shapes[1]
+            positions = 1
+            for size in x[2:]:
+                positions *= size
+            kernel = 1
+            for size in w[2:]:
+                kernel *= size
+            # input positions: an upper bound for strided convolutions
+            total += x[0] * w[0] * w[1] * kernel * positions
+    return total
+
+
 def av2_scenario_dirs() -> List[str]:
     """The real AV2 scenario folders under ``$PYG_GORELA_AV2_DIR`` (default ``<repo>/../shared/data/av2``), sorted;
     empty when the folder is not there."""
