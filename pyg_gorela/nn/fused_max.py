@@ -47,13 +47,12 @@ def _grad_of_gathered(grad_out: Tensor, argmax: Tensor, rows: Tensor,
     return grad.scatter_add_(0, row, grad_out)[:-1]
 
 
-def _messages(plan: list, tables, weights=None) -> Tuple[Tensor, Tensor]:
-    """All messages written once into one ``[E, C]`` buffer, and their
-    destinations. ``weights[r]`` (inference only) is relation ``r``'s
+def _messages(plan: list, tables, channels: int,
+              weights=None) -> Tuple[Tensor, Tensor]:
+    """All messages written once into one ``[E, channels]`` buffer, and
+    their destinations. ``weights[r]`` (inference only) is relation ``r``'s
     ``source_weight``."""
     weights = weights or [None] * len(plan)
-    channels = (tables[plan[0][2]].size(1) if weights[0] is None else
-                weights[0].size(0))
     total = sum(p[0] for p in plan)
     msgs = tables[0].new_empty(total, channels)
     dst = torch.cat([p[5] for p in plan])
@@ -87,7 +86,7 @@ class _FusedMax(torch.autograd.Function):
     def forward(ctx, dim_size: int, plan: list, *tables: Tensor) -> Tensor:
         # plan[r] = (num_edges, src, source_table, edge_table, edge_index,
         #            dst)
-        msgs, dst = _messages(plan, tables)
+        msgs, dst = _messages(plan, tables, tables[0].size(1))
         out, argmax = max_with_argmax(msgs, dst, dim_size)
         ctx.save_for_backward(argmax)
         ctx.plan, ctx.num_tables = plan, len(tables)
@@ -169,8 +168,10 @@ def fused_message_max(relations: List[RelationMessages],
     grad = torch.is_grad_enabled() and any(
         t is not None and t.requires_grad for rel in relations
         for t in (rel.source, rel.edge, rel.source_weight))
-    if grad and any(w is not None for w in weights):
-        # Under autograd the on-the-fly projections become ordinary tables.
+    autocast = torch.is_autocast_enabled(relations[0].source.device.type)
+    if (grad or autocast) and any(w is not None for w in weights):
+        # Under autograd the on-the-fly projections become ordinary tables;
+        # under autocast too, so that F.linear picks their precision.
         relations = [rel if rel.source_weight is None else rel._replace(
             source=F.linear(rel.source.index_select(0, rel.src),
                             rel.source_weight),
@@ -188,6 +189,6 @@ def fused_message_max(relations: List[RelationMessages],
         return tables[0].new_zeros(dim_size, channels)
     if not grad:
         # Inference: no winners to remember for a backward.
-        msgs, dst = _messages(plan, tables, weights)
+        msgs, dst = _messages(plan, tables, channels, weights)
         return scatter_max(msgs, dst, dim_size)
     return _FusedMax.apply(dim_size, plan, *tables)

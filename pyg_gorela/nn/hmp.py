@@ -403,12 +403,10 @@ class HeteroHMP(Module):
             src = src_index.index_select(0, src)
         key = _key(edge_type)
         if (not torch.is_grad_enabled() and src.numel() < x_src.size(0)
-                and self.edge_dim[edge_type] is not None
-                and not torch.is_autocast_enabled(x_src.device.type)):
+                and self.edge_dim[edge_type] is not None):
             # Inference on a relation with fewer edges than source rows: the
-            # bias rides in the edge term and the sending rows are multiplied
-            # straight into the message buffer (under autocast F.linear
-            # picks the precision instead).
+            # bias rides in the edge term and fused_message_max multiplies
+            # the sending rows straight into the message buffer.
             lin_edge = self.lin_edge[key]
             return RelationMessages(
                 x_src, src, edge_index[1],

@@ -24,5 +24,6 @@ else:
     from pyg_gorela.training.run import FULL, SMALL, SMOKE, TrainConfig, TrainResult, make_trainer, train
 
 __all__ = ["ForecastingModule", "ForecastingDataModule", "build_model", "MODEL_NAMES", "evaluate",
-           "update_metrics", "metrics_table", "invariance_summary", "invariance_table", "INVARIANCE_TRANSFORM", "TABLE_COLUMNS", "HIGHWAY_TABLE_COLUMNS", "TrainConfig",
+           "update_metrics", "metrics_table", "invariance_summary", "invariance_table", "INVARIANCE_TRANSFORM",
+           "TABLE_COLUMNS", "HIGHWAY_TABLE_COLUMNS", "TrainConfig",
            "TrainResult", "SMALL", "FULL", "SMOKE", "train", "make_trainer"]

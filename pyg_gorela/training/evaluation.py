@@ -10,6 +10,7 @@ from torch_geometric.data import HeteroData
 
 from pyg_gorela.metrics import ForecastMetrics
 from pyg_gorela.models.forecast import Forecast
+from pyg_gorela.testing import se2_invariance_distances
 
 __all__ = ["update_metrics", "evaluate", "invariance_summary", "invariance_table", "metrics_table", "TABLE_COLUMNS",
            "HIGHWAY_TABLE_COLUMNS", "INVARIANCE_TRANSFORM"]
@@ -93,7 +94,6 @@ def invariance_summary(model: Callable[[HeteroData], Forecast], loader: Iterable
     agents whose forecast moves by more than 1 m) and ``se2_max_m``. An exactly invariant model gives float
     rounding; a model in reduced precision or a non-invariant one shows here what its frame costs.
     """
-    from pyg_gorela.testing import se2_invariance_distances
     with _evaluating(model, device) as device:
         parts = [se2_invariance_distances(model, batch.to(device), angle, translation).cpu()
                  for batch in loader]

@@ -2,6 +2,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 from torch_geometric.data import HeteroData
 from torch_geometric.nn import HeteroConv, SAGEConv, to_hetero
 from torch_geometric.testing import get_random_edge_index, withDevice
@@ -366,6 +367,19 @@ def test_fused_message_max_projects_sending_rows_on_the_fly():
                                    rtol=0)
     torch.testing.assert_close(fused(*inputs), expected, atol=1e-12, rtol=0)
     assert torch.autograd.gradcheck(fused, inputs)
+    # under autocast the edge term comes out of F.linear in bfloat16 while the
+    # rows stay float32: the on-the-fly projection follows autocast too
+    rows32, weight32 = rows.detach().float(), weight.detach().float()
+    attr = torch.randn(5, 4)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        edge16 = F.linear(attr, weight32)
+        out = fused_message_max([RelationMessages(rows32, ei_a[0], ei_a[1],
+                                                  edge16,
+                                                  source_weight=weight32)], 8)
+    expected = scatter((rows32 @ weight32.t())[ei_a[0]] + attr @ weight32.t(),
+                       ei_a[1], 0, 8, reduce="max")
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.float(), expected, atol=0.1, rtol=0.02)
 
 
 def test_inference_forward_equals_the_autograd_forward():
