@@ -42,5 +42,6 @@ nav:
   - Benchmarks: benchmarks.md
   - API reference:
       - pyg_gorela.nn: api/nn.md
+      - pyg_gorela.models: api/models.md
       - pyg_gorela.geometry: api/geometry.md
       - pyg_gorela.training: api/training.md

@@ -18,8 +18,10 @@ scenario (``PYG_GORELA_AV2_DIR``, default ``<repo>/../shared/data/av2``; its
 agents all predicted) when present, with the paper-faithful decoder (a map
 copy per agent), copies restricted to the lane nodes within
 ``--decoder-radius`` metres, and to those reachable within
-``--decoder-reach`` seconds; the last also with a cached map embedding and
-with bfloat16 weights (``model.to(torch.bfloat16)``). Run::
+``--decoder-reach`` seconds; the last also with the map's work done
+offline (the lane embedding alone, ``encode_map``, and the whole map cache,
+``cache_map``: embedding plus lane-lane edge terms) and with bfloat16
+weights (``model.to(torch.bfloat16)``). Run::
 
     python benchmarks/bench_runtime_scaling.py --threads 2
 """
@@ -182,21 +184,23 @@ def main():
                 copies = model.build_decoder_graph(scene, agents).num_copies
             runs.append((name, scene, label, copies,
                          lambda m=model, s=scene: m(s)))
-        # Deployment on a known map: the lane-graph encoding is cached
-        # offline (encode_map) and the forward skips the lane encoder.
+        # Deployment on a known map: the map's work is done offline, the
+        # lane encoder's output alone (encode_map) or with the lane-lane
+        # edge terms of every layer (cache_map).
         with torch.no_grad():
-            emb = model.encode_map(scene)
-        runs.append((name, scene, f"{label} + cached map embedding", copies,
+            emb, cache = model.encode_map(scene), model.cache_map(scene)
+        runs.append((name, scene, f"{label} + cached lane embedding", copies,
                      lambda m=model, s=scene, e=emb: m(s, map_embedding=e)))
+        runs.append((name, scene, f"{label} + map cache", copies,
+                     lambda m=model, s=scene, c=cache: m(s, map_embedding=c)))
         # bfloat16 weights (the scene and the outputs stay float32).
         low = copy.deepcopy(model).to(torch.bfloat16)
-        with torch.no_grad():
-            low_emb = low.encode_map(scene)
+        low_cache = low.cache_map(scene)
         runs.append((name, scene, f"{label}, bfloat16", copies,
                      lambda m=low, s=scene: m(s)))
-        runs.append((name, scene, f"{label}, bfloat16 + cached map embedding",
-                     copies, lambda m=low, s=scene, e=low_emb:
-                     m(s, map_embedding=e)))
+        runs.append((name, scene, f"{label}, bfloat16 + map cache", copies,
+                     lambda m=low, s=scene, c=low_cache:
+                     m(s, map_embedding=c)))
     with torch.no_grad():
         ms = interleaved_median_ms([r[-1] for r in runs], args.warmup,
                                    args.repeats)

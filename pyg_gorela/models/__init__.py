@@ -3,6 +3,7 @@ from pyg_gorela.models.forecast import Forecast
 from pyg_gorela.models.goal_sampler import greedy_goal_sample, topk_goal_sample
 from pyg_gorela.models.constant_velocity import ConstantVelocity
 from pyg_gorela.models.gorela import GoRela, GoRelaConfig
+from pyg_gorela.models.map_cache import MapCache
 from pyg_gorela.models.decoder_region import decoder_copy_mask
 
 __all__ = [
@@ -12,5 +13,6 @@ __all__ = [
     'ConstantVelocity',
     'GoRela',
     'GoRelaConfig',
+    'MapCache',
     'decoder_copy_mask',
 ]

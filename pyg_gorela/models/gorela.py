@@ -1,6 +1,6 @@
 """GoRela (Sec. IV): the reference model assembled from pyg_gorela.nn."""
 from dataclasses import asdict, dataclass, replace
-from typing import Dict, Literal, Optional, Tuple
+from typing import Dict, Literal, Optional, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -20,6 +20,7 @@ from pyg_gorela.models.forecast import Forecast
 from pyg_gorela.models.goal_sampler import greedy_goal_sample, topk_goal_sample
 from pyg_gorela.models.graph_stack import GraphStack
 from pyg_gorela.models.history_encoder import AgentHistoryEncoder
+from pyg_gorela.models.map_cache import MapCache
 from pyg_gorela.nn import HeteroPairPose
 
 LANE_EDGE_TYPES = [("lane", r, "lane") for r in LANE_RELATIONS]
@@ -138,6 +139,18 @@ class GoRelaConfig:
                              "M4 ablation (relative=False) removes")
 
 
+def _stack_terms(cache: Optional[MapCache], stack: str):
+    """The cached per-layer edge terms of one stack, or None."""
+    return None if cache is None else cache.edge_terms.get(stack)
+
+
+def _without(edge_index_dict, terms):
+    """The relations whose edge embeddings are not in the cached terms."""
+    if not terms:
+        return edge_index_dict
+    return {e: v for e, v in edge_index_dict.items() if e not in terms[0]}
+
+
 def _global_pose_features(pose: Tensor) -> Tensor:
     return torch.cat([pose[..., :2] / GLOBAL_SCALE, torch.cos(pose[..., 2:]),
                       torch.sin(pose[..., 2:])], dim=-1)
@@ -244,6 +257,32 @@ class GoRela(Module):
         out = self.lane_encoder({"lane": self.lane_input(x)}, ei, edge_attr)
         return out["lane"]
 
+    @torch.no_grad()
+    def cache_map(self, lane_graph: HeteroData) -> MapCache:
+        r"""Everything the forward computes from the map alone, for
+        inference on every scene whose lane graph is ``lane_graph`` (in any
+        frame): the lane-graph encoder's output (:meth:`encode_map`) and, for
+        each HMP layer of the scene encoder and of the goal decoder, the
+        edge terms of the lane-lane relations (their PairPose embeddings
+        projected by the layer's edge weights). Pass the result as
+        ``map_embedding`` to :meth:`forward`; the forecasts equal those
+        without it up to float rounding. Computed without autograd: for
+        training, pass ``cache.embedding`` instead (a frozen lane encoder).
+        """
+        lane = lane_graph["lane"]
+        ei = {e: lane_graph[e].edge_index for e in LANE_EDGE_TYPES
+              if e in lane_graph.edge_types}
+        edge_terms = {}
+        if self.config.layer == "hmp" and self.config.relative:
+            pose = {"lane": lane.pose}
+            stacks = {"scene": (self.scene_encoder, self.scene_pair_pose),
+                      "decoder": (getattr(self, "decoder", None),
+                                  getattr(self, "decoder_pair_pose", None))}
+            for name, (stack, pair_pose) in stacks.items():
+                if stack is not None:
+                    edge_terms[name] = stack.edge_terms(pair_pose(pose, ei))
+        return MapCache(self.encode_map(lane_graph), ei, edge_terms)
+
     def encode_agents(self, data: HeteroData) -> Tensor:
         r"""History encoder output ``[A, hidden]``."""
         agent = data["agent"]
@@ -259,11 +298,16 @@ class GoRela(Module):
         return self.history_encoder(history, agent.type)
 
     def encode_scene(self, data: HeteroData,
-                     map_embedding: Optional[Tensor] = None
+                     map_embedding: Union[None, Tensor, MapCache] = None
                      ) -> Dict[str, Tensor]:
         r"""Everything up to the scene encoder: ``{"agent": [A, hidden],
         "lane": [N, hidden]}``, computed once per scene and shared by every
         agent."""
+        cache = map_embedding if isinstance(map_embedding,
+                                            MapCache) else None
+        if cache is not None:
+            cache.check(data)
+            map_embedding = cache.embedding
         if map_embedding is None:
             lane_x = self.encode_map(data)
         else:
@@ -280,11 +324,12 @@ class GoRela(Module):
             return x_dict
         ei = {e: data[e].edge_index for e in SCENE_EDGE_TYPES
               if e in data.edge_types}
-        edge_attr = None
+        edge_attr, terms = None, _stack_terms(cache, "scene")
         if self.scene_pair_pose is not None:
             edge_attr = self.scene_pair_pose(
-                {"agent": data["agent"].pose, "lane": data["lane"].pose}, ei)
-        return self.scene_encoder(x_dict, ei, edge_attr)
+                {"agent": data["agent"].pose, "lane": data["lane"].pose},
+                _without(ei, terms))
+        return self.scene_encoder(x_dict, ei, edge_attr, edge_term_dicts=terms)
 
     # Goal decoder ##########################################################
 
@@ -314,8 +359,11 @@ class GoRela(Module):
         return build_decoder_graph(ptr, scene, ei, keep)
 
     def decode_goals(self, data: HeteroData, x_dict: Dict[str, Tensor],
-                     agent_index: Tensor) -> Dict[str, Tensor]:
-        r"""Runs the goal decoder. Returns per candidate (copy node)
+                     agent_index: Tensor,
+                     map_cache: Optional[MapCache] = None
+                     ) -> Dict[str, Tensor]:
+        r"""Runs the goal decoder (with the lane-lane edge terms of
+        ``map_cache`` where given). Returns per candidate (copy node)
         ``logits [M]``, ``offset [M, 2]`` (node frame), ``position [M, 2]``
         (scene frame), ``owner [M]``, ``lane [M]``, and the decoder's agent
         embeddings ``agent [P, hidden]``."""
@@ -323,11 +371,13 @@ class GoRela(Module):
         lane_pose, agent_pose = data["lane"].pose, data["agent"].pose
         pred_pose = agent_pose[agent_index]
         edge_attr, attr_index = None, None
+        terms = _stack_terms(map_cache, "decoder")
         if self.decoder_pair_pose is not None:
             # Map-map geometry is the same in every copy: encode the scene's
             # edges once and let the layers gather it (edge_attr_index).
             lane_ei = {e: data[e].edge_index for e in graph.edge_id_dict}
-            edge_attr = self.decoder_pair_pose({"lane": lane_pose}, lane_ei)
+            edge_attr = self.decoder_pair_pose({"lane": lane_pose},
+                                               _without(lane_ei, terms))
             cross = {e: graph.edge_index_dict[e]
                      for e in DECODER_EDGE_TYPES[len(LANE_EDGE_TYPES):]}
             edge_attr.update(self.decoder_pair_pose(
@@ -337,7 +387,8 @@ class GoRela(Module):
         # layer works on the scene's rows and gathers (x_index_dict).
         x = {"agent": x_dict["agent"][agent_index], "lane": x_dict["lane"]}
         out = self.decoder(x, graph.edge_index_dict, edge_attr, attr_index,
-                           x_index_dict={"lane": graph.lane})
+                           x_index_dict={"lane": graph.lane},
+                           edge_term_dicts=terms)
         # Goal probabilities, offsets and the sampler at the geometry's
         # precision, also when the layers run in bfloat16 (cast weights or
         # autocast).
@@ -397,9 +448,13 @@ class GoRela(Module):
         return data["agent"].predict.nonzero().view(-1)
 
     def forward(self, data: HeteroData,
-                map_embedding: Optional[Tensor] = None) -> Forecast:
+                map_embedding: Union[None, Tensor, MapCache] = None
+                ) -> Forecast:
         r"""Forecasts ``K`` trajectories (scene frame) with probabilities for
-        every agent with ``data['agent'].predict``."""
+        every agent with ``data['agent'].predict``. ``map_embedding``: the
+        scene's lane-graph encoding from :meth:`encode_map` (the lane
+        encoder is skipped) or a :class:`MapCache` from :meth:`cache_map`
+        (the lane-lane edge terms are skipped too)."""
         agent_index = self.predicted_agents(data)
         x_dict = self.encode_scene(data, map_embedding)
         frame = self._frames(data["agent"].pose[agent_index])
@@ -408,7 +463,9 @@ class GoRela(Module):
             traj_local = traj_local.to(frame.dtype)
             prob = torch.softmax(logits.to(frame.dtype), dim=-1)
         else:
-            goals = self.decode_goals(data, x_dict, agent_index)
+            goals = self.decode_goals(
+                data, x_dict, agent_index,
+                map_embedding if isinstance(map_embedding, MapCache) else None)
             goal, prob = self.sample_goals(goals, agent_index.numel())
             goal_local = to_local(goal, frame.unsqueeze(1))
             traj_local = self.complete(goals["agent"], goal_local)
@@ -430,7 +487,12 @@ class GoRela(Module):
         classification, Huber goal offset (node frame) and Huber waypoints
         (agent frame) with teacher forcing; weights 1.0 each (ablation M2:
         winner-takes-all Huber on the closest mode + cross-entropy on its
-        score). Returns the parts and ``"total"``."""
+        score). Returns the parts and ``"total"``. ``map_embedding``: as in
+        :meth:`forward`, but a tensor only (a frozen lane encoder)."""
+        if isinstance(map_embedding, MapCache):
+            raise TypeError("loss() takes a map_embedding tensor, not a "
+                            "MapCache (its edge terms carry no gradient to "
+                            "the layers' weights): pass cache.embedding")
         agent = data["agent"]
         for key in ("y", "y_valid", "supervise", "goal_node"):
             if key not in agent:

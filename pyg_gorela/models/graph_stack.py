@@ -93,21 +93,31 @@ class GraphStack(Module):
         edge_attr_dict: Optional[Dict[EdgeType, Tensor]] = None,
         edge_attr_index_dict: Optional[Dict[EdgeType, Tensor]] = None,
         x_index_dict: Optional[Dict[NodeType, Tensor]] = None,
+        edge_term_dicts: Optional[List[Dict[EdgeType, Tensor]]] = None,
     ) -> Dict[NodeType, Tensor]:
         r"""As :meth:`~pyg_gorela.nn.HeteroHMP.forward`; ``x_index_dict``
         (nodes that are copies of feature rows) is used by the first HMP
-        layer and gathered up front for the baselines."""
+        layer and gathered up front for the baselines; ``edge_term_dicts``
+        (HMP only) are the :meth:`edge_terms` of relations whose edge
+        attributes are then left out of ``edge_attr_dict``."""
         edge_attr_dict = edge_attr_dict or {}
         edge_attr_index_dict = edge_attr_index_dict or {}
         x_index_dict = x_index_dict or {}
         edge_index_dict = {e: v for e, v in edge_index_dict.items()
                            if e in self.edge_types}
+        if edge_term_dicts is not None:
+            self._check_kind("edge_term_dicts")
+            if len(edge_term_dicts) != len(self.layers):
+                raise ValueError(f"edge_term_dicts has {len(edge_term_dicts)} "
+                                 f"entries for {len(self.layers)} layers")
         if self.kind == "hmp":
             for i, layer in enumerate(self.layers):
                 # The graph does not change between layers: check it once.
                 x_dict = layer(x_dict, edge_index_dict, edge_attr_dict,
                                edge_attr_index_dict, validate=i == 0,
-                               x_index_dict=x_index_dict if i == 0 else None)
+                               x_index_dict=x_index_dict if i == 0 else None,
+                               edge_term_dict=edge_term_dicts[i]
+                               if edge_term_dicts is not None else None)
             return x_dict
         x_dict = {t: x.index_select(0, x_index_dict[t]) if t in x_index_dict
                   else x for t, x in x_dict.items()}
@@ -123,6 +133,19 @@ class GraphStack(Module):
                           for t, x in x_dict.items()}
             return x_dict
         return self._heat(x_dict, edge_index_dict, edge_attr_dict)
+
+    def edge_terms(self, edge_attr_dict: Dict[EdgeType, Tensor]
+                   ) -> List[Dict[EdgeType, Tensor]]:
+        r"""Per layer, :meth:`~pyg_gorela.nn.HeteroHMP.edge_terms` of
+        ``edge_attr_dict`` (HMP only): for relations whose geometry is fixed,
+        computed once and passed as ``edge_term_dicts``."""
+        self._check_kind("edge terms")
+        return [layer.edge_terms(edge_attr_dict) for layer in self.layers]
+
+    def _check_kind(self, what: str) -> None:
+        if self.kind != "hmp":
+            raise ValueError(f"{what} are HMP's message terms; this stack is "
+                             f"kind={self.kind!r}")
 
     def _heat(self, x_dict, edge_index_dict, edge_attr_dict):
         types = [t for t in self.node_types if t in x_dict]

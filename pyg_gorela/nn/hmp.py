@@ -246,6 +246,7 @@ class HeteroHMP(Module):
     Shapes:
         - **input:** ``x_dict`` ``{type: (|V_t|, F_t)}``, ``edge_index_dict``
           ``{rel: (2, |E_r|)}``, ``edge_attr_dict`` ``{rel: (|E_r|, D_r)}``
+          *(optional)*, ``edge_term_dict`` ``{rel: (|E_r|, F_out)}``
           *(optional)*
         - **output:** ``{type: (|V_t|, F_out)}`` for every node type
     """
@@ -316,6 +317,7 @@ class HeteroHMP(Module):
         edge_attr_index_dict: Optional[Dict[EdgeType, Tensor]] = None,
         validate: bool = True,
         x_index_dict: Optional[Dict[NodeType, Tensor]] = None,
+        edge_term_dict: Optional[Dict[EdgeType, Tensor]] = None,
     ) -> Dict[NodeType, Tensor]:
         r"""
         Args:
@@ -337,10 +339,19 @@ class HeteroHMP(Module):
                 part of the update that depends on the features alone are
                 computed once per distinct row. The output has one row per
                 node (``x_index_dict[t].numel()`` rows).
+            edge_term_dict (dict, optional): For relations whose geometry
+                does not change between calls (a map): the edge part of
+                their messages, :math:`\mathbf W^r_e \mathbf e_{i \to j} +
+                \mathbf b^r` from :meth:`edge_terms`, given instead of
+                their ``edge_attr_dict`` entry (one row per edge, or per
+                attribute row with ``edge_attr_index_dict``). Terms computed
+                under :func:`torch.no_grad` are constants: no gradient
+                reaches the edge weights through them.
         """
         edge_attr_dict = edge_attr_dict or {}
         edge_attr_index_dict = edge_attr_index_dict or {}
         x_index_dict = x_index_dict or {}
+        edge_term_dict = edge_term_dict or {}
         missing = [t for t in self.update_fn if t not in x_dict]
         if missing:
             raise ValueError(f"x_dict has no features for node types "
@@ -365,23 +376,14 @@ class HeteroHMP(Module):
                                  num_nodes[dst_type],
                                  f"edge_index_dict[{edge_type}]")
             edge_attr = edge_attr_dict.get(edge_type)
+            edge_term = edge_term_dict.get(edge_type)
             attr_index = edge_attr_index_dict.get(edge_type)
-            if attr_index is not None:
-                check_edge_attr(edge_attr, -1, self.edge_dim[edge_type],
-                                f"edge_attr_dict[{edge_type}]")
-                if attr_index.shape != (edge_index.size(1), ):
-                    raise ValueError(
-                        f"edge_attr_index_dict[{edge_type}] must have shape "
-                        f"[{edge_index.size(1)}], got "
-                        f"{list(attr_index.shape)}")
-            else:
-                check_edge_attr(edge_attr, edge_index.size(1),
-                                self.edge_dim[edge_type],
-                                f"edge_attr_dict[{edge_type}]")
+            self._check_edges(edge_type, edge_index.size(1), edge_attr,
+                              edge_term, attr_index)
             src_index = x_index_dict.get(src_type)
             relations.setdefault(dst_type, []).append(
                 self._relation(edge_type, x_dict[src_type], edge_index,
-                               edge_attr, attr_index, src_index))
+                               edge_attr, attr_index, src_index, edge_term))
 
         out_dict: Dict[NodeType, Tensor] = {}
         for node_type, update in self.update_fn.items():
@@ -394,10 +396,56 @@ class HeteroHMP(Module):
             out_dict[node_type] = update(aggr, x, x_index_dict.get(node_type))
         return out_dict
 
+    def edge_terms(self, edge_attr_dict: Dict[EdgeType, Tensor]
+                   ) -> Dict[EdgeType, Tensor]:
+        r"""The edge part of the messages, :math:`\mathbf W^r_e
+        \mathbf e_{i \to j} + \mathbf b^r` ``[E_r, out_channels]``, of
+        every relation in ``edge_attr_dict`` that has edge attributes. For a
+        graph whose geometry is fixed (a map), compute them once and pass
+        them as ``edge_term_dict`` to :meth:`forward`: the result is the
+        same, without the per-call edge projections."""
+        out = {}
+        for edge_type, edge_attr in edge_attr_dict.items():
+            edge_type = tuple(edge_type)
+            if self.edge_dim.get(edge_type) is None:
+                continue  # unknown relation, or one without edge attributes
+            check_edge_attr(edge_attr, -1, self.edge_dim[edge_type],
+                            f"edge_attr_dict[{edge_type}]")
+            lin_edge = self.lin_edge[_key(edge_type)]
+            out[edge_type] = F.linear(edge_attr, lin_edge.weight,
+                                      lin_edge.bias)
+        return out
+
+    def _check_edges(self, edge_type: EdgeType, num_edges: int,
+                     edge_attr: Optional[Tensor], edge_term: Optional[Tensor],
+                     attr_index: Optional[Tensor]) -> None:
+        """Raises unless one relation's edge inputs fit its edges."""
+        rows = num_edges
+        if attr_index is not None:
+            if attr_index.shape != (num_edges, ):
+                raise ValueError(
+                    f"edge_attr_index_dict[{edge_type}] must have shape "
+                    f"[{num_edges}], got {list(attr_index.shape)}")
+            rows = -1  # any number of shared rows
+        if edge_term is None:
+            check_edge_attr(edge_attr, rows, self.edge_dim[edge_type],
+                            f"edge_attr_dict[{edge_type}]")
+            return
+        if self.edge_dim[edge_type] is None:
+            raise ValueError(f"edge_term_dict[{edge_type}] was given but the "
+                             f"relation has no edge attributes (edge_dim="
+                             f"None)")
+        if edge_attr is not None:
+            raise ValueError(f"relation {edge_type} has both an edge_attr_dict "
+                             f"and an edge_term_dict entry; give one")
+        check_edge_attr(edge_term, rows, self.out_channels,
+                        f"edge_term_dict[{edge_type}]")
+
     def _relation(self, edge_type: EdgeType, x_src: Tensor,
                   edge_index: Tensor, edge_attr: Optional[Tensor],
                   edge_attr_index: Optional[Tensor],
-                  src_index: Optional[Tensor] = None) -> RelationMessages:
+                  src_index: Optional[Tensor] = None,
+                  edge_term: Optional[Tensor] = None) -> RelationMessages:
         src = edge_index[0]
         if src_index is not None:
             src = src_index.index_select(0, src)
@@ -407,29 +455,31 @@ class HeteroHMP(Module):
             # Inference on a relation with fewer edges than source rows: the
             # bias rides in the edge term and fused_message_max multiplies
             # the sending rows straight into the message buffer.
-            lin_edge = self.lin_edge[key]
-            return RelationMessages(
-                x_src, src, edge_index[1],
-                F.linear(edge_attr, lin_edge.weight, lin_edge.bias),
-                edge_attr_index, self.lin_src[key].weight)
+            if edge_term is None:
+                lin_edge = self.lin_edge[key]
+                edge_term = F.linear(edge_attr, lin_edge.weight, lin_edge.bias)
+            return RelationMessages(x_src, src, edge_index[1], edge_term,
+                                    edge_attr_index, self.lin_src[key].weight)
         source, src, edge = self._projections(edge_type, x_src, src,
-                                              edge_attr)
+                                              edge_attr, edge_term)
         return RelationMessages(source, src, edge_index[1], edge,
                                 edge_attr_index if edge is not None else None)
 
     def _projections(self, edge_type: EdgeType, x_src: Tensor, src: Tensor,
-                     edge_attr: Optional[Tensor]
+                     edge_attr: Optional[Tensor],
+                     edge_term: Optional[Tensor] = None
                      ) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
         r"""The message's linear layer on :math:`[\mathbf x_i \oplus
         \mathbf e_{ij}]` split in two: ``(source, src, edge)`` with the
         messages ``source[src] + edge`` (``edge`` per attribute row, or
         :obj:`None`). Sources are projected once per distinct feature row
-        with the bias folded in, edges once per attribute row; neither
+        with the bias folded in (unless a precomputed ``edge_term`` carries
+        it), edges once per attribute row; neither
         :math:`[\mathbf x_i \oplus \mathbf e_{ij}]` nor a per-edge product
         is built here."""
         key = _key(edge_type)
         bias = (self.bias[key] if self.edge_dim[edge_type] is None else
-                self.lin_edge[key].bias)
+                self.lin_edge[key].bias if edge_term is None else None)
         if src.numel() < x_src.size(0):
             # Fewer edges than source rows (lateral, cross-type relations):
             # project only the rows that send.
@@ -440,6 +490,8 @@ class HeteroHMP(Module):
             source = F.linear(x_src, self.lin_src[key].weight, bias)
         if self.edge_dim[edge_type] is None:
             return source, src, None
+        if edge_term is not None:
+            return source, src, edge_term
         return source, src, F.linear(edge_attr, self.lin_edge[key].weight)
 
     def __repr__(self) -> str:

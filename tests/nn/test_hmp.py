@@ -445,3 +445,55 @@ def test_x_index_dict_equals_gathered_copies_with_gradients():
     with pytest.raises(ValueError, match="x_dict lacks"):
         layer({"lane": base, "agent": agent}, data.edge_index_dict,
               data.edge_attr_dict, x_index_dict={"road": index})
+
+
+@pytest.mark.parametrize("grad", [False, True])
+def test_precomputed_edge_terms_equal_edge_attributes(grad):
+    # A fixed geometry's edge terms (W_e e + b), computed once and passed as
+    # edge_term_dict, give the same layer, per edge or shared
+    # (edge_attr_index), with and without autograd.
+    torch.manual_seed(0)
+    data = make_scene(torch.float64)
+    layer = HeteroHMP({"lane": 8, "agent": 6}, 7, EDGE_TYPES,
+                      edge_dim=4).double()
+    shared = EDGE_TYPES[0]
+    attr_index = {shared: torch.randint(0, 3, (14, ))}
+    edge_attr = dict(data.edge_attr_dict)
+    edge_attr[shared] = edge_attr[shared][:3]
+    data[EDGE_TYPES[1]].edge_index = data[EDGE_TYPES[1]].edge_index[:, :4]
+    edge_attr[EDGE_TYPES[1]] = edge_attr[EDGE_TYPES[1]][:4]  # fast path
+    fixed = EDGE_TYPES[:3]
+    terms = layer.edge_terms({e: edge_attr[e] for e in fixed})
+    assert sorted(terms) == sorted(fixed)
+    assert terms[shared].shape == (3, 7)
+    rest = {e: v for e, v in edge_attr.items() if e not in fixed}
+    with torch.set_grad_enabled(grad):
+        expected = layer(data.x_dict, data.edge_index_dict, edge_attr,
+                         attr_index)
+        out = layer(data.x_dict, data.edge_index_dict, rest, attr_index,
+                    edge_term_dict=terms)
+    for t in expected:
+        torch.testing.assert_close(out[t], expected[t], atol=1e-12, rtol=0)
+
+
+def test_edge_term_errors():
+    data = make_scene()
+    layer = HeteroHMP({"lane": 8, "agent": 6}, 7, EDGE_TYPES, edge_dim=4)
+    rel = EDGE_TYPES[0]
+    terms = layer.edge_terms({rel: data[rel].edge_attr})
+    rest = {e: v for e, v in data.edge_attr_dict.items() if e != rel}
+    with pytest.raises(ValueError, match="has both an edge_attr_dict and an "
+                       "edge_term_dict entry"):
+        layer(data.x_dict, data.edge_index_dict, data.edge_attr_dict,
+              edge_term_dict=terms)
+    with pytest.raises(ValueError, match=r"edge_term_dict\[\('lane', 'succ', "
+                       r"'lane'\)\] must have shape \[E, 7\]"):
+        layer(data.x_dict, data.edge_index_dict, rest,
+              edge_term_dict={rel: data[rel].edge_attr})
+    with pytest.raises(ValueError, match="has 13 rows but there are 14"):
+        layer(data.x_dict, data.edge_index_dict, rest,
+              edge_term_dict={rel: terms[rel][:-1]})
+    plain = HeteroHMP({"lane": 8, "agent": 6}, 7, EDGE_TYPES)
+    assert plain.edge_terms(data.edge_attr_dict) == {}
+    with pytest.raises(ValueError, match="relation has no edge attributes"):
+        plain(data.x_dict, data.edge_index_dict, edge_term_dict=terms)

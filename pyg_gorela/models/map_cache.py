@@ -1,0 +1,130 @@
+"""Everything GoRela computes from the map alone, kept for reuse."""
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Union
+
+import torch
+from torch import Tensor
+from torch_geometric.data import HeteroData
+from torch_geometric.typing import EdgeType
+
+_KEY_SEP = "__"
+
+
+@dataclass
+class MapCache:
+    r"""The map-only part of a GoRela forward, computed once per map by
+    :meth:`~pyg_gorela.models.GoRela.cache_map` and passed as
+    ``map_embedding`` to the forward of every scene on that map.
+
+    Besides the lane-graph encoder's output it holds, for every HMP layer of
+    the scene encoder and of the goal decoder, the edge part of the messages
+    of every lane-lane relation (:meth:`~pyg_gorela.nn.HeteroHMP.edge_terms`
+    of their PairPose embeddings). All of it is viewpoint invariant, so one
+    cache serves every frame. It is about
+    ``num_layers x hidden x 4`` bytes per lane edge in float32 (18 MB on the
+    real AV2 scenario's 5,983 lane edges and six layers), against
+    ``hidden x 4`` bytes per lane node for the embedding alone.
+
+    Attributes:
+        embedding (Tensor): ``[N, hidden]`` lane-graph encoder output
+            (:meth:`~pyg_gorela.models.GoRela.encode_map`).
+        edge_index_dict (dict): The lane relations ``{rel: [2, E_rel]}`` of
+            the lane graph the cache was computed on; a scene must have the
+            same.
+        edge_terms (dict): ``{"scene" | "decoder": [{rel: [E_rel, hidden]}
+            per layer]}`` (empty for the baselines' layers and for M4).
+    """
+    embedding: Tensor
+    edge_index_dict: Dict[EdgeType, Tensor]
+    edge_terms: Dict[str, List[Dict[EdgeType, Tensor]]] = field(
+        default_factory=dict)
+
+    def check(self, data: HeteroData) -> None:
+        r"""Raises a :class:`ValueError` unless ``data`` has the lane graph
+        this cache was computed on (same node count, same lane relations
+        with the same edges)."""
+        num_lanes = data["lane"].num_nodes
+        if self.embedding.size(0) != num_lanes:
+            raise ValueError(f"the map cache holds {self.embedding.size(0)} "
+                             f"lane nodes but the scene has {num_lanes}")
+        relations = {e for e in data.edge_types
+                     if e[0] == "lane" and e[2] == "lane"}
+        if relations != set(self.edge_index_dict):
+            raise ValueError(
+                f"the map cache was computed for the lane relations "
+                f"{sorted(self.edge_index_dict)} but the scene has "
+                f"{sorted(relations)}")
+        for edge_type, edge_index in self.edge_index_dict.items():
+            if not torch.equal(data[edge_type].edge_index, edge_index):
+                raise ValueError(
+                    f"the map cache was computed for another lane graph: "
+                    f"the edges of relation {edge_type} differ")
+
+    def to(self, device: Optional[Union[str, torch.device]] = None,
+           dtype: Optional[torch.dtype] = None) -> "MapCache":
+        r"""A copy on ``device`` with the embeddings cast to ``dtype``
+        (edge indices keep theirs)."""
+        return MapCache(
+            self.embedding.to(device, dtype),
+            {e: v.to(device) for e, v in self.edge_index_dict.items()},
+            {stack: [{e: t.to(device, dtype) for e, t in layer.items()}
+                     for layer in layers]
+             for stack, layers in self.edge_terms.items()})
+
+    @staticmethod
+    def cat(caches: Sequence["MapCache"]) -> "MapCache":
+        r"""The cache of a batch (:class:`torch_geometric.data.Batch`) of
+        scenes with these caches, in that order: lane rows and edges
+        concatenated, node indices offset as PyG batches them."""
+        if not caches:
+            raise ValueError("MapCache.cat needs at least one cache")
+        first = caches[0]
+        for cache in caches[1:]:
+            if (set(cache.edge_index_dict) != set(first.edge_index_dict)
+                    or {s: len(v) for s, v in cache.edge_terms.items()} !=
+                    {s: len(v) for s, v in first.edge_terms.items()}):
+                raise ValueError("MapCache.cat needs caches of the same "
+                                 "model: their relations or layers differ")
+        offsets = torch.tensor([0] + [c.embedding.size(0) for c in caches
+                                      ]).cumsum(0).tolist()
+        edge_index = {
+            e: torch.cat([c.edge_index_dict[e] + o
+                          for c, o in zip(caches, offsets)], dim=1)
+            for e in first.edge_index_dict
+        }
+        terms = {
+            stack: [{e: torch.cat([c.edge_terms[stack][i][e] for c in caches])
+                     for e in layer} for i, layer in enumerate(layers)]
+            for stack, layers in first.edge_terms.items()
+        }
+        return MapCache(torch.cat([c.embedding for c in caches]), edge_index,
+                        terms)
+
+    def save(self, path) -> None:
+        r"""Saves the cache with :func:`torch.save` as plain tensors and
+        dicts, which :meth:`load` reads back with ``weights_only=True``."""
+        torch.save({
+            "embedding": self.embedding,
+            "edge_index_dict": {_KEY_SEP.join(e): v
+                                for e, v in self.edge_index_dict.items()},
+            "edge_terms": {
+                stack: [{_KEY_SEP.join(e): t for e, t in layer.items()}
+                        for layer in layers]
+                for stack, layers in self.edge_terms.items()
+            },
+        }, path)
+
+    @classmethod
+    def load(cls, path, map_location=None) -> "MapCache":
+        r"""Loads a cache written by :meth:`save`."""
+        state = torch.load(path, map_location=map_location, weights_only=True)
+
+        def relation(key: str) -> EdgeType:
+            return tuple(key.split(_KEY_SEP))
+
+        return cls(
+            state["embedding"],
+            {relation(k): v for k, v in state["edge_index_dict"].items()},
+            {stack: [{relation(k): t for k, t in layer.items()}
+                     for layer in layers]
+             for stack, layers in state["edge_terms"].items()})

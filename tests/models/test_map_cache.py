@@ -1,0 +1,121 @@
+import io
+
+import pytest
+import torch
+from torch_geometric.data import Batch
+
+from pyg_gorela.data import build_scene_graph
+from pyg_gorela.data.synthetic import crossing_tracks
+from pyg_gorela.models import GoRela, MapCache
+
+SMALL = dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
+             num_scene_layers=2, num_decoder_layers=2)
+
+
+def assert_same_forecast(a, b, atol=1e-4):
+    torch.testing.assert_close(a.trajectories, b.trajectories, atol=atol,
+                               rtol=0)
+    torch.testing.assert_close(a.probabilities, b.probabilities, atol=1e-5,
+                               rtol=0)
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"decoder_reach": 6.0}])
+def test_map_cache_gives_the_forecast_without_it(lane_graph, scene, kwargs):
+    torch.manual_seed(0)
+    model = GoRela(**SMALL, **kwargs).eval()
+    with torch.no_grad():
+        # Computed from the map-frame lane graph (float64 poses), used on a
+        # scene in its own frame.
+        cache = model.cache_map(lane_graph)
+        expected = model(scene)
+        out = model(scene, map_embedding=cache)
+    assert_same_forecast(out, expected)
+    assert sorted(cache.edge_terms) == ["decoder", "scene"]
+    layers = cache.edge_terms["scene"]
+    assert len(layers) == SMALL["num_scene_layers"]
+    for edge_type, term in layers[0].items():
+        assert term.shape == (lane_graph[edge_type].num_edges, 32)
+    torch.testing.assert_close(cache.embedding, model.encode_map(lane_graph))
+
+
+def test_map_cache_terms_are_the_forward_terms(scene):
+    # Bit for bit in float64 with the cache computed on the scene itself:
+    # the cache changes where the terms are computed, not what they are.
+    torch.manual_seed(0)
+    model = GoRela(**SMALL).double().eval()
+    with torch.no_grad():
+        cache = model.cache_map(scene)
+        assert_same_forecast(model(scene, map_embedding=cache), model(scene),
+                             atol=1e-9)
+
+
+def test_map_cache_save_load_and_to(lane_graph, scene):
+    torch.manual_seed(0)
+    model = GoRela(**SMALL).eval()
+    with torch.no_grad():
+        cache = model.cache_map(lane_graph)
+        buffer = io.BytesIO()
+        cache.save(buffer)
+        buffer.seek(0)
+        loaded = MapCache.load(buffer)  # weights_only
+        assert_same_forecast(model(scene, map_embedding=loaded),
+                             model(scene, map_embedding=cache), atol=0)
+        double = cache.to(dtype=torch.float64)
+        assert double.embedding.dtype == torch.float64
+        assert double.edge_terms["decoder"][1][("lane", "left", "lane")] \
+            .dtype == torch.float64
+        assert double.edge_index_dict[("lane", "left", "lane")].dtype == \
+            torch.long
+
+
+def test_map_cache_of_a_batch(lane_graph, scene):
+    other = build_scene_graph(lane_graph, crossing_tracks(20, 30, seed=3))
+    torch.manual_seed(0)
+    model = GoRela(**SMALL).eval()
+    batch = Batch.from_data_list([scene, other])
+    with torch.no_grad():
+        cache = MapCache.cat([model.cache_map(scene),
+                              model.cache_map(other)])
+        assert_same_forecast(model(batch, map_embedding=cache), model(batch))
+
+
+@pytest.mark.parametrize("name", ["gatv2", "m4"])
+def test_map_cache_of_models_without_hmp_edge_terms(name, scene):
+    # The baselines' layers and M4 (no edge attributes) cache the lane
+    # embedding only.
+    torch.manual_seed(0)
+    model = GoRela.variant(name, **SMALL).eval()
+    with torch.no_grad():
+        cache = model.cache_map(scene)
+        assert cache.edge_terms == {}
+        assert_same_forecast(model(scene, map_embedding=cache), model(scene))
+
+
+def test_map_cache_rejects_another_lane_graph(lane_graph, scene):
+    torch.manual_seed(0)
+    model = GoRela(**SMALL).eval()
+    cache = model.cache_map(lane_graph)
+    rel = ("lane", "successor_1", "lane")
+    moved = scene.clone()
+    moved[rel].edge_index = moved[rel].edge_index.flip(1)
+    with pytest.raises(ValueError, match=r"computed for another lane graph: "
+                       r"the edges of relation \('lane', 'successor_1', "
+                       r"'lane'\) differ"):
+        model(moved, map_embedding=cache)
+    missing = scene.clone()
+    del missing[rel]
+    with pytest.raises(ValueError, match="computed for the lane relations"):
+        model(missing, map_embedding=cache)
+    fewer = MapCache(cache.embedding[:-1], cache.edge_index_dict,
+                     cache.edge_terms)
+    with pytest.raises(ValueError, match=f"the map cache holds "
+                       f"{scene['lane'].num_nodes - 1} lane nodes but the "
+                       f"scene has {scene['lane'].num_nodes}"):
+        model(scene, map_embedding=fewer)
+    with pytest.raises(TypeError, match="pass cache.embedding"):
+        model.loss(scene, map_embedding=cache)
+    with pytest.raises(ValueError, match="at least one cache"):
+        MapCache.cat([])
+    m1 = GoRela.variant("m1", **SMALL).cache_map(lane_graph)
+    with pytest.raises(ValueError, match="their relations or layers differ"):
+        MapCache.cat([cache, m1])
