@@ -65,6 +65,9 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
             (ordered by agent, then by lane node) restricting each agent's
             copy, e.g. to nodes it can reach within the horizon.
             (default: :obj:`None`, the paper's full copies)
+
+    Copied edges are ordered by agent, then scene edge (full copies) or by
+    agent, source lane node, scene edge (with ``keep``).
     """
     device = lane_ptr.device
     num_lanes = lane_ptr[1:] - lane_ptr[:-1]  # [B]
@@ -86,49 +89,65 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
     # full copy index of lane node n of agent p's scene: shift[p] + n
     shift = copy_start - lane_ptr.index_select(0, agent_scene)
     edge_index_dict, edge_id_dict = {}, {}
-    for edge_type, edge_index in lane_edge_index_dict.items():
-        if keep is None:
-            copied, edge_id = _full_copy_edges(edge_index, lane_ptr,
-                                               agent_scene, shift)
-        else:
-            copied, edge_id = _kept_copy_edges(edge_index, int(lane_ptr[-1]),
-                                               lane, owner, shift, new_id)
-        edge_index_dict[edge_type] = copied
-        edge_id_dict[edge_type] = edge_id
+    if keep is None:
+        for edge_type, edge_index in lane_edge_index_dict.items():
+            edge_index_dict[edge_type], edge_id_dict[edge_type] = \
+                _full_copy_edges(edge_index, lane_ptr, agent_scene, shift)
+    elif lane_edge_index_dict:
+        edge_index_dict, edge_id_dict = _kept_copy_edges(
+            lane_edge_index_dict, int(lane_ptr[-1]), lane, owner, shift,
+            new_id)
     nodes = torch.arange(lane.numel(), device=device)
     edge_index_dict[("agent", "to_lane", "lane")] = torch.stack([owner, nodes])
     edge_index_dict[("lane", "to_agent", "agent")] = torch.stack([nodes, owner])
     return DecoderGraph(lane, owner, edge_index_dict, edge_id_dict)
 
 
-def _kept_copy_edges(edge_index: Tensor, num_lanes: int, lane: Tensor,
-                     owner: Tensor, shift: Tensor,
-                     new_id: Tensor) -> Tuple[Tensor, Tensor]:
-    r"""One relation's edges between kept copies, ``([2, E'], [E'])`` (copy
-    indices, scene edge ids), ordered by agent then scene edge like the full
-    copies filtered. ``shift[p]`` maps a lane node of agent ``p``'s scene to
-    its full copy index, ``new_id`` full copies to kept ones (``-1``)."""
-    src, dst = edge_index[0], edge_index[1]
-    # CSR by source node, scene edge order within a node
-    by_src = torch.sort(src, stable=True).indices
-    degree = torch.bincount(src, minlength=num_lanes)
+def _kept_copy_edges(edge_index_dict: Dict[EdgeType, Tensor],
+                     num_lanes: int, lane: Tensor, owner: Tensor,
+                     shift: Tensor, new_id: Tensor
+                     ) -> Tuple[Dict[EdgeType, Tensor], Dict[EdgeType, Tensor]]:
+    r"""Every relation's edges between kept copies, ``[2, E']`` copy indices
+    and ``[E']`` scene edge ids per relation, each ordered by agent, then
+    source lane node, then scene edge. ``shift[p]`` maps a lane node of
+    agent ``p``'s scene to its full copy index, ``new_id`` full copies to
+    kept ones (``-1``). All relations go through one pass, generated in
+    that order (no sort of the copied edges): per relation, the small ops
+    and the sorts were most of the decoder graph's cost."""
+    types = list(edge_index_dict)
+    num_rel, device = len(types), lane.device
+    sizes = torch.tensor([edge_index_dict[e].size(1) for e in types],
+                         device=device)
+    first = torch.cumsum(sizes, 0) - sizes  # global id of each relation's 0
+    src, dst = torch.cat([edge_index_dict[e] for e in types], dim=1)
+    relation = torch.repeat_interleave(torch.arange(num_rel, device=device),
+                                       sizes, output_size=src.numel())
+    # CSR by (relation, source node), scene edge order within each
+    slot = relation * num_lanes + src
+    by_slot = torch.sort(slot, stable=True).indices
+    degree = torch.bincount(slot, minlength=num_rel * num_lanes)
     start = torch.cumsum(degree, 0) - degree
-    count = degree.index_select(0, lane)
-    copy = torch.repeat_interleave(
-        torch.arange(lane.numel(), device=lane.device), count)
-    edge_id = by_src.index_select(0, _segments(start.index_select(0, lane),
-                                               count))
-    copy_owner = owner.index_select(0, copy)
-    target = new_id.index_select(
-        0, dst.index_select(0, edge_id) + shift.index_select(0, copy_owner))
+    # (relation, copy) pairs, relation-major: copies stay in agent order
+    pair_slot = (torch.arange(num_rel, device=device).view(-1, 1) * num_lanes
+                 + lane.view(1, -1)).view(-1)
+    count = degree.index_select(0, pair_slot)
+    pair = torch.repeat_interleave(
+        torch.arange(pair_slot.numel(), device=device), count)
+    copy = pair.remainder(lane.numel())
+    edge_id = by_slot.index_select(0, _segments(
+        start.index_select(0, pair_slot), count))
+    target = new_id.index_select(0, dst.index_select(0, edge_id) +
+                                 shift.index_select(0, owner.index_select(
+                                     0, copy)))
     valid = (target >= 0).nonzero().view(-1)
-    copy, target = copy.index_select(0, valid), target.index_select(0, valid)
+    copied = torch.stack([copy.index_select(0, valid),
+                          target.index_select(0, valid)])
     edge_id = edge_id.index_select(0, valid)
-    order = torch.argsort(copy_owner.index_select(0, valid) * src.numel() +
-                          edge_id)
-    return (torch.stack([copy.index_select(0, order),
-                         target.index_select(0, order)]),
-            edge_id.index_select(0, order))
+    edge_rel = relation.index_select(0, edge_id)
+    split = torch.bincount(edge_rel, minlength=num_rel).tolist()
+    local_id = edge_id - first.index_select(0, edge_rel)
+    return (dict(zip(types, copied.split(split, dim=1))),
+            dict(zip(types, local_id.split(split))))
 
 
 def _full_copy_edges(edge_index: Tensor, lane_ptr: Tensor,
