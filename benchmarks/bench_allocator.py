@@ -5,8 +5,9 @@ The setting is process-wide and cannot be undone, so the two are measured in
 separate child processes, alternated (default, retained, default, ...) so
 that a drift of the machine's speed affects both alike. Each child times the
 rows below interleaved (GoRela hidden 128, 2 threads)
-on the AV2-sized scenes of ``bench_runtime_scaling.py``; the table gives the
-median over the children of each kind and the ratio. Run::
+on the AV2-sized scenes of ``bench_runtime_scaling.py``, then counts the
+page faults of three more forwards of each row; the table gives the median
+over the children of each kind and the ratio. Run::
 
     python benchmarks/bench_allocator.py --pairs 5
 """
@@ -14,6 +15,7 @@ import argparse
 import copy
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -39,18 +41,29 @@ def child(args) -> None:
     rows = []
     with torch.no_grad():
         for name, scene in scenes.items():
-            emb = model.encode_map(scene)
-            low_emb = low.encode_map(scene)
+            cache = model.cache_map(scene)
+            low_cache = low.cache_map(scene)
             rows += [
                 (name, "faithful decoder", lambda s=scene: faithful(s)),
                 (name, "decoder_reach=6", lambda s=scene: model(s)),
-                (name, "decoder_reach=6 + cached map embedding",
-                 lambda s=scene, e=emb: model(s, map_embedding=e)),
-                (name, "decoder_reach=6, bfloat16 + cached map embedding",
-                 lambda s=scene, e=low_emb: low(s, map_embedding=e)),
+                (name, "decoder_reach=6 + map cache",
+                 lambda s=scene, c=cache: model(s, map_embedding=c)),
+                (name, "decoder_reach=6, bfloat16 + map cache",
+                 lambda s=scene, c=low_cache: low(s, map_embedding=c)),
             ]
         ms = interleaved_median_ms([r[2] for r in rows], 2, args.repeats)
-    print(json.dumps([[r[0], r[1], t] for r, t in zip(rows, ms)]))
+        faults = [page_faults(r[2]) for r in rows]
+    print(json.dumps([[r[0], r[1], t, f]
+                      for r, t, f in zip(rows, ms, faults)]))
+
+
+def page_faults(forward, runs: int = 3) -> float:
+    """Minor page faults of the process per call of ``forward``."""
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(runs):
+        forward()
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt -
+            before) / runs
 
 
 def main():
@@ -74,13 +87,16 @@ def main():
     print(f"{args.pairs} child processes of each kind, alternated; "
           f"{args.threads} threads, median of {args.repeats} per child")
     print("| scene | model | ms, default | ms, retain_freed_memory() | "
-          "ratio |")
-    print("|---|---|---:|---:|---:|")
-    for i, (scene, label, _) in enumerate(results[False][0]):
-        default = statistics.median(r[i][2] for r in results[False])
-        retained = statistics.median(r[i][2] for r in results[True])
+          "ratio | page faults per forward, default / retained |")
+    print("|---|---|---:|---:|---:|---:|")
+    for i, (scene, label, _, _) in enumerate(results[False][0]):
+        default, retained = (statistics.median(r[i][2] for r in results[k])
+                             for k in (False, True))
+        faults = [statistics.median(r[i][3] for r in results[k])
+                  for k in (False, True)]
         print(f"| {scene} | {label} | {default:.1f} | {retained:.1f} | "
-              f"{retained / default:.2f}x |")
+              f"{retained / default:.2f}x | {faults[0]:,.0f} / "
+              f"{faults[1]:,.0f} |")
 
 
 if __name__ == "__main__":
