@@ -17,3 +17,11 @@ def test_compose_hetero_trains():
     first = example.main(["--steps", "1"])
     last = example.main(["--steps", "15"])
     assert last < 0.5 * first
+
+
+def test_cache_maps_forecasts_match_without_the_cache():
+    rows = load("cache_maps").main(["--scenes", "2", "--repeats", "1"])
+    assert len(rows) == 2
+    for row in rows:
+        assert row["agents"] > 0
+        assert row["difference"] < 1e-3  # metres, float32
