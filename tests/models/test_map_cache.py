@@ -119,3 +119,23 @@ def test_map_cache_rejects_another_lane_graph(lane_graph, scene):
     m1 = GoRela.variant("m1", **SMALL).cache_map(lane_graph)
     with pytest.raises(ValueError, match="their relations or layers differ"):
         MapCache.cat([cache, m1])
+
+
+def test_graph_stack_edge_term_errors(scene):
+    from pyg_gorela.models.gorela import LANE_EDGE_TYPES
+    from pyg_gorela.models.graph_stack import GraphStack
+    hmp = GraphStack("hmp", 8, LANE_EDGE_TYPES, 2, edge_dim=4)
+    attr = {e: torch.randn(scene[e].num_edges, 4) for e in LANE_EDGE_TYPES}
+    terms = hmp.edge_terms(attr)
+    assert len(terms) == 2 and terms[1][LANE_EDGE_TYPES[0]].shape == (
+        scene[LANE_EDGE_TYPES[0]].num_edges, 8)
+    x = {"lane": torch.randn(scene["lane"].num_nodes, 8)}
+    ei = {e: scene[e].edge_index for e in LANE_EDGE_TYPES}
+    torch.testing.assert_close(hmp(x, ei, edge_term_dicts=terms)["lane"],
+                               hmp(x, ei, attr)["lane"], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="edge_term_dicts has 1 entries for "
+                       "2 layers"):
+        hmp(x, ei, edge_term_dicts=terms[:1])
+    gat = GraphStack("gatv2", 8, LANE_EDGE_TYPES, 2, edge_dim=4)
+    with pytest.raises(ValueError, match="this stack is kind='gatv2'"):
+        gat.edge_terms(attr)
