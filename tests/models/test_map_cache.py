@@ -112,6 +112,11 @@ def test_map_cache_rejects_another_lane_graph(lane_graph, scene):
                        f"{scene['lane'].num_nodes - 1} lane nodes but the "
                        f"scene has {scene['lane'].num_nodes}"):
         model(scene, map_embedding=fewer)
+    elsewhere = MapCache(cache.embedding.to("meta"), cache.edge_index_dict,
+                         cache.edge_terms)
+    with pytest.raises(ValueError, match="the map cache is on meta but the "
+                       "scene on cpu: use cache.to\\('cpu'\\)"):
+        model(scene, map_embedding=elsewhere)
     with pytest.raises(TypeError, match="pass cache.embedding"):
         model.loss(scene, map_embedding=cache)
     with pytest.raises(ValueError, match="at least one cache"):
