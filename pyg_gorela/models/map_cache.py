@@ -23,7 +23,9 @@ class MapCache:
     cache serves every frame. It is about
     ``num_layers x hidden x 4`` bytes per lane edge in float32 (18 MB on the
     real AV2 scenario's 5,983 lane edges and six layers), against
-    ``hidden x 4`` bytes per lane node for the embedding alone.
+    ``hidden x 4`` bytes per lane node for the embedding alone. A cache
+    belongs to the weights it was computed with: compute it again after
+    training or loading other weights.
 
     Attributes:
         embedding (Tensor): ``[N, hidden]`` lane-graph encoder output
@@ -38,6 +40,13 @@ class MapCache:
     edge_index_dict: Dict[EdgeType, Tensor]
     edge_terms: Dict[str, List[Dict[EdgeType, Tensor]]] = field(
         default_factory=dict)
+
+    def __repr__(self) -> str:
+        layers = {stack: len(v) for stack, v in self.edge_terms.items()}
+        return (f"{self.__class__.__name__}(lane_nodes="
+                f"{self.embedding.size(0)}, relations="
+                f"{len(self.edge_index_dict)}, layers={layers}, "
+                f"dtype={self.embedding.dtype})")
 
     def check(self, data: HeteroData) -> None:
         r"""Raises a :class:`ValueError` unless ``data`` has the lane graph

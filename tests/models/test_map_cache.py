@@ -31,6 +31,9 @@ def test_map_cache_gives_the_forecast_without_it(lane_graph, scene, kwargs):
         out = model(scene, map_embedding=cache)
     assert_same_forecast(out, expected)
     assert sorted(cache.edge_terms) == ["decoder", "scene"]
+    assert repr(cache) == (f"MapCache(lane_nodes={lane_graph['lane'].num_nodes}"
+                           f", relations=13, layers={{'scene': 2, 'decoder': "
+                           f"2}}, dtype=torch.float32)")
     layers = cache.edge_terms["scene"]
     assert len(layers) == SMALL["num_scene_layers"]
     for edge_type, term in layers[0].items():
