@@ -106,7 +106,8 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
 def _kept_copy_edges(edge_index_dict: Dict[EdgeType, Tensor],
                      num_lanes: int, lane: Tensor, owner: Tensor,
                      shift: Tensor, new_id: Tensor
-                     ) -> Tuple[Dict[EdgeType, Tensor], Dict[EdgeType, Tensor]]:
+                     ) -> Tuple[Dict[EdgeType, Tensor],
+                                Dict[EdgeType, Tensor]]:
     r"""Every relation's edges between kept copies, ``[2, E']`` copy indices
     and ``[E']`` scene edge ids per relation, each ordered by agent, then
     source lane node, then scene edge. ``shift[p]`` maps a lane node of

@@ -51,11 +51,12 @@ class MapCache:
     def check(self, data: HeteroData) -> None:
         r"""Raises a :class:`ValueError` unless ``data`` has the lane graph
         this cache was computed on (same node count, same lane relations
-        with the same edges) on the cache's device."""
+        with the same edges) on the same device."""
         device = data["lane"].pose.device
         if self.embedding.device != device:
-            raise ValueError(f"the map cache is on {self.embedding.device} but "
-                             f"the scene on {device}: use cache.to({str(device)!r})")
+            raise ValueError(f"the map cache is on {self.embedding.device} "
+                             f"but the scene on {device}: use "
+                             f"cache.to({str(device)!r})")
         num_lanes = data["lane"].num_nodes
         if self.embedding.size(0) != num_lanes:
             raise ValueError(f"the map cache holds {self.embedding.size(0)} "

@@ -436,8 +436,9 @@ class HeteroHMP(Module):
                              f"relation has no edge attributes (edge_dim="
                              f"None)")
         if edge_attr is not None:
-            raise ValueError(f"relation {edge_type} has both an edge_attr_dict "
-                             f"and an edge_term_dict entry; give one")
+            raise ValueError(f"relation {edge_type} has both an "
+                             f"edge_attr_dict and an edge_term_dict entry; "
+                             f"give one")
         check_edge_attr(edge_term, rows, self.out_channels,
                         f"edge_term_dict[{edge_type}]")
 
