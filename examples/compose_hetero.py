@@ -11,6 +11,7 @@ node classification::
 """
 import argparse
 import math
+import random
 
 import torch
 from torch_geometric.datasets import FakeHeteroDataset
@@ -71,6 +72,7 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--hidden", type=int, default=32)
     args = parser.parse_args(argv)
+    random.seed(0)  # FakeHeteroDataset draws its edge types with `random`
     torch.manual_seed(0)
     dataset = FakeHeteroDataset(num_graphs=1, num_node_types=3,
                                 num_edge_types=6, avg_num_nodes=60,
