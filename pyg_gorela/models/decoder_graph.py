@@ -90,9 +90,12 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
     shift = copy_start - lane_ptr.index_select(0, agent_scene)
     edge_index_dict, edge_id_dict = {}, {}
     if keep is None:
+        scene_of_lane = torch.repeat_interleave(
+            torch.arange(num_lanes.numel(), device=device), num_lanes)
         for edge_type, edge_index in lane_edge_index_dict.items():
             edge_index_dict[edge_type], edge_id_dict[edge_type] = \
-                _full_copy_edges(edge_index, lane_ptr, agent_scene, shift)
+                _full_copy_edges(edge_index, scene_of_lane,
+                                 num_lanes.numel(), agent_scene, shift)
     elif lane_edge_index_dict:
         edge_index_dict, edge_id_dict = _kept_copy_edges(
             lane_edge_index_dict, int(lane_ptr[-1]), lane, owner, shift,
@@ -151,20 +154,20 @@ def _kept_copy_edges(edge_index_dict: Dict[EdgeType, Tensor],
             dict(zip(types, local_id.split(split))))
 
 
-def _full_copy_edges(edge_index: Tensor, lane_ptr: Tensor,
-                     agent_scene: Tensor,
+def _full_copy_edges(edge_index: Tensor, scene_of_lane: Tensor,
+                     num_scenes: int, agent_scene: Tensor,
                      shift: Tensor) -> Tuple[Tensor, Tensor]:
     r"""One relation's edges in every agent's full copy of its scene,
-    ``([2, E'], [E'])``, ordered by agent then scene edge."""
-    num_lanes = lane_ptr[1:] - lane_ptr[:-1]
-    scene_of_lane = torch.repeat_interleave(
-        torch.arange(num_lanes.numel(), device=lane_ptr.device), num_lanes)
+    ``([2, E'], [E'])``, ordered by agent then scene edge; ``scene_of_lane``
+    ``[N]`` is the scene of each lane node of the batch (computed once for
+    all relations)."""
     edge_scene = scene_of_lane.index_select(0, edge_index[0])
-    edge_counts = torch.bincount(edge_scene, minlength=num_lanes.numel())
+    edge_counts = torch.bincount(edge_scene, minlength=num_scenes)
     edge_ptr = torch.cumsum(edge_counts, 0) - edge_counts
     per_agent = edge_counts[agent_scene]
     edge_id = _segments(edge_ptr[agent_scene], per_agent)
     edge_owner = torch.repeat_interleave(
-        torch.arange(agent_scene.numel(), device=lane_ptr.device), per_agent)
+        torch.arange(agent_scene.numel(), device=agent_scene.device),
+        per_agent)
     return (edge_index.index_select(1, edge_id) +
             shift.index_select(0, edge_owner)), edge_id
