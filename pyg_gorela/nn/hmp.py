@@ -411,10 +411,13 @@ class HeteroHMP(Module):
                 continue  # unknown relation, or one without edge attributes
             check_edge_attr(edge_attr, -1, self.edge_dim[edge_type],
                             f"edge_attr_dict[{edge_type}]")
-            lin_edge = self.lin_edge[_key(edge_type)]
-            out[edge_type] = F.linear(edge_attr, lin_edge.weight,
-                                      lin_edge.bias)
+            out[edge_type] = self._edge_term(edge_type, edge_attr)
         return out
+
+    def _edge_term(self, edge_type: EdgeType, edge_attr: Tensor) -> Tensor:
+        """``W_e e + b`` of one relation (unchecked)."""
+        lin_edge = self.lin_edge[_key(edge_type)]
+        return F.linear(edge_attr, lin_edge.weight, lin_edge.bias)
 
     def _check_edges(self, edge_type: EdgeType, num_edges: int,
                      edge_attr: Optional[Tensor], edge_term: Optional[Tensor],
@@ -457,8 +460,7 @@ class HeteroHMP(Module):
             # bias rides in the edge term and fused_message_max multiplies
             # the sending rows straight into the message buffer.
             if edge_term is None:
-                lin_edge = self.lin_edge[key]
-                edge_term = F.linear(edge_attr, lin_edge.weight, lin_edge.bias)
+                edge_term = self._edge_term(edge_type, edge_attr)
             return RelationMessages(x_src, src, edge_index[1], edge_term,
                                     edge_attr_index, self.lin_src[key].weight)
         source, src, edge = self._projections(edge_type, x_src, src,
