@@ -14,3 +14,9 @@ def lane_graph():
 def scene(lane_graph):
     return build_scene_graph(lane_graph,
                              crossing_tracks(num_history=20, num_future=30))
+
+
+@pytest.fixture(scope="module")
+def other_scene(lane_graph):
+    """A second scene on the same map, for batches."""
+    return build_scene_graph(lane_graph, crossing_tracks(20, 30, seed=3))

@@ -2,8 +2,6 @@ import pytest
 import torch
 from torch_geometric.data import Batch
 
-from pyg_gorela.data import build_scene_graph
-from pyg_gorela.data.synthetic import crossing_tracks
 from pyg_gorela.models import GoRela, GoRelaConfig
 from pyg_gorela.models.decoder_graph import build_decoder_graph
 from pyg_gorela.models.gorela import LANE_EDGE_TYPES, VARIANTS
@@ -101,14 +99,13 @@ def test_map_cache_gives_identical_predictions(lane_graph, scene):
         model(scene, map_embedding=cache[:-1])
 
 
-def test_batch_equals_scenes_one_by_one(lane_graph, scene):
-    other = build_scene_graph(lane_graph, crossing_tracks(20, 30, seed=3))
+def test_batch_equals_scenes_one_by_one(scene, other_scene):
     torch.manual_seed(0)
     model = GoRela(**SMALL).eval()
-    batch = Batch.from_data_list([scene, other])
+    batch = Batch.from_data_list([scene, other_scene])
     with torch.no_grad():
         joint = model(batch)
-        alone = [model(scene), model(other)]
+        alone = [model(scene), model(other_scene)]
     expected = torch.cat([f.trajectories for f in alone])
     assert torch.allclose(joint.trajectories, expected, atol=1e-4)
     assert joint.batch.tolist() == [0] * alone[0].num_agents + \

@@ -4,8 +4,6 @@ import pytest
 import torch
 from torch_geometric.data import Batch
 
-from pyg_gorela.data import build_scene_graph
-from pyg_gorela.data.synthetic import crossing_tracks
 from pyg_gorela.models import GoRela, MapCache
 
 SMALL = dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
@@ -71,14 +69,13 @@ def test_map_cache_save_load_and_to(lane_graph, scene):
             torch.long
 
 
-def test_map_cache_of_a_batch(lane_graph, scene):
-    other = build_scene_graph(lane_graph, crossing_tracks(20, 30, seed=3))
+def test_map_cache_of_a_batch(scene, other_scene):
     torch.manual_seed(0)
     model = GoRela(**SMALL).eval()
-    batch = Batch.from_data_list([scene, other])
+    batch = Batch.from_data_list([scene, other_scene])
     with torch.no_grad():
         cache = MapCache.cat([model.cache_map(scene),
-                              model.cache_map(other)])
+                              model.cache_map(other_scene)])
         assert_same_forecast(model(batch, map_embedding=cache), model(batch))
 
 
