@@ -67,7 +67,9 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
             (default: :obj:`None`, the paper's full copies)
 
     Copied edges are ordered by agent, then scene edge (full copies) or by
-    agent, source lane node, scene edge (with ``keep``).
+    agent, destination lane node, scene edge (with ``keep``): destinations
+    ascend within each relation, which makes the max over the messages
+    several times faster on CPU (its scatter reads them in order).
     """
     device = lane_ptr.device
     num_lanes = lane_ptr[1:] - lane_ptr[:-1]  # [B]
@@ -113,7 +115,7 @@ def _kept_copy_edges(edge_index_dict: Dict[EdgeType, Tensor],
                                 Dict[EdgeType, Tensor]]:
     r"""Every relation's edges between kept copies, ``[2, E']`` copy indices
     and ``[E']`` scene edge ids per relation, each ordered by agent, then
-    source lane node, then scene edge. ``shift[p]`` maps a lane node of
+    destination lane node, then scene edge. ``shift[p]`` maps a lane node of
     agent ``p``'s scene to its full copy index, ``new_id`` full copies to
     kept ones (``-1``). All relations go through one pass, generated in
     that order (no sort of the copied edges): per relation, the small ops
@@ -126,8 +128,8 @@ def _kept_copy_edges(edge_index_dict: Dict[EdgeType, Tensor],
     src, dst = torch.cat([edge_index_dict[e] for e in types], dim=1)
     relation = torch.repeat_interleave(torch.arange(num_rel, device=device),
                                        sizes, output_size=src.numel())
-    # CSR by (relation, source node), scene edge order within each
-    slot = relation * num_lanes + src
+    # CSC by (relation, destination node), scene edge order within each
+    slot = relation * num_lanes + dst
     by_slot = torch.sort(slot, stable=True).indices
     degree = torch.bincount(slot, minlength=num_rel * num_lanes)
     start = torch.cumsum(degree, 0) - degree
@@ -140,12 +142,12 @@ def _kept_copy_edges(edge_index_dict: Dict[EdgeType, Tensor],
     copy = pair.remainder(lane.numel())
     edge_id = by_slot.index_select(0, _segments(
         start.index_select(0, pair_slot), count))
-    target = new_id.index_select(0, dst.index_select(0, edge_id) +
+    origin = new_id.index_select(0, src.index_select(0, edge_id) +
                                  shift.index_select(0, owner.index_select(
                                      0, copy)))
-    valid = (target >= 0).nonzero().view(-1)
-    copied = torch.stack([copy.index_select(0, valid),
-                          target.index_select(0, valid)])
+    valid = (origin >= 0).nonzero().view(-1)
+    copied = torch.stack([origin.index_select(0, valid),
+                          copy.index_select(0, valid)])
     edge_id = edge_id.index_select(0, valid)
     edge_rel = relation.index_select(0, edge_id)
     split = torch.bincount(edge_rel, minlength=num_rel).tolist()

@@ -117,14 +117,14 @@ def test_decoder_graph_matches_a_loop_reference():
         assert graph.lane.tolist() == [n for _, n in kept]
         assert graph.owner.tolist() == [p for p, _ in kept]
         for r, ei in relations.items():
-            want = []  # (agent, source lane node or 0, scene edge, copy edge)
+            want = []  # (agent, target lane node or 0, scene edge, copy edge)
             for p, s in enumerate(agent_scene.tolist()):
                 for e in range(ei.size(1)):
                     u, v = ei[:, e].tolist()
                     if lane_ptr[s] <= u < lane_ptr[s + 1] and (p, u) in new_id and (p, v) in new_id:
                         # full copies: by agent, scene edge; kept ones: by
-                        # agent, source lane node, scene edge
-                        want.append((p, 0 if keep is None else u, e,
+                        # agent, destination lane node, scene edge
+                        want.append((p, 0 if keep is None else v, e,
                                      [new_id[(p, u)], new_id[(p, v)]]))
             want.sort(key=lambda w: w[:3])
             assert graph.edge_index_dict[r].t().tolist() == [w[3] for w in want], r
