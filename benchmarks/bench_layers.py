@@ -5,6 +5,10 @@ Prints median forward and forward+backward milliseconds and the ratios
 HMP/GATv2 and HMP/HEAT, all measured in the same run::
 
     python benchmarks/bench_layers.py --threads 2
+
+``--compile`` adds HMP and GATv2 under ``torch.compile`` (inductor, which
+needs a C++ compiler; about a minute of compiling on 2 cores), checked
+against their eager outputs and gradients before they are timed.
 """
 import argparse
 
@@ -61,6 +65,28 @@ def steps_of(run, params):
     return forward, forward_backward
 
 
+def compiled(name, run, module):
+    """``run`` under ``torch.compile``, after checking that its outputs and
+    parameter gradients match the eager ones."""
+    # one graph per destination type's relation count, with and without
+    # autograd: more than dynamo's default of 8 recompiles
+    torch._dynamo.config.recompile_limit = 64
+    fast = torch.compile(lambda: list(run()))
+    grads = []
+    for fn in (run, fast):
+        out = list(fn())
+        sum(o.sum() for o in out).backward()
+        grads.append((out, [p.grad for p in module.parameters()]))
+        for p in module.parameters():
+            p.grad = None
+    (want, want_grad), (got, got_grad) = grads
+    for a, b in zip(want + want_grad, got + got_grad):
+        if not torch.allclose(a, b, rtol=1e-3, atol=1e-4):
+            raise SystemExit(f"{name}: torch.compile differs from eager by "
+                             f"{(a - b).abs().max().item():.2e}")
+    return fast
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--channels", type=int, default=128)
@@ -68,6 +94,8 @@ def main():
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--compile", action="store_true",
+                        help="also time HMP and GATv2 under torch.compile")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -97,6 +125,17 @@ def main():
             lambda: [heat(homo.x, homo.edge_index, homo.node_type,
                           homo.edge_type, homo.edge_attr)], heat),
     }
+    if args.compile:
+        # validate=False: the index checks read values (.item()), which
+        # would break the compiled graph into pieces
+        compile_runs = {
+            "HeteroHMP (exact)": (lambda: hmp(x_dict, ei_dict, ea_dict,
+                                              validate=False).values(), hmp),
+            "HeteroConv(GATv2Conv)": runs["HeteroConv(GATv2Conv)"],
+        }
+        for name, (run, module) in compile_runs.items():
+            runs[f"{name} + torch.compile"] = (compiled(name, run, module),
+                                               module)
     steps = [step for run, module in runs.values()
              for step in steps_of(run, list(module.parameters()))]
     medians = interleaved_median_ms(steps, args.warmup, args.repeats)
@@ -111,10 +150,15 @@ def main():
     print(f"|---|---:|---:|")
     for name, (fwd, fwd_bwd) in rows.items():
         print(f"| {name} | {fwd:.1f} | {fwd_bwd:.1f} |")
-    hmp_f, hmp_fb = rows["HeteroHMP (exact)"]
-    for peer in ("HeteroConv(GATv2Conv)", "HEATConv (homogeneous)"):
-        f, fb = rows[peer]
-        print(f"| HMP / {peer} | {hmp_f / f:.2f}x | {hmp_fb / fb:.2f}x |")
+    pairs = [("HeteroHMP (exact)", "HeteroConv(GATv2Conv)"),
+             ("HeteroHMP (exact)", "HEATConv (homogeneous)")]
+    if args.compile:
+        pairs += [("HeteroHMP (exact) + torch.compile", peer) for peer in (
+            "HeteroConv(GATv2Conv) + torch.compile", "HeteroConv(GATv2Conv)")]
+    for name, peer in pairs:
+        (f, fb), (pf, pfb) = rows[name], rows[peer]
+        label = "HMP" if name == "HeteroHMP (exact)" else "compiled HMP"
+        print(f"| {label} / {peer} | {f / pf:.2f}x | {fb / pfb:.2f}x |")
 
 
 if __name__ == "__main__":
