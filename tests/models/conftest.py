@@ -20,3 +20,11 @@ def scene(lane_graph):
 def other_scene(lane_graph):
     """A second scene on the same map, for batches."""
     return build_scene_graph(lane_graph, crossing_tracks(20, 30, seed=3))
+
+
+@pytest.fixture(scope="session")
+def small():
+    """Keyword arguments of a GoRela small enough for the model tests: two
+    layers a stack, hidden 32, 30 future steps (the crossing scene's)."""
+    return dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
+                num_scene_layers=2, num_decoder_layers=2)

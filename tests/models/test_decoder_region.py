@@ -5,9 +5,6 @@ from pyg_gorela.models import GoRela, GoRelaConfig, decoder_copy_mask
 from pyg_gorela.models.decoder_region import current_speed
 from pyg_gorela.testing import se2_invariance_error
 
-SMALL = dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
-             num_scene_layers=2, num_decoder_layers=2)
-
 
 def two_lanes():
     """Two parallel lanes along +x, nodes every 5 m (0..100 m), lane 1 at
@@ -67,10 +64,10 @@ def test_reach_is_per_scene_in_a_batch_and_never_empty():
     assert keep[42:].sum() == 1 and keep[42 + 41]  # nearest: (100, 4)
 
 
-def test_gorela_with_reach_is_invariant_and_smaller(scene):
+def test_gorela_with_reach_is_invariant_and_smaller(scene, small):
     torch.manual_seed(0)
-    full = GoRela(**SMALL).eval()
-    model = GoRela(**SMALL, decoder_reach=3.0).eval()
+    full = GoRela(**small).eval()
+    model = GoRela(**small, decoder_reach=3.0).eval()
     model.load_state_dict(full.state_dict())
     agents = model.predicted_agents(scene)
     n_full = full.build_decoder_graph(scene, agents).num_copies

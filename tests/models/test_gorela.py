@@ -7,9 +7,6 @@ from pyg_gorela.models.decoder_graph import build_decoder_graph
 from pyg_gorela.models.gorela import LANE_EDGE_TYPES, VARIANTS
 from pyg_gorela.testing import assert_se2_invariant, se2_invariance_error
 
-SMALL = dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
-             num_scene_layers=2, num_decoder_layers=2)
-
 
 @pytest.fixture(scope="module")
 def av2_scene(av2_scenario_dir):
@@ -18,9 +15,9 @@ def av2_scene(av2_scenario_dir):
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))
-def test_every_variant_forwards_and_trains(name, scene):
+def test_every_variant_forwards_and_trains(name, scene, small):
     torch.manual_seed(0)
-    model = GoRela.variant(name, **SMALL)
+    model = GoRela.variant(name, **small)
     out = model(scene)
     num_pred = int(scene["agent"].predict.sum())
     assert out.trajectories.shape == (num_pred, 6, 30, 2)
@@ -36,17 +33,17 @@ def test_every_variant_forwards_and_trains(name, scene):
                for p in model.history_encoder.parameters())
 
 
-def test_gradients_reach_every_parameter(scene):
+def test_gradients_reach_every_parameter(scene, small):
     torch.manual_seed(0)
-    model = GoRela(**SMALL)
+    model = GoRela(**small)
     model.loss(scene)["total"].backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None]
     assert not missing, missing
 
 
-def test_overfits_a_scene(scene):
+def test_overfits_a_scene(scene, small):
     torch.manual_seed(0)
-    model = GoRela(**SMALL)
+    model = GoRela(**small)
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
     first = None
     for _ in range(40):
@@ -58,12 +55,12 @@ def test_overfits_a_scene(scene):
     assert loss.item() < 0.3 * first
 
 
-def test_invariant_on_synthetic_scene_and_m4_is_not(scene):
+def test_invariant_on_synthetic_scene_and_m4_is_not(scene, small):
     torch.manual_seed(0)
     for name in ("gorela", "gatv2", "heat", "m1", "m2", "m3"):
-        model = GoRela.variant(name, **SMALL).eval()
+        model = GoRela.variant(name, **small).eval()
         assert_se2_invariant(model, scene, atol=1e-3)
-    m4 = GoRela.variant("m4", **SMALL).eval()
+    m4 = GoRela.variant("m4", **small).eval()
     with pytest.raises(AssertionError, match="not SE\\(2\\) invariant"):
         assert_se2_invariant(m4, scene, atol=1e-3)
 
@@ -79,9 +76,9 @@ def test_invariant_on_real_av2_scenario_in_float32(av2_scene):
     assert se2_invariance_error(m4, av2_scene) > 0.05
 
 
-def test_map_cache_gives_identical_predictions(lane_graph, scene):
+def test_map_cache_gives_identical_predictions(lane_graph, scene, small):
     torch.manual_seed(0)
-    model = GoRela(**SMALL).eval()
+    model = GoRela(**small).eval()
     with torch.no_grad():
         # Encoded once from the map-frame lane graph (float64 poses) ...
         cache = model.encode_map(lane_graph)
@@ -99,9 +96,9 @@ def test_map_cache_gives_identical_predictions(lane_graph, scene):
         model(scene, map_embedding=cache[:-1])
 
 
-def test_batch_equals_scenes_one_by_one(scene, other_scene):
+def test_batch_equals_scenes_one_by_one(scene, other_scene, small):
     torch.manual_seed(0)
-    model = GoRela(**SMALL).eval()
+    model = GoRela(**small).eval()
     batch = Batch.from_data_list([scene, other_scene])
     with torch.no_grad():
         joint = model(batch)
@@ -138,14 +135,14 @@ def test_decoder_graph_copies_the_map_per_agent(scene):
     assert small.edge_index_dict[LANE_EDGE_TYPES[0]].size(1) == 11 - 4
 
 
-def test_restricted_decoder_runs(scene):
+def test_restricted_decoder_runs(scene, small):
     torch.manual_seed(0)
-    model = GoRela(**SMALL, decoder_radius=30.0).eval()
+    model = GoRela(**small, decoder_radius=30.0).eval()
     out = model(scene)
     assert torch.isfinite(out.trajectories).all()
 
 
-def test_bad_configuration_and_inputs(scene):
+def test_bad_configuration_and_inputs(scene, small):
     with pytest.raises(ValueError, match="unknown variant"):
         GoRela.variant("m5")
     with pytest.raises(ValueError, match="layer must be one of"):
@@ -155,4 +152,4 @@ def test_bad_configuration_and_inputs(scene):
     unlabeled = scene.clone()
     del unlabeled["agent"].y
     with pytest.raises(ValueError, match="has no 'y'"):
-        GoRela(**SMALL).loss(unlabeled)
+        GoRela(**small).loss(unlabeled)

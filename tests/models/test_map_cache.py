@@ -6,9 +6,6 @@ from torch_geometric.data import Batch
 
 from pyg_gorela.models import GoRela, MapCache
 
-SMALL = dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
-             num_scene_layers=2, num_decoder_layers=2)
-
 
 def assert_same_forecast(a, b, atol=1e-4):
     torch.testing.assert_close(a.trajectories, b.trajectories, atol=atol,
@@ -18,9 +15,10 @@ def assert_same_forecast(a, b, atol=1e-4):
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"decoder_reach": 6.0}])
-def test_map_cache_gives_the_forecast_without_it(lane_graph, scene, kwargs):
+def test_map_cache_gives_the_forecast_without_it(lane_graph, scene, kwargs,
+                                                 small):
     torch.manual_seed(0)
-    model = GoRela(**SMALL, **kwargs).eval()
+    model = GoRela(**small, **kwargs).eval()
     with torch.no_grad():
         # Computed from the map-frame lane graph (float64 poses), used on a
         # scene in its own frame.
@@ -33,26 +31,26 @@ def test_map_cache_gives_the_forecast_without_it(lane_graph, scene, kwargs):
                            f", relations=13, layers={{'scene': 2, 'decoder': "
                            f"2}}, dtype=torch.float32)")
     layers = cache.edge_terms["scene"]
-    assert len(layers) == SMALL["num_scene_layers"]
+    assert len(layers) == small["num_scene_layers"]
     for edge_type, term in layers[0].items():
         assert term.shape == (lane_graph[edge_type].num_edges, 32)
     torch.testing.assert_close(cache.embedding, model.encode_map(lane_graph))
 
 
-def test_map_cache_terms_are_the_forward_terms(scene):
+def test_map_cache_terms_are_the_forward_terms(scene, small):
     # Bit for bit in float64 with the cache computed on the scene itself:
     # the cache changes where the terms are computed, not what they are.
     torch.manual_seed(0)
-    model = GoRela(**SMALL).double().eval()
+    model = GoRela(**small).double().eval()
     with torch.no_grad():
         cache = model.cache_map(scene)
         assert_same_forecast(model(scene, map_embedding=cache), model(scene),
                              atol=1e-9)
 
 
-def test_map_cache_save_load_and_to(lane_graph, scene):
+def test_map_cache_save_load_and_to(lane_graph, scene, small):
     torch.manual_seed(0)
-    model = GoRela(**SMALL).eval()
+    model = GoRela(**small).eval()
     with torch.no_grad():
         cache = model.cache_map(lane_graph)
         buffer = io.BytesIO()
@@ -69,9 +67,9 @@ def test_map_cache_save_load_and_to(lane_graph, scene):
             torch.long
 
 
-def test_map_cache_of_a_batch(scene, other_scene):
+def test_map_cache_of_a_batch(scene, other_scene, small):
     torch.manual_seed(0)
-    model = GoRela(**SMALL).eval()
+    model = GoRela(**small).eval()
     batch = Batch.from_data_list([scene, other_scene])
     with torch.no_grad():
         cache = MapCache.cat([model.cache_map(scene),
@@ -80,20 +78,20 @@ def test_map_cache_of_a_batch(scene, other_scene):
 
 
 @pytest.mark.parametrize("name", ["gatv2", "m4"])
-def test_map_cache_of_models_without_hmp_edge_terms(name, scene):
+def test_map_cache_of_models_without_hmp_edge_terms(name, scene, small):
     # The baselines' layers and M4 (no edge attributes) cache the lane
     # embedding only.
     torch.manual_seed(0)
-    model = GoRela.variant(name, **SMALL).eval()
+    model = GoRela.variant(name, **small).eval()
     with torch.no_grad():
         cache = model.cache_map(scene)
         assert cache.edge_terms == {}
         assert_same_forecast(model(scene, map_embedding=cache), model(scene))
 
 
-def test_map_cache_rejects_another_lane_graph(lane_graph, scene):
+def test_map_cache_rejects_another_lane_graph(lane_graph, scene, small):
     torch.manual_seed(0)
-    model = GoRela(**SMALL).eval()
+    model = GoRela(**small).eval()
     cache = model.cache_map(lane_graph)
     rel = ("lane", "successor_1", "lane")
     moved = scene.clone()
@@ -121,7 +119,7 @@ def test_map_cache_rejects_another_lane_graph(lane_graph, scene):
         model.loss(scene, map_embedding=cache)
     with pytest.raises(ValueError, match="at least one cache"):
         MapCache.cat([])
-    m1 = GoRela.variant("m1", **SMALL).cache_map(lane_graph)
+    m1 = GoRela.variant("m1", **small).cache_map(lane_graph)
     with pytest.raises(ValueError, match="their relations or layers differ"):
         MapCache.cat([cache, m1])
 

@@ -8,9 +8,6 @@ import torch
 from pyg_gorela.models import GoRela
 from pyg_gorela.models.gorela import VARIANTS
 
-SMALL = dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
-             num_scene_layers=2, num_decoder_layers=2)
-
 
 def _check_forecast(out, num_pred):
     assert out.trajectories.dtype == torch.float32
@@ -23,9 +20,9 @@ def _check_forecast(out, num_pred):
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))
-def test_bfloat16_weights_on_float32_scenes(name, scene):
+def test_bfloat16_weights_on_float32_scenes(name, scene, small):
     torch.manual_seed(0)
-    model = GoRela.variant(name, **SMALL).eval()
+    model = GoRela.variant(name, **small).eval()
     low = copy.deepcopy(model).to(torch.bfloat16)
     num_pred = int(scene["agent"].predict.sum())
     with torch.no_grad():
@@ -33,11 +30,11 @@ def test_bfloat16_weights_on_float32_scenes(name, scene):
     _check_forecast(out, num_pred)
 
 
-def test_bfloat16_goal_logits_follow_float32(scene):
+def test_bfloat16_goal_logits_follow_float32(scene, small):
     # The layers' outputs differ by bfloat16 rounding only: the goal logits
     # of the cast model track the float32 ones closely.
     torch.manual_seed(0)
-    model = GoRela(**SMALL).eval()
+    model = GoRela(**small).eval()
     low = copy.deepcopy(model).to(torch.bfloat16)
     agents = model.predicted_agents(scene)
     with torch.no_grad():
@@ -54,19 +51,19 @@ def test_bfloat16_goal_logits_follow_float32(scene):
             assert err < 0.02 * ref[key].abs().max(), (key, err)
 
 
-def test_autocast_forward(scene):
+def test_autocast_forward(scene, small):
     torch.manual_seed(0)
-    model = GoRela(**SMALL).eval()
+    model = GoRela(**small).eval()
     with torch.autocast("cpu", dtype=torch.bfloat16), torch.no_grad():
         out = model(scene)
     _check_forecast(out, int(scene["agent"].predict.sum()))
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))
-def test_loss_under_autocast(name, scene):
+def test_loss_under_autocast(name, scene, small):
     # what Lightning's precision="bf16-mixed" runs
     torch.manual_seed(0)
-    model = GoRela.variant(name, **SMALL)
+    model = GoRela.variant(name, **small)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         losses = model.loss(scene)
     assert losses["total"].dtype == torch.float32
