@@ -204,6 +204,12 @@ def _unique_edges(src: np.ndarray, dst: np.ndarray, n: int) -> np.ndarray:
     return np.stack([key // n, key % n])
 
 
+def _by_destination(edge_index: np.ndarray) -> np.ndarray:
+    """Edges ordered by destination, then source: a max over each node's messages then reads them in order
+    (several times faster on CPU), and so do the decoder's copies of them."""
+    return edge_index[:, np.lexsort((edge_index[0], edge_index[1]))]
+
+
 def _dilate(hop1: np.ndarray, num: int, n: int) -> List[np.ndarray]:
     """``[hop1, hop2, ..., hop_num]``: k-hop reachability by edge composition (no self loops)."""
     order = np.argsort(hop1[0], kind="stable")
@@ -258,7 +264,7 @@ def build_lane_graph(map: MapElements, spacing: float = 3.0, crosswalk_spacing: 
         :class:`~torch_geometric.data.HeteroData` with ``data['lane'].pose`` ``[N, 3]`` float64 (map frame),
         ``x`` ``[N, F]`` float32, ``entity`` ``[N]`` int64 (lanes ``0..L-1`` in map order, then crosswalks),
         ``is_crosswalk`` ``[N]`` bool, ``length`` ``[N]`` float32, ``map_id`` ``[N]`` int64 (lane or crosswalk
-        id), and the thirteen relations.
+        id), and the thirteen relations, each ordered by target node, then source node.
     """
     if not isinstance(map, MapElements):
         raise TypeError(f"'map' must be a MapElements, got {type(map).__name__}")
@@ -393,5 +399,6 @@ def build_lane_graph(map: MapElements, spacing: float = 3.0, crosswalk_spacing: 
     ids = np.array([lane.id for lane in lanes] + [c.id for c in map.crosswalks], dtype=np.int64)
     store.map_id = torch.from_numpy(ids[entity])
     for r in LANE_RELATIONS:
-        data["lane", r, "lane"].edge_index = torch.from_numpy(np.ascontiguousarray(edges[r], dtype=np.int64))
+        data["lane", r, "lane"].edge_index = torch.from_numpy(
+            np.ascontiguousarray(_by_destination(edges[r]), dtype=np.int64))
     return data

@@ -33,6 +33,8 @@ def test_schema(cmap):
         ei = data[et].edge_index
         assert ei.dtype == torch.int64 and ei.shape[0] == 2 and (ei >= 0).all() and (ei < n).all()
         assert (ei[0] != ei[1]).all(), f"{et} has self loops"
+        key = ei[1] * n + ei[0]  # ordered by target, then source, no duplicates
+        assert (key[1:] > key[:-1]).all(), f"{et} is not ordered by target node"
 
 
 @pytest.mark.parametrize("spacing", [3.0, 10.0])
