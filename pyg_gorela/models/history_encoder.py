@@ -26,9 +26,11 @@ class ResidualConvBlock(Module):
             module.reset_parameters()
 
     def forward(self, x: Tensor) -> Tensor:
-        h = torch.relu(self.norm1(self.conv1(x)))
+        # ReLU and the skip in place on GroupNorm's fresh outputs (its
+        # backward needs its input, not its output): fewer activations
+        h = torch.relu_(self.norm1(self.conv1(x)))
         skip = x if self.skip is None else self.skip(x)
-        return torch.relu(skip + self.norm2(self.conv2(h)))
+        return torch.relu_(self.norm2(self.conv2(h)).add_(skip))
 
 
 class AgentHistoryEncoder(Module):
