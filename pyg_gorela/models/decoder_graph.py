@@ -68,8 +68,8 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
 
     Copied edges are ordered by agent, then scene edge (full copies) or by
     agent, destination lane node, scene edge (with ``keep``): destinations
-    ascend within each relation, which makes the max over the messages
-    several times faster on CPU (its scatter reads them in order).
+    ascend within each relation, so the scatter of the max over the
+    messages reads them in order (about 2x faster on CPU).
     """
     device = lane_ptr.device
     num_lanes = lane_ptr[1:] - lane_ptr[:-1]  # [B]

@@ -114,7 +114,7 @@ def test_decoder_graph_matches_a_loop_reference():
         assert graph.lane.tolist() == [n for _, n in kept]
         assert graph.owner.tolist() == [p for p, _ in kept]
         for r, ei in relations.items():
-            want = []  # (agent, target lane node or 0, scene edge, copy edge)
+            want = []  # (agent, destination lane node or 0, scene edge, copy edge)
             for p, s in enumerate(agent_scene.tolist()):
                 for e in range(ei.size(1)):
                     u, v = ei[:, e].tolist()
