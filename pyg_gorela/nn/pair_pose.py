@@ -156,7 +156,7 @@ class PairPose(MessagePassing):
         channels = [pair_pose_dim(num_freqs)]
         channels += [hidden] * (num_layers - 1) + [out_channels]
         self.mlp = MLP(channels, act=act, norm=None, plain_last=True)
-        if hasattr(self.mlp.act, "inplace"):
+        if isinstance(self.mlp.act, torch.nn.ReLU):
             # in place on the linear layer's fresh output (its backward does
             # not need it): one [E, hidden] buffer less per call
             self.mlp.act.inplace = True
