@@ -1,0 +1,39 @@
+import pytest
+import torch
+
+from pyg_gorela.models.history_encoder import AgentHistoryEncoder
+
+
+def reference(encoder, history, object_type):
+    """The encoder written with its stock modules on [A, C, T] tensors."""
+    h = encoder.input(history.transpose(1, 2))
+    for block in encoder.blocks:
+        inner = torch.relu(block.norm1(block.conv1(h)))
+        skip = h if block.skip is None else block.skip(h)
+        h = torch.relu(skip + block.norm2(block.conv2(inner)))
+    _, last = encoder.gru(h.transpose(1, 2).contiguous())
+    return last[0] + encoder.type_embedding(object_type)
+
+
+@pytest.mark.parametrize("num_agents", [1, 7])
+def test_history_encoder_matches_its_stock_modules(num_agents):
+    torch.manual_seed(0)
+    encoder = AgentHistoryEncoder(9, 16, num_types=3).double()
+    history = torch.randn(num_agents, 50, 9, dtype=torch.double)
+    object_type = torch.randint(0, 3, (num_agents, ))
+    out = encoder(history, object_type)
+    assert out.shape == (num_agents, 16)
+    want = reference(encoder, history, object_type)
+    torch.testing.assert_close(out, want, atol=1e-12, rtol=0)
+    grads = torch.autograd.grad(out.square().sum(), list(encoder.parameters()))
+    want_grads = torch.autograd.grad(want.square().sum(),
+                                     list(encoder.parameters()))
+    for got, expected in zip(grads, want_grads):
+        torch.testing.assert_close(got, expected, atol=1e-12, rtol=0)
+
+
+def test_history_encoder_rejects_a_wrong_width():
+    encoder = AgentHistoryEncoder(9, 16)
+    with pytest.raises(ValueError, match=r"history must have shape \[A, T_h, "
+                       r"9\], got \[2, 50, 8\]"):
+        encoder(torch.zeros(2, 50, 8), torch.zeros(2, dtype=torch.long))
