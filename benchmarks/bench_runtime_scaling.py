@@ -187,8 +187,8 @@ def main():
         # Deployment on a known map: the map's work is done offline, the
         # lane encoder's output alone (encode_map) or with the lane-lane
         # edge terms of every layer (cache_map).
-        with torch.no_grad():
-            emb, cache = model.encode_map(scene), model.cache_map(scene)
+        cache = model.cache_map(scene)
+        emb = cache.embedding  # what encode_map returns
         runs.append((name, scene, f"{label} + cached lane embedding", copies,
                      lambda m=model, s=scene, e=emb: m(s, map_embedding=e)))
         runs.append((name, scene, f"{label} + map cache", copies,
