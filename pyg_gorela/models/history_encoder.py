@@ -2,14 +2,37 @@
 from typing import Optional
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 from torch.nn import GRU, Conv1d, GroupNorm, Module, ModuleList
+
+
+def _conv(x: Tensor, conv: Conv1d) -> Tensor:
+    r"""``conv`` over the time axis of ``x`` ``[A, C, 1, T]`` in channels-last
+    memory (time-major, ``[A, T, C]`` underneath). A 1D convolution would
+    copy its input to ``[A, C, T]`` first; this way oneDNN, GroupNorm and the
+    GRU all read the layout the previous op wrote."""
+    return F.conv2d(x, conv.weight.unsqueeze(2), conv.bias,
+                    stride=(1, conv.stride[0]), padding=(0, conv.padding[0]))
+
+
+def _strided_pointwise(x: Tensor, conv: Conv1d) -> Tensor:
+    r"""A 1x1 ``conv`` with a stride, on ``x`` ``[A, C, 1, T]`` in
+    channels-last memory: every ``stride``-th step times the weight, one
+    GEMM. Not oneDNN: its weight gradient of this case (2 threads, odd batch,
+    4 or 8 channels, e.g. 7 x 8 x 1 x 50) writes outside its buffer and
+    corrupts the heap (torch 2.13.0), which
+    ``tests/models/test_history_encoder.py`` would catch."""
+    steps = x.permute(0, 2, 3, 1)[:, :, ::conv.stride[0]]  # [A, 1, T', C]
+    out = F.linear(steps, conv.weight[:, :, 0], conv.bias)
+    return out.permute(0, 3, 1, 2)  # [A, C, 1, T'], channels-last
 
 
 class ResidualConvBlock(Module):
     r"""Two 1D convolutions over time with GroupNorm, ReLU and a skip; with
     ``stride=2`` the block also halves the time axis (its skip is a strided
-    1x1 convolution)."""
+    1x1 convolution). Inputs and outputs are ``[A, C, 1, T]`` in
+    channels-last memory (see :func:`_conv`)."""
     def __init__(self, channels: int, kernel_size: int = 3, stride: int = 1):
         super().__init__()
         pad = kernel_size // 2
@@ -28,9 +51,10 @@ class ResidualConvBlock(Module):
     def forward(self, x: Tensor) -> Tensor:
         # ReLU and the skip in place on GroupNorm's fresh outputs (its
         # backward needs its input, not its output): fewer activations
-        h = torch.relu_(self.norm1(self.conv1(x)))
-        skip = x if self.skip is None else self.skip(x)
-        return torch.relu_(self.norm2(self.conv2(h)).add_(skip))
+        h = torch.relu_(self.norm1(_conv(x, self.conv1)))
+        skip = x if self.skip is None else _strided_pointwise(
+            x, self.skip)
+        return torch.relu_(self.norm2(_conv(h, self.conv2)).add_(skip))
 
 
 class AgentHistoryEncoder(Module):
@@ -85,10 +109,13 @@ class AgentHistoryEncoder(Module):
                              f"{self.in_channels}], got {list(history.shape)}")
         # inputs in the encoder's dtype (it may run in lower precision)
         history = history.to(self.input.weight.dtype)
-        h = self.input(history.transpose(1, 2))  # [A, C, T]
+        # the 1x1 input convolution is one GEMM over all steps; its [A, T, C]
+        # output is [A, C, 1, T] in channels-last memory without a copy
+        h = F.linear(history, self.input.weight[:, :, 0], self.input.bias)
+        h = h.unsqueeze(1).permute(0, 3, 1, 2)
         for block in self.blocks:
             h = block(h)
-        _, last = self.gru(h.transpose(1, 2))
+        _, last = self.gru(h.squeeze(2).transpose(1, 2))  # [A, T', C]
         return last[0] + self.type_embedding(object_type)
 
     def __repr__(self) -> str:

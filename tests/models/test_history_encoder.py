@@ -32,6 +32,32 @@ def test_history_encoder_matches_its_stock_modules(num_agents):
         torch.testing.assert_close(got, expected, atol=1e-12, rtol=0)
 
 
+@pytest.mark.parametrize("num_agents", [1, 3, 7, 40])
+def test_history_encoder_float32_on_two_threads(num_agents):
+    # oneDNN's path: float32, 2 threads, 8 CNN channels and an odd batch is
+    # where a strided 1x1 channels-last convolution's weight gradient
+    # corrupted the heap (this test then crashes the process)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        torch.manual_seed(0)
+        encoder = AgentHistoryEncoder(9, 16, num_types=3)
+        history = torch.randn(num_agents, 50, 9)
+        object_type = torch.randint(0, 3, (num_agents, ))
+        for _ in range(3):
+            out = encoder(history, object_type)
+            grads = torch.autograd.grad(out.square().sum(),
+                                        list(encoder.parameters()))
+        want = reference(encoder, history, object_type)
+        want_grads = torch.autograd.grad(want.square().sum(),
+                                         list(encoder.parameters()))
+    finally:
+        torch.set_num_threads(threads)
+    torch.testing.assert_close(out, want, atol=1e-5, rtol=1e-5)
+    for got, expected in zip(grads, want_grads):
+        torch.testing.assert_close(got, expected, atol=1e-4, rtol=1e-4)
+
+
 def test_history_encoder_rejects_a_wrong_width():
     encoder = AgentHistoryEncoder(9, 16)
     with pytest.raises(ValueError, match=r"history must have shape \[A, T_h, "
