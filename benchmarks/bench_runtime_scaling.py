@@ -103,7 +103,8 @@ def per_agent_batch(scene):
     return Batch.from_data_list(copies)
 
 
-def encoder_rows(shared_model, per_agent_model, scenes, warmup, repeats):
+def encoder_rows(shared_model, per_agent_model, scenes, warmup, repeats,
+                 shared_repeats):
     """(shared ms, per-agent ms) per scene. The shared rows are timed
     interleaved with each other, then the per-agent rows with each other
     (an allocation-heavy per-agent batch right before a light shared call
@@ -112,7 +113,7 @@ def encoder_rows(shared_model, per_agent_model, scenes, warmup, repeats):
     with torch.no_grad():
         shared = interleaved_median_ms(
             [lambda s=s: shared_model.encode_scene(s) for s in scenes],
-            warmup, repeats)
+            warmup, shared_repeats)
         per_agent = interleaved_median_ms(
             [lambda b=b: per_agent_model.encode_scene(b) for b in batches],
             warmup, repeats)
@@ -143,6 +144,10 @@ def main():
                         help="seconds (the AV2 horizon)")
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--shared-repeats", type=int, default=31,
+                        help="repeats of the shared-encoder rows: cheap, and "
+                        "their ratio (the target) needs more samples than "
+                        "the machine's drift allows at 7")
     parser.add_argument("--skip-scaling", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -151,16 +156,17 @@ def main():
     # The per-agent variant: the same encoders fed agent-centric inputs.
     per_agent_model = GoRela.variant("m4", hidden_channels=args.hidden).eval()
     print(f"GoRela hidden {args.hidden}, {args.threads} threads, median of "
-          f"{args.repeats}; float32 GEMM speed {gemm_gmacs():.0f} GMAC/s")
+          f"{args.repeats} (shared encoder rows: {args.shared_repeats}); "
+          f"float32 GEMM speed {gemm_gmacs():.0f} GMAC/s")
     if not args.skip_scaling:
         scenes = [make_scene(250, n, n) for n in args.agents]
         rows = encoder_rows(shared_model, per_agent_model, scenes,
-                            args.warmup, args.repeats)
+                            args.warmup, args.repeats, args.shared_repeats)
         print_table("Encoder runtime vs agents (250 lane nodes)", "agents",
                     [(n, *r) for n, r in zip(args.agents, rows)])
         scenes = [make_scene(n, 40, 40) for n in args.lane_nodes]
         rows = encoder_rows(shared_model, per_agent_model, scenes,
-                            args.warmup, args.repeats)
+                            args.warmup, args.repeats, args.shared_repeats)
         print_table("Encoder runtime vs lane nodes (40 agents)", "lane nodes",
                     [(s["lane"].num_nodes, *r) for s, r in zip(scenes, rows)])
 

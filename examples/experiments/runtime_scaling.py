@@ -18,7 +18,8 @@ sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 from common import DOCS, REPO, command_line  # noqa: E402
 
 BENCH = osp.join(REPO, "benchmarks", "bench_runtime_scaling.py")
-SMOKE_ARGS = ["--hidden", "16", "--agents", "1", "4", "--lane-nodes", "10", "40", "--warmup", "0", "--repeats", "1"]
+SMOKE_ARGS = ["--hidden", "16", "--agents", "1", "4", "--lane-nodes", "10", "40", "--warmup", "0", "--repeats", "1",
+              "--shared-repeats", "1"]
 
 
 def parse_tables(text: str):
