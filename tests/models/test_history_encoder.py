@@ -15,21 +15,33 @@ def reference(encoder, history, object_type):
     return last[0] + encoder.type_embedding(object_type)
 
 
+def output_and_grads(run, encoder):
+    """``run()`` and the gradients of its squared sum w.r.t. ``encoder``."""
+    out = run()
+    return out, torch.autograd.grad(out.square().sum(),
+                                    list(encoder.parameters()))
+
+
+def assert_matches_reference(got, encoder, history, object_type, atol, rtol,
+                             grad_atol, grad_rtol):
+    out, grads = got
+    want, want_grads = output_and_grads(
+        lambda: reference(encoder, history, object_type), encoder)
+    torch.testing.assert_close(out, want, atol=atol, rtol=rtol)
+    for a, b in zip(grads, want_grads):
+        torch.testing.assert_close(a, b, atol=grad_atol, rtol=grad_rtol)
+
+
 @pytest.mark.parametrize("num_agents", [1, 7])
 def test_history_encoder_matches_its_stock_modules(num_agents):
     torch.manual_seed(0)
     encoder = AgentHistoryEncoder(9, 16, num_types=3).double()
     history = torch.randn(num_agents, 50, 9, dtype=torch.double)
     object_type = torch.randint(0, 3, (num_agents, ))
-    out = encoder(history, object_type)
-    assert out.shape == (num_agents, 16)
-    want = reference(encoder, history, object_type)
-    torch.testing.assert_close(out, want, atol=1e-12, rtol=0)
-    grads = torch.autograd.grad(out.square().sum(), list(encoder.parameters()))
-    want_grads = torch.autograd.grad(want.square().sum(),
-                                     list(encoder.parameters()))
-    for got, expected in zip(grads, want_grads):
-        torch.testing.assert_close(got, expected, atol=1e-12, rtol=0)
+    got = output_and_grads(lambda: encoder(history, object_type), encoder)
+    assert got[0].shape == (num_agents, 16)
+    assert_matches_reference(got, encoder, history, object_type, 1e-12, 0,
+                             1e-12, 0)
 
 
 @pytest.mark.parametrize("num_agents", [1, 3, 7, 40])
@@ -45,17 +57,12 @@ def test_history_encoder_float32_on_two_threads(num_agents):
         history = torch.randn(num_agents, 50, 9)
         object_type = torch.randint(0, 3, (num_agents, ))
         for _ in range(3):
-            out = encoder(history, object_type)
-            grads = torch.autograd.grad(out.square().sum(),
-                                        list(encoder.parameters()))
-        want = reference(encoder, history, object_type)
-        want_grads = torch.autograd.grad(want.square().sum(),
-                                         list(encoder.parameters()))
+            got = output_and_grads(lambda: encoder(history, object_type),
+                                   encoder)
     finally:
         torch.set_num_threads(threads)
-    torch.testing.assert_close(out, want, atol=1e-5, rtol=1e-5)
-    for got, expected in zip(grads, want_grads):
-        torch.testing.assert_close(got, expected, atol=1e-4, rtol=1e-4)
+    assert_matches_reference(got, encoder, history, object_type, 1e-5, 1e-5,
+                             1e-4, 1e-4)
 
 
 def test_history_encoder_rejects_a_wrong_width():
