@@ -23,6 +23,23 @@ def _opt_int(v: str) -> Optional[int]:
     return None if v.lower() in ("none", "all") else int(v)
 
 
+def _missing_lightning() -> Optional[str]:
+    r"""Why the commands cannot run, or :obj:`None`. The core install (the layer library) ships the ``gorela``
+    script but not PyTorch Lightning, which every command needs (checkpoints are LightningModules)."""
+    try:
+        import lightning  # noqa: F401
+    except ImportError as e:
+        return (f"gorela needs PyTorch Lightning, which is not installed ({e}): pip install "
+                f"'pyg-gorela[train]' (or pip install lightning)")
+    return None
+
+
+def _require_lightning() -> None:
+    missing = _missing_lightning()
+    if missing:
+        raise ImportError(missing)
+
+
 def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
     from pyg_gorela.training.module import MODEL_NAMES
     from pyg_gorela.training.run import SMALL
@@ -105,6 +122,7 @@ def config_from_args(args: argparse.Namespace):
 
 
 def train_main(argv: Optional[List[str]] = None):
+    _require_lightning()
     from pyg_gorela.training.run import train
     args = train_parser().parse_args(argv)
     return train(config_from_args(args))
@@ -112,6 +130,7 @@ def train_main(argv: Optional[List[str]] = None):
 
 def evaluate_main(argv: Optional[List[str]] = None):
     r"""``gorela evaluate CKPT``: the metrics table of a checkpoint (and constant velocity) on a split."""
+    _require_lightning()
     p = argparse.ArgumentParser(prog="gorela evaluate", description="Metrics of a checkpoint on a split.")
     p.add_argument("checkpoint")
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
@@ -145,6 +164,7 @@ def evaluate_main(argv: Optional[List[str]] = None):
 
 def submit_main(argv: Optional[List[str]] = None):
     r"""``gorela submit CKPT --root AV2 --split test --output submission.parquet``."""
+    _require_lightning()
     p = argparse.ArgumentParser(prog="gorela submit", description="Write an Argoverse 2 leaderboard submission "
                                 "(one parquet, av2's ChallengeSubmission format) from a checkpoint.")
     p.add_argument("checkpoint")
@@ -171,6 +191,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
         print(__doc__.strip())
         return 0 if not argv or argv[0] in ("-h", "--help") else 2
+    missing = _missing_lightning()
+    if missing:
+        print(missing, file=sys.stderr)
+        return 2
     COMMANDS[argv[0]](argv[1:])
     return 0
 

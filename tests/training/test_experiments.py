@@ -107,6 +107,23 @@ def test_cli_train_and_evaluate(root, tmp_path, capsys):
     assert cli.main(["nonsense"]) == 2
 
 
+def test_cli_without_lightning_names_the_extra(monkeypatch, capsys):
+    # the core install (the layer library) has the `gorela` script but not the training extra
+    import sys
+
+    from pyg_gorela import cli
+    monkeypatch.setitem(sys.modules, "lightning", None)  # `import lightning` raises ImportError
+    for command in (["train", "--help"], ["evaluate", "x.ckpt"], ["submit", "x.ckpt", "--root", "."]):
+        assert cli.main(command) == 2
+        err = capsys.readouterr().err
+        assert "gorela needs PyTorch Lightning" in err and "pip install 'pyg-gorela[train]'" in err
+    assert cli.main(["--help"]) == 0  # the overview needs nothing
+    # the example scripts call the commands directly
+    for command in (cli.train_main, cli.evaluate_main, cli.submit_main):
+        with pytest.raises(ImportError, match=r"gorela needs PyTorch Lightning.*pyg-gorela\[train\]"):
+            command(["--help"])
+
+
 def test_runtime_scaling_plot(tmp_path):
     tables = load("examples/experiments/runtime_scaling.py").main(
         ["--smoke", "--out", str(tmp_path), "--threads", "1"])
