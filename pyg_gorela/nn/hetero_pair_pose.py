@@ -6,8 +6,9 @@ from torch import Tensor
 from torch.nn import Module, ModuleDict
 from torch_geometric.typing import EdgeType, NodeType
 
-from pyg_gorela.nn.pair_pose import FreqMode, PairPose, pair_pose_features
-from pyg_gorela.nn.validation import check_edge_index, check_poses
+from pyg_gorela.nn.pair_pose import (FreqMode, PairPose,
+                                     _features_of_checked)
+from pyg_gorela.nn.validation import check_edge_indices, check_poses
 
 
 class HeteroPairPose(Module):
@@ -64,18 +65,25 @@ class HeteroPairPose(Module):
         for module in self.children():
             module.reset_parameters()
 
+    def _check(self, pose_dict: Dict[NodeType, Tensor],
+               edge_index_dict: Dict[EdgeType, Tensor]) -> None:
+        """Raises unless every relation's node types have poses and its
+        edge indices fit them."""
+        for src, rel, dst in edge_index_dict:
+            for node_type in (src, dst):
+                if node_type not in pose_dict:
+                    raise ValueError(f"pose_dict has no poses for node type "
+                                     f"'{node_type}' of relation "
+                                     f"{(src, rel, dst)}")
+        check_edge_indices([(ei, pose_dict[e[0]].size(0),
+                             pose_dict[e[2]].size(0), f"edge_index_dict[{e}]")
+                            for e, ei in edge_index_dict.items()])
+
     def _endpoints(self, pose_dict: Dict[NodeType, Tensor],
                    edge_type: EdgeType,
                    edge_index: Tensor) -> Tuple[Tensor, Tensor]:
-        """Checked source and target poses of one relation's edges."""
+        """Source and target poses of one relation's (checked) edges."""
         src, _, dst = edge_type
-        for node_type in (src, dst):
-            if node_type not in pose_dict:
-                raise ValueError(f"pose_dict has no poses for node type "
-                                 f"'{node_type}' of relation {edge_type}")
-        check_edge_index(edge_index, pose_dict[src].size(0),
-                         pose_dict[dst].size(0),
-                         f"edge_index_dict[{edge_type}]")
         return (pose_dict[src].index_select(0, edge_index[0]),
                 pose_dict[dst].index_select(0, edge_index[1]))
 
@@ -84,11 +92,17 @@ class HeteroPairPose(Module):
         r"""The raw invariant features :math:`\mathbf{g}` of one relation."""
         for node_type, pose in pose_dict.items():
             check_poses(pose, f"pose_dict['{node_type}']")
+        self._check(pose_dict, {edge_type: edge_index})
+        return self._features(pose_dict, edge_type, edge_index)
+
+    def _features(self, pose_dict: Dict[NodeType, Tensor],
+                  edge_type: EdgeType, edge_index: Tensor) -> Tensor:
+        """:meth:`features` of checked inputs."""
         encoder = self.encoder if self.shared else self.encoders["__".join(
             edge_type)]
-        return pair_pose_features(*self._endpoints(pose_dict, edge_type,
-                                                   edge_index),
-                                  encoder.num_freqs, encoder.freq_mode)
+        return _features_of_checked(*self._endpoints(pose_dict, edge_type,
+                                                     edge_index),
+                                    encoder.num_freqs, encoder.freq_mode)
 
     def forward(self, pose_dict: Dict[NodeType, Tensor],
                 edge_index_dict: Dict[EdgeType, Tensor]
@@ -101,20 +115,21 @@ class HeteroPairPose(Module):
         # Poses may be float64 (e.g. a map frame kilometres from its origin):
         # the geometry is computed in their dtype, the MLP in its own.
         dtype = next(self.parameters()).dtype
+        self._check(pose_dict, {e: edge_index_dict[e] for e in present})
         if not self.shared:
             return {
-                e: self.encoders["__".join(e)].mlp(
-                    self.features(pose_dict, e, edge_index_dict[e]).to(dtype))
+                e: self.encoders["__".join(e)].mlp(self._features(
+                    pose_dict, e, edge_index_dict[e]).to(dtype))
                 for e in present
             }
         # One feature computation and one MLP call over the edges of all
         # relations: many small relations cost kernel launches, not FLOPs.
         ends = [self._endpoints(pose_dict, e, edge_index_dict[e])
                 for e in present]
-        feats = pair_pose_features(torch.cat([s for s, _ in ends]),
-                                   torch.cat([d for _, d in ends]),
-                                   self.encoder.num_freqs,
-                                   self.encoder.freq_mode)
+        feats = _features_of_checked(torch.cat([s for s, _ in ends]),
+                                     torch.cat([d for _, d in ends]),
+                                     self.encoder.num_freqs,
+                                     self.encoder.freq_mode)
         out = self.encoder.mlp(feats.to(dtype))
         return dict(zip(present, out.split([s.size(0) for s, _ in ends])))
 

@@ -11,7 +11,7 @@ from torch_geometric.typing import EdgeType, NodeType
 from pyg_gorela.nn.fused_max import RelationMessages, fused_message_max
 from pyg_gorela.nn.scatter_max import scatter_max
 from pyg_gorela.nn.validation import (check_edge_attr, check_edge_index,
-                                      check_index)
+                                      check_edge_indices, check_index)
 
 
 class HMPUpdate(Module):
@@ -365,16 +365,16 @@ class HeteroHMP(Module):
                 check_index(index, num_nodes[node_type],
                             f"x_index_dict[{node_type!r}]")
             num_nodes[node_type] = index.numel()
+        # relations absent from this graph send nothing
+        present = [e for e in self.edge_types if e in edge_index_dict]
+        if validate:
+            check_edge_indices([(edge_index_dict[e], num_nodes[e[0]],
+                                 num_nodes[e[2]], f"edge_index_dict[{e}]")
+                                for e in present])
         relations: Dict[NodeType, List[RelationMessages]] = {}
-        for edge_type in self.edge_types:
-            if edge_type not in edge_index_dict:
-                continue  # relations absent from this graph send nothing
+        for edge_type in present:
             src_type, _, dst_type = edge_type
             edge_index = edge_index_dict[edge_type]
-            if validate:
-                check_edge_index(edge_index, num_nodes[src_type],
-                                 num_nodes[dst_type],
-                                 f"edge_index_dict[{edge_type}]")
             edge_attr = edge_attr_dict.get(edge_type)
             edge_term = edge_term_dict.get(edge_type)
             attr_index = edge_attr_index_dict.get(edge_type)

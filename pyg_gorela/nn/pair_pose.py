@@ -81,6 +81,13 @@ def pair_pose_features(pose_src: Tensor, pose_dst: Tensor, num_freqs: int = 16,
         raise ValueError(
             f"pose_src and pose_dst must hold one pose per edge, got "
             f"{pose_src.shape[0]} and {pose_dst.shape[0]} rows")
+    return _features_of_checked(pose_src, pose_dst, num_freqs, freq_mode)
+
+
+def _features_of_checked(pose_src: Tensor, pose_dst: Tensor, num_freqs: int,
+                         freq_mode: FreqMode) -> Tensor:
+    """:func:`pair_pose_features` of poses gathered from checked node poses
+    (the layers check those once, not the per-edge copies)."""
     # Differences first: heading terms stay exact for yaws far outside
     # [-pi, pi] and for large absolute coordinates.
     alpha = pose_dst[:, 2] - pose_src[:, 2]
@@ -178,8 +185,8 @@ class PairPose(MessagePassing):
 
     def edge_update(self, pose_j: Tensor, pose_i: Tensor) -> Tensor:
         # PyG's x_j is the source node i of the paper, x_i the target j.
-        return self.mlp(pair_pose_features(pose_j, pose_i, self.num_freqs,
-                                           self.freq_mode))
+        return self.mlp(_features_of_checked(pose_j, pose_i, self.num_freqs,
+                                             self.freq_mode))
 
     def __repr__(self) -> str:
         return (f"{self.__class__.__name__}({self.out_channels}, "

@@ -1,5 +1,5 @@
 """Input checks shared by the layers: clear errors instead of silent NaNs."""
-from typing import Optional
+from typing import Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
@@ -35,27 +35,45 @@ def check_edge_index(edge_index: Tensor, num_src: int, num_dst: int,
                      name: str = "edge_index") -> None:
     r"""Raises if ``edge_index`` is not a ``[2, E]`` integer tensor whose
     sources lie in ``[0, num_src)`` and targets in ``[0, num_dst)``."""
-    if not isinstance(edge_index, Tensor):
-        raise TypeError(f"{name} must be a tensor, got "
-                        f"{type(edge_index).__name__}")
-    if edge_index.dim() != 2 or edge_index.size(0) != 2:
-        raise ValueError(f"{name} must have shape [2, E], got "
-                         f"{list(edge_index.shape)}")
-    if edge_index.dtype not in (torch.long, torch.int32):
-        raise TypeError(f"{name} must be int64 or int32, got "
-                        f"{edge_index.dtype}")
-    if edge_index.numel() == 0:
+    check_edge_indices([(edge_index, num_src, num_dst, name)])
+
+
+def check_edge_indices(checks: Sequence[Tuple[Tensor, int, int, str]]
+                       ) -> None:
+    r""":func:`check_edge_index` of several ``(edge_index, num_src, num_dst,
+    name)``, with one host synchronisation in all (the range reductions of
+    every relation are read back together), not three per relation: on a GPU
+    each read-back stalls the stream. Raises for the first bad one."""
+    ranges = []
+    for edge_index, _, _, name in checks:
+        if not isinstance(edge_index, Tensor):
+            raise TypeError(f"{name} must be a tensor, got "
+                            f"{type(edge_index).__name__}")
+        if edge_index.dim() != 2 or edge_index.size(0) != 2:
+            raise ValueError(f"{name} must have shape [2, E], got "
+                             f"{list(edge_index.shape)}")
+        if edge_index.dtype not in (torch.long, torch.int32):
+            raise TypeError(f"{name} must be int64 or int32, got "
+                            f"{edge_index.dtype}")
+        if edge_index.numel():
+            # [smallest index, largest source, largest target]
+            ranges.append(torch.cat([edge_index.min().view(1),
+                                     edge_index.amax(dim=1)]).long())
+    if not ranges:
         return
-    lo = edge_index.amin(dim=1)
-    hi = edge_index.amax(dim=1)
-    if int(lo.min()) < 0:
-        raise IndexError(f"{name} holds negative node indices")
-    if int(hi[0]) >= num_src:
-        raise IndexError(f"{name} source index {int(hi[0])} is out of range "
-                         f"for {num_src} source nodes")
-    if int(hi[1]) >= num_dst:
-        raise IndexError(f"{name} target index {int(hi[1])} is out of range "
-                         f"for {num_dst} target nodes")
+    found = iter(torch.stack(ranges).tolist())
+    for edge_index, num_src, num_dst, name in checks:
+        if not edge_index.numel():
+            continue
+        lo, hi_src, hi_dst = next(found)
+        if lo < 0:
+            raise IndexError(f"{name} holds negative node indices")
+        if hi_src >= num_src:
+            raise IndexError(f"{name} source index {hi_src} is out of range "
+                             f"for {num_src} source nodes")
+        if hi_dst >= num_dst:
+            raise IndexError(f"{name} target index {hi_dst} is out of range "
+                             f"for {num_dst} target nodes")
 
 
 def check_edge_attr(edge_attr: Optional[Tensor], num_edges: int,

@@ -271,6 +271,47 @@ def test_bad_inputs_get_clear_errors():
         layer(data.x_dict, data.edge_index_dict, {})
 
 
+def count_host_reads(monkeypatch):
+    """Counts the ways a forward can read a tensor back to Python (each
+    one a device synchronisation on a GPU)."""
+    reads = []
+    for name in ("item", "tolist", "__bool__", "__int__", "__float__"):
+        original = getattr(torch.Tensor, name)
+
+        def read(self, *args, _original=original, **kwargs):
+            reads.append(1)
+            return _original(self, *args, **kwargs)
+        monkeypatch.setattr(torch.Tensor, name, read)
+    return reads
+
+
+def test_edge_index_checks_read_back_once_and_name_the_bad_relation(
+        monkeypatch):
+    data = make_scene()
+    layer = HeteroHMP({"lane": 8, "agent": 6}, 7, EDGE_TYPES, edge_dim=4)
+    pair_pose = HeteroPairPose(4, EDGE_TYPES)
+    reads = count_host_reads(monkeypatch)
+    layer(data.x_dict, data.edge_index_dict, data.edge_attr_dict)
+    assert len(reads) == 1  # all five relations' ranges in one read-back
+    pair_pose(data.pose_dict, data.edge_index_dict)
+    # one for the ranges, one finiteness check per node type
+    assert len(reads) == 1 + 1 + 2
+    ei = dict(data.edge_index_dict)
+    ei[EDGE_TYPES[3]] = torch.tensor([[0, 3], [1, 5]])  # lane -> 5 agents
+    ei[EDGE_TYPES[4]] = torch.tensor([[-1], [0]])
+    for module, inputs in ((layer, (data.x_dict, ei, data.edge_attr_dict)),
+                           (pair_pose, (data.pose_dict, ei))):
+        # the first bad relation in the layer's order, by name
+        with pytest.raises(IndexError, match=r"edge_index_dict\[\('lane', "
+                           r"'to_agent', 'agent'\)\] target index 5 is out "
+                           r"of range for 5 target nodes"):
+            module(*inputs)
+    ei[EDGE_TYPES[3]] = data.edge_index_dict[EDGE_TYPES[3]]
+    with pytest.raises(IndexError, match=r"'to_agent', 'agent'\)\] holds "
+                       r"negative node indices"):
+        layer(data.x_dict, ei, data.edge_attr_dict)
+
+
 def test_scatter_max_matches_pyg_and_has_valid_subgradient():
     torch.manual_seed(0)
     src = torch.randn(50, 6, dtype=torch.float64, requires_grad=True)
