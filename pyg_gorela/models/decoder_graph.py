@@ -37,16 +37,19 @@ class DecoderGraph:
         return self.lane.numel()
 
 
-def _segments(starts: Tensor, counts: Tensor) -> Tensor:
-    """Concatenation of ``arange(starts[i], starts[i] + counts[i])``."""
-    total = int(counts.sum())
+def _segments(starts: Tensor, counts: Tensor,
+              total: Optional[int] = None) -> Tuple[Tensor, Tensor]:
+    """Concatenation of ``arange(starts[i], starts[i] + counts[i])``, and
+    the segment ``i`` of each entry (``total``: ``counts.sum()`` if known,
+    else read back)."""
+    total = int(counts.sum()) if total is None else total
     offsets = torch.cumsum(counts, 0) - counts
     group = torch.repeat_interleave(torch.arange(counts.numel(),
                                                  device=counts.device), counts,
                                     output_size=total)
     # index_select, not advanced indexing: several times faster on CPU
     return (starts - offsets).index_select(0, group) + \
-        torch.arange(total, device=counts.device)
+        torch.arange(total, device=counts.device), group
 
 
 def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
@@ -74,9 +77,7 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
     device = lane_ptr.device
     num_lanes = lane_ptr[1:] - lane_ptr[:-1]  # [B]
     counts = num_lanes[agent_scene]  # [P]
-    lane = _segments(lane_ptr[agent_scene], counts)
-    owner = torch.repeat_interleave(torch.arange(agent_scene.numel(),
-                                                 device=device), counts)
+    lane, owner = _segments(lane_ptr[agent_scene], counts)
     # Copy node of (agent p, lane n) = copy_start[p] + n - lane_ptr[b(p)].
     copy_start = torch.cumsum(counts, 0) - counts
     if keep is not None:
@@ -94,10 +95,19 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
     if keep is None:
         scene_of_lane = torch.repeat_interleave(
             torch.arange(num_lanes.numel(), device=device), num_lanes)
-        for edge_type, edge_index in lane_edge_index_dict.items():
+        # every relation's edges per scene, and their copies' totals read
+        # back together
+        edge_counts = [torch.bincount(
+            scene_of_lane.index_select(0, edge_index[0]),
+            minlength=num_lanes.numel())
+            for edge_index in lane_edge_index_dict.values()]
+        totals = (torch.stack(edge_counts).index_select(1, agent_scene)
+                  .sum(1).tolist() if edge_counts else [])
+        for (edge_type, edge_index), count, total in zip(
+                lane_edge_index_dict.items(), edge_counts, totals):
             edge_index_dict[edge_type], edge_id_dict[edge_type] = \
-                _full_copy_edges(edge_index, scene_of_lane,
-                                 num_lanes.numel(), agent_scene, shift)
+                _full_copy_edges(edge_index, count, total, agent_scene,
+                                 shift)
     elif lane_edge_index_dict:
         edge_index_dict, edge_id_dict = _kept_copy_edges(
             lane_edge_index_dict, int(lane_ptr[-1]), lane, owner, shift,
@@ -137,11 +147,9 @@ def _kept_copy_edges(edge_index_dict: Dict[EdgeType, Tensor],
     pair_slot = (torch.arange(num_rel, device=device).view(-1, 1) * num_lanes
                  + lane.view(1, -1)).view(-1)
     count = degree.index_select(0, pair_slot)
-    pair = torch.repeat_interleave(
-        torch.arange(pair_slot.numel(), device=device), count)
+    in_slot, pair = _segments(start.index_select(0, pair_slot), count)
     copy = pair.remainder(lane.numel())
-    edge_id = by_slot.index_select(0, _segments(
-        start.index_select(0, pair_slot), count))
+    edge_id = by_slot.index_select(0, in_slot)
     origin = new_id.index_select(0, src.index_select(0, edge_id) +
                                  shift.index_select(0, owner.index_select(
                                      0, copy)))
@@ -156,20 +164,15 @@ def _kept_copy_edges(edge_index_dict: Dict[EdgeType, Tensor],
             dict(zip(types, local_id.split(split))))
 
 
-def _full_copy_edges(edge_index: Tensor, scene_of_lane: Tensor,
-                     num_scenes: int, agent_scene: Tensor,
+def _full_copy_edges(edge_index: Tensor, edge_counts: Tensor, total: int,
+                     agent_scene: Tensor,
                      shift: Tensor) -> Tuple[Tensor, Tensor]:
     r"""One relation's edges in every agent's full copy of its scene,
-    ``([2, E'], [E'])``, ordered by agent then scene edge; ``scene_of_lane``
-    ``[N]`` is the scene of each lane node of the batch (computed once for
-    all relations)."""
-    edge_scene = scene_of_lane.index_select(0, edge_index[0])
-    edge_counts = torch.bincount(edge_scene, minlength=num_scenes)
+    ``([2, E'], [E'])``, ordered by agent then scene edge; ``edge_counts``
+    ``[B]`` are the relation's edges per scene, ``total`` is ``E'``."""
     edge_ptr = torch.cumsum(edge_counts, 0) - edge_counts
-    per_agent = edge_counts[agent_scene]
-    edge_id = _segments(edge_ptr[agent_scene], per_agent)
-    edge_owner = torch.repeat_interleave(
-        torch.arange(agent_scene.numel(), device=agent_scene.device),
-        per_agent)
+    per_agent = edge_counts.index_select(0, agent_scene)
+    edge_id, edge_owner = _segments(edge_ptr.index_select(0, agent_scene),
+                                    per_agent, total)
     return (edge_index.index_select(1, edge_id) +
             shift.index_select(0, edge_owner)), edge_id
