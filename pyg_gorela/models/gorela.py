@@ -532,7 +532,7 @@ class GoRela(Module):
         mask = valid.unsqueeze(1).to(traj.dtype)
         ade = ((traj - target.unsqueeze(1)).norm(dim=-1) * mask).sum(-1)
         best = ade.argmin(dim=1)
-        chosen = traj[torch.arange(traj.size(0)), best]
+        chosen = traj[torch.arange(traj.size(0), device=traj.device), best]
         traj_loss = self.criterion.traj_weight * trajectory_loss(
             chosen, target, supervise, valid)
         cls = F.cross_entropy(logits, best, reduction="none")

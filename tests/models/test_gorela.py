@@ -1,6 +1,7 @@
 import pytest
 import torch
 from torch_geometric.data import Batch
+from torch_geometric.testing import withDevice
 
 from pyg_gorela.models import GoRela, GoRelaConfig
 from pyg_gorela.models.decoder_graph import build_decoder_graph
@@ -31,6 +32,25 @@ def test_every_variant_forwards_and_trains(name, scene, small):
     losses["total"].backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0
                for p in model.history_encoder.parameters())
+
+
+@withDevice
+def test_every_variant_on_device(device, scene, small):
+    # What a GPU user runs; on a CPU-only machine this is the CPU. Every
+    # tensor a forward or loss creates must follow the inputs' device.
+    scene = scene.to(device)
+    for name in sorted(VARIANTS):
+        torch.manual_seed(0)
+        model = GoRela.variant(name, **small).to(device)
+        out = model(scene)
+        for value in (out.trajectories, out.probabilities, out.agent_index):
+            assert value.device.type == torch.device(device).type
+        model.loss(scene)["total"].backward()
+    model = GoRela(decoder_reach=6.0, **small).to(device).eval()
+    cache = model.cache_map(scene)
+    with torch.no_grad():
+        assert torch.allclose(model(scene, map_embedding=cache).trajectories,
+                              model(scene).trajectories, atol=1e-3)
 
 
 def test_gradients_reach_every_parameter(scene, small):
