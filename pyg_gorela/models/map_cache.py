@@ -1,4 +1,5 @@
 """Everything GoRela computes from the map alone, kept for reuse."""
+import pickle
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Union
 
@@ -130,8 +131,19 @@ class MapCache:
 
     @classmethod
     def load(cls, path, map_location=None) -> "MapCache":
-        r"""Loads a cache written by :meth:`save`."""
-        state = torch.load(path, map_location=map_location, weights_only=True)
+        r"""Loads a cache written by :meth:`save`; any other file raises a
+        :class:`ValueError` that names it."""
+        try:
+            state = torch.load(path, map_location=map_location,
+                               weights_only=True)
+        except (pickle.UnpicklingError, RuntimeError, EOFError) as e:
+            raise ValueError(f"{path} is not a MapCache file (torch.load "
+                             f"failed: {str(e).splitlines()[0]})") from e
+        missing = [k for k in ("embedding", "edge_index_dict", "edge_terms")
+                   if not isinstance(state, dict) or k not in state]
+        if missing:
+            raise ValueError(f"{path} is not a MapCache file written by "
+                             f"MapCache.save: it lacks {missing}")
 
         def relation(key: str) -> EdgeType:
             return tuple(key.split(_KEY_SEP))

@@ -67,6 +67,22 @@ def test_map_cache_save_load_and_to(lane_graph, scene, small):
             torch.long
 
 
+def test_map_cache_load_names_a_file_that_is_not_a_cache(tmp_path):
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match=r"garbage.pt is not a MapCache file "
+                       r"\(torch.load failed"):
+        MapCache.load(garbage)
+    other = tmp_path / "weights.pt"
+    torch.save({"embedding": torch.zeros(2, 3)}, other)
+    with pytest.raises(ValueError, match=r"weights.pt is not a MapCache file "
+                       r"written by MapCache.save: it lacks \['edge_index_dict', "
+                       r"'edge_terms'\]"):
+        MapCache.load(other)
+    with pytest.raises(FileNotFoundError):
+        MapCache.load(tmp_path / "missing.pt")
+
+
 def test_map_cache_of_a_batch(scene, other_scene, small):
     torch.manual_seed(0)
     model = GoRela(**small).eval()
