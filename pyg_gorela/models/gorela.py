@@ -1,4 +1,5 @@
 """GoRela (Sec. IV): the reference model assembled from pyg_gorela.nn."""
+import hashlib
 from dataclasses import asdict, dataclass, replace
 from typing import Dict, Literal, Optional, Tuple, Union
 
@@ -257,6 +258,35 @@ class GoRela(Module):
         out = self.lane_encoder({"lane": self.lane_input(x)}, ei, edge_attr)
         return out["lane"]
 
+    _MAP_MODULES = ("lane_input", "lane_pair_pose", "lane_encoder",
+                    "scene_pair_pose", "scene_encoder", "decoder_pair_pose",
+                    "decoder")
+
+    def map_weights_digest(self) -> str:
+        r"""A digest of the weights a :class:`MapCache` depends on (lane
+        input and encoder, and the PairPose and HMP layers of the scene
+        encoder and decoder), taken of their values rounded to bfloat16, so
+        that casting the model and its cache to another dtype keeps it while
+        training or loading other weights changes it. Recomputed only when a
+        parameter was written to since (the sum of their version counters,
+        which every in-place write such as an optimizer step or
+        :meth:`load_state_dict` raises) or reallocated (``.to()``)."""
+        modules = tuple(getattr(self, n, None) for n in self._MAP_MODULES)
+        ids = tuple(map(id, modules))
+        if getattr(self, "_map_params", (None, None))[0] != ids:
+            self._map_params = (ids, [p for m in modules if m is not None
+                                      for p in m.parameters()])
+        params = self._map_params[1]
+        key = (params[0].data_ptr() if params else 0,
+               sum(p._version for p in params))
+        if getattr(self, "_map_digest", (None, None))[0] != key:
+            digest = hashlib.blake2b(digest_size=16)
+            for p in params:
+                rounded = p.detach().to("cpu", torch.bfloat16)
+                digest.update(rounded.view(torch.int16).numpy().tobytes())
+            self._map_digest = (key, digest.hexdigest())
+        return self._map_digest[1]
+
     @torch.no_grad()
     def cache_map(self, lane_graph: HeteroData) -> MapCache:
         r"""Everything the forward computes from the map alone, for
@@ -281,7 +311,8 @@ class GoRela(Module):
             for name, (stack, pair_pose) in stacks.items():
                 if stack is not None:
                     edge_terms[name] = stack.edge_terms(pair_pose(pose, ei))
-        return MapCache(self.encode_map(lane_graph), ei, edge_terms)
+        return MapCache(self.encode_map(lane_graph), ei, edge_terms,
+                        self.map_weights_digest())
 
     def encode_agents(self, data: HeteroData) -> Tensor:
         r"""History encoder output ``[A, hidden]``."""
@@ -307,6 +338,12 @@ class GoRela(Module):
                                             MapCache) else None
         if cache is not None:
             cache.check(data)
+            if (cache.weights is not None
+                    and cache.weights != self.map_weights_digest()):
+                raise ValueError(
+                    "the map cache was computed with other weights than the "
+                    "model's (it was trained or loaded since): compute it "
+                    "again with cache_map")
             map_embedding = cache.embedding
         if map_embedding is None:
             lane_x = self.encode_map(data)

@@ -25,8 +25,9 @@ class MapCache:
     ``num_layers x hidden x 4`` bytes per lane edge in float32 (18 MB on the
     real AV2 scenario's 5,983 lane edges and six layers), against
     ``hidden x 4`` bytes per lane node for the embedding alone. A cache
-    belongs to the weights it was computed with: compute it again after
-    training or loading other weights.
+    belongs to the weights it was computed with: the forward raises if the
+    model's map weights have changed since (``weights``), so compute it
+    again after training or loading other weights.
 
     Attributes:
         embedding (Tensor): ``[N, hidden]`` lane-graph encoder output
@@ -36,11 +37,15 @@ class MapCache:
             same.
         edge_terms (dict): ``{"scene" | "decoder": [{rel: [E_rel, hidden]}
             per layer]}`` (empty for the baselines' layers and for M4).
+        weights (str, optional): Digest of the weights the cache was
+            computed with (:meth:`~pyg_gorela.models.GoRela.map_weights_digest`);
+            :obj:`None` skips that check.
     """
     embedding: Tensor
     edge_index_dict: Dict[EdgeType, Tensor]
     edge_terms: Dict[str, List[Dict[EdgeType, Tensor]]] = field(
         default_factory=dict)
+    weights: Optional[str] = None
 
     def __repr__(self) -> str:
         layers = {stack: len(v) for stack, v in self.edge_terms.items()}
@@ -84,7 +89,7 @@ class MapCache:
             {e: v.to(device) for e, v in self.edge_index_dict.items()},
             {stack: [{e: t.to(device, dtype) for e, t in layer.items()}
                      for layer in layers]
-             for stack, layers in self.edge_terms.items()})
+             for stack, layers in self.edge_terms.items()}, self.weights)
 
     @staticmethod
     def cat(caches: Sequence["MapCache"]) -> "MapCache":
@@ -100,6 +105,9 @@ class MapCache:
                     {s: len(v) for s, v in first.edge_terms.items()}):
                 raise ValueError("MapCache.cat needs caches of the same "
                                  "model: their relations or layers differ")
+            if cache.weights != first.weights:
+                raise ValueError("MapCache.cat needs caches computed with the "
+                                 "same weights")
         offsets = torch.tensor([0] + [c.embedding.size(0) for c in caches
                                       ]).cumsum(0).tolist()
         edge_index = {
@@ -113,7 +121,7 @@ class MapCache:
             for stack, layers in first.edge_terms.items()
         }
         return MapCache(torch.cat([c.embedding for c in caches]), edge_index,
-                        terms)
+                        terms, first.weights)
 
     def save(self, path) -> None:
         r"""Saves the cache with :func:`torch.save` as plain tensors and
@@ -127,6 +135,7 @@ class MapCache:
                         for layer in layers]
                 for stack, layers in self.edge_terms.items()
             },
+            "weights": self.weights,
         }, path)
 
     @classmethod
@@ -153,4 +162,5 @@ class MapCache:
             {relation(k): v for k, v in state["edge_index_dict"].items()},
             {stack: [{relation(k): t for k, t in layer.items()}
                      for layer in layers]
-             for stack, layers in state["edge_terms"].items()})
+             for stack, layers in state["edge_terms"].items()},
+            state.get("weights"))

@@ -83,6 +83,42 @@ def test_map_cache_load_names_a_file_that_is_not_a_cache(tmp_path):
         MapCache.load(tmp_path / "missing.pt")
 
 
+def test_map_cache_is_tied_to_the_weights(lane_graph, scene, small,
+                                          tmp_path):
+    torch.manual_seed(0)
+    model = GoRela(**small).eval()
+    cache = model.cache_map(lane_graph)
+    path = tmp_path / "cache.pt"
+    cache.save(path)
+    stale = "the map cache was computed with other weights"
+    # the same weights in another model object, in float64: still valid
+    twin = GoRela(**small).eval()
+    twin.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        assert_same_forecast(twin.double()(scene, map_embedding=MapCache.load(
+            path).to(dtype=torch.float64)), model(scene), atol=1e-4)
+    # other weights (another checkpoint, or training since): refused
+    other = GoRela(**small).eval()
+    with pytest.raises(ValueError, match=stale):
+        other(scene, map_embedding=cache)
+    optimizer = torch.optim.SGD(model.parameters(), lr=1e-3)
+    model.loss(scene)["total"].backward()
+    optimizer.step()
+    with pytest.raises(ValueError, match=stale):
+        model(scene, map_embedding=MapCache.load(path))
+    # weights the cache does not depend on may change
+    with torch.no_grad():
+        for p in twin.completion.parameters():
+            p.add_(1.0)
+    twin(scene, map_embedding=cache.to(dtype=torch.float64))
+    # a cache without a digest (built by hand) is not checked
+    unchecked = MapCache(cache.embedding, cache.edge_index_dict,
+                         cache.edge_terms)
+    model(scene, map_embedding=unchecked)
+    with pytest.raises(ValueError, match="computed with the same weights"):
+        MapCache.cat([cache, other.cache_map(lane_graph)])
+
+
 def test_map_cache_of_a_batch(scene, other_scene, small):
     torch.manual_seed(0)
     model = GoRela(**small).eval()
