@@ -52,6 +52,10 @@ def _dense(prob: Tensor, pos: Tensor, agent_index: Tensor,
         bad = (counts == 0).nonzero()[0].item()
         raise ValueError(f"agent {bad} has no goal candidates (every agent in "
                          f"[0, num_agents) needs at least one)")
+    if num_agents == 0:  # nothing to sample (e.g. no agent to predict)
+        return (prob.new_zeros(0, 1), pos.new_zeros(0, 1, 2),
+                agent_index.new_zeros(0, 1),
+                torch.zeros(0, 1, dtype=torch.bool, device=prob.device))
     # Stable sort: within an agent, candidates keep their input order, so
     # ties are broken towards the lower input index.
     order = torch.sort(agent_index, stable=True).indices

@@ -512,8 +512,10 @@ class GoRela(Module):
         return Forecast(traj, prob, agent_index, batch)
 
     def _mlp_decode(self, agent: Tensor) -> Tuple[Tensor, Tensor]:
-        out = self.mlp_decoder(agent).view(agent.size(0),
-                                           self.config.num_modes, -1)
+        # explicit widths: -1 is ambiguous for zero agents
+        out = self.mlp_decoder(agent).view(
+            agent.size(0), self.config.num_modes,
+            2 * self.config.num_future_steps + 1)
         traj = out[..., 1:].reshape(agent.size(0), self.config.num_modes,
                                     self.config.num_future_steps, 2)
         return traj, out[..., 0]

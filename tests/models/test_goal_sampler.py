@@ -112,6 +112,15 @@ def test_runs_out_of_candidates():
     assert torch.equal(goal[1, 2], pos[6])
 
 
+@pytest.mark.parametrize("sample", [greedy_goal_sample, topk_goal_sample])
+def test_no_agents(sample):
+    for num_agents in (0, None):
+        index, goal, prob = sample(torch.zeros(0), torch.zeros(0, 2),
+                                   torch.zeros(0, dtype=torch.long), 6,
+                                   num_agents=num_agents)
+        assert index.shape == prob.shape == (0, 6) and goal.shape == (0, 6, 2)
+
+
 def test_deterministic_and_order_free():
     prob, pos, agent_index = random_candidates([20, 9, 33], seed=5)
     first = greedy_goal_sample(prob, pos, agent_index)

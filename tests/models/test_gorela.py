@@ -53,6 +53,23 @@ def test_every_variant_on_device(device, scene, small):
                               model(scene).trajectories, atol=1e-3)
 
 
+@pytest.mark.parametrize("kwargs", [{}, {"decoder_reach": 6.0}])
+def test_a_scene_without_agents_to_predict(scene, small, kwargs):
+    # e.g. a batch whose scenes score no agent: empty forecasts, a zero loss
+    # that still reaches the graph (so that DDP's backward runs everywhere)
+    idle = scene.clone()
+    idle["agent"].predict = torch.zeros_like(idle["agent"].predict)
+    for name in sorted(VARIANTS):
+        torch.manual_seed(0)
+        model = GoRela.variant(name, **small, **kwargs)
+        out = model(idle)
+        assert out.trajectories.shape == (0, 6, 30, 2)
+        assert out.probabilities.shape == (0, 6)
+        losses = model.loss(idle)
+        assert losses["total"].item() == 0.0 and losses["total"].requires_grad
+        losses["total"].backward()
+
+
 def test_gradients_reach_every_parameter(scene, small):
     torch.manual_seed(0)
     model = GoRela(**small)
