@@ -421,11 +421,17 @@ class GoRela(Module):
                 {"agent": pred_pose, "lane": lane_pose[graph.lane]}, cross))
             attr_index = graph.edge_id_dict
         # Every copy node starts as its lane node's scene embedding: the first
-        # layer works on the scene's rows and gathers (x_index_dict).
+        # layer works on the scene's rows and gathers (x_index_dict). Full
+        # copies hold all edges of their lane nodes, so its lane-lane
+        # messages and their max are the scene's, once per lane node.
         x = {"agent": x_dict["agent"][agent_index], "lane": x_dict["lane"]}
+        full = (self.config.decoder_radius is None
+                and self.config.decoder_reach is None)
+        rows = ({e: data[e].edge_index for e in graph.edge_id_dict}
+                if full else None)
         out = self.decoder(x, graph.edge_index_dict, edge_attr, attr_index,
                            x_index_dict={"lane": graph.lane},
-                           edge_term_dicts=terms)
+                           edge_term_dicts=terms, row_edge_index_dict=rows)
         # Goal probabilities, offsets and the sampler at the geometry's
         # precision, also when the layers run in bfloat16 (cast weights or
         # autocast).

@@ -94,12 +94,15 @@ class GraphStack(Module):
         edge_attr_index_dict: Optional[Dict[EdgeType, Tensor]] = None,
         x_index_dict: Optional[Dict[NodeType, Tensor]] = None,
         edge_term_dicts: Optional[List[Dict[EdgeType, Tensor]]] = None,
+        row_edge_index_dict: Optional[Dict[EdgeType, Tensor]] = None,
     ) -> Dict[NodeType, Tensor]:
         r"""As :meth:`~pyg_gorela.nn.HeteroHMP.forward`; ``x_index_dict``
-        (nodes that are copies of feature rows) is used by the first HMP
-        layer and gathered up front for the baselines; ``edge_term_dicts``
-        (HMP only) are the :meth:`edge_terms` of relations whose edge
-        attributes are then left out of ``edge_attr_dict``."""
+        (nodes that are copies of feature rows) and ``row_edge_index_dict``
+        (relations whose copies hold every edge of their rows) are used by
+        the first HMP layer, the baselines gather the copies up front and
+        use the copies' edges; ``edge_term_dicts`` (HMP only) are the
+        :meth:`edge_terms` of relations whose edge attributes are then left
+        out of ``edge_attr_dict``."""
         edge_attr_dict = edge_attr_dict or {}
         edge_attr_index_dict = edge_attr_index_dict or {}
         x_index_dict = x_index_dict or {}
@@ -117,7 +120,9 @@ class GraphStack(Module):
                                edge_attr_index_dict, validate=i == 0,
                                x_index_dict=x_index_dict if i == 0 else None,
                                edge_term_dict=edge_term_dicts[i]
-                               if edge_term_dicts is not None else None)
+                               if edge_term_dicts is not None else None,
+                               row_edge_index_dict=row_edge_index_dict
+                               if i == 0 else None)
             return x_dict
         x_dict = {t: x.index_select(0, x_index_dict[t]) if t in x_index_dict
                   else x for t, x in x_dict.items()}

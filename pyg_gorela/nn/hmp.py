@@ -89,6 +89,31 @@ def _gru_cell_gathered_state(cell: GRUCell, input: Tensor, state: Tensor,
     return n + z * (h - n)  # (1 - z) * n + z * h
 
 
+def _received(relations: List[RelationMessages], num_nodes: int,
+              device: torch.device) -> Tensor:
+    """``[num_nodes]`` bool: the nodes that receive a message."""
+    out = torch.zeros(num_nodes, dtype=torch.bool, device=device)
+    for rel in relations:
+        out.index_fill_(0, rel.dst, True)
+    return out
+
+
+def _max_with_row_messages(aggr: Tensor, relations: List[RelationMessages],
+                           row_relations: List[RelationMessages],
+                           num_rows: int, index: Tensor) -> Tensor:
+    r"""The maximum over the copies' own messages (``aggr``, 0 where none)
+    and the messages of their rows (computed once per row, gathered by
+    ``index``): where only one side has messages the other side's 0 adds
+    nothing."""
+    rows = fused_message_max(row_relations, num_rows).index_select(0, index)
+    if not relations:
+        return rows
+    both = _received(row_relations, num_rows, aggr.device).index_select(
+        0, index) & _received(relations, aggr.size(0), aggr.device)
+    return torch.where(both.unsqueeze(1), torch.maximum(rows, aggr),
+                       rows + aggr)
+
+
 class HMPConv(MessagePassing):
     r"""One relation of the heterogeneous message passing layer from
     `"GoRela: Go Relative for Viewpoint-Invariant Motion Forecasting"
@@ -318,6 +343,7 @@ class HeteroHMP(Module):
         validate: bool = True,
         x_index_dict: Optional[Dict[NodeType, Tensor]] = None,
         edge_term_dict: Optional[Dict[EdgeType, Tensor]] = None,
+        row_edge_index_dict: Optional[Dict[EdgeType, Tensor]] = None,
     ) -> Dict[NodeType, Tensor]:
         r"""
         Args:
@@ -347,6 +373,16 @@ class HeteroHMP(Module):
                 attribute row with ``edge_attr_index_dict``). Terms computed
                 under :func:`torch.no_grad` are constants: no gradient
                 reaches the edge weights through them.
+            row_edge_index_dict (dict, optional): For relations between node
+                types of ``x_index_dict`` whose copies hold every edge of
+                their rows (each copy of row :math:`n` receives, from its own
+                group of copies, one copy of every edge into :math:`n`, as in
+                the full map copies of GoRela's decoder): the edges among the
+                rows. Their messages and maximum are then computed once per
+                row and gathered to the copies (the result is the same); their
+                ``edge_index_dict`` and ``edge_attr_index_dict`` entries are
+                not used, and their edge attributes or terms are given per
+                row edge.
         """
         edge_attr_dict = edge_attr_dict or {}
         edge_attr_index_dict = edge_attr_index_dict or {}
@@ -365,12 +401,36 @@ class HeteroHMP(Module):
                 check_index(index, num_nodes[node_type],
                             f"x_index_dict[{node_type!r}]")
             num_nodes[node_type] = index.numel()
+        row_edge_index_dict = row_edge_index_dict or {}
+        for edge_type in row_edge_index_dict:
+            if tuple(edge_type) not in self.edge_types or any(
+                    t not in x_index_dict for t in (edge_type[0],
+                                                    edge_type[2])):
+                raise ValueError(f"row_edge_index_dict has relation "
+                                 f"{edge_type}, which is not a relation of "
+                                 f"this layer between node types of "
+                                 f"x_index_dict")
+        shared = [e for e in self.edge_types if e in row_edge_index_dict]
         # relations absent from this graph send nothing
-        present = [e for e in self.edge_types if e in edge_index_dict]
+        present = [e for e in self.edge_types
+                   if e in edge_index_dict and e not in row_edge_index_dict]
         if validate:
-            check_edge_indices([(edge_index_dict[e], num_nodes[e[0]],
-                                 num_nodes[e[2]], f"edge_index_dict[{e}]")
-                                for e in present])
+            check_edge_indices(
+                [(edge_index_dict[e], num_nodes[e[0]], num_nodes[e[2]],
+                  f"edge_index_dict[{e}]") for e in present] +
+                [(row_edge_index_dict[e], x_dict[e[0]].size(0),
+                  x_dict[e[2]].size(0), f"row_edge_index_dict[{e}]")
+                 for e in shared])
+        row_relations: Dict[NodeType, List[RelationMessages]] = {}
+        for edge_type in shared:
+            edge_index = row_edge_index_dict[edge_type]
+            edge_attr = edge_attr_dict.get(edge_type)
+            edge_term = edge_term_dict.get(edge_type)
+            self._check_edges(edge_type, edge_index.size(1), edge_attr,
+                              edge_term, None)
+            row_relations.setdefault(edge_type[2], []).append(
+                self._relation(edge_type, x_dict[edge_type[0]], edge_index,
+                               edge_attr, None, None, edge_term))
         relations: Dict[NodeType, List[RelationMessages]] = {}
         for edge_type in present:
             src_type, _, dst_type = edge_type
@@ -388,12 +448,17 @@ class HeteroHMP(Module):
         out_dict: Dict[NodeType, Tensor] = {}
         for node_type, update in self.update_fn.items():
             x, n = x_dict[node_type], num_nodes[node_type]
+            index = x_index_dict.get(node_type)
             if node_type in relations:
                 # The one max over all incoming relations.
                 aggr = fused_message_max(relations[node_type], n)
             else:
                 aggr = x.new_zeros(n, self.out_channels)
-            out_dict[node_type] = update(aggr, x, x_index_dict.get(node_type))
+            if node_type in row_relations:
+                aggr = _max_with_row_messages(
+                    aggr, relations.get(node_type, []),
+                    row_relations[node_type], x.size(0), index)
+            out_dict[node_type] = update(aggr, x, index)
         return out_dict
 
     def edge_terms(self, edge_attr_dict: Dict[EdgeType, Tensor]

@@ -172,6 +172,32 @@ def test_decoder_graph_copies_the_map_per_agent(scene):
     assert small.edge_index_dict[LANE_EDGE_TYPES[0]].size(1) == 11 - 4
 
 
+def test_full_copies_share_the_first_layers_lane_messages(scene, other_scene,
+                                                          small):
+    # The faithful decoder's first layer takes its lane-lane maxima once per
+    # lane node (row_edge_index_dict); a radius keeping every node goes
+    # through the copies' own edges. Same forecasts, losses and gradients.
+    batch = Batch.from_data_list([scene, other_scene])
+    torch.manual_seed(0)
+    full = GoRela(**small).double()
+    kept = GoRela(decoder_radius=1e9, **small).double()
+    kept.load_state_dict(full.state_dict())
+    with torch.no_grad():
+        a, b = full(batch), kept(batch)
+    torch.testing.assert_close(a.trajectories, b.trajectories, atol=1e-9,
+                               rtol=0)
+    torch.testing.assert_close(a.probabilities, b.probabilities, atol=1e-12,
+                               rtol=0)
+    la, lb = full.loss(batch)["total"], kept.loss(batch)["total"]
+    torch.testing.assert_close(la, lb, atol=1e-12, rtol=0)
+    la.backward()
+    lb.backward()
+    for (name, p), q in zip(full.named_parameters(), kept.parameters()):
+        if p.grad is not None or q.grad is not None:
+            torch.testing.assert_close(p.grad, q.grad, atol=1e-10, rtol=0,
+                                       msg=name)
+
+
 def test_restricted_decoder_runs(scene, small):
     torch.manual_seed(0)
     model = GoRela(**small, decoder_radius=30.0).eval()

@@ -489,6 +489,69 @@ def test_x_index_dict_equals_gathered_copies_with_gradients():
 
 
 @pytest.mark.parametrize("grad", [False, True])
+def test_row_edges_equal_the_copies_edges(grad):
+    # Full copies of 5 lane rows for 3 agents (GoRela's faithful decoder):
+    # the lane-lane relations given among the rows (row_edge_index_dict)
+    # give the layer of the copies' own edges, outputs and gradients.
+    torch.manual_seed(0)
+    layer = HeteroHMP({"lane": 8, "agent": 6}, 7, EDGE_TYPES,
+                      edge_dim=4).double()
+    rows, groups = torch.randn(5, 8).double(), 3
+    agent = torch.randn(groups, 6).double()
+    index = torch.arange(5).repeat(groups)
+    owner = torch.arange(groups).repeat_interleave(5)
+    # row 4 receives no lane-lane edge; copies 0-3 no agent message
+    row_edges = {EDGE_TYPES[0]: torch.tensor([[0, 1, 2, 3, 1], [1, 2, 3, 0, 0]]),
+                 EDGE_TYPES[1]: torch.tensor([[4, 2], [3, 1]])}
+    attrs = {e: torch.randn(v.size(1), 4).double()
+             for e, v in row_edges.items()}
+    copies = torch.arange(groups * 5)
+    agent_edges = {
+        EDGE_TYPES[2]: torch.stack([owner[4:], copies[4:]]),
+        EDGE_TYPES[3]: torch.stack([copies, owner]),
+        EDGE_TYPES[4]: torch.tensor([[0, 1, 2], [1, 2, 0]])}
+    copy_edges, attr_index = dict(agent_edges), {}
+    for e, v in row_edges.items():
+        shift = (5 * torch.arange(groups)).repeat_interleave(v.size(1))
+        copy_edges[e] = v.repeat(1, groups) + shift
+        attr_index[e] = torch.arange(v.size(1)).repeat(groups)
+    attrs.update({e: torch.randn(v.size(1), 4).double()
+                  for e, v in agent_edges.items()})
+    params = [p for p in layer.parameters()]
+
+    def run(row_edge_index_dict, edge_index_dict):
+        base = rows.clone().requires_grad_()
+        with torch.set_grad_enabled(grad):
+            out = layer({"lane": base, "agent": agent}, edge_index_dict,
+                        attrs, attr_index, x_index_dict={"lane": index},
+                        row_edge_index_dict=row_edge_index_dict)
+        if not grad:
+            return out, []
+        loss = sum((v * v.detach().sin()).sum() for v in out.values())
+        return out, torch.autograd.grad(loss, [base, *params],
+                                        allow_unused=True)
+
+    shared, shared_grads = run(row_edges, agent_edges)
+    copied, copied_grads = run(None, copy_edges)
+    for t in copied:
+        torch.testing.assert_close(shared[t], copied[t], atol=1e-12, rtol=0)
+    for g, e in zip(shared_grads, copied_grads):
+        assert (g is None) == (e is None)
+        if e is not None:
+            torch.testing.assert_close(g, e, atol=1e-10, rtol=0)
+    with pytest.raises(ValueError, match="not a relation of this layer "
+                       "between node types of x_index_dict"):
+        layer({"lane": rows, "agent": agent}, agent_edges, attrs,
+              x_index_dict={"lane": index},
+              row_edge_index_dict={EDGE_TYPES[4]: agent_edges[EDGE_TYPES[4]]})
+    with pytest.raises(IndexError, match=r"row_edge_index_dict\[\('lane', "
+                       r"'succ', 'lane'\)\] target index 5 is out of range"):
+        layer({"lane": rows, "agent": agent}, agent_edges, attrs,
+              x_index_dict={"lane": index},
+              row_edge_index_dict={EDGE_TYPES[0]: torch.tensor([[0], [5]])})
+
+
+@pytest.mark.parametrize("grad", [False, True])
 def test_precomputed_edge_terms_equal_edge_attributes(grad):
     # A fixed geometry's edge terms (W_e e + b), computed once and passed as
     # edge_term_dict, give the same layer, per edge or shared
