@@ -67,8 +67,10 @@ class HeteroPairPose(Module):
 
     def _check(self, pose_dict: Dict[NodeType, Tensor],
                edge_index_dict: Dict[EdgeType, Tensor]) -> None:
-        """Raises unless every relation's node types have poses and its
-        edge indices fit them."""
+        """Raises unless every pose tensor is finite ``[N, 3]``, every
+        relation's node types have poses and its edge indices fit them."""
+        for node_type, pose in pose_dict.items():
+            check_poses(pose, f"pose_dict['{node_type}']")
         for src, rel, dst in edge_index_dict:
             for node_type in (src, dst):
                 if node_type not in pose_dict:
@@ -90,8 +92,6 @@ class HeteroPairPose(Module):
     def features(self, pose_dict: Dict[NodeType, Tensor],
                  edge_type: EdgeType, edge_index: Tensor) -> Tensor:
         r"""The raw invariant features :math:`\mathbf{g}` of one relation."""
-        for node_type, pose in pose_dict.items():
-            check_poses(pose, f"pose_dict['{node_type}']")
         self._check(pose_dict, {edge_type: edge_index})
         return self._features(pose_dict, edge_type, edge_index)
 
@@ -110,12 +110,10 @@ class HeteroPairPose(Module):
         present = [e for e in self.edge_types if e in edge_index_dict]
         if not present:
             return {}
-        for node_type, pose in pose_dict.items():
-            check_poses(pose, f"pose_dict['{node_type}']")
+        self._check(pose_dict, {e: edge_index_dict[e] for e in present})
         # Poses may be float64 (e.g. a map frame kilometres from its origin):
         # the geometry is computed in their dtype, the MLP in its own.
         dtype = next(self.parameters()).dtype
-        self._check(pose_dict, {e: edge_index_dict[e] for e in present})
         if not self.shared:
             return {
                 e: self.encoders["__".join(e)].mlp(self._features(
