@@ -23,21 +23,18 @@ def _opt_int(v: str) -> Optional[int]:
     return None if v.lower() in ("none", "all") else int(v)
 
 
-def _missing_lightning() -> Optional[str]:
-    r"""Why the commands cannot run, or :obj:`None`. The core install (the layer library) ships the ``gorela``
-    script but not PyTorch Lightning, which every command needs (checkpoints are LightningModules)."""
-    try:
-        import lightning  # noqa: F401
-    except ImportError as e:
-        return (f"gorela needs PyTorch Lightning, which is not installed ({e}): pip install "
-                f"'pyg-gorela[train]' (or pip install lightning)")
-    return None
+class MissingExtraError(ImportError):
+    r"""A command needs an optional extra that is not installed."""
 
 
 def _require_lightning() -> None:
-    missing = _missing_lightning()
-    if missing:
-        raise ImportError(missing)
+    r"""Raises :class:`MissingExtraError` without PyTorch Lightning: the core install (the layer library) ships
+    the ``gorela`` script, but every command needs Lightning (checkpoints are LightningModules)."""
+    try:
+        import lightning  # noqa: F401
+    except ImportError as e:
+        raise MissingExtraError(f"gorela needs PyTorch Lightning, which is not installed ({e}): pip install "
+                                f"'pyg-gorela[train]' (or pip install lightning)") from e
 
 
 def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
@@ -191,11 +188,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
         print(__doc__.strip())
         return 0 if not argv or argv[0] in ("-h", "--help") else 2
-    missing = _missing_lightning()
-    if missing:
-        print(missing, file=sys.stderr)
+    try:
+        COMMANDS[argv[0]](argv[1:])
+    except MissingExtraError as e:
+        print(e, file=sys.stderr)
         return 2
-    COMMANDS[argv[0]](argv[1:])
     return 0
 
 
