@@ -422,28 +422,23 @@ class HeteroHMP(Module):
                   x_dict[e[2]].size(0), f"row_edge_index_dict[{e}]")
                  for e in shared])
         row_relations: Dict[NodeType, List[RelationMessages]] = {}
-        for edge_type in shared:
-            edge_index = row_edge_index_dict[edge_type]
-            edge_attr = edge_attr_dict.get(edge_type)
-            edge_term = edge_term_dict.get(edge_type)
-            self._check_edges(edge_type, edge_index.size(1), edge_attr,
-                              edge_term, None)
-            row_relations.setdefault(edge_type[2], []).append(
-                self._relation(edge_type, x_dict[edge_type[0]], edge_index,
-                               edge_attr, None, None, edge_term))
         relations: Dict[NodeType, List[RelationMessages]] = {}
-        for edge_type in present:
+        for edge_type in shared + present:
             src_type, _, dst_type = edge_type
-            edge_index = edge_index_dict[edge_type]
+            row = edge_type in row_edge_index_dict
+            edge_index = (row_edge_index_dict if row else
+                          edge_index_dict)[edge_type]
             edge_attr = edge_attr_dict.get(edge_type)
             edge_term = edge_term_dict.get(edge_type)
-            attr_index = edge_attr_index_dict.get(edge_type)
+            # row edges join rows directly: no attribute rows, no copies
+            attr_index = None if row else edge_attr_index_dict.get(edge_type)
+            src_index = None if row else x_index_dict.get(src_type)
             self._check_edges(edge_type, edge_index.size(1), edge_attr,
                               edge_term, attr_index)
-            src_index = x_index_dict.get(src_type)
-            relations.setdefault(dst_type, []).append(
-                self._relation(edge_type, x_dict[src_type], edge_index,
-                               edge_attr, attr_index, src_index, edge_term))
+            (row_relations if row else relations).setdefault(
+                dst_type, []).append(self._relation(
+                    edge_type, x_dict[src_type], edge_index, edge_attr,
+                    attr_index, src_index, edge_term))
 
         out_dict: Dict[NodeType, Tensor] = {}
         for node_type, update in self.update_fn.items():
