@@ -90,7 +90,7 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
     p.add_argument("--resume", help="checkpoint to resume from, or 'last' (OUT/checkpoints/last.ckpt)")
     p.add_argument("--seed", type=int, help="default: 0")
     p.add_argument("--no-baseline", action="store_true", help="skip the constant-velocity row")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (training and data generation)")
     return p
 
 

@@ -51,6 +51,8 @@ class ForecastingDataModule(L.LightningDataModule):
         processed_root (str, optional): AV2 processed files go to ``processed_root/<split>``.
         highway_kwargs (dict, optional): More :class:`~pyg_gorela.datasets.HighwaySim` arguments.
         eval_transform (callable, optional): Transform of the val / test scenes (e.g. a rotation).
+        progress (bool): Show the progress of generating / processing the splits in :meth:`prepare_data`
+            (progress bars on stderr). (default: :obj:`True`)
     """
 
     def __init__(self, dataset: str = "highway", root: Optional[str] = None, batch_size: int = 8,
@@ -59,7 +61,7 @@ class ForecastingDataModule(L.LightningDataModule):
                  num_workers: int = 0, seed: int = 0, train_split: str = "train", val_split: str = "val",
                  test_split: str = "test", processed_root: Optional[str] = None,
                  highway_kwargs: Optional[Dict[str, Any]] = None,
-                 eval_transform: Optional[Callable] = None) -> None:
+                 eval_transform: Optional[Callable] = None, progress: bool = True) -> None:
         super().__init__()
         if dataset not in DATASETS:
             raise ValueError(f"'dataset' must be one of {DATASETS}, got {dataset!r}")
@@ -87,6 +89,7 @@ class ForecastingDataModule(L.LightningDataModule):
         self.processed_root = processed_root
         self.highway_kwargs = dict(highway_kwargs or {})
         self.eval_transform = eval_transform
+        self.progress = bool(progress)
         self.train_set: Optional[Dataset] = None
         self.val_set: Optional[Dataset] = None
         self.test_set: Optional[Dataset] = None
@@ -138,7 +141,7 @@ class ForecastingDataModule(L.LightningDataModule):
         # Generation / processing, once per machine (Lightning calls this on local rank 0 only).
         for split, n in self._sizes().items():
             if n != 0:
-                self.make_dataset(split)
+                self.make_dataset(split, log=self.progress)
 
     def setup(self, stage: Optional[str] = None) -> None:
         sizes = self._sizes()

@@ -40,7 +40,8 @@ class TrainConfig:
     ``accelerator``, ``devices``, ``num_nodes``, ``strategy``, ``precision``, ``out`` (run folder: logs,
     checkpoints, ``metrics.json``), ``resume`` (a checkpoint path, or ``"last"`` for ``out/checkpoints/
     last.ckpt``), ``seed``, ``val_every`` (validate every that many epochs during training; ``None``: only
-    once at the end), ``checkpoint_every_steps``, ``threads`` (torch CPU threads).
+    once at the end), ``checkpoint_every_steps``, ``threads`` (torch CPU threads), ``progress`` (progress bars of
+    training and of the data generation).
     """
     model: str = "gorela"
     dataset: str = "highway"
@@ -117,7 +118,7 @@ def make_datamodule(cfg: TrainConfig) -> ForecastingDataModule:
                                  num_train=cfg.num_train, num_val=cfg.num_val, num_test=0,
                                  train_fraction=cfg.train_fraction, num_workers=cfg.num_workers, seed=cfg.seed,
                                  train_split=cfg.train_split, val_split=cfg.val_split,
-                                 processed_root=cfg.processed_root)
+                                 processed_root=cfg.processed_root, progress=cfg.progress)
 
 
 def make_module(cfg: TrainConfig, dm: ForecastingDataModule) -> ForecastingModule:

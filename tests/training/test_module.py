@@ -68,3 +68,16 @@ def test_evaluate_and_table():
     assert table.splitlines()[0].startswith("| model | minADE_1")
     with pytest.raises(ValueError, match="future steps"):
         evaluate(build_model("constant_velocity", 12), [batch])
+
+
+@pytest.mark.parametrize("progress", [True, False])
+def test_datamodule_progress_option_silences_generation(tmp_path, capfd, progress):
+    dm = ForecastingDataModule(root=str(tmp_path), num_train=4, num_val=4, progress=progress)
+    dm.prepare_data()
+    err = capfd.readouterr().err
+    assert ("Generating HighwaySim train" in err) == progress
+    assert ("Generating HighwaySim val" in err) == progress
+    if not progress:
+        assert err == ""
+    dm.setup("fit")  # the generated splits load (silently either way)
+    assert len(dm.train_set) == 4 and len(dm.val_set) == 4
