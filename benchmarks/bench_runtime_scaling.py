@@ -27,6 +27,7 @@ weights (``model.to(torch.bfloat16)``). Run::
 """
 import argparse
 import copy
+import statistics
 
 import numpy as np
 import torch
@@ -37,7 +38,8 @@ from pyg_gorela.data import build_scene_graph
 from pyg_gorela.models import GoRela
 from pyg_gorela.testing import transform_scene
 
-from bench_support import av2_scenario_dirs, gemm_gmacs, gemm_macs, interleaved_median_ms
+from bench_support import (av2_scenario_dirs, gemm_gmacs, gemm_macs, interleaved_median_ms,
+                           interleaved_times_ms, paired_ratio_interval)
 
 
 def make_scene(num_lane_nodes: int, num_agents: int, num_predicted: int,
@@ -105,22 +107,23 @@ def per_agent_batch(scene):
 
 def encoder_rows(shared_model, per_agent_model, scenes, warmup, repeats,
                  shared_repeats):
-    """(shared ms, per-agent ms) per scene. The shared rows are timed
-    interleaved with each other, then the per-agent rows with each other
-    (an allocation-heavy per-agent batch right before a light shared call
-    would slow the latter down)."""
+    """(shared ms, per-agent ms) per scene, and the shared rows' times of
+    every round. The shared rows are timed interleaved with each other, then
+    the per-agent rows with each other (an allocation-heavy per-agent batch
+    right before a light shared call would slow the latter down)."""
     batches = [per_agent_batch(scene) for scene in scenes]
     with torch.no_grad():
-        shared = interleaved_median_ms(
+        shared_times = interleaved_times_ms(
             [lambda s=s: shared_model.encode_scene(s) for s in scenes],
             warmup, shared_repeats)
         per_agent = interleaved_median_ms(
             [lambda b=b: per_agent_model.encode_scene(b) for b in batches],
             warmup, repeats)
-    return list(zip(shared, per_agent))
+    shared = [statistics.median(t) for t in shared_times]
+    return list(zip(shared, per_agent)), shared_times
 
 
-def print_table(title, key, rows):
+def print_table(title, key, rows, shared_times):
     print(f"\n{title}")
     print(f"| {key} | shared ms | per-agent ms | shared ratio | "
           f"per-agent ratio |")
@@ -129,6 +132,13 @@ def print_table(title, key, rows):
     for value, shared, per_agent in rows:
         print(f"| {value} | {shared:.1f} | {per_agent:.1f} | "
               f"{shared / base_s:.2f}x | {per_agent / base_p:.2f}x |")
+    # One run's ratio moves with the machine's drift: the same ratio per
+    # round (largest against smallest case) and how well its median is known.
+    median, low, high = paired_ratio_interval(shared_times[-1],
+                                              shared_times[0])
+    print(f"shared ratio {rows[-1][0]} vs {rows[0][0]}, per round: median "
+          f"{median:.2f}x, 90% bootstrap interval {low:.2f}x-{high:.2f}x "
+          f"({len(shared_times[0])} rounds)")
 
 
 def main():
@@ -160,15 +170,18 @@ def main():
           f"float32 GEMM speed {gemm_gmacs():.0f} GMAC/s")
     if not args.skip_scaling:
         scenes = [make_scene(250, n, n) for n in args.agents]
-        rows = encoder_rows(shared_model, per_agent_model, scenes,
-                            args.warmup, args.repeats, args.shared_repeats)
+        rows, times = encoder_rows(shared_model, per_agent_model, scenes,
+                                   args.warmup, args.repeats,
+                                   args.shared_repeats)
         print_table("Encoder runtime vs agents (250 lane nodes)", "agents",
-                    [(n, *r) for n, r in zip(args.agents, rows)])
+                    [(n, *r) for n, r in zip(args.agents, rows)], times)
         scenes = [make_scene(n, 40, 40) for n in args.lane_nodes]
-        rows = encoder_rows(shared_model, per_agent_model, scenes,
-                            args.warmup, args.repeats, args.shared_repeats)
+        rows, times = encoder_rows(shared_model, per_agent_model, scenes,
+                                   args.warmup, args.repeats,
+                                   args.shared_repeats)
         print_table("Encoder runtime vs lane nodes (40 agents)", "lane nodes",
-                    [(s["lane"].num_nodes, *r) for s, r in zip(scenes, rows)])
+                    [(s["lane"].num_nodes, *r) for s, r in zip(scenes, rows)],
+                    times)
 
     scenes = latency_scenes()
     print("\nFull-model inference (AV2-sized scenes, 30 predicted agents)")

@@ -2,14 +2,15 @@
 an interleaved timer, a probe of the machine's speed, and where the real Argoverse 2 data is."""
 import os
 import os.path as osp
+import random
 import statistics
 import time
-from typing import Callable, List, Sequence
+from typing import Callable, List, Sequence, Tuple
 
 
-def interleaved_median_ms(fns: Sequence[Callable[[], object]], warmup: int, repeats: int) -> List[float]:
-    """Median milliseconds of each callable, timed round-robin (every callable once, then again) so that a
-    change of machine load affects all peers alike and their ratios stay meaningful."""
+def interleaved_times_ms(fns: Sequence[Callable[[], object]], warmup: int, repeats: int) -> List[List[float]]:
+    """Milliseconds of every call of each callable, timed round-robin (every callable once, then again) so that a
+    change of machine load affects all peers alike and their ratios stay meaningful: ``times[f][round]``."""
     for _ in range(warmup):
         for fn in fns:
             fn()
@@ -18,8 +19,27 @@ def interleaved_median_ms(fns: Sequence[Callable[[], object]], warmup: int, repe
         for fn, bucket in zip(fns, times):
             start = time.perf_counter()
             fn()
-            bucket.append(time.perf_counter() - start)
-    return [1e3 * statistics.median(bucket) for bucket in times]
+            bucket.append(1e3 * (time.perf_counter() - start))
+    return times
+
+
+def interleaved_median_ms(fns: Sequence[Callable[[], object]], warmup: int, repeats: int) -> List[float]:
+    """Median milliseconds of each callable, timed as :func:`interleaved_times_ms`."""
+    return [statistics.median(bucket) for bucket in interleaved_times_ms(fns, warmup, repeats)]
+
+
+def paired_ratio_interval(num: Sequence[float], den: Sequence[float], level: float = 0.9,
+                          resamples: int = 2000, seed: int = 0) -> Tuple[float, float, float]:
+    """``(median, low, high)`` of the per-round ratios ``num[r] / den[r]`` of two interleaved peers, with a
+    bootstrap ``level`` interval of that median (``resamples`` resamples of the rounds, seeded, so the same
+    times print the same interval): how far one run's ratio can be trusted on a machine whose speed drifts."""
+    if len(num) != len(den) or not num:
+        raise ValueError(f"need the same number (>= 1) of rounds of both peers, got {len(num)} and {len(den)}")
+    ratios = [a / b for a, b in zip(num, den)]
+    rng = random.Random(seed)
+    medians = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(resamples))
+    tail = int((1 - level) / 2 * resamples)
+    return statistics.median(ratios), medians[tail], medians[resamples - 1 - tail]
 
 
 def gemm_gmacs(repeats: int = 50) -> float:
