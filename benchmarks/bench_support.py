@@ -35,10 +35,12 @@ def paired_ratio_interval(num: Sequence[float], den: Sequence[float], level: flo
     times print the same interval): how far one run's ratio can be trusted on a machine whose speed drifts."""
     if len(num) != len(den) or not num:
         raise ValueError(f"need the same number (>= 1) of rounds of both peers, got {len(num)} and {len(den)}")
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level}")
     ratios = [a / b for a, b in zip(num, den)]
     rng = random.Random(seed)
     medians = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(resamples))
-    tail = int((1 - level) / 2 * resamples)
+    tail = round((1 - level) / 2 * resamples)
     return statistics.median(ratios), medians[tail], medians[resamples - 1 - tail]
 
 

@@ -21,11 +21,13 @@ def test_paired_ratio_interval_is_the_median_of_per_round_ratios_and_reproducibl
     assert paired_ratio_interval([3.0] * 7, [2.0] * 7) == (1.5, 1.5, 1.5)
 
 
-def test_paired_ratio_interval_needs_matching_rounds():
+def test_paired_ratio_interval_checks_its_inputs():
     with pytest.raises(ValueError, match="same number"):
         paired_ratio_interval([1.0, 2.0], [1.0])
     with pytest.raises(ValueError, match="same number"):
         paired_ratio_interval([], [])
+    with pytest.raises(ValueError, match="level"):
+        paired_ratio_interval([1.0], [1.0], level=1.0)
 
 
 def test_interleaved_times_round_robin():
