@@ -26,11 +26,14 @@ class DecoderGraph:
             and predicted agents (``'agent'``, indexed ``0..P-1``).
         edge_id_dict (dict): For each copied map-map relation, ``[E']``
             index of the scene edge each copy edge comes from.
+        full_copies (bool): Every copy holds all lane nodes of its scene and
+            so every edge into each of them (no ``keep`` mask).
     """
     lane: Tensor
     owner: Tensor
     edge_index_dict: Dict[EdgeType, Tensor]
     edge_id_dict: Dict[EdgeType, Tensor]
+    full_copies: bool
 
     @property
     def num_copies(self) -> int:
@@ -115,7 +118,8 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
     nodes = torch.arange(lane.numel(), device=device)
     edge_index_dict[("agent", "to_lane", "lane")] = torch.stack([owner, nodes])
     edge_index_dict[("lane", "to_agent", "agent")] = torch.stack([nodes, owner])
-    return DecoderGraph(lane, owner, edge_index_dict, edge_id_dict)
+    return DecoderGraph(lane, owner, edge_index_dict, edge_id_dict,
+                        keep is None)
 
 
 def _kept_copy_edges(edge_index_dict: Dict[EdgeType, Tensor],

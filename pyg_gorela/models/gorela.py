@@ -409,10 +409,11 @@ class GoRela(Module):
         pred_pose = agent_pose[agent_index]
         edge_attr, attr_index = None, None
         terms = _stack_terms(map_cache, "decoder")
+        # the scene's edges of the copied map-map relations
+        lane_ei = {e: data[e].edge_index for e in graph.edge_id_dict}
         if self.decoder_pair_pose is not None:
             # Map-map geometry is the same in every copy: encode the scene's
             # edges once and let the layers gather it (edge_attr_index).
-            lane_ei = {e: data[e].edge_index for e in graph.edge_id_dict}
             edge_attr = self.decoder_pair_pose({"lane": lane_pose},
                                                _without(lane_ei, terms))
             cross = {e: graph.edge_index_dict[e]
@@ -425,10 +426,7 @@ class GoRela(Module):
         # copies hold all edges of their lane nodes, so its lane-lane
         # messages and their max are the scene's, once per lane node.
         x = {"agent": x_dict["agent"][agent_index], "lane": x_dict["lane"]}
-        full = (self.config.decoder_radius is None
-                and self.config.decoder_reach is None)
-        rows = ({e: data[e].edge_index for e in graph.edge_id_dict}
-                if full else None)
+        rows = lane_ei if graph.full_copies else None
         out = self.decoder(x, graph.edge_index_dict, edge_attr, attr_index,
                            x_index_dict={"lane": graph.lane},
                            edge_term_dicts=terms, row_edge_index_dict=rows)
