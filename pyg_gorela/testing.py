@@ -213,3 +213,61 @@ def assert_se2_invariant(model: Callable[[HeteroData], Forecast],
             f"{error:.3g} m (or probability) under rotation + translation, "
             f"more than atol={atol:g}")
     return error
+
+
+
+#: The decoder relation whose edges carry each copy's pose relative to its
+#: agent.
+AGENT_TO_COPY = ("agent", "to_lane", "lane")
+
+
+@torch.no_grad()
+def goal_logit_change(model, data: HeteroData, seed: int = 0) -> float:
+    r"""The largest change of a GoRela model's goal logits when the
+    agent-to-copy relative poses of its goal decoder (the PairPose
+    embeddings of :data:`AGENT_TO_COPY`) are permuted among the copies: zero
+    when a copy's pose relative to its agent never reaches its goal logit,
+    for example behind an attention whose softmax sees one edge per receiver
+    (each copy has exactly one agent edge). The model is any
+    :class:`~pyg_gorela.models.GoRela` with a goal decoder and PairPose, with
+    any graph layer; runs in eval mode."""
+    def permute(module, inputs, output):
+        if AGENT_TO_COPY in output:
+            attr = output[AGENT_TO_COPY]
+            g = torch.Generator().manual_seed(seed)
+            perm = torch.randperm(attr.size(0), generator=g).to(attr.device)
+            output = {**output, AGENT_TO_COPY: attr[perm]}
+        return output
+
+    if getattr(model, "decoder_pair_pose", None) is None:
+        raise ValueError("goal_logit_change needs a model with a goal decoder "
+                         "and PairPose (decoder_pair_pose)")
+    was_training = model.training
+    model.eval()
+    try:
+        agent_index = model.predicted_agents(data)
+        x_dict = model.encode_scene(data)
+        logits = model.decode_goals(data, x_dict, agent_index)["logits"]
+        hook = model.decoder_pair_pose.register_forward_hook(permute)
+        try:
+            permuted = model.decode_goals(data, x_dict, agent_index)["logits"]
+        finally:
+            hook.remove()
+    finally:
+        model.train(was_training)
+    return float((logits - permuted).abs().max())
+
+
+def assert_geometry_reaches_output(model, data: HeteroData,
+                                   min_change: float = 1e-6,
+                                   **kwargs) -> float:
+    r"""Asserts that :func:`goal_logit_change` exceeds ``min_change``;
+    returns the change. Raises :class:`AssertionError` naming it otherwise."""
+    change = goal_logit_change(model, data, **kwargs)
+    if not change > min_change:
+        raise AssertionError(
+            f"the goal logits changed by {change:.3g} when the agent-to-copy "
+            f"relative poses were permuted among the copies (at most "
+            f"min_change={min_change:g}): the agent-map geometry does not "
+            f"reach the output")
+    return change

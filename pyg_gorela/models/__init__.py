@@ -5,6 +5,7 @@ from pyg_gorela.models.constant_velocity import ConstantVelocity
 from pyg_gorela.models.gorela import GoRela, GoRelaConfig
 from pyg_gorela.models.map_cache import MapCache
 from pyg_gorela.models.decoder_region import decoder_copy_mask
+from pyg_gorela.models.baselines import GATv2Stack, HEATStack, register_graph_layer
 
 __all__ = [
     'Forecast',
@@ -15,4 +16,7 @@ __all__ = [
     'GoRelaConfig',
     'MapCache',
     'decoder_copy_mask',
+    'GATv2Stack',
+    'HEATStack',
+    'register_graph_layer',
 ]

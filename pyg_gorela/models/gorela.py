@@ -15,6 +15,7 @@ from pyg_gorela.data.scene_graph import global_goal_node, history_feature_dim
 from pyg_gorela.geometry import to_global, to_local
 from pyg_gorela.losses import (GoRelaLoss, goal_candidate_index, goal_softmax,
                                trajectory_loss)
+from pyg_gorela.models.baselines import GRAPH_LAYERS
 from pyg_gorela.models.decoder_graph import DecoderGraph, build_decoder_graph
 from pyg_gorela.models.decoder_region import current_speed, decoder_copy_mask
 from pyg_gorela.models.forecast import Forecast
@@ -61,7 +62,13 @@ class GoRelaConfig:
         num_history_blocks (int): Residual CNN blocks of the history encoder.
         num_future_steps (int): :math:`T_f`. (default: 60, AV2 at 10 Hz)
         num_modes (int): :math:`K`. (default: 6)
-        layer (str): ``"hmp"`` (GoRela), ``"gatv2"`` or ``"heat"``.
+        layer (str): The graph layer of the scene encoder and the goal
+            decoder: ``"hmp"`` (GoRela), ``"gatv2"``
+            (:class:`~pyg_gorela.models.baselines.GATv2Stack`), ``"heat"``
+            (:class:`~pyg_gorela.models.baselines.HEATStack`) or a name
+            given to :func:`~pyg_gorela.models.register_graph_layer`. The
+            lane-graph encoder is HMP whatever the layer, as in the paper's
+            graph-layer ablation. (default: ``"hmp"``)
         scene_encoder (bool): ``False`` is ablation M1.
         decoder (str): ``"goal"`` or ``"mlp"`` (ablation M2).
         sampler (str): ``"greedy"`` or ``"topk"`` (ablation M3).
@@ -100,7 +107,7 @@ class GoRelaConfig:
     num_history_blocks: int = 2
     num_future_steps: int = 60
     num_modes: int = 6
-    layer: Literal["hmp", "gatv2", "heat"] = "hmp"
+    layer: str = "hmp"
     scene_encoder: bool = True
     decoder: Literal["goal", "mlp"] = "goal"
     sampler: Literal["greedy", "topk"] = "greedy"
@@ -120,7 +127,7 @@ class GoRelaConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got "
                                  f"{getattr(self, name)}")
-        for name, allowed in (("layer", ("hmp", "gatv2", "heat")),
+        for name, allowed in (("layer", ("hmp", *GRAPH_LAYERS)),
                               ("decoder", ("goal", "mlp")),
                               ("sampler", ("greedy", "topk")),
                               ("freq_mode", ("inverse", "paper"))):
@@ -201,7 +208,9 @@ class GoRela(Module):
                     if rel else GLOBAL_HISTORY_DIM)
         self.lane_input = Linear(lane_dim, c)
         self.lane_pair_pose = pair_pose(LANE_EDGE_TYPES)
-        self.lane_encoder = GraphStack(config.layer, c, LANE_EDGE_TYPES,
+        # HMP in every graph-layer variant: the paper swaps the layer of the
+        # scene encoder and the goal decoder only.
+        self.lane_encoder = GraphStack("hmp", c, LANE_EDGE_TYPES,
                                        config.num_lane_layers, edge_dim,
                                        node_types=["lane"])
         self.history_encoder = AgentHistoryEncoder(hist_dim, c,

@@ -1,15 +1,15 @@
 """A stack of heterogeneous graph layers: GoRela's HMP or a PyG baseline."""
-from typing import Dict, List, Literal, Optional
+from typing import Dict, List, Optional
 
-import torch
 from torch import Tensor
-from torch.nn import LayerNorm, Module, ModuleDict, ModuleList
-from torch_geometric.nn import GATv2Conv, HEATConv, HeteroConv
+from torch.nn import Module, ModuleList
 from torch_geometric.typing import EdgeType, NodeType
 
+from pyg_gorela.models.baselines import GRAPH_LAYERS
 from pyg_gorela.nn import HeteroHMP
 
-LayerKind = Literal["hmp", "gatv2", "heat"]
+#: ``"hmp"`` or a name of :data:`~pyg_gorela.models.baselines.GRAPH_LAYERS`.
+LayerKind = str
 
 
 def _expand(edge_attr_dict, edge_attr_index_dict):
@@ -26,16 +26,13 @@ class GraphStack(Module):
     graph-layer ablation):
 
     * ``"hmp"``: :class:`~pyg_gorela.nn.HeteroHMP` (GoRela).
-    * ``"gatv2"``: :class:`torch_geometric.nn.HeteroConv` over
-      :class:`~torch_geometric.nn.GATv2Conv` (``edge_dim`` enters the
-      attention only), ``aggr="max"``, with a residual connection and
-      LayerNorm per node type.
-    * ``"heat"``: :class:`~torch_geometric.nn.HEATConv` on the graph made
-      homogeneous once per forward, with a residual connection and
-      LayerNorm.
+    * ``"gatv2"``: :class:`~pyg_gorela.models.baselines.GATv2Stack`.
+    * ``"heat"``: :class:`~pyg_gorela.models.baselines.HEATStack`.
+    * any name given to
+      :func:`~pyg_gorela.models.baselines.register_graph_layer`.
 
     Args:
-        kind (str): ``"hmp"``, ``"gatv2"`` or ``"heat"``.
+        kind (str): ``"hmp"``, ``"gatv2"``, ``"heat"`` or a registered name.
         channels (int): Node width (inputs and outputs).
         edge_types (list): Relations.
         num_layers (int): Depth.
@@ -49,42 +46,31 @@ class GraphStack(Module):
                  edge_dim: Optional[int] = None,
                  node_types: Optional[List[NodeType]] = None):
         super().__init__()
-        if kind not in ("hmp", "gatv2", "heat"):
-            raise ValueError(f"kind must be 'hmp', 'gatv2' or 'heat', got "
-                             f"{kind!r}")
-        if kind == "heat" and edge_dim is None:
-            raise ValueError("kind='heat' needs edge attributes (edge_dim)")
+        if kind != "hmp" and kind not in GRAPH_LAYERS:
+            raise ValueError(f"kind must be one of "
+                             f"{['hmp', *GRAPH_LAYERS]}, got {kind!r}")
         self.kind = kind
+        self.num_layers = num_layers
         self.edge_types = [tuple(e) for e in edge_types]
         self.node_types = node_types or sorted(
             {t for e in self.edge_types for t in (e[0], e[-1])})
         self.layers = ModuleList()
-        self.norms = ModuleList()
+        self.baseline = None
+        if kind != "hmp":
+            self.baseline = GRAPH_LAYERS[kind](channels, self.edge_types,
+                                               num_layers, edge_dim,
+                                               self.node_types)
+            return
         for _ in range(num_layers):
-            if kind == "hmp":
-                self.layers.append(
-                    HeteroHMP({t: channels
-                               for t in self.node_types}, channels,
-                              self.edge_types, edge_dim))
-                continue
-            if kind == "gatv2":
-                self.layers.append(HeteroConv({
-                    e: GATv2Conv(channels, channels, edge_dim=edge_dim,
-                                 add_self_loops=False)
-                    for e in self.edge_types
-                }, aggr="max"))
-            else:
-                self.layers.append(
-                    HEATConv(channels, channels, len(self.node_types),
-                             len(self.edge_types), edge_type_emb_dim=16,
-                             edge_dim=edge_dim, edge_attr_emb_dim=16))
-            self.norms.append(
-                ModuleDict({t: LayerNorm(channels)
-                            for t in self.node_types}))
+            self.layers.append(
+                HeteroHMP({t: channels
+                           for t in self.node_types}, channels,
+                          self.edge_types, edge_dim))
 
     def reset_parameters(self):
-        for module in [*self.layers, *self.norms]:
-            module.reset_parameters()
+        for module in [*self.layers, self.baseline]:
+            if module is not None:
+                module.reset_parameters()
 
     def forward(
         self,
@@ -124,20 +110,12 @@ class GraphStack(Module):
                                row_edge_index_dict=row_edge_index_dict
                                if i == 0 else None)
             return x_dict
+        # The baselines have no shared-row path: gather the copies up front
+        # and give every edge its attributes.
         x_dict = {t: x.index_select(0, x_index_dict[t]) if t in x_index_dict
                   else x for t, x in x_dict.items()}
         edge_attr_dict = _expand(edge_attr_dict, edge_attr_index_dict)
-        if self.kind == "gatv2":
-            for layer, norms in zip(self.layers, self.norms):
-                kwargs = {}
-                if edge_attr_dict:
-                    kwargs["edge_attr_dict"] = {
-                        e: edge_attr_dict[e] for e in edge_index_dict}
-                out = layer(x_dict, edge_index_dict, **kwargs)
-                x_dict = {t: norms[t](x + out[t]) if t in out else x
-                          for t, x in x_dict.items()}
-            return x_dict
-        return self._heat(x_dict, edge_index_dict, edge_attr_dict)
+        return self.baseline(x_dict, edge_index_dict, edge_attr_dict or None)
 
     def edge_terms(self, edge_attr_dict: Dict[EdgeType, Tensor]
                    ) -> List[Dict[EdgeType, Tensor]]:
@@ -152,35 +130,7 @@ class GraphStack(Module):
             raise ValueError(f"{what} are HMP's message terms; this stack is "
                              f"kind={self.kind!r}")
 
-    def _heat(self, x_dict, edge_index_dict, edge_attr_dict):
-        types = [t for t in self.node_types if t in x_dict]
-        sizes = [x_dict[t].size(0) for t in types]
-        offset = dict(zip(types, torch.tensor([0] + sizes).cumsum(0).tolist()))
-        device = x_dict[types[0]].device
-        node_type = torch.cat([
-            torch.full((n, ), self.node_types.index(t), device=device)
-            for t, n in zip(types, sizes)
-        ])
-        present = list(edge_index_dict)
-        edge_index = torch.cat([
-            edge_index_dict[e] + torch.tensor(
-                [[offset[e[0]]], [offset[e[2]]]], device=device)
-            for e in present
-        ], dim=1)
-        edge_type = torch.cat([
-            torch.full((edge_index_dict[e].size(1), ),
-                       self.edge_types.index(e), device=device)
-            for e in present
-        ])
-        edge_attr = torch.cat([edge_attr_dict[e] for e in present])
-        x = torch.cat([x_dict[t] for t in types])
-        for layer, norms in zip(self.layers, self.norms):
-            out = layer(x, edge_index, node_type, edge_type, edge_attr)
-            parts = (x + out).split(sizes)
-            x = torch.cat([norms[t](p) for t, p in zip(types, parts)])
-        return dict(zip(types, x.split(sizes)))
-
     def __repr__(self) -> str:
         return (f"{self.__class__.__name__}(kind='{self.kind}', "
-                f"num_layers={len(self.layers)}, "
+                f"num_layers={self.num_layers}, "
                 f"num_relations={len(self.edge_types)})")
