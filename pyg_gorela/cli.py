@@ -71,8 +71,13 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
                    "paper: 64 in total)")
     p.add_argument("--lr", type=float, help="Adam learning rate (default: 5e-4, the paper's main text; its "
                    "appendix says 1e-5)")
-    p.add_argument("--lr-step-size", type=int, help="StepLR period in epochs (default: 15)")
-    p.add_argument("--lr-gamma", type=float, help="StepLR factor (default: 0.25)")
+    p.add_argument("--lr-schedule", choices=["step", "cosine"], help="by optimisation step: 'step' decays by "
+                   "--lr-gamma at --lr-decay-at of the run, 'cosine' anneals to --lr-gamma (default: step)")
+    p.add_argument("--lr-decay-at", type=float, help="fraction of the run's steps where 'step' decays "
+                   "(default: 15/17, the paper's epoch 15 of 17)")
+    p.add_argument("--lr-gamma", type=float, help="decay factor (default: 0.25)")
+    p.add_argument("--lr-step-size", type=int, help="StepLR by epoch with this period instead (the paper "
+                   "read literally)")
     p.add_argument("--no-scale-augment", action="store_true", help="disable the 0.8-1.2 scale augmentation")
     p.add_argument("--max-epochs", type=int, help=f"default: {d.max_epochs} (paper: 17)")
     p.add_argument("--max-steps", type=int, help="stop after this many optimiser steps (default: -1, none)")
@@ -89,6 +94,7 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
     p.add_argument("--out", help=f"run folder: logs, checkpoints, metrics.json (default: {d.out})")
     p.add_argument("--resume", help="checkpoint to resume from, or 'last' (OUT/checkpoints/last.ckpt)")
     p.add_argument("--seed", type=int, help="default: 0")
+    p.add_argument("--val-seed", type=int, help="seed of the HighwaySim validation split (default: --seed)")
     p.add_argument("--no-baseline", action="store_true", help="skip the constant-velocity row")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (training and data generation)")
     return p

@@ -13,12 +13,18 @@ from typing import Dict, Optional
 
 import numpy as np
 
+from pyg_gorela.metrics import ForecastMetrics
 from pyg_gorela.training import SMALL, SMOKE, TrainConfig, evaluate, train
+from pyg_gorela.training.evaluation import update_metrics
 from pyg_gorela.training.datamodule import ForecastingDataModule
 from pyg_gorela.training.evaluate_checkpoint import load_checkpoint
 
 REPO = osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__))))
 DOCS = osp.join(REPO, "docs")
+#: The fixed validation set of every experiment: HighwaySim's validation split of this seed, the same for
+#: every model and training seed (the splits never share a map), NUM_VAL scenes from NUM_VAL / 4 maps.
+VAL_SEED = 1000
+NUM_VAL = 256
 
 
 def add_common_args(p: argparse.ArgumentParser, default_out: str) -> None:
@@ -33,12 +39,17 @@ def add_common_args(p: argparse.ArgumentParser, default_out: str) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--accelerator", default=None)
     p.add_argument("--docs", action="store_true", help="also write docs/experiments/<name>.md and docs/img/")
+    p.add_argument("--max-steps", type=int, default=None, help="optimiser steps per training run")
 
 
 def base_config(args: argparse.Namespace) -> TrainConfig:
+    """The main job's configuration (smoke / small / full) on the fixed validation set, changed by the
+    command line's options."""
     from pyg_gorela.training import FULL
     cfg = SMOKE if args.smoke else FULL if args.full else SMALL
-    changes = {k: getattr(args, k) for k in ("root", "max_epochs", "num_train", "num_val", "threads",
+    if not args.smoke:
+        cfg = dataclasses.replace(cfg, val_seed=VAL_SEED, num_val=max(cfg.num_val, NUM_VAL))
+    changes = {k: getattr(args, k) for k in ("root", "max_epochs", "max_steps", "num_train", "num_val", "threads",
                                              "accelerator", "hidden_channels") if getattr(args, k, None) is not None}
     return dataclasses.replace(cfg, compare_constant_velocity=False, progress=False, **changes)
 
@@ -61,16 +72,109 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
     return (load_checkpoint(result.checkpoint).model if need_model else None), result.metrics
 
 
+def parameter_count(model) -> int:
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
+
+
+def val_states(model, cfg: TrainConfig, path: str) -> np.ndarray:
+    """``[batches, metrics + 1]`` summed per-agent metrics and agent counts of ``model`` on each batch of the
+    validation split, in the split's fixed order (so two models' rows are paired), cached in the JSON file
+    ``path``; the columns follow ``ForecastMetrics.names`` plus the count."""
+    if osp.isfile(path):
+        with open(path) as f:
+            return np.asarray(json.load(f)["states"])
+    states = batch_states(model, cfg)
+    with open(path, "w") as f:
+        json.dump({"names": METRIC_NAMES, "states": states.tolist()}, f)
+    return states
+
+
+def batch_states(model, cfg: TrainConfig, transform=None) -> np.ndarray:
+    """The rows of :func:`val_states`, computed."""
+    import torch
+    dm = datamodule(cfg)
+    rows = []
+    was_training = getattr(model, "training", False)
+    if hasattr(model, "eval"):
+        model.eval()
+    with torch.no_grad():
+        for batch in dm.eval_loader("val"):
+            if transform is not None:
+                batch = transform(batch)
+            metrics = ForecastMetrics(along_cross_track=dm.along_cross_track, dist_sync=False)
+            update_metrics(metrics, model(batch), batch)
+            rows.append(metrics.state().numpy())
+    if was_training:
+        model.train()
+    return np.stack(rows)
+
+
+#: Column names of :func:`val_states` (HighwaySim: K = 1, 6 with along- and cross-track errors).
+METRIC_NAMES = ForecastMetrics(along_cross_track=True).names
+
+
+def paired_difference(variant: list, reference: list, metric: str = "brier_minFDE_6", level: float = 0.9,
+                      resamples: int = 2000, seed: int = 0) -> tuple:
+    """``(difference, low, high)``: the mean over seeds of ``metric(variant) - metric(reference)`` on the
+    fixed validation set, paired by seed (run ``i`` of both lists used the same training seed) and by
+    validation batch, with a ``level`` bootstrap interval that resamples both the seeds and the validation
+    batches (seeded: the same runs print the same interval), so that it covers the spread of training seeds
+    and of the scenes alike."""
+    if len(variant) != len(reference) or not variant:
+        raise ValueError(f"need the same number (>= 1) of runs of both models, got {len(variant)} and "
+                         f"{len(reference)}")
+    col = METRIC_NAMES.index(metric)
+    a, b = np.stack(variant), np.stack(reference)  # [seeds, batches, metrics + 1]
+
+    def diff(seeds, batches):
+        sa, sb = a[seeds][:, batches], b[seeds][:, batches]
+        return float(np.mean(sa[..., col].sum(1) / sa[..., -1].sum(1) - sb[..., col].sum(1) / sb[..., -1].sum(1)))
+
+    rng = np.random.default_rng(seed)
+    num_seeds, num_batches = a.shape[0], a.shape[1]
+    boot = np.sort([diff(rng.integers(0, num_seeds, num_seeds), rng.integers(0, num_batches, num_batches))
+                    for _ in range(resamples)])
+    tail = int(round((1 - level) / 2 * resamples))
+    return diff(np.arange(num_seeds), np.arange(num_batches)), float(boot[tail]), float(boot[resamples - 1 - tail])
+
+
+def learning_curve(out: str, metric: str = "brier_minFDE_6") -> list:
+    """``[(step, value)]`` of ``val/<metric>`` from a run folder's CSV logs (every version, so resumed runs
+    count), sorted by step."""
+    import csv
+    import glob
+    points = {}
+    for path in sorted(glob.glob(osp.join(out, "logs", "version_*", "metrics.csv"))):
+        with open(path) as f:
+            for row in csv.DictReader(f):
+                value = row.get(f"val/{metric}")
+                if value not in (None, ""):
+                    points[int(row["step"])] = float(value)
+    return sorted(points.items())
+
+
 def datamodule(cfg: TrainConfig) -> ForecastingDataModule:
     from pyg_gorela.training.run import make_datamodule
     return make_datamodule(cfg)
 
 
+def protocol(cfg: TrainConfig) -> tuple:
+    """``(num_future_steps, future_dt, history_dt)`` of the configuration's data."""
+    dm = datamodule(cfg)
+    return dm.num_future_steps, dm.future_dt, dm.history_dt
+
+
 def constant_velocity_metrics(cfg: TrainConfig, loader, transform=None) -> Dict[str, float]:
     from pyg_gorela.training import build_model
     dm = datamodule(cfg)
-    cv = build_model("constant_velocity", dm.num_future_steps, dm.future_dt, dm.history_dt)
+    cv = build_model("constant_velocity", *protocol(cfg))
     return evaluate(cv, loader, along_cross_track=dm.along_cross_track, transform=transform)
+
+
+def metrics_of(states: np.ndarray) -> Dict[str, float]:
+    """Dataset averages of :func:`val_states` rows (as ``ForecastMetrics.compute``)."""
+    total = states.sum(0)
+    return {**dict(zip(METRIC_NAMES, (total[:-1] / total[-1]).tolist())), "num_agents": float(total[-1])}
 
 
 def mean_std(runs: list) -> tuple:
@@ -88,10 +192,17 @@ def command_line() -> str:
 
 def scale_label(cfg: TrainConfig, extra: str = "") -> str:
     agents = "all" if cfg.max_train_agents is None else cfg.max_train_agents
-    return (f"HighwaySim {cfg.num_train} train / {cfg.num_val} val scenes; hidden {cfg.hidden_channels}, "
+    copies = "whole map" if cfg.decoder_radius is None else f"{cfg.decoder_radius:g} m"
+    if cfg.decoder_reach is not None:
+        copies += f" and reachable in {cfg.decoder_reach:g} s"
+    budget = f"{cfg.max_steps} steps" if cfg.max_steps and cfg.max_steps > 0 else f"{cfg.max_epochs} epochs"
+    schedule = (f"StepLR({cfg.lr_step_size} epochs, {cfg.lr_gamma:g})" if cfg.lr_step_size else
+                f"x{cfg.lr_gamma:g} at {cfg.lr_decay_at:.0%} of the steps" if cfg.lr_schedule == "step" else
+                f"cosine to x{cfg.lr_gamma:g}")
+    val = f"validation seed {cfg.val_seed}" if cfg.val_seed is not None else "validation seed = training seed"
+    return (f"HighwaySim {cfg.num_train} train / {cfg.num_val} val scenes ({val}); hidden {cfg.hidden_channels}, "
             f"{cfg.num_layers} layers per stack, {agents} decoded agents per training scene, decoder map copies "
-            f"{'whole map' if cfg.decoder_radius is None else f'{cfg.decoder_radius:g} m'}, batch "
-            f"{cfg.batch_size}, {cfg.max_epochs} epochs, Adam {cfg.lr:g} + StepLR(15, 0.25), scale augmentation "
+            f"{copies}, batch {cfg.batch_size}, {budget}, Adam {cfg.lr:g} + {schedule}, scale augmentation "
             f"{cfg.scale_augment}{extra}")
 
 

@@ -1,25 +1,29 @@
-"""Model comparison and ablations on HighwaySim (paper Tables I-III in kind): GoRela vs the HEAT and GATv2
-layer swaps, the ablations M1-M4, and constant velocity; same data, same budget, several seeds, mean ± std.
+"""Model comparison and ablations (paper Tables II-III, HighwaySim): GoRela vs the HEAT and GATv2 layer swaps
+(scene encoder and goal decoder; the lane encoder stays HMP), the ablations M1-M4 and constant velocity; same
+data, recipe and budget, every model scored on one fixed validation set (256 scenes from 64 maps, independent of
+the training seed), 3 seeds, mean ± std, and each variant's paired difference to GoRela with a 90 % bootstrap
+interval over seeds and validation scenes; learning curves (first seed) of GoRela, GATv2, HEAT and M4.
 
     python examples/experiments/compare_models.py --smoke                       # seconds (CI)
-    python examples/experiments/compare_models.py --max-epochs 4 --threads 1 --seeds 0 1 2 --docs
-                                                   # the CPU-sized run in the docs (--one-seed m4: M4 once)
-    python examples/experiments/compare_models.py --full --seeds 0 1 2          # the paper-sized run (GPU)
+    python examples/experiments/compare_models.py --threads 2 --docs            # the CPU-sized run in the docs
+    python examples/experiments/compare_models.py --full                        # the paper-sized run (GPU)
 
-Checkpoints land in OUT/<model>_seed<s>/ (reused by viewpoint_sensitivity.py and qualitative.py, and by a
-rerun with the same configuration).
+Every run lands in OUT/<model>_seed<s>/ with its checkpoint, logs and validation states; a rerun skips what is
+done, so an interrupted comparison resumes where it stopped (viewpoint_sensitivity.py and qualitative.py reuse
+the checkpoints).
 """
 import argparse
 import dataclasses
 import os.path as osp
 import sys
+import time
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 
-from common import (add_common_args, base_config, constant_velocity_metrics, datamodule, mean_std,  # noqa: E402
-                    train_or_load, write_results)
+from common import (add_common_args, base_config, batch_states, learning_curve, mean_std, metrics_of,  # noqa: E402
+                    paired_difference, parameter_count, protocol, train_or_load, val_states, write_results)
 
-from pyg_gorela.training import HIGHWAY_TABLE_COLUMNS, evaluate, metrics_table  # noqa: E402
+from pyg_gorela.training import HIGHWAY_TABLE_COLUMNS, build_model, metrics_table  # noqa: E402
 
 MODELS = ["gorela", "heat", "gatv2", "m1", "m2", "m3", "m4"]
 LABELS = {"gorela": "GoRela (HMP)", "heat": "HEAT layers", "gatv2": "GATv2 layers", "m1": "M1: no scene encoder",
@@ -27,12 +31,21 @@ LABELS = {"gorela": "GoRela (HMP)", "heat": "HEAT layers", "gatv2": "GATv2 layer
           "constant_velocity": "constant velocity"}
 
 
-def figure(mean, std, path):
+def topk_of_gorela(cfg, seed, out, **changes):
+    """M3 = GoRela's trained weights with the top-k goal sampler (the sampler is not trained): the GoRela
+    run of the same seed (trained with ``changes``) is scored again instead of training an identical model
+    twice."""
+    model, _ = train_or_load(cfg, "gorela", seed, osp.join(out, f"gorela_seed{seed}"), **changes)
+    model.config = dataclasses.replace(model.config, sampler="topk")
+    return model, val_states(model, cfg, osp.join(out, f"gorela_seed{seed}", "val_states_topk.json"))
+
+
+def figure(mean, std, curves, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     names = list(mean)
-    fig, ax = plt.subplots(figsize=(7, 3.2))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 3.4), gridspec_kw={"width_ratios": [1.1, 1]})
     vals = [mean[n]["brier_minFDE_6"] for n in names]
     errs = [std.get(n, {}).get("brier_minFDE_6", 0.0) for n in names]
     colors = ["tab:orange" if n.startswith("GoRela") else "tab:gray" if n == "constant velocity" else "tab:blue"
@@ -42,71 +55,99 @@ def figure(mean, std, path):
     ax.set_yticklabels(names, fontsize=8)
     ax.invert_yaxis()
     ax.set_xlabel("brier-minFDE (K=6), m  (lower is better)")
-    ax.set_title("HighwaySim validation", fontsize=9)
+    ax.set_title("fixed HighwaySim validation set, mean ± std over seeds", fontsize=9)
+    for name, points in curves.items():
+        if points:
+            steps, values = zip(*points)
+            bx.plot(steps, values, marker="o", color=COLORS[name], label=LABELS[name])
+    if "constant velocity" in mean:
+        bx.axhline(mean["constant velocity"]["brier_minFDE_6"], color="gray", ls="--", lw=1,
+                   label="constant velocity")
+    bx.set_xlabel("training step")
+    bx.set_ylabel("validation brier-minFDE (K=6), m")
+    bx.set_title("learning curves (first seed)", fontsize=9)
+    bx.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
 
-def topk_of_gorela(cfg, seed, out):
-    """M3 = GoRela's trained weights with the top-k goal sampler (the sampler is not trained): the GoRela
-    run of the same seed is evaluated again, on that seed's validation scenes, instead of training an
-    identical model twice."""
-    model, _ = train_or_load(cfg, "gorela", seed, osp.join(out, f"gorela_seed{seed}"))
-    model.config = dataclasses.replace(model.config, sampler="topk")
-    dm = datamodule(dataclasses.replace(cfg, seed=seed))
-    return evaluate(model, dm.eval_loader("val"), along_cross_track=dm.along_cross_track)
+CURVE_MODELS = ["gorela", "gatv2", "heat", "m4"]
+COLORS = {"gorela": "tab:orange", "gatv2": "tab:blue", "heat": "tab:green", "m4": "tab:red"}
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, osp.join("results", "compare_models"))
     p.add_argument("--models", nargs="+", default=MODELS, choices=MODELS)
-    p.add_argument("--seeds", nargs="+", type=int, default=[0])
-    p.add_argument("--one-seed", nargs="*", default=[], choices=MODELS, metavar="MODEL",
-                   help="models trained with the first seed only (their gap to the others is far beyond seed noise)")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--curve-points", type=int, default=6, help="validations during training of the learning-"
+                   "curve models (GoRela, GATv2, HEAT, M4)")
     args = p.parse_args(argv)
     cfg = base_config(args)
-    runs = {}
+    curve_every = max(1, cfg.max_epochs // max(1, args.curve_points))
+    states, curves, params = {}, {}, {}
     for model in args.models:
-        for seed in args.seeds[:1] if model in args.one_seed else args.seeds:
+        for seed in args.seeds:
+            run = osp.join(args.out, f"{model}_seed{seed}")
+            t0 = time.perf_counter()
+            # the learning-curve models validate during training with the first seed (the training itself
+            # is the same; M3 reuses GoRela's run)
+            curve = model in CURVE_MODELS + ["m3"] and seed == args.seeds[0]
+            changes = {"val_every": curve_every} if curve else {}
             if model == "m3":
-                metrics = topk_of_gorela(cfg, seed, args.out)
+                net, st = topk_of_gorela(cfg, seed, args.out, **changes)
             else:
-                _, metrics = train_or_load(cfg, model, seed, osp.join(args.out, f"{model}_seed{seed}"),
-                                           need_model=False)
-            runs.setdefault(model, []).append(metrics)
-            print(f"{model} seed {seed}: brier_minFDE_6 = {metrics['brier_minFDE_6']:.3f}", flush=True)
-    # The seed also draws the HighwaySim splits (data and initialisation vary together): every model of a
-    # seed sees the same scenes, and constant velocity is scored on each seed's validation scenes too.
-    runs["constant_velocity"] = []
-    for seed in args.seeds:
-        cfg_s = dataclasses.replace(cfg, seed=seed)
-        runs["constant_velocity"].append(constant_velocity_metrics(cfg_s, datamodule(cfg_s).eval_loader("val")))
+                net, _ = train_or_load(cfg, model, seed, run, **changes)
+                st = val_states(net, cfg, osp.join(run, "val_states.json"))
+                if curve:
+                    curves[model] = learning_curve(run)
+            params[model] = parameter_count(net)
+            states.setdefault(model, []).append(st)
+            print(f"{model} seed {seed}: brier_minFDE_6 = {metrics_of(st)['brier_minFDE_6']:.3f} "
+                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    # One fixed validation set: constant velocity scores the same on every seed.
+    cv_states = batch_states(build_model("constant_velocity", *protocol(cfg)), cfg)
+    states["constant_velocity"] = [cv_states] * len(args.seeds)
+    params["constant_velocity"] = 0
+    runs = {m: [metrics_of(s) for s in st] for m, st in states.items()}
     mean, std = {}, {}
     for model, r in runs.items():
         mean[LABELS[model]], std[LABELS[model]] = mean_std(r)
     table = metrics_table(mean, HIGHWAY_TABLE_COLUMNS, spread=std if len(args.seeds) > 1 else None)
+    reference = states.get("gorela")
+    lines = ["| model | parameters | brier-minFDE (K=6) - GoRela's, m (90 % interval) | minFDE (K=1) - GoRela's, "
+             "m (90 % interval) |", "|---|---:|---|---|"]
+    differences = {}
+    for model, st in states.items():
+        cells = []
+        for metric in ("brier_minFDE_6", "minFDE_1"):
+            if reference is None or model == "gorela":
+                cells.append("(reference)" if model == "gorela" else "")
+                continue
+            d, lo, hi = paired_difference(st, reference, metric)
+            differences.setdefault(model, {})[metric] = (d, lo, hi)
+            cells.append(f"{d:+.2f} ({lo:+.2f} to {hi:+.2f})")
+        lines.append(f"| {LABELS[model]} | {params[model]:,} | " + " | ".join(cells) + " |")
+    table = table + "\n\n" + "\n".join(lines)
     fig = osp.join(args.out, "compare_models.png")
-    figure(mean, std, fig)
-    if len(args.seeds) > 1:
-        seeds = (f"{len(args.seeds)} seeds ({', '.join(map(str, args.seeds))}); a seed draws both the HighwaySim "
-                 f"splits and the initialisation, every model of a seed sees the same scenes; cells are mean ± "
-                 f"standard deviation over seeds")
-    else:
-        seeds = f"one seed ({args.seeds[0]}): no spread is measured, small differences are within seed noise"
-    intro = ("Every variant is trained on the same HighwaySim split with the same budget (steps, batch, "
-             "optimiser) and evaluated on the same validation scenes. The HEAT and GATv2 rows swap the graph "
-             "layer of the scene encoder and goal decoder (paper Table III); M1-M4 are the paper's ablations "
+    figure(mean, std, curves, fig)
+    seeds = (f"{len(args.seeds)} training seeds ({', '.join(map(str, args.seeds))}) on one fixed validation "
+             f"set; cells are mean ± standard deviation over seeds; the second table gives each variant's "
+             f"paired difference to GoRela (mean over seeds) with a 90 % bootstrap interval that resamples the "
+             f"seeds and the validation batches")
+    intro = ("Every variant is trained on the same HighwaySim training split with the same recipe and budget "
+             "and scored on the same fixed validation set. The HEAT and GATv2 rows swap the graph layer of the "
+             "scene encoder and goal decoder (paper Table III; the lane-graph encoder stays HMP, see "
+             "[the model page](../model.md#graph-layer-baselines)); M1-M4 are the paper's ablations "
              "(Table II): M1 bypasses the scene encoder, M2 replaces the goal decoder by an MLP, M3 replaces "
              "the greedy goal sampler by top-k, M4 removes PairPose (geometry as global-frame node features). "
              "M3 differs from GoRela only at inference (the sampler is not trained): it is each GoRela run "
-             "evaluated with the top-k sampler, so it has the same weights and the same K=1 columns.")
-    ranked = sorted(mean.items(), key=lambda kv: kv[1]["brier_minFDE_6"])
-    reading = ("Ranking by brier-minFDE (K=6) at this budget: " +
-               ", ".join(f"{name} {vals['brier_minFDE_6']:.2f}" for name, vals in ranked) + ".")
-    write_results(args.out, "compare_models", table, {"mean": mean, "std": std, "runs": runs}, fig,
-                  "Model comparison and ablations", intro, cfg, args.docs, scale_note=seeds + ". " + reading)
+             "scored with the top-k sampler, so it has the same weights and the same K=1 columns.")
+    write_results(args.out, "compare_models", table,
+                  {"mean": mean, "std": std, "runs": runs, "params": params, "differences": differences,
+                   "curves": curves}, fig, "Model comparison and ablations", intro, cfg, args.docs,
+                  scale_note=seeds + ".")
     return mean
 
 

@@ -59,9 +59,6 @@ def main(argv=None):
     for frac in args.fractions:
         for key, label in MODELS.items():
             out = osp.join(args.out, f"{key}_frac{frac:g}_seed{args.seed}")
-            # StepLR counts epochs, and an epoch of a fraction is shorter: scale the period so that the
-            # learning rate decays after the same number of steps for every fraction
-            step_size = max(1, round(cfg.lr_step_size / frac))
             reuse = osp.join(args.full_split_runs or "", f"{key}_seed{args.seed}", "metrics.json")
             if frac == 1.0 and args.full_split_runs and osp.isfile(reuse):
                 with open(reuse) as f:
@@ -70,8 +67,7 @@ def main(argv=None):
                     raise ValueError(f"{reuse} is not a {steps}-step run on the whole split")
                 m = saved["metrics"]
             else:
-                _, m = train_or_load(cfg, key, args.seed, out, train_fraction=frac, lr_step_size=step_size,
-                                     need_model=False)
+                _, m = train_or_load(cfg, key, args.seed, out, train_fraction=frac, need_model=False)
             curves[label].append(m["brier_minFDE_6"])
             rows.append((label, frac, m))
             print(f"{label} {frac:g}: brier_minFDE_6 {m['brier_minFDE_6']:.3f}", flush=True)
@@ -86,9 +82,8 @@ def main(argv=None):
     fig = osp.join(args.out, "sample_efficiency.png")
     figure(curves, args.fractions, cv, fig)
     intro = (f"GoRela and M4 are trained on the first 10-100 % of the training split, each for the same "
-             f"{steps} optimiser steps (so a smaller split is seen for more epochs; the StepLR period, 15 epochs of "
-             f"the full split, is stretched to 15 / fraction epochs so that the learning rate follows the same "
-             f"schedule in steps), and evaluated on the whole validation split. Cells: brier-minFDE at K=6 (m).")
+             f"{steps} optimiser steps (so a smaller split is seen for more epochs; the learning-rate schedule "
+             f"runs by step, so it is the same for every fraction), and evaluated on the fixed validation set. Cells: brier-minFDE at K=6 (m).")
     write_results(args.out, "sample_efficiency", table, {"curves": curves, "fractions": args.fractions,
                                                           "constant_velocity": cv, "steps": steps}, fig,
                   "Sample efficiency", intro, label_cfg, args.docs,

@@ -45,6 +45,9 @@ class ForecastingDataModule(L.LightningDataModule):
             efficiency experiments). (default: ``1.0``)
         num_workers (int): DataLoader workers. (default: ``0``)
         seed (int): Seed of HighwaySim and of the training shuffle. (default: ``0``)
+        val_seed (int, optional): Seed of HighwaySim's validation and test splits, so that runs of
+            several seeds are scored on the same scenes (the splits never share a map whatever the seeds).
+            (default: :obj:`None`: ``seed``)
         train_split (str): AV2 training split folder. (default: ``"train"``)
         val_split (str): AV2 validation split folder. (default: ``"val"``)
         test_split (str): AV2 test split folder. (default: ``"test"``)
@@ -58,7 +61,7 @@ class ForecastingDataModule(L.LightningDataModule):
     def __init__(self, dataset: str = "highway", root: Optional[str] = None, batch_size: int = 8,
                  eval_batch_size: Optional[int] = None, num_train: Optional[int] = 512,
                  num_val: Optional[int] = 64, num_test: Optional[int] = 0, train_fraction: float = 1.0,
-                 num_workers: int = 0, seed: int = 0, train_split: str = "train", val_split: str = "val",
+                 num_workers: int = 0, seed: int = 0, val_seed: Optional[int] = None, train_split: str = "train", val_split: str = "val",
                  test_split: str = "test", processed_root: Optional[str] = None,
                  highway_kwargs: Optional[Dict[str, Any]] = None,
                  eval_transform: Optional[Callable] = None, progress: bool = True) -> None:
@@ -85,6 +88,7 @@ class ForecastingDataModule(L.LightningDataModule):
         self.train_fraction = float(train_fraction)
         self.num_workers = int(num_workers)
         self.seed = int(seed)
+        self.val_seed = self.seed if val_seed is None else int(val_seed)
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
         self.processed_root = processed_root
         self.highway_kwargs = dict(highway_kwargs or {})
@@ -127,7 +131,7 @@ class ForecastingDataModule(L.LightningDataModule):
         n = self._sizes()[split]
         if self.dataset_name == "highway":
             from pyg_gorela.datasets import HighwaySim
-            kwargs = {"seed": self.seed, **self.highway_kwargs}
+            kwargs = {"seed": self.seed if split == "train" else self.val_seed, **self.highway_kwargs}
             return HighwaySim(self.root, split=split, num_scenes=int(n), log=log, transform=transform, **kwargs)
         from pyg_gorela.datasets import Argoverse2
         folder = self.splits[split]

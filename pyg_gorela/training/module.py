@@ -2,7 +2,8 @@ r"""The LightningModule that trains any GoRela variant (paper Sec. IV "Training"
 from __future__ import annotations
 
 import hashlib
-from typing import Any, Dict, Optional, Sequence, Tuple
+import math
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple
 
 import lightning.pytorch as L
 import torch
@@ -14,14 +15,19 @@ from pyg_gorela.models.gorela import VARIANTS
 from pyg_gorela.training.evaluation import update_metrics
 from pyg_gorela.transforms import RandomScale, sample_predicted_agents
 
-__all__ = ["ForecastingModule", "build_model", "MODEL_NAMES", "PAPER_LR", "PAPER_APPENDIX_LR"]
+__all__ = ["ForecastingModule", "build_model", "lr_factor", "MODEL_NAMES", "PAPER_LR", "PAPER_APPENDIX_LR",
+           "PAPER_DECAY_AT", "LR_SCHEDULES"]
 
 #: Names accepted by :func:`build_model`: the GoRela variants and the constant-velocity baseline.
 MODEL_NAMES: Tuple[str, ...] = tuple(VARIANTS) + ("constant_velocity",)
 #: Learning rate of the paper's main text (Sec. IV "Training"); the default.
 PAPER_LR = 5e-4
-#: Learning rate written in the paper's appendix ("Implementation details"); see docs/training.md.
+#: Learning rate written in the paper's appendix ("Implementation details"); see docs/getting_started.md.
 PAPER_APPENDIX_LR = 1e-5
+#: The paper decays the rate at epoch 15 of 17: at this fraction of training.
+PAPER_DECAY_AT = 15 / 17
+#: Learning-rate schedules by optimisation step (:func:`lr_factor`).
+LR_SCHEDULES = ("step", "cosine")
 
 
 def build_model(name: str, num_future_steps: int, future_dt: float = 0.1, history_dt: float = 0.1,
@@ -34,6 +40,20 @@ def build_model(name: str, num_future_steps: int, future_dt: float = 0.1, histor
     if name not in VARIANTS:
         raise ValueError(f"'model' must be one of {list(MODEL_NAMES)}, got {name!r}")
     return GoRela.variant(name, num_future_steps=num_future_steps, **kwargs)
+
+
+def lr_factor(schedule: str, total_steps: int, gamma: float = 0.25,
+              decay_at: float = PAPER_DECAY_AT) -> Callable[[int], float]:
+    r"""The learning-rate factor of optimisation step ``step`` (0-based) of a run of ``total_steps``:
+    ``"step"``: 1, then ``gamma`` from step ``round(decay_at * total_steps)`` on; ``"cosine"``: from 1 down
+    to ``gamma`` along a half cosine, reached at the last step."""
+    if schedule == "step":
+        boundary = int(round(decay_at * total_steps))
+        return lambda step: 1.0 if step < boundary else gamma
+    if schedule == "cosine":
+        last = max(1, total_steps - 1)
+        return lambda step: gamma + (1 - gamma) * 0.5 * (1 + math.cos(math.pi * min(step, last) / last))
+    raise ValueError(f"'lr_schedule' must be one of {LR_SCHEDULES}, got {schedule!r}")
 
 
 def _step_seed(seed: int, step: int, rank: int) -> int:
@@ -49,8 +69,12 @@ class ForecastingModule(L.LightningModule):
     uniformly from ``scale_augment`` per scene (paper appendix: 0.8-1.2) and, optionally, restricted to
     ``max_train_agents`` decoded agents per scene (a budget device; the paper decodes all). The random draws
     come from a generator seeded by ``(seed, global_step, rank)``, so a run resumed from a checkpoint
-    continues exactly as the uninterrupted run would have. Adam with ``lr`` and a StepLR schedule
-    (``lr_step_size`` epochs, factor ``lr_gamma``), the paper's optimiser.
+    continues exactly as the uninterrupted run would have. Adam with ``lr`` and a learning-rate schedule
+    by optimisation step over the run's total steps (``Trainer.estimated_stepping_batches``), so that
+    every budget gets its decay: ``"step"`` multiplies the rate by ``lr_gamma`` at ``lr_decay_at`` of the
+    run (the paper: 0.25 at epoch 15 of 17, i.e. at 15/17 of training), ``"cosine"`` anneals it to
+    ``lr_gamma`` times ``lr`` along a half cosine. ``lr_step_size`` (epochs) instead gives the paper's
+    literal StepLR by epoch.
 
     Validation: the AV2 metrics (:class:`~pyg_gorela.metrics.ForecastMetrics`) on the predicted agents, in
     the scene frame, accumulated over the whole split and summed over processes before averaging (exact
@@ -64,8 +88,13 @@ class ForecastingModule(L.LightningModule):
         lr (float): Adam learning rate. (default: ``5e-4``, the paper's main text; its appendix says
             ``1e-5``)
         weight_decay (float): Adam weight decay. (default: ``0``)
-        lr_step_size (int): StepLR period in epochs. (default: ``15``)
-        lr_gamma (float): StepLR factor. (default: ``0.25``)
+        lr_schedule (str): ``"step"`` or ``"cosine"`` (by optimisation step, see above).
+            (default: ``"step"``)
+        lr_decay_at (float): Fraction of the run's steps after which ``"step"`` decays.
+            (default: ``15 / 17``, the paper's epoch 15 of 17)
+        lr_gamma (float): Decay factor (``"step"``), or final factor (``"cosine"``). (default: ``0.25``)
+        lr_step_size (int, optional): A StepLR period in epochs instead of the schedule by step (the paper
+            read literally; a run shorter than the period never decays). (default: :obj:`None`)
         scale_augment (tuple of float, optional): ``(low, high)`` of the scale augmentation, :obj:`None`
             to disable. (default: ``(0.8, 1.2)``)
         max_train_agents (int, optional): Decoded (supervised) agents per scene in training; :obj:`None`
@@ -77,7 +106,8 @@ class ForecastingModule(L.LightningModule):
 
     def __init__(self, model: str = "gorela", num_future_steps: int = 60,
                  model_kwargs: Optional[Dict[str, Any]] = None, lr: float = PAPER_LR, weight_decay: float = 0.0,
-                 lr_step_size: int = 15, lr_gamma: float = 0.25,
+                 lr_step_size: Optional[int] = None, lr_gamma: float = 0.25, lr_schedule: str = "step",
+                 lr_decay_at: float = PAPER_DECAY_AT,
                  scale_augment: Optional[Sequence[float]] = (0.8, 1.2), max_train_agents: Optional[int] = None,
                  ks: Sequence[int] = (1, 6), along_cross_track: bool = False, seed: int = 0) -> None:
         super().__init__()
@@ -86,8 +116,12 @@ class ForecastingModule(L.LightningModule):
                              "pyg_gorela.training.evaluate")
         if not lr > 0:
             raise ValueError(f"'lr' must be > 0, got {lr}")
-        if isinstance(lr_step_size, bool) or int(lr_step_size) < 1:
-            raise ValueError(f"'lr_step_size' must be an integer >= 1, got {lr_step_size}")
+        if lr_step_size is not None and (isinstance(lr_step_size, bool) or int(lr_step_size) < 1):
+            raise ValueError(f"'lr_step_size' must be an integer >= 1 or None, got {lr_step_size}")
+        if lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"'lr_schedule' must be one of {LR_SCHEDULES}, got {lr_schedule!r}")
+        if not 0 < lr_decay_at <= 1:
+            raise ValueError(f"'lr_decay_at' must be in (0, 1], got {lr_decay_at}")
         if not 0 < lr_gamma <= 1:
             raise ValueError(f"'lr_gamma' must be in (0, 1], got {lr_gamma}")
         if scale_augment is not None:
@@ -99,8 +133,10 @@ class ForecastingModule(L.LightningModule):
         model_kwargs = dict(model_kwargs or {})
         self.save_hyperparameters({"model": model, "num_future_steps": int(num_future_steps),
                                    "model_kwargs": model_kwargs, "lr": float(lr),
-                                   "weight_decay": float(weight_decay), "lr_step_size": int(lr_step_size),
-                                   "lr_gamma": float(lr_gamma), "scale_augment": scale_augment,
+                                   "weight_decay": float(weight_decay),
+                                   "lr_step_size": None if lr_step_size is None else int(lr_step_size),
+                                   "lr_gamma": float(lr_gamma), "lr_schedule": lr_schedule,
+                                   "lr_decay_at": float(lr_decay_at), "scale_augment": scale_augment,
                                    "max_train_agents": max_train_agents, "ks": tuple(int(k) for k in ks),
                                    "along_cross_track": bool(along_cross_track), "seed": int(seed)})
         self.model = build_model(model, int(num_future_steps), **model_kwargs)
@@ -171,6 +207,11 @@ class ForecastingModule(L.LightningModule):
     def configure_optimizers(self):
         opt = torch.optim.Adam(self.model.parameters(), lr=self.hparams.lr,
                                weight_decay=self.hparams.weight_decay)
-        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=self.hparams.lr_step_size,
-                                                gamma=self.hparams.lr_gamma)
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
+        hp = self.hparams
+        if hp.lr_step_size is not None:
+            sched = torch.optim.lr_scheduler.StepLR(opt, step_size=hp.lr_step_size, gamma=hp.lr_gamma)
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
+        total = max(1, int(self.trainer.estimated_stepping_batches)) if self._trainer is not None else 1
+        factor = lr_factor(hp.lr_schedule, total, hp.lr_gamma, hp.lr_decay_at)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

@@ -19,7 +19,7 @@ import torch
 
 from pyg_gorela.training.datamodule import ForecastingDataModule
 from pyg_gorela.training.evaluation import HIGHWAY_TABLE_COLUMNS, TABLE_COLUMNS, evaluate, metrics_table
-from pyg_gorela.training.module import PAPER_LR, ForecastingModule, build_model
+from pyg_gorela.training.module import PAPER_DECAY_AT, PAPER_LR, ForecastingModule, build_model
 
 __all__ = ["TrainConfig", "SMALL", "FULL", "SMOKE", "train", "make_trainer", "TrainResult"]
 
@@ -35,8 +35,11 @@ class TrainConfig:
     (seconds: also restrict the copy to the lane nodes the agent can reach in that time, see
     :class:`~pyg_gorela.models.GoRelaConfig`; ``None``: off).
     Data: ``dataset`` (``"highway"`` / ``"av2"``), ``root``, ``num_train`` / ``num_val``, ``train_fraction``,
-    ``batch_size`` (per process), ``num_workers``. Optimiser (the paper's): ``lr`` (5e-4), ``lr_step_size``
-    (15 epochs), ``lr_gamma`` (0.25), ``scale_augment`` (0.8, 1.2). Trainer: ``max_epochs``, ``max_steps``,
+    ``batch_size`` (per process), ``num_workers``, ``val_seed`` (the seed of the validation split; ``None``:
+    ``seed``; fix it to compare runs of several seeds on the same scenes). Optimiser (the paper's): ``lr``
+    (5e-4), ``lr_schedule`` (by optimisation step: ``"step"`` decays by ``lr_gamma`` = 0.25 at ``lr_decay_at``
+    = 15/17 of the run, the paper's epoch 15 of 17; ``"cosine"``), ``lr_step_size`` (epochs: StepLR by epoch
+    instead), ``scale_augment`` (0.8, 1.2). Trainer: ``max_epochs``, ``max_steps``,
     ``accelerator``, ``devices``, ``num_nodes``, ``strategy``, ``precision``, ``out`` (run folder: logs,
     checkpoints, ``metrics.json``), ``resume`` (a checkpoint path, or ``"last"`` for ``out/checkpoints/
     last.ckpt``), ``seed``, ``val_every`` (validate every that many epochs during training; ``None``: only
@@ -51,17 +54,20 @@ class TrainConfig:
     val_split: str = "val"
     hidden_channels: int = 64
     num_layers: int = 2
-    max_train_agents: Optional[int] = 4
+    max_train_agents: Optional[int] = None
     decoder_radius: Optional[float] = 250.0
-    decoder_reach: Optional[float] = None
+    decoder_reach: Optional[float] = 6.0
     num_train: Optional[int] = 384
     num_val: Optional[int] = 64
     train_fraction: float = 1.0
     batch_size: int = 8
     num_workers: int = 0
+    val_seed: Optional[int] = None
     lr: float = PAPER_LR
-    lr_step_size: int = 15
+    lr_schedule: str = "step"
+    lr_decay_at: float = PAPER_DECAY_AT
     lr_gamma: float = 0.25
+    lr_step_size: Optional[int] = None
     scale_augment: Optional[List[float]] = field(default_factory=lambda: [0.8, 1.2])
     max_epochs: int = 8
     max_steps: int = -1
@@ -86,14 +92,14 @@ class TrainConfig:
                 "decoder_radius": self.decoder_radius, "decoder_reach": self.decoder_reach, **self.model_kwargs}
 
 
-#: The default: HighwaySim 384 / 64 scenes, hidden 64, 2 layers per stack, 4 decoded agents per training
-#: scene, decoder copies of 250 m, batch 8, 8 epochs (384 steps); about 10 minutes on 2 shared CPU cores,
-#: generation and evaluation included.
+#: The default: HighwaySim 384 / 64 scenes, hidden 64, 2 layers per stack, every agent decoded, each decoder
+#: copy restricted to the lane nodes its agent can reach within the 6 s horizon (and 250 m), batch 8, 8
+#: epochs with the rate decayed by 0.25 at 15/17 of the steps.
 SMALL = TrainConfig()
 #: The paper's configuration (Sec. IV, appendix): hidden 128, 3 layers, every agent decoded, total batch 64,
 #: 17 epochs, HighwaySim at the paper's size (70,000 frames: 60,000 train / 5,000 val here).
 FULL = dataclasses.replace(SMALL, hidden_channels=128, num_layers=3, max_train_agents=None, decoder_radius=None,
-                           num_train=60000,
+                           decoder_reach=None, num_train=60000,
                            num_val=5000, batch_size=64, max_epochs=17, num_workers=4, out=osp.join("runs", "full"))
 #: Seconds-sized (tests, CI): 16 / 8 scenes, hidden 16, 1 layer, 2 steps per epoch.
 SMOKE = dataclasses.replace(SMALL, hidden_channels=16, num_layers=1, max_train_agents=2, num_train=16, num_val=8,
@@ -115,7 +121,7 @@ class TrainResult:
 
 def make_datamodule(cfg: TrainConfig) -> ForecastingDataModule:
     return ForecastingDataModule(dataset=cfg.dataset, root=cfg.root, batch_size=cfg.batch_size,
-                                 num_train=cfg.num_train, num_val=cfg.num_val, num_test=0,
+                                 num_train=cfg.num_train, num_val=cfg.num_val, num_test=0, val_seed=cfg.val_seed,
                                  train_fraction=cfg.train_fraction, num_workers=cfg.num_workers, seed=cfg.seed,
                                  train_split=cfg.train_split, val_split=cfg.val_split,
                                  processed_root=cfg.processed_root, progress=cfg.progress)
@@ -124,7 +130,7 @@ def make_datamodule(cfg: TrainConfig) -> ForecastingDataModule:
 def make_module(cfg: TrainConfig, dm: ForecastingDataModule) -> ForecastingModule:
     return ForecastingModule(model=cfg.model, num_future_steps=dm.num_future_steps,
                              model_kwargs=cfg.model_config(), lr=cfg.lr, lr_step_size=cfg.lr_step_size,
-                             lr_gamma=cfg.lr_gamma, scale_augment=cfg.scale_augment,
+                             lr_gamma=cfg.lr_gamma, lr_schedule=cfg.lr_schedule, lr_decay_at=cfg.lr_decay_at, scale_augment=cfg.scale_augment,
                              max_train_agents=cfg.max_train_agents, along_cross_track=dm.along_cross_track,
                              seed=cfg.seed)
 
@@ -152,7 +158,7 @@ def make_trainer(cfg: TrainConfig, **overrides: Any):
     callbacks = [ModelCheckpoint(dirpath=ckpt_dir, filename="epoch{epoch:03d}-step{step}", save_last=True,
                                  save_top_k=1, monitor=None, auto_insert_metric_name=False,
                                  every_n_train_steps=cfg.checkpoint_every_steps),
-                 LearningRateMonitor(logging_interval="epoch")]
+                 LearningRateMonitor(logging_interval="step")]
     strategy: Any = cfg.strategy
     devices = cfg.devices
     world = (int(devices) if str(devices).isdigit() else 1) * cfg.num_nodes

@@ -27,7 +27,8 @@ def root(tmp_path_factory):
 @pytest.fixture(scope="module")
 def compare(root, tmp_path_factory):
     out = str(tmp_path_factory.mktemp("compare"))
-    mean = load("examples/experiments/compare_models.py").main(["--smoke", "--root", root, "--out", out])
+    mean = load("examples/experiments/compare_models.py").main(["--smoke", "--root", root, "--out", out,
+                                                                "--seeds", "0", "1"])
     return out, mean
 
 
@@ -37,6 +38,17 @@ def test_compare_models(compare):
     assert osp.isfile(osp.join(out, "compare_models.png")) and osp.isfile(osp.join(out, "table.md"))
     table = open(osp.join(out, "table.md")).read()
     assert "M4: no PairPose" in table and "constant velocity" in table
+    res = json.load(open(osp.join(out, "results.json")))
+    # parameter counts, paired differences to GoRela with their interval, learning curves of four models
+    assert res["params"]["gatv2"] > 0 and res["params"]["constant_velocity"] == 0
+    for model in ("heat", "gatv2", "m1", "m2", "m3", "m4", "constant_velocity"):
+        d, lo, hi = res["differences"][model]["brier_minFDE_6"]
+        assert lo <= d <= hi
+    assert "(reference)" in table and "90 % interval" in table
+    assert set(res["curves"]) == {"gorela", "gatv2", "heat", "m4"}
+    assert all(len(points) == 2 for points in res["curves"].values())  # validated after each of 2 epochs
+    # the validation states are cached per run, and a rerun reuses every run
+    assert osp.isfile(osp.join(out, "gatv2_seed1", "val_states.json"))
     for row in mean.values():
         assert row["brier_minFDE_6"] >= row["minFDE_6"] >= 0
     # M3 is GoRela's weights with the top-k sampler: identical single-mode columns
