@@ -173,7 +173,7 @@ def submit_main(argv: Optional[List[str]] = None):
                    help="focal: the single-agent leaderboard (default); scored: focal + scored tracks")
     p.add_argument("--batch-size", type=int, default=8)
     args = p.parse_args(argv)
-    from pyg_gorela.datasets.av2_submission import submission_from_checkpoint
+    from pyg_gorela.training.av2_submission import submission_from_checkpoint
     path = submission_from_checkpoint(args.checkpoint, args.root, args.split, args.output, tracks=args.tracks,
                                       processed_root=args.processed_root, batch_size=args.batch_size)
     print(f"wrote {path}")

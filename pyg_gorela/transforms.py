@@ -20,7 +20,7 @@ from torch_geometric.transforms import BaseTransform
 from pyg_gorela.data.lane_graph import LANE_FEATURE_NAMES
 from pyg_gorela.data.scene_graph import agent_history_features
 
-__all__ = ["scale_scene", "RandomScale", "sample_predicted_agents", "SamplePredictedAgents",
+__all__ = ["scale_scene", "RandomSceneScale", "sample_predicted_agents", "SamplePredictedAgents",
            "LANE_LENGTH_FEATURES", "LANE_INVERSE_LENGTH_FEATURES", "LANE_SPEED_FEATURES"]
 
 #: Columns of ``data['lane'].x`` measured in metres (multiplied by the scale factor).
@@ -141,7 +141,7 @@ def _uniform(n: int, low: float, high: float, generator: Optional[torch.Generato
     return low + (high - low) * torch.rand(n, generator=generator, dtype=torch.float64)
 
 
-class RandomScale(BaseTransform):
+class RandomSceneScale(BaseTransform):
     r"""The scale augmentation of the GoRela paper's appendix: every scene is scaled by a factor drawn
     uniformly from ``[low, high]`` (see :func:`scale_scene`). A batch gets one factor per scene.
 

@@ -12,7 +12,7 @@ from pyg_gorela.metrics import ForecastMetrics
 from pyg_gorela.models import ConstantVelocity, GoRela
 from pyg_gorela.models.gorela import VARIANTS
 from pyg_gorela.training.evaluation import update_metrics
-from pyg_gorela.transforms import RandomScale, sample_predicted_agents
+from pyg_gorela.transforms import RandomSceneScale, sample_predicted_agents
 
 __all__ = ["ForecastingModule", "build_model", "MODEL_NAMES", "PAPER_LR", "PAPER_APPENDIX_LR"]
 
@@ -20,7 +20,7 @@ __all__ = ["ForecastingModule", "build_model", "MODEL_NAMES", "PAPER_LR", "PAPER
 MODEL_NAMES: Tuple[str, ...] = tuple(VARIANTS) + ("constant_velocity",)
 #: Learning rate of the paper's main text (Sec. IV "Training"); the default.
 PAPER_LR = 5e-4
-#: Learning rate written in the paper's appendix ("Implementation details"); see docs/training.md.
+#: Learning rate written in the paper's appendix ("Implementation details"); see "Options that matter" in docs/getting_started.md.
 PAPER_APPENDIX_LR = 1e-5
 
 
@@ -104,7 +104,7 @@ class ForecastingModule(L.LightningModule):
                                    "max_train_agents": max_train_agents, "ks": tuple(int(k) for k in ks),
                                    "along_cross_track": bool(along_cross_track), "seed": int(seed)})
         self.model = build_model(model, int(num_future_steps), **model_kwargs)
-        self.augment = RandomScale(*scale_augment, freq_mode=self.model.config.freq_mode) \
+        self.augment = RandomSceneScale(*scale_augment, freq_mode=self.model.config.freq_mode) \
             if scale_augment is not None else None
         self.val_metrics = self._new_metrics()
 

@@ -11,7 +11,7 @@ from torch_geometric.loader import DataLoader
 pq = pytest.importorskip("pyarrow.parquet")
 
 from pyg_gorela.datasets.argoverse2 import build_av2_scene  # noqa: E402
-from pyg_gorela.datasets.av2_submission import (SUBMISSION_COLUMNS, forecast_rows, predict_submission,  # noqa: E402
+from pyg_gorela.training.av2_submission import (SUBMISSION_COLUMNS, forecast_rows, predict_submission,  # noqa: E402
                                                 read_submission, write_submission)
 from pyg_gorela.models import ConstantVelocity, GoRela  # noqa: E402
 

@@ -3,11 +3,13 @@ import dataclasses
 
 import pytest
 import torch
+import torch_geometric.transforms
 from torch_geometric.data import Batch
 
+import pyg_gorela.transforms
 from pyg_gorela.data import Crosswalk, MapElements, build_lane_graph, build_scene_graph
 from pyg_gorela.data.synthetic import crossing_map, crossing_tracks
-from pyg_gorela.transforms import RandomScale, sample_predicted_agents, scale_scene
+from pyg_gorela.transforms import RandomSceneScale, sample_predicted_agents, scale_scene
 
 SPACING, CONFLICT, AGENT_R, SUP_R = 3.0, 2.5, 100.0, 10.0
 
@@ -87,7 +89,7 @@ def test_batch_gets_one_factor_per_scene():
     _assert_same(first, a, atol=1e-5)
     _assert_same(second, scale_scene(b, 1.2), atol=1e-5)
     g = torch.Generator().manual_seed(0)
-    out = RandomScale(generator=g)(batch)
+    out = RandomSceneScale(generator=g)(batch)
     ratio = out["agent"].y[..., 0] / batch["agent"].y[..., 0].where(batch["agent"].y[..., 0].abs() > 1, 
                                                                        torch.nan)
     r = [ratio[batch["agent"].batch == i].nan_to_num(0).max().item() for i in range(2)]
@@ -98,7 +100,7 @@ def test_bad_factor_raises():
     with pytest.raises(ValueError, match="factor"):
         scale_scene(_scene(), 0.0)
     with pytest.raises(ValueError, match="low"):
-        RandomScale(1.2, 0.8)
+        RandomSceneScale(1.2, 0.8)
 
 
 def test_sample_predicted_agents():
@@ -117,3 +119,9 @@ def test_sample_predicted_agents():
     assert torch.equal(out["agent"].predict, batch["agent"].predict)
     with pytest.raises(ValueError, match="max_agents"):
         sample_predicted_agents(batch, 0)
+
+
+def test_no_transform_shadows_a_pyg_transform():
+    # `from torch_geometric.transforms import *` next to ours must not swap one
+    # class for another of the same name and a different signature.
+    assert set(pyg_gorela.transforms.__all__) & set(torch_geometric.transforms.__all__) == set()

@@ -18,7 +18,9 @@ from typing import Callable, Dict, Iterable, List, Optional, Tuple
 import numpy as np
 import torch
 from torch_geometric.data import HeteroData
+from torch_geometric.loader import DataLoader
 
+from pyg_gorela.datasets.argoverse2 import Argoverse2
 from pyg_gorela.models.forecast import Forecast
 
 __all__ = ["SUBMISSION_COLUMNS", "AV2_PRED_STEPS", "forecast_rows", "write_submission", "read_submission",
@@ -157,9 +159,7 @@ def submission_from_checkpoint(checkpoint: str, root: str, split: str = "test", 
                                batch_size: int = 8) -> str:
     r"""``gorela submit``: the submission of a :class:`~pyg_gorela.training.ForecastingModule` checkpoint on
     the AV2 split folder ``root/<split>``."""
-    from torch_geometric.loader import DataLoader
-
-    from pyg_gorela.datasets.argoverse2 import Argoverse2
+    # Lazy: the checkpoint loader needs Lightning, the rest of this module does not.
     from pyg_gorela.training.evaluate_checkpoint import load_checkpoint
     module = load_checkpoint(checkpoint)
     processed = None if processed_root is None else osp.join(processed_root, split)
