@@ -1,0 +1,106 @@
+"""Every Python code block of README.md and docs/ runs as written.
+
+The blocks of one page run in page order in one namespace, in an empty working
+directory, so a page reads (and runs) like a script. A block that is a fragment
+on purpose has the line ``<!-- skip-test: why -->`` right before its fence; it is
+reported as skipped with that reason. Bash and plain blocks are not run.
+"""
+import glob
+import os.path as osp
+import re
+from typing import List, NamedTuple, Optional
+
+import pytest
+
+REPO = osp.dirname(osp.dirname(osp.abspath(__file__)))
+PYTHON_INFO = ("python", "py")
+SKIP = re.compile(r"^<!--\s*skip-test:?(.*?)-->\s*$")
+FENCE = re.compile(r"^(\s*)(```+)\s*([^`\s]*)")
+
+
+class Block(NamedTuple):
+    page: str  # relative to the repository
+    line: int  # the 1-based line of the first code line
+    code: str
+    skip: Optional[str]  # the reason, or None
+
+
+def read_blocks(path: str) -> List[Block]:
+    r"""The Python blocks of one Markdown file."""
+    page = osp.relpath(path, REPO)
+    with open(path) as f:
+        lines = f.read().split("\n")
+    blocks, i = [], 0
+    while i < len(lines):
+        fence = FENCE.match(lines[i])
+        if not fence:
+            i += 1
+            continue
+        indent, ticks, info = fence.groups()
+        end = i + 1
+        while end < len(lines) and lines[end].strip() != ticks:
+            end += 1
+        if end == len(lines):
+            raise ValueError(f"{page}:{i + 1}: code block without a closing fence")
+        if info.lower() in PYTHON_INFO:
+            previous = next((lines[k].strip() for k in range(i - 1, -1, -1) if lines[k].strip()), "")
+            marker = SKIP.match(previous)
+            skip = None
+            if marker:
+                skip = marker.group(1).strip()
+                if not skip:
+                    raise ValueError(f"{page}:{i + 1}: skip-test marker without a reason")
+            code = "\n".join(line[len(indent):] for line in lines[i + 1:end])
+            blocks.append(Block(page, i + 2, code, skip))
+        i = end + 1
+    return blocks
+
+
+PAGES = sorted([osp.join(REPO, "README.md")] + glob.glob(osp.join(REPO, "docs", "**", "*.md"), recursive=True))
+BLOCKS = {osp.relpath(p, REPO): read_blocks(p) for p in PAGES}
+PAGES_WITH_CODE = [page for page, blocks in BLOCKS.items() if blocks]
+SKIPPED = [b for blocks in BLOCKS.values() for b in blocks if b.skip]
+
+
+def run_page(blocks: List[Block]) -> dict:
+    namespace = {"__name__": "__docs__"}
+    for block in blocks:
+        if block.skip is None:
+            # blank lines in front: a traceback names the Markdown file's own line
+            code = compile("\n" * (block.line - 1) + block.code, block.page, "exec")
+            exec(code, namespace)
+    return namespace
+
+
+@pytest.mark.parametrize("page", PAGES_WITH_CODE)
+def test_code_blocks_run(page, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # blocks that write files write them here
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    run_page(BLOCKS[page])
+
+
+@pytest.mark.parametrize("block", SKIPPED, ids=[f"{b.page}:{b.line}" for b in SKIPPED])
+def test_skipped_block(block):
+    pytest.skip(f"{block.page}:{block.line}: {block.skip}")
+
+
+def test_blocks_are_found_and_markers_read(tmp_path):
+    assert "README.md" in PAGES_WITH_CODE and "docs/layers.md" in PAGES_WITH_CODE
+    page = tmp_path / "page.md"
+    page.write_text("text\n\n```python\nx = 1\n```\n\n<!-- skip-test: needs a GPU -->\n```python\n"
+                    "x = 2\n```\n```bash\nls\n```\n  ```py\n  y = x\n  ```\n")
+    blocks = read_blocks(str(page))
+    assert [(b.line, b.code, b.skip) for b in blocks] == [(4, "x = 1", None), (9, "x = 2", "needs a GPU"),
+                                                          (15, "y = x", None)]
+    assert run_page(blocks)["y"] == 1
+    page.write_text("<!-- skip-test -->\n```python\nx = 1\n```\n")
+    with pytest.raises(ValueError, match="skip-test marker without a reason"):
+        read_blocks(str(page))
+
+
+def test_a_failing_block_names_its_page_and_line(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("# title\n\n```python\nx = 1\ny = undefined_name\n```\n")
+    with pytest.raises(NameError) as info:
+        run_page(read_blocks(str(page)))
+    assert info.traceback[-1].lineno + 1 == 5  # pytest's line numbers are 0-based
