@@ -11,15 +11,25 @@ markdown_extensions:
       generic: true
   - pymdownx.superfences
   - tables
+# MathJax renders the arithmatex output in the browser; building needs no network.
 extra_javascript:
+  - javascripts/mathjax.js
   - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+# the docstring extension is build code, not a page
+exclude_docs: |
+  /_ext/
 plugins:
   - search
   - mkdocstrings:
       handlers:
         python:
+          paths: [.]
           options:
+            # PyG's style: Google sections with reST markup inside, which
+            # docs/_ext/rst_markup.py turns into Markdown (math, cross-references).
             docstring_style: google
+            extensions:
+              - docs/_ext/rst_markup.py:RstMarkup
             show_source: false
             show_root_heading: true
             heading_level: 3

@@ -6,8 +6,12 @@ on purpose has the line ``<!-- skip-test: why -->`` right before its fence; it i
 reported as skipped with that reason. Bash and plain blocks are not run.
 """
 import glob
+import importlib.util
+import os
 import os.path as osp
 import re
+import subprocess
+import sys
 from typing import List, NamedTuple, Optional
 
 import pytest
@@ -104,3 +108,49 @@ def test_a_failing_block_names_its_page_and_line(tmp_path):
     with pytest.raises(NameError) as info:
         run_page(read_blocks(str(page)))
     assert info.traceback[-1].lineno + 1 == 5  # pytest's line numbers are 0-based
+
+
+def _rst_markup():
+    pytest.importorskip("griffe")
+    spec = importlib.util.spec_from_file_location("rst_markup", osp.join(REPO, "docs", "_ext", "rst_markup.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_rst_markup_becomes_markdown():
+    convert = _rst_markup().convert
+    text = ("From `\"GoRela\"\n<https://arxiv.org/abs/2211.02545>`_:\n\n.. math::\n    a &= b\n\n    c &= d\n\n"
+            "Width :math:`F_{in}` of :class:`~pyg_gorela.nn.PairPose`, :obj:`None` or :meth:`forward`.\n\n"
+            "Args:\n    x (int): Size.\n\n        .. math::\n            y = x^2\n")
+    assert convert(text).split("\n") == [
+        'From ["GoRela"](https://arxiv.org/abs/2211.02545):', "", "", "$$", r"\begin{aligned}", "a &= b \\\\",
+        "c &= d", r"\end{aligned}", "$$", "", "",
+        'Width $F_{in}$ of <autoref identifier="pyg_gorela.nn.PairPose" optional><code>PairPose</code></autoref>, '
+        '`None` or <autoref identifier="forward" optional><code>forward</code></autoref>.', "",
+        "Args:", "    x (int): Size.", "", "", "        $$", "        y = x^2", "        $$", "", ""]
+
+
+def test_code_block_directive_becomes_a_fence():
+    convert = _rst_markup().convert
+    assert convert("Use:\n\n.. code-block:: python\n\n    x = 1\n      y\n\nDone.").split("\n") == [
+        "Use:", "", "", "```python", "x = 1", "  y", "```", "", "", "Done."]
+
+
+def test_site_builds_strict_with_rendered_math_and_references(tmp_path):
+    pytest.importorskip("mkdocs")
+    pytest.importorskip("mkdocstrings_handlers.python")
+    site = tmp_path / "site"
+    result = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)],
+                            cwd=REPO, capture_output=True, text=True,
+                            env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
+    assert result.returncode == 0, result.stderr[-3000:]
+    literal = re.compile(r"\.\. (math|code-block)::|:(class|obj|meth|func|math|mod|attr|data|exc):`")
+    pages = glob.glob(str(site / "**" / "*.html"), recursive=True)
+    assert len(pages) > 10
+    found = {osp.relpath(p, site): literal.findall(open(p).read()) for p in pages}
+    assert {page: hits for page, hits in found.items() if hits} == {}
+    nn_page = (site / "api" / "nn" / "index.html").read_text()
+    assert nn_page.count('class="arithmatex"') > 10  # the layers' equations and shapes
+    assert 'href="#pyg_gorela.nn.HeteroHMP"' in nn_page  # a :class: role became a link
+    assert not (site / "_ext").exists()
