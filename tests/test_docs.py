@@ -137,6 +137,12 @@ def test_code_block_directive_becomes_a_fence():
         "Use:", "", "", "```python", "x = 1", "  y", "```", "", "", "Done."]
 
 
+def test_note_directive_becomes_an_admonition():
+    convert = _rst_markup().convert
+    assert convert("Text.\n\n.. note::\n    Mind\n    this.\n\nMore.").split("\n") == [
+        "Text.", "", "", '!!! note "Note"', "    Mind", "    this.", "", "", "More."]
+
+
 def test_site_builds_strict_with_rendered_math_and_references(tmp_path):
     pytest.importorskip("mkdocs")
     pytest.importorskip("mkdocstrings_handlers.python")
@@ -145,7 +151,7 @@ def test_site_builds_strict_with_rendered_math_and_references(tmp_path):
                             cwd=REPO, capture_output=True, text=True,
                             env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
     assert result.returncode == 0, result.stderr[-3000:]
-    literal = re.compile(r"\.\. (math|code-block)::|:(class|obj|meth|func|math|mod|attr|data|exc):`")
+    literal = re.compile(r"\.\. [a-z-]+::|:(?:class|obj|meth|func|math|mod|attr|data|exc):`")
     pages = glob.glob(str(site / "**" / "*.html"), recursive=True)
     assert len(pages) > 10
     found = {osp.relpath(p, site): literal.findall(open(p).read()) for p in pages}

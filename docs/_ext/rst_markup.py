@@ -9,7 +9,8 @@ Markdown, so before it parses a docstring this extension rewrites
 - ``:class:``, ``:func:``, ``:meth:``, ``:obj:``, ``:attr:``, ``:mod:``,
   ``:data:``, ``:exc:`` roles to optional cross-references (a link where the
   target is documented on the site, code otherwise; ``~`` keeps the last name);
-- ```text <url>`_`` links to Markdown links and ``.. code-block::`` to fences.
+- ```text <url>`_`` links to Markdown links, ``.. code-block::`` to fences and
+  ``.. note::`` / ``.. warning::`` / ``.. tip::`` / ``.. seealso::`` to admonitions.
 
 The docstrings themselves stay as they are. Enabled in ``mkdocs.yml`` under
 the python handler's ``extensions``.
@@ -25,7 +26,7 @@ import griffe
 ROLE = re.compile(r":(?:py:)?(class|func|meth|obj|attr|mod|data|exc):`([^`]+)`")
 MATH_ROLE = re.compile(r":math:`([^`]+)`")
 LINK = re.compile(r"`([^`<]+?)\s*<(https?://[^>]+)>`__?", re.DOTALL)
-DIRECTIVE = re.compile(r"^(\s*)\.\. (math|code-block)::\s*(\S*)\s*$")
+DIRECTIVE = re.compile(r"^(\s*)\.\. (math|code-block|note|warning|tip|seealso)::\s*(.*?)\s*$")
 # names written as literals, not API objects
 LITERALS = {"None", "True", "False"}
 
@@ -71,6 +72,11 @@ def convert_blocks(text: str) -> str:
             else:
                 math = equations
             out += ["", pad + "$$"] + [pad + m for line in math for m in line.split("\n")] + [pad + "$$", ""]
+        elif kind != "code-block":  # an admonition; its text may start on the directive's line
+            text = ([arg] if arg else []) + [line.strip() for line in lines[i + 1:end]]
+            title = "See also" if kind == "seealso" else kind.capitalize()
+            out += ["", f'{pad}!!! {"info" if kind == "seealso" else kind} "{title}"']
+            out += [pad + "    " + t if t else "" for t in text] + [""]
         else:
             code = lines[i + 1:end]
             while code and not code[0].strip():
