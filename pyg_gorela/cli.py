@@ -1,4 +1,4 @@
-r"""The ``gorela`` command: ``gorela train``, ``gorela evaluate``, ``gorela submit``.
+r"""The ``gorela`` command: ``gorela train``, ``gorela evaluate``, ``gorela submit``, ``gorela export``.
 
     gorela train                                   # the main job: HighwaySim, ~10 min on 2 CPU cores
     gorela train --full                            # the paper's configuration
@@ -6,7 +6,9 @@ r"""The ``gorela`` command: ``gorela train``, ``gorela evaluate``, ``gorela subm
     gorela train --devices 4 --accelerator gpu     # DDP, no code change
     gorela train --resume last                     # continue the run in --out from its last checkpoint
     gorela evaluate runs/gorela/checkpoints/last.ckpt [--split val]
+    gorela evaluate CKPT --dataset commonroad --root DIR --split test   # CommonRoad XML files in DIR/test/
     gorela submit CKPT --root /data/av2 --split test --output submission.parquet
+    gorela export OUT_DIR --maps 4                 # HighwaySim maps and traffic as CommonRoad XML
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ import json
 import sys
 from typing import List, Optional
 
-__all__ = ["main", "train_main", "evaluate_main", "submit_main", "train_parser", "config_from_args"]
+__all__ = ["main", "train_main", "evaluate_main", "submit_main", "export_main", "train_parser", "config_from_args"]
 
 
 def _opt_int(v: str) -> Optional[int]:
@@ -131,7 +133,8 @@ def evaluate_main(argv: Optional[List[str]] = None):
     p = argparse.ArgumentParser(prog="gorela evaluate", description="Metrics of a checkpoint on a split.")
     p.add_argument("checkpoint")
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
-    p.add_argument("--dataset", choices=["highway", "av2"], help="default: the checkpoint's")
+    p.add_argument("--dataset", choices=["highway", "av2", "commonroad"], help="default: the checkpoint's; "
+                   "commonroad: ROOT/SPLIT/*.xml cut into windows of the checkpoint's protocol")
     p.add_argument("--root", help="default: the checkpoint's")
     p.add_argument("--processed-root")
     p.add_argument("--split-folder", help="av2: the folder name of the split (default: the checkpoint's)")
@@ -146,6 +149,8 @@ def evaluate_main(argv: Optional[List[str]] = None):
     args = p.parse_args(argv)
     import torch
 
+    if args.dataset == "commonroad":
+        return _evaluate_commonroad(p, args)
     from pyg_gorela.training.evaluate_checkpoint import evaluate_checkpoint
     rows, table = evaluate_checkpoint(args.checkpoint, split=args.split, dataset=args.dataset, root=args.root,
                                       processed_root=args.processed_root, split_folder=args.split_folder,
@@ -157,6 +162,54 @@ def evaluate_main(argv: Optional[List[str]] = None):
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)
     return rows
+
+
+def _require_commonroad() -> None:
+    r"""Raises :class:`MissingExtraError` without commonroad-io (the ``commonroad`` extra)."""
+    try:
+        import commonroad  # noqa: F401
+    except ImportError as e:
+        raise MissingExtraError(f"reading and writing CommonRoad files needs commonroad-io, which is not installed "
+                                f"({e}): pip install 'pyg-gorela[commonroad]' (or pip install commonroad-io)") from e
+
+
+def _evaluate_commonroad(p: argparse.ArgumentParser, args: argparse.Namespace):
+    _require_commonroad()
+    if args.root is None:
+        p.error("--dataset commonroad needs --root (the folder holding SPLIT/*.xml)")
+    from pyg_gorela.training.evaluate_commonroad import evaluate_commonroad
+    rows, table, _ = evaluate_commonroad(args.checkpoint, args.root, split=args.split_folder or args.split,
+                                         processed_dir=args.processed_root, batch_size=args.batch_size,
+                                         baseline=not args.no_baseline)
+    print(table)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+    return rows
+
+
+def export_main(argv: Optional[List[str]] = None):
+    r"""``gorela export OUT_DIR --maps N``: HighwaySim maps with their traffic as CommonRoad XML files."""
+    p = argparse.ArgumentParser(prog="gorela export", description="Write HighwaySim maps and their simulated "
+                                "traffic (every step, all scenes of the map) as CommonRoad XML, one file per map.")
+    p.add_argument("out_dir")
+    p.add_argument("--maps", type=int, default=1, help="number of maps (default: 1)")
+    p.add_argument("--seed", type=int, default=0, help="HighwaySim seed (default: 0)")
+    p.add_argument("--split", default="test", choices=["train", "val", "test"], help="HighwaySim split whose "
+                   "maps are exported (default: test)")
+    args = p.parse_args(argv)
+    _require_commonroad()
+    import os.path as osp
+
+    from pyg_gorela.sim.commonroad_export import export_highway_sim
+    out = []
+    for i in range(args.maps):
+        info = export_highway_sim(osp.join(args.out_dir, f"highway_sim_{args.split}_{i:04d}.xml"), seed=args.seed,
+                                  split=args.split, map_index=i)
+        print(f"wrote {info['path']}: {info['num_lanes']} lanes, {info['num_vehicles']} vehicles, "
+              f"{info['duration']:.1f} s")
+        out.append(info)
+    return out
 
 
 def submit_main(argv: Optional[List[str]] = None):
@@ -180,7 +233,7 @@ def submit_main(argv: Optional[List[str]] = None):
     return path
 
 
-COMMANDS = {"train": train_main, "evaluate": evaluate_main, "submit": submit_main}
+COMMANDS = {"train": train_main, "evaluate": evaluate_main, "submit": submit_main, "export": export_main}
 
 
 def main(argv: Optional[List[str]] = None) -> int:
