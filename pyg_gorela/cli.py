@@ -178,9 +178,12 @@ def _evaluate_commonroad(p: argparse.ArgumentParser, args: argparse.Namespace):
     if args.root is None:
         p.error("--dataset commonroad needs --root (the folder holding SPLIT/*.xml)")
     from pyg_gorela.training.evaluate_commonroad import evaluate_commonroad
-    rows, table, _ = evaluate_commonroad(args.checkpoint, args.root, split=args.split_folder or args.split,
-                                         processed_dir=args.processed_root, batch_size=args.batch_size,
-                                         baseline=not args.no_baseline)
+    try:
+        rows, table, _ = evaluate_commonroad(args.checkpoint, args.root, split=args.split_folder or args.split,
+                                             processed_dir=args.processed_root, batch_size=args.batch_size,
+                                             baseline=not args.no_baseline)
+    except ValueError as e:  # no scene for the protocol, or a protocol the checkpoint does not predict
+        p.exit(2, f"gorela evaluate: {e}\n")
     print(table)
     if args.json:
         with open(args.json, "w") as f:
