@@ -7,10 +7,9 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing
 import os
 import os.path as osp
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import closing
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
@@ -19,6 +18,7 @@ from torch_geometric.data import Dataset, HeteroData
 
 from pyg_gorela.data.map import Crosswalk, Lane, MapElements, resample_polyline_count
 from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
+from pyg_gorela.datasets.processing import SkipReport, fingerprint, progress, run_jobs
 
 log = logging.getLogger(__name__)
 
@@ -219,11 +219,20 @@ def read_av2_scenario(scenario_dir: str, num_history: int = AV2_NUM_HISTORY,
     return read_av2_map(map_json), tracks, info
 
 
-def build_av2_scene(scenario_dir: str, spacing: float = 3.0, **scene_kwargs: Any) -> HeteroData:
-    """Read an AV2 scenario folder and build its scene graph (lane graph + agents, scene frame)."""
+def build_av2_scene(scenario_dir: str, spacing: float = 3.0, require_future: bool = False,
+                    **scene_kwargs: Any) -> HeteroData:
+    """Read an AV2 scenario folder and build its scene graph (lane graph + agents, scene frame).
+
+    With ``require_future=True`` (train and val scenarios) a scenario whose parquet has no future row for
+    any focal or scored agent raises :class:`ScenarioReadError` instead of giving a scene without ``y``.
+    """
     from pyg_gorela.data.lane_graph import build_lane_graph
     from pyg_gorela.data.scene_graph import build_scene_graph
     m, tracks, info = read_av2_scenario(scenario_dir)
+    if require_future and (tracks.future_position is None or not tracks.future_valid[tracks.predict].any()):
+        raise ScenarioReadError(f"AV2 scenario '{info['scenario_id']}' has no future rows for its focal or "
+                                f"scored agents (the parquet ends at the current step): a train or val "
+                                f"scenario needs them (only the test split is kept without 'y')")
     data = build_scene_graph(build_lane_graph(m, spacing=spacing), tracks, scenario_id=info["scenario_id"],
                              **scene_kwargs)
     data.city = info.get("city", "")
@@ -231,51 +240,24 @@ def build_av2_scene(scenario_dir: str, spacing: float = 3.0, **scene_kwargs: Any
 
 
 # --- dataset -------------------------------------------------------------------------------------
-class _Counter:
-    """Fallback progress report when tqdm (the ``progress`` extra) is not installed."""
-
-    def __init__(self, total: int, desc: str, enabled: bool) -> None:
-        self.total, self.desc, self.enabled, self.n = total, desc, enabled, 0
-        self.step = max(1, total // 20)
-
-    def update(self, n: int = 1) -> None:
-        self.n += n
-        if self.enabled and (self.n % self.step == 0 or self.n == self.total):
-            print(f"{self.desc}: {self.n}/{self.total}", flush=True)
-
-    def close(self) -> None:
-        pass
-
-
-def _progress(total: int, desc: str, enabled: bool):
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:
-        return _Counter(total, desc, enabled)
-    return tqdm(total=total, desc=desc, disable=not enabled)
-
-
 def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def _process_one(args: Tuple[str, str, float, Dict[str, Any], Optional[Callable], Optional[Callable]]
-                 ) -> Tuple[str, Optional[str]]:
-    """Worker: build one scenario and save it atomically. Returns ``(scenario_id, error or None)``."""
-    scenario_dir, out_path, spacing, scene_kwargs, pre_filter, pre_transform = args
-    sid = osp.basename(osp.normpath(scenario_dir))
-    try:
-        data = build_av2_scene(scenario_dir, spacing=spacing, **scene_kwargs)
-        if pre_filter is not None and not pre_filter(data):
-            return sid, "rejected by pre_filter"
-        if pre_transform is not None:
-            data = pre_transform(data)
-        tmp = f"{out_path}.tmp{os.getpid()}"
-        torch.save(data, tmp)
-        os.replace(tmp, out_path)  # a crash never leaves a half-written file that looks processed
-        return sid, None
-    except Exception as e:  # noqa: BLE001 - every failure is reported, the others go on
-        return sid, f"{type(e).__name__}: {e}"
+def _process_one(args: Tuple[str, str, float, Dict[str, Any], bool, Optional[Callable], Optional[Callable]]
+                 ) -> Optional[str]:
+    """Worker: build one scenario and save it atomically. Returns the reason it is skipped, or None. A bad
+    file raises (reported by :func:`~pyg_gorela.datasets.processing.run_jobs` as the item's error)."""
+    scenario_dir, out_path, spacing, scene_kwargs, require_future, pre_filter, pre_transform = args
+    data = build_av2_scene(scenario_dir, spacing=spacing, require_future=require_future, **scene_kwargs)
+    if pre_filter is not None and not pre_filter(data):
+        return "rejected by pre_filter"
+    if pre_transform is not None:
+        data = pre_transform(data)
+    tmp = f"{out_path}.tmp{os.getpid()}"
+    torch.save(data, tmp)
+    os.replace(tmp, out_path)  # a crash never leaves a half-written file that looks processed
+    return None
 
 
 class Argoverse2(Dataset):
@@ -285,9 +267,13 @@ class Argoverse2(Dataset):
     Expects AV2's layout: ``root/<split>/<scenario_id>/{scenario_<id>.parquet, log_map_archive_<id>.json}``.
     Processed files go to ``root/processed/<split>/<scenario_id>.pt`` (or ``processed_dir``).
     Processing runs in ``num_workers`` worker processes with a progress bar; scenarios already processed
-    are skipped, so an interrupted run resumes. A scenario that cannot be read or built is skipped and
-    listed, with the reason, in ``processed_dir/report.json`` (``{"skipped": {id: reason}}``); every other
-    scenario is processed. Skipped scenarios are not retried on later runs (delete the report to retry).
+    are kept, so an interrupted run resumes. A scenario that cannot be read or built is skipped and
+    listed, with the reason and a fingerprint of its files, in ``processed_dir/report.json``
+    (``{"skipped": {id: reason}, "fingerprints": {...}}``); every other scenario is processed. A skipped
+    scenario is tried again once its files change. A failure of the processing itself (a worker killed,
+    for example by the out-of-memory killer, or Ctrl-C) raises and records nothing as skipped: run again
+    to resume. A script that creates the dataset outside ``if __name__ == "__main__":`` is processed in
+    the calling process (with a warning), since spawned workers would re-run the script.
 
     Args:
         root (str): Folder holding the split folders.
@@ -297,25 +283,36 @@ class Argoverse2(Dataset):
         processed_dir (str, optional): Where to store processed files. (default: ``root/processed/split``)
         num_workers (int, optional): Worker processes for processing; ``0`` processes in this process.
             (default: ``min(8, os.cpu_count())``)
+        require_future (bool, optional): Skip (and report) scenarios without future rows for their focal
+            or scored agents. (default: :obj:`True`, except for splits whose name starts with ``"test"``,
+            which keep scenes without ``y``)
         transform (callable, optional): As in :class:`torch_geometric.data.Dataset`.
         pre_transform (callable, optional): As in :class:`torch_geometric.data.Dataset`; must be
             picklable when ``num_workers > 0``.
         pre_filter (callable, optional): As in :class:`torch_geometric.data.Dataset`; must be picklable
             when ``num_workers > 0``.
         log (bool, optional): Show the progress bar and the skip summary. (default: :obj:`True`)
+
+    Raises:
+        ~pyg_gorela.datasets.processing.ProcessingError: a worker process died or a job could not be sent
+            to one; the message names the cause and the remedy.
     """
 
     def __init__(self, root: str, split: str = "train", spacing: float = 3.0,
                  scene_kwargs: Optional[Dict[str, Any]] = None, processed_dir: Optional[str] = None,
                  num_workers: Optional[int] = None, transform: Optional[Callable] = None,
                  pre_transform: Optional[Callable] = None, pre_filter: Optional[Callable] = None,
-                 log: bool = True) -> None:
+                 log: bool = True, require_future: Optional[bool] = None) -> None:
         _require_pyarrow()
         self.split = split
         self.spacing = float(spacing)
         self.scene_kwargs = dict(scene_kwargs or {})
         self._processed_dir = processed_dir
         self.num_workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
+        if self.num_workers < 0:
+            raise ValueError(f"Argoverse2: 'num_workers' must be >= 0, got {num_workers}")
+        self.require_future = (not osp.basename(osp.normpath(split)).startswith("test")
+                               if require_future is None else bool(require_future))
         split_dir = osp.join(osp.expanduser(root), split)
         if not osp.isdir(split_dir):
             raise FileNotFoundError(f"Argoverse2: no folder '{split_dir}'. Download AV2 motion forecasting "
@@ -323,7 +320,8 @@ class Argoverse2(Dataset):
                                     f"'{split}/<scenario_id>/' as 'root'.")
         self._scenarios = sorted(d for d in os.listdir(split_dir) if osp.isdir(osp.join(split_dir, d)))
         super().__init__(root, transform, pre_transform, pre_filter, log=log)
-        self._ids = [s for s in self._scenarios if s not in self.skipped]
+        skipped = self.skipped
+        self._ids = [s for s in self._scenarios if s not in skipped]
 
     @property
     def raw_dir(self) -> str:
@@ -337,14 +335,18 @@ class Argoverse2(Dataset):
     def raw_file_names(self) -> List[str]:
         return self._scenarios
 
+    def _report(self) -> SkipReport:
+        return SkipReport(osp.join(self.processed_dir, "report.json"))
+
+    def _is_skipped(self, report: SkipReport, sid: str) -> bool:
+        return report.is_skipped(sid, lambda: fingerprint(osp.join(self.raw_dir, sid)))
+
     @property
     def skipped(self) -> Dict[str, str]:
-        """Scenario id -> reason for the scenarios that could not be processed."""
-        path = osp.join(self.processed_dir, "report.json")
-        if not osp.isfile(path):
-            return {}
-        with open(path) as f:
-            return json.load(f).get("skipped", {})
+        """Scenario id -> reason for the scenarios of this split that could not be processed (and whose
+        files have not changed since)."""
+        report = self._report()
+        return {s: r for s, r in report.skipped.items() if s in self._scenarios and self._is_skipped(report, s)}
 
     @property
     def processed_file_names(self) -> List[str]:
@@ -357,42 +359,30 @@ class Argoverse2(Dataset):
 
     def process(self) -> None:
         os.makedirs(self.processed_dir, exist_ok=True)
-        skipped = self.skipped
-        todo = [s for s in self._scenarios
-                if s not in skipped and not osp.isfile(osp.join(self.processed_dir, f"{s}.pt"))]
-        jobs = [(osp.join(self.raw_dir, s), osp.join(self.processed_dir, f"{s}.pt"), self.spacing,
-                 self.scene_kwargs, self.pre_filter, self.pre_transform) for s in todo]
-        bar = _progress(len(jobs), f"Processing AV2 {self.split}", self.log)
+        report = self._report()
+        todo = [s for s in self._scenarios if not self._is_skipped(report, s)
+                and not osp.isfile(osp.join(self.processed_dir, f"{s}.pt"))]
+        jobs = [(s, (osp.join(self.raw_dir, s), osp.join(self.processed_dir, f"{s}.pt"), self.spacing,
+                     self.scene_kwargs, self.require_future, self.pre_filter, self.pre_transform)) for s in todo]
+        bar = progress(len(jobs), f"Processing AV2 {self.split}", self.log)
         errors: Dict[str, str] = {}
-        if self.num_workers > 0 and len(jobs) > 1:
-            # spawn, not fork: a forked child of a process that already ran torch ops can deadlock in
-            # the OpenMP runtime; spawned workers start clean (one thread each)
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=min(self.num_workers, len(jobs)), mp_context=ctx,
-                                     initializer=_init_worker) as pool:
-                futures = {pool.submit(_process_one, job): job for job in jobs}
-                for fut in as_completed(futures):
-                    try:
-                        sid, err = fut.result()
-                    except Exception as e:  # noqa: BLE001 - a worker died (e.g. out of memory)
-                        sid, err = osp.basename(futures[fut][0]), f"worker failed: {type(e).__name__}: {e}"
-                    if err is not None:
-                        errors[sid] = err
+        try:
+            with closing(run_jobs(_process_one, jobs, self.num_workers, what="Argoverse2",
+                                  initializer=_init_worker)) as results:
+                for sid, rejected, error in results:
+                    reason = f"{type(error).__name__}: {error}" if error is not None else rejected
+                    if reason is None:
+                        report.discard(sid)
+                    else:
+                        errors[sid] = reason
+                        report.record(sid, reason, fingerprint(osp.join(self.raw_dir, sid)))
                     bar.update()
-        else:
-            for job in jobs:
-                sid, err = _process_one(job)
-                if err is not None:
-                    errors[sid] = err
-                bar.update()
-        bar.close()
-        skipped.update(errors)
-        with open(osp.join(self.processed_dir, "report.json"), "w") as f:
-            json.dump({"skipped": skipped}, f, indent=1, sort_keys=True)
+        finally:  # also after a crash or an interrupt: what finished is kept, nothing else is recorded
+            bar.close()
+            report.save()
         if errors:
             log.warning("Argoverse2: skipped %d of %d scenarios (see %s): %s", len(errors), len(jobs),
-                        osp.join(self.processed_dir, "report.json"),
-                        "; ".join(f"{k}: {v}" for k, v in sorted(errors.items())[:5]))
+                        report.path, "; ".join(f"{k}: {v}" for k, v in sorted(errors.items())[:5]))
 
     def len(self) -> int:
         return len(self._ids)

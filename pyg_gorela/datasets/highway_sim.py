@@ -5,11 +5,10 @@ import copy
 import hashlib
 import json
 import math
-import multiprocessing as mp
 import os
 import os.path as osp
 from collections import OrderedDict
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import closing
 from dataclasses import asdict
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
@@ -19,7 +18,7 @@ from torch_geometric.data import Dataset, HeteroData
 
 from pyg_gorela.data.lane_graph import build_lane_graph
 from pyg_gorela.data.scene_graph import build_scene_graph
-from pyg_gorela.datasets.argoverse2 import _progress
+from pyg_gorela.datasets.processing import progress as _progress, run_jobs
 from pyg_gorela.sim.highway_map import HighwayMapConfig, generate_highway_map
 from pyg_gorela.sim.scenes import SceneProtocol, simulate_scenes
 from pyg_gorela.sim.traffic import TrafficConfig
@@ -190,17 +189,12 @@ class HighwaySim(Dataset):
             else:
                 todo.append(job)
         jobs = todo
-        if self.num_workers > 0 and len(jobs) > 1:
-            ctx = mp.get_context("spawn")  # never fork a process that may hold OpenMP threads
-            with ProcessPoolExecutor(max_workers=min(self.num_workers, len(jobs)), mp_context=ctx) as pool:
-                futures = [pool.submit(_generate_batch, job) for job in jobs]
-                for fut in as_completed(futures):
-                    stats = fut.result()
-                    meta_stats.update(stats)
-                    bar.update(sum(len(v) for v in stats.values()))
-        else:
-            for job in jobs:
-                stats = _generate_batch(job)
+        # A crashed or interrupted run keeps the batches it finished (each writes its files atomically).
+        with closing(run_jobs(_generate_batch, [(str(job[0][0]), job) for job in jobs], self.num_workers,
+                              what="HighwaySim")) as results:
+            for _, stats, error in results:
+                if error is not None:
+                    raise error
                 meta_stats.update(stats)
                 bar.update(sum(len(v) for v in stats.values()))
         bar.close()
