@@ -230,7 +230,7 @@ def build_av2_scene(scenario_dir: str, spacing: float = 3.0, require_future: boo
     from pyg_gorela.data.scene_graph import build_scene_graph
     m, tracks, info = read_av2_scenario(scenario_dir)
     if require_future and (tracks.future_position is None or not tracks.future_valid[tracks.predict].any()):
-        raise ScenarioReadError(f"AV2 scenario '{info['scenario_id']}' has no future rows for its focal or "
+        raise ScenarioReadError(f"AV2 scenario '{osp.basename(osp.normpath(scenario_dir))}' has no future rows for its focal or "
                                 f"scored agents (the parquet ends at the current step): a train or val "
                                 f"scenario needs them (only the test split is kept without 'y')")
     data = build_scene_graph(build_lane_graph(m, spacing=spacing), tracks, scenario_id=info["scenario_id"],

@@ -8,6 +8,8 @@ import lightning.pytorch as L
 from torch.utils.data import Dataset, DistributedSampler, Subset
 from torch_geometric.loader import DataLoader
 
+from pyg_gorela.data.batching import SceneLoader
+
 __all__ = ["ForecastingDataModule", "DATASETS", "DEFAULT_HIGHWAY_ROOT"]
 
 DATASETS = ("highway", "av2")
@@ -168,8 +170,8 @@ class ForecastingDataModule(L.LightningDataModule):
         world, rank = self._world()
         sampler = DistributedSampler(self.train_set, num_replicas=world, rank=rank, shuffle=True,
                                      seed=self.seed, drop_last=False)
-        return DataLoader(self.train_set, batch_size=self.batch_size, sampler=sampler,
-                          num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+        return SceneLoader(self.train_set, batch_size=self.batch_size, sampler=sampler,
+                           num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
 
     def _eval_loader(self, ds: Optional[Dataset], name: str) -> DataLoader:
         if ds is None:
@@ -177,7 +179,7 @@ class ForecastingDataModule(L.LightningDataModule):
         world, rank = self._world()
         from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
         sampler = UnrepeatedDistributedSampler(ds, num_replicas=world, rank=rank, shuffle=False)
-        return DataLoader(ds, batch_size=self.eval_batch_size, sampler=sampler, num_workers=self.num_workers)
+        return SceneLoader(ds, batch_size=self.eval_batch_size, sampler=sampler, num_workers=self.num_workers)
 
     def val_dataloader(self) -> DataLoader:
         return self._eval_loader(self.val_set, "val")
@@ -188,4 +190,4 @@ class ForecastingDataModule(L.LightningDataModule):
     def eval_loader(self, split: str = "val", transform: Optional[Callable] = None) -> DataLoader:
         r"""A plain (single-process) loader over a split, for :func:`~pyg_gorela.training.evaluate`."""
         ds = self.make_dataset(split, log=False, transform=transform)
-        return DataLoader(ds, batch_size=self.eval_batch_size, shuffle=False, num_workers=self.num_workers)
+        return SceneLoader(ds, batch_size=self.eval_batch_size, shuffle=False, num_workers=self.num_workers)
