@@ -12,10 +12,9 @@ import hashlib
 import json
 import logging
 import math
-import multiprocessing
 import os
 import os.path as osp
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import closing
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Tuple
 from xml.etree import ElementTree
@@ -26,7 +25,8 @@ from torch_geometric.data import Dataset, HeteroData
 
 from pyg_gorela.data.map import Crosswalk, Lane, MapElements
 from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
-from pyg_gorela.datasets.argoverse2 import _init_worker, _progress
+from pyg_gorela.datasets.argoverse2 import _init_worker
+from pyg_gorela.datasets.processing import SkipReport, fingerprint, progress, run_jobs
 from pyg_gorela.datasets.protocol import HIGHWAY_SIM_PROTOCOL, ForecastProtocol
 
 log = logging.getLogger(__name__)
@@ -465,30 +465,28 @@ def build_commonroad_scenes(path: str, protocol: ForecastProtocol = HIGHWAY_SIM_
 def _process_file(args: Tuple[str, str, ForecastProtocol, float, bool, Dict[str, Any], Optional[Callable],
                               Optional[Callable]]) -> Dict[str, Any]:
     """Worker: build one file's scenes, save one file per scene, then the file's record (all atomically).
-    Returns the record: ``{"scenes": [names], ...info}`` or ``{"error": reason}``."""
+    Returns the record (``{"scenes": [names], ...info}``); a bad file raises (reported by
+    :func:`~pyg_gorela.datasets.processing.run_jobs` as the item's error)."""
     path, out_dir, protocol, spacing, yellow, scene_kwargs, pre_filter, pre_transform = args
     stem = osp.splitext(osp.basename(path))[0]
-    try:
-        scenes, info = build_commonroad_scenes(path, protocol, spacing, yellow, **scene_kwargs)
-        names, rejected = [], 0
-        for k, data in enumerate(scenes):
-            if pre_filter is not None and not pre_filter(data):
-                rejected += 1
-                continue
-            if pre_transform is not None:
-                data = pre_transform(data)
-            name = f"{stem}__{k:04d}.pt"
-            tmp = osp.join(out_dir, f"{name}.tmp{os.getpid()}")
-            torch.save(data, tmp)
-            os.replace(tmp, osp.join(out_dir, name))  # never a half-written file that looks processed
-            names.append(name)
-        record: Dict[str, Any] = dict(scenes=names, rejected_by_pre_filter=rejected, **info)
-    except Exception as e:  # noqa: BLE001 - every failure is recorded, the other files go on
-        record = dict(error=f"{type(e).__name__}: {e}")
+    scenes, info = build_commonroad_scenes(path, protocol, spacing, yellow, **scene_kwargs)
+    names, rejected = [], 0
+    for k, data in enumerate(scenes):
+        if pre_filter is not None and not pre_filter(data):
+            rejected += 1
+            continue
+        if pre_transform is not None:
+            data = pre_transform(data)
+        name = f"{stem}__{k:04d}.pt"
+        tmp = osp.join(out_dir, f"{name}.tmp{os.getpid()}")
+        torch.save(data, tmp)
+        os.replace(tmp, osp.join(out_dir, name))  # never a half-written file that looks processed
+        names.append(name)
+    record: Dict[str, Any] = dict(scenes=names, rejected_by_pre_filter=rejected, **info)
     tmp = osp.join(out_dir, f"{stem}.json.tmp{os.getpid()}")
     with open(tmp, "w") as f:
         json.dump(record, f, default=str)
-    os.replace(tmp, osp.join(out_dir, f"{stem}.json"))
+    os.replace(tmp, osp.join(out_dir, f"{stem}.json"))  # written last: the file's scenes are all there
     return record
 
 
@@ -502,9 +500,13 @@ class CommonRoad(Dataset):
     (:obj:`~pyg_gorela.datasets.HIGHWAY_SIM_PROTOCOL`) or a checkpoint's
     (:func:`~pyg_gorela.datasets.protocol_from_checkpoint`). Processing runs in ``num_workers`` worker
     processes; files already processed are skipped, so an interrupted run resumes. A file that cannot be
-    read or is too short for the protocol is skipped and listed, with the reason, in
-    ``processed_dir/report.json`` (``{"skipped": {file: reason}, "files": {file: record}}``); every other
-    file is processed. The processed folder depends on the protocol, ``spacing`` and ``scene_kwargs``.
+    read or is too short for the protocol is skipped and listed, with the reason and a fingerprint of the
+    file, in ``processed_dir/report.json`` (``{"skipped": {file: reason}, "fingerprints": {...}}``; see
+    :class:`~pyg_gorela.datasets.processing.SkipReport`); every other file is processed, and a skipped file
+    is tried again once it changes. A failure of the processing itself (a worker killed, Ctrl-C) raises and
+    records nothing as skipped: run again to resume. :attr:`records` holds what each processed file gave
+    (its scenes and the reader's repairs). The processed folder depends on the protocol, ``spacing``,
+    ``yellow_left_edge`` and ``scene_kwargs``.
 
     Args:
         root (str): Folder holding the split folders.
@@ -575,8 +577,9 @@ class CommonRoad(Dataset):
 
     @property
     def processed_file_names(self) -> List[str]:
-        # one record per raw file: a file added later gets processed, the others are kept
-        return [f"{osp.splitext(f)[0]}.json" for f in self._files]
+        # one record per raw file that is not skipped: a file added later gets processed, the others are kept
+        skipped = self.skipped
+        return [f"{osp.splitext(f)[0]}.json" for f in self._files if f not in skipped]
 
     def download(self) -> None:
         raise RuntimeError(f"CommonRoad cannot download scenarios; place the '{self.split}' files under "
@@ -584,7 +587,8 @@ class CommonRoad(Dataset):
 
     @property
     def records(self) -> Dict[str, Dict[str, Any]]:
-        """File name -> its processing record (``scenes`` and the reader's info, or ``error``)."""
+        """File name -> its processing record (``scenes``, ``scenario_id``, ``dt``, ``duration``,
+        ``windows_without_scored_agent``, ``repairs``), for the processed files."""
         out = {}
         for f in self._files:
             path = osp.join(self.processed_dir, f"{osp.splitext(f)[0]}.json")
@@ -593,45 +597,44 @@ class CommonRoad(Dataset):
                     out[f] = json.load(fh)
         return out
 
+    def _report(self) -> SkipReport:
+        return SkipReport(osp.join(self.processed_dir, "report.json"))
+
+    def _is_skipped(self, report: SkipReport, name: str) -> bool:
+        return report.is_skipped(name, lambda: fingerprint([osp.join(self.raw_dir, name)]))
+
     @property
     def skipped(self) -> Dict[str, str]:
-        """File name -> reason, for the files that gave no scene (unreadable, too short, ...)."""
-        return {f: r["error"] for f, r in self.records.items() if "error" in r}
+        """File name -> reason, for the files that gave no scene (unreadable, too short for the protocol,
+        ...) and have not changed since."""
+        report = self._report()
+        return {f: r for f, r in report.skipped.items() if f in self._files and self._is_skipped(report, f)}
 
     def process(self) -> None:
         os.makedirs(self.processed_dir, exist_ok=True)
-        todo = [f for f in self._files
-                if not osp.isfile(osp.join(self.processed_dir, f"{osp.splitext(f)[0]}.json"))]
-        jobs = [(osp.join(self.raw_dir, f), self.processed_dir, self.protocol, self.spacing, self.yellow_left_edge,
-                 self.scene_kwargs, self.pre_filter, self.pre_transform) for f in todo]
-        bar = _progress(len(jobs), f"Processing CommonRoad {self.split}", self.log)
-        if self.num_workers > 0 and len(jobs) > 1:
-            ctx = multiprocessing.get_context("spawn")  # as Argoverse2: no fork of a process running torch
-            with ProcessPoolExecutor(max_workers=min(self.num_workers, len(jobs)), mp_context=ctx,
-                                     initializer=_init_worker) as pool:
-                futures = {pool.submit(_process_file, job): job for job in jobs}
-                for fut in as_completed(futures):
-                    try:
-                        fut.result()
-                    except Exception as e:  # noqa: BLE001 - a worker died (e.g. out of memory)
-                        stem = osp.splitext(osp.basename(futures[fut][0]))[0]
-                        with open(osp.join(self.processed_dir, f"{stem}.json"), "w") as f:
-                            json.dump({"error": f"worker failed: {type(e).__name__}: {e}"}, f)
+        report = self._report()
+        todo = [f for f in self._files if not self._is_skipped(report, f)
+                and not osp.isfile(osp.join(self.processed_dir, f"{osp.splitext(f)[0]}.json"))]
+        jobs = [(f, (osp.join(self.raw_dir, f), self.processed_dir, self.protocol, self.spacing,
+                     self.yellow_left_edge, self.scene_kwargs, self.pre_filter, self.pre_transform)) for f in todo]
+        bar = progress(len(jobs), f"Processing CommonRoad {self.split}", self.log)
+        errors: Dict[str, str] = {}
+        try:
+            with closing(run_jobs(_process_file, jobs, self.num_workers, what="CommonRoad",
+                                  initializer=_init_worker)) as results:
+                for name, _, error in results:
+                    if error is None:
+                        report.discard(name)
+                    else:
+                        errors[name] = f"{type(error).__name__}: {error}"
+                        report.record(name, errors[name], fingerprint([osp.join(self.raw_dir, name)]))
                     bar.update()
-        else:
-            for job in jobs:
-                _process_file(job)
-                bar.update()
-        bar.close()
-        records = self.records
-        skipped = {f: r["error"] for f, r in records.items() if "error" in r}
-        with open(osp.join(self.processed_dir, "report.json"), "w") as f:
-            json.dump({"skipped": skipped, "files": records}, f, indent=1, sort_keys=True, default=str)
-        new = {f: skipped[f] for f in todo if f in skipped}
-        if new:
-            log.warning("CommonRoad: skipped %d of %d files (see %s): %s", len(new), len(jobs),
-                        osp.join(self.processed_dir, "report.json"),
-                        "; ".join(f"{k}: {v}" for k, v in sorted(new.items())[:5]))
+        finally:  # also after a crash or an interrupt: what finished is kept, nothing else is recorded
+            bar.close()
+            report.save()
+        if errors:
+            log.warning("CommonRoad: skipped %d of %d files (see %s): %s", len(errors), len(jobs), report.path,
+                        "; ".join(f"{k}: {v}" for k, v in sorted(errors.items())[:5]))
 
     def len(self) -> int:
         return len(self._scenes)

@@ -228,7 +228,8 @@ def test_bad_input_named_errors_and_repairs(real, tmp_path):
     assert len(records["good.xml"]["scenes"]) == len(records["dangling_successor.xml"]["scenes"]) == 4
     assert len(ds) == 12  # good + the two repaired files, 4 windows each
     report = json.load(open(osp.join(ds.processed_dir, "report.json")))
-    assert report["skipped"] == skipped and set(report["files"]) == set(os.listdir(split))
+    assert report["skipped"] == skipped and set(report["fingerprints"]) == set(skipped)
+    assert set(records) == set(os.listdir(split)) - set(skipped)
     # the named errors, raised by the reader itself
     with pytest.raises(NotCommonRoadError):
         read_commonroad(str(split / "not_commonroad.xml"))
@@ -236,6 +237,12 @@ def test_bad_input_named_errors_and_repairs(real, tmp_path):
         read_commonroad(str(split / "truncated.xml"))
     with pytest.raises(NoLaneletsError, match="has no lanelet: a scene needs a map"):
         read_commonroad(str(split / "no_lanelets.xml"))
+    # a skipped file is not retried while unchanged, and is processed once it is replaced
+    again = CommonRoad(str(tmp_path), split="mixed", protocol=SHORT, num_workers=0, log=False)
+    assert again.skipped == skipped and len(again) == 12
+    shutil.copy(real[PEACH], split / "truncated.xml")
+    fixed = CommonRoad(str(tmp_path), split="mixed", protocol=SHORT, num_workers=0, log=False)
+    assert "truncated.xml" not in fixed.skipped and len(fixed) == 16
 
 
 def test_missing_folder_and_bad_arguments(tmp_path):
