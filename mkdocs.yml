@@ -39,6 +39,7 @@ nav:
       - Sample efficiency: experiments/sample_efficiency.md
       - Qualitative results: experiments/qualitative.md
       - Runtime scaling: experiments/runtime_scaling.md
+      - Sim to real (CommonRoad): experiments/sim_to_real.md
   - Benchmarks: benchmarks.md
   - API reference:
       - pyg_gorela.nn: api/nn.md
