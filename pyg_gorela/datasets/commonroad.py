@@ -275,7 +275,7 @@ def _box(shape: Any) -> Optional[Tuple[float, float]]:
     return None
 
 
-def commonroad_recording(scenario, dropped_ids: Optional[List[str]] = None) -> TrackRecording:
+def commonroad_recording(scenario) -> TrackRecording:
     r"""The dynamic obstacles of a ``commonroad-io`` ``Scenario`` as a :class:`TrackRecording`, in obstacle
     id order: position, orientation and speed (CommonRoad's ``velocity``, along the heading) of the initial
     state and of every state of the trajectory prediction, at the scenario's ``dt``. Types map by
@@ -315,7 +315,7 @@ def commonroad_recording(scenario, dropped_ids: Optional[List[str]] = None) -> T
         # fill missing orientations / speeds from the motion between consecutive observed steps
         ks = np.flatnonzero(seen[i])
         if len(ks) and (np.isnan(yaw[i, ks]).any() or np.isnan(speed[i, ks]).any()):
-            d = np.gradient(pos[i, ks], axis=0) / scenario.dt if len(ks) > 1 else np.zeros((1, 2))
+            d = np.gradient(pos[i, ks], ks * scenario.dt, axis=0) if len(ks) > 1 else np.zeros((1, 2))
             heading = np.arctan2(d[:, 1], d[:, 0])
             yaw[i, ks] = np.where(np.isnan(yaw[i, ks]), heading, yaw[i, ks])
             along = (d * np.stack([np.cos(yaw[i, ks]), np.sin(yaw[i, ks])], -1)).sum(-1)
@@ -392,9 +392,13 @@ def cut_windows(rec: TrackRecording, protocol: ForecastProtocol, source: str = "
 
     Raises:
         ResampleError: the recording's ``dt`` is coarser than a protocol rate.
-        RecordingTooShortError: no window fits the recording, or none has a scored agent.
+        RecordingTooShortError: no window fits the recording, or none has a scored agent, or the recording
+            has no obstacle.
     """
     _check_rates(rec.dt, protocol, source)
+    if not rec.observed.any():
+        raise RecordingTooShortError(f"{source}: the scenario has no dynamic obstacle with states: nothing to "
+                                     f"forecast")
     h, f = protocol.num_history, protocol.num_future
     if rec.duration + 1e-9 < protocol.window_seconds:
         raise RecordingTooShortError(

@@ -49,7 +49,8 @@ def peach_cr(real):
 
 # --- protocol ------------------------------------------------------------------------------------
 def test_protocol_instances_and_checks():
-    assert (AV2_PROTOCOL.num_history, AV2_PROTOCOL.num_future, AV2_PROTOCOL.window_seconds) == (50, 60, pytest.approx(10.9))
+    assert (AV2_PROTOCOL.num_history, AV2_PROTOCOL.num_future) == (50, 60)
+    assert AV2_PROTOCOL.window_seconds == pytest.approx(10.9)
     assert HIGHWAY_SIM_PROTOCOL.window_seconds == pytest.approx(6.4) and HIGHWAY_SIM_PROTOCOL.scored == "present"
     assert ForecastProtocol(3, 4, 0.1, 0.5).stride == pytest.approx(2.2)  # default: windows do not overlap
     with pytest.raises(ValueError, match="'num_history' must be an integer >= 1, got 0"):
@@ -203,6 +204,7 @@ def _write_bad_files(folder, source):
     files["obstacle_without_states.xml"] = src[:i] + block + src[j:]
     k = src.index('<successor ref="') + len('<successor ref="')
     files["dangling_successor.xml"] = src[:k] + "999999" + src[src.index('"', k):]
+    files["no_obstacles.xml"] = re.sub(r"<dynamicObstacle id=.*?</dynamicObstacle>\s*", "", src, flags=re.S)
     files["coarse_dt.xml"] = src.replace('timeStepSize="0.1"', 'timeStepSize="0.3"')
     for name, text in files.items():
         (folder / name).write_text(text)
@@ -220,7 +222,10 @@ def test_bad_input_named_errors_and_repairs(real, tmp_path):
     assert skipped["truncated.xml"].startswith("TruncatedXMLError: ") and "truncated" in skipped["truncated.xml"]
     assert skipped["no_lanelets.xml"].startswith("NoLaneletsError: ")
     assert skipped["coarse_dt.xml"].startswith("ResampleError: ") and "0.3 s is coarser" in skipped["coarse_dt.xml"]
-    assert set(skipped) == {"not_commonroad.xml", "truncated.xml", "no_lanelets.xml", "coarse_dt.xml"}
+    assert skipped["no_obstacles.xml"].startswith("RecordingTooShortError: ") and \
+        "has no dynamic obstacle with states" in skipped["no_obstacles.xml"]
+    assert set(skipped) == {"not_commonroad.xml", "truncated.xml", "no_lanelets.xml", "coarse_dt.xml",
+                            "no_obstacles.xml"}
     # repairs: the obstacle without states is dropped, the dangling successor removed; both files kept
     records = ds.records
     assert records["obstacle_without_states.xml"]["repairs"]["dropped_obstacles"] == ["507"]

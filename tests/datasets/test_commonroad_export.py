@@ -30,7 +30,7 @@ def exported(tmp_path_factory):
 
 
 def test_commonroad_io_reads_the_export(exported):
-    root, info = exported
+    _, info = exported
     scenario, _ = CommonRoadFileReader(info["path"]).open()
     assert scenario.dt == pytest.approx(0.1)
     assert len(scenario.lanelet_network.lanelets) == info["num_lanes"]
@@ -40,7 +40,7 @@ def test_commonroad_io_reads_the_export(exported):
 
 
 def test_round_trip_map_and_tracks(exported):
-    root, info = exported
+    _, info = exported
     map_seed, key = (int(x) for x in map_seeds(0, "test", 1)[0])
     hmap = generate_highway_map(map_seed, HighwayMapConfig())
     ref_map = hmap.to_map_elements()
