@@ -177,6 +177,8 @@ def _evaluate_commonroad(p: argparse.ArgumentParser, args: argparse.Namespace):
     _require_commonroad()
     if args.root is None:
         p.error("--dataset commonroad needs --root (the folder holding SPLIT/*.xml)")
+    if args.bf16 or args.invariance or args.num_scenes is not None:
+        p.error("--bf16, --invariance and --num-scenes are not supported with --dataset commonroad")
     from pyg_gorela.training.evaluate_commonroad import evaluate_commonroad
     try:
         rows, table, _ = evaluate_commonroad(args.checkpoint, args.root, split=args.split_folder or args.split,

@@ -162,11 +162,35 @@ def test_evaluate_real_files(checkpoint, tmp_path, capsys):
                             protocol=ForecastProtocol(5, 20, 0.1, 0.1))
 
 
-def test_cli_needs_root_for_commonroad(checkpoint):
+def test_protocol_from_checkpoint(checkpoint, tmp_path):
+    from pyg_gorela.datasets import protocol_from_checkpoint
+    assert protocol_from_checkpoint(checkpoint) == HIGHWAY_SIM_PROTOCOL
+    torch.save({"state_dict": {}}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="has no 'datamodule_hyper_parameters': not a checkpoint of gorela train"):
+        protocol_from_checkpoint(str(tmp_path / "other.pt"))
+
+
+def test_cli_commonroad_argument_errors(checkpoint, exported, capsys):
     from pyg_gorela import cli
     with pytest.raises(SystemExit) as e:
         cli.evaluate_main([checkpoint, "--dataset", "commonroad"])
-    assert e.value.code == 2
+    assert e.value.code == 2 and "--dataset commonroad needs --root" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        cli.evaluate_main([checkpoint, "--dataset", "commonroad", "--root", exported[0], "--bf16"])
+    assert e.value.code == 2 and "not supported with --dataset commonroad" in capsys.readouterr().err
+
+
+def test_missing_extra_is_named(monkeypatch, tmp_path, capsys):
+    import sys
+
+    from pyg_gorela import cli
+    for name in ("commonroad", "commonroad.common.reader.file_reader_xml"):
+        monkeypatch.setitem(sys.modules, name, None)  # import fails as if not installed
+    (tmp_path / "test").mkdir()
+    with pytest.raises(ImportError, match=r"pip install pyg-gorela\[commonroad\]"):
+        CommonRoad(str(tmp_path), split="test")
+    assert cli.main(["export", str(tmp_path / "out")]) == 2
+    assert "pip install 'pyg-gorela[commonroad]'" in capsys.readouterr().err
 
 
 def test_cli_export(tmp_path, capsys):
