@@ -155,6 +155,23 @@ def test_resampling(peach):
         cut_windows(rec, ForecastProtocol(3, 10, 0.05, 0.1))
 
 
+def test_highd_rate_interpolated_to_the_highway_protocol():
+    # 25 Hz (dt 0.04 s) is no divisor of 0.1 s or 0.5 s: linear interpolation, exact for uniform motion
+    t = np.arange(200) * 0.04
+    position = np.stack([3.0 + 20.0 * t, 1.0 + 0.5 * t], -1)[None]
+    rec = TrackRecording(track_ids=["1"], object_type=np.zeros(1, np.int64), size=np.array([[4.5, 2.0]]),
+                         position=position, yaw=np.full((1, 200), 0.3), speed=np.full((1, 200), 20.0),
+                         observed=np.ones((1, 200), bool), dt=0.04)
+    windows, _ = cut_windows(rec, HIGHWAY_SIM_PROTOCOL)
+    assert [t0 for t0, _ in windows] == pytest.approx([0.4])  # 0.4 + 6 s of the 7.96 s; the next needs 12.9 s
+    tr = windows[0][1]
+    times = 0.4 + np.concatenate([np.arange(-4, 1) * 0.1, np.arange(1, 13) * 0.5])
+    want = np.stack([3.0 + 20.0 * times, 1.0 + 0.5 * times], -1)
+    np.testing.assert_allclose(np.concatenate([tr.history_position[0], tr.future_position[0]]), want, atol=1e-9)
+    assert tr.history_observed.all() and tr.future_valid.all()
+    np.testing.assert_allclose(tr.history_velocity[0, -1], 20.0 * np.array([np.cos(0.3), np.sin(0.3)]))
+
+
 def test_too_short_recording_is_a_named_error(peach):
     with pytest.raises(RecordingTooShortError, match=r"spans 6.00 s, shorter than one window of the protocol "
                                                      r"\(0.4 s of history \+ 6 s of future = 6.4 s\)"):

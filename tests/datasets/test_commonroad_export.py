@@ -198,3 +198,30 @@ def test_cli_export(tmp_path, capsys):
     assert cli.main(["export", str(tmp_path / "out"), "--maps", "1", "--split", "val"]) == 0
     assert "wrote" in capsys.readouterr().out
     assert os.listdir(tmp_path / "out") == ["highway_sim_val_0000.xml"]
+
+
+def test_lane_types_crosswalks_and_intersections_round_trip(tmp_path):
+    from pyg_gorela.data.map import Crosswalk
+    from pyg_gorela.sim.commonroad_export import write_commonroad
+    line = np.stack([np.linspace(0.0, 30.0, 7), np.zeros(7)], 1)
+    lanes = [Lane(id=1, centerline=line, successors=[2], lane_type="VEHICLE", left_mark="DOUBLE_SOLID_YELLOW",
+                  right_mark="DASHED_WHITE", right_neighbor=3, speed_limit=13.5),
+             Lane(id=2, centerline=line + [30.0, 0.0], predecessors=[1], lane_type="BUS", is_intersection=True),
+             Lane(id=3, centerline=line - [0.0, 3.5], lane_type="BIKE", left_neighbor=1, left_mark="DASHED_WHITE")]
+    polygon = np.array([[5.0, 5.0], [5.0, 9.0], [8.0, 9.0], [8.0, 5.0]])
+    m = MapElements(lanes=lanes, crosswalks=[Crosswalk(id=9, polygon=polygon)])
+    path = write_commonroad(to_commonroad(m, tags=("urban",)), str(tmp_path / "m.xml"))
+    sc_map = CommonRoadFileReader(path).open()[0].lanelet_network
+    assert {ll.lanelet_id for ll in sc_map.lanelets} == {1, 2, 3, 9}
+    got = {lane.id: lane for lane in read_commonroad(path).map.lanes}
+    assert (got[1].lane_type, got[2].lane_type, got[3].lane_type) == ("VEHICLE", "BUS", "BIKE")
+    assert got[2].is_intersection and not got[1].is_intersection
+    assert got[1].successors == [2] and got[2].predecessors == [1]
+    assert got[1].right_neighbor == 3 and got[3].left_neighbor == 1
+    assert (got[1].left_mark, got[1].right_mark, got[3].left_mark) == ("DOUBLE_SOLID_YELLOW", "DASHED_WHITE",
+                                                                      "DASHED_WHITE")
+    assert got[1].speed_limit == 13.5 and got[2].speed_limit is None
+    np.testing.assert_allclose(got[1].centerline, line, atol=1e-9)
+    cws = read_commonroad(path).map.crosswalks
+    assert [cw.id for cw in cws] == [9]
+    np.testing.assert_allclose(cws[0].polygon, polygon, atol=1e-9)
