@@ -555,6 +555,8 @@ class CommonRoad(Dataset):
                                     f"(https://commonroad.in.tum.de/scenarios) and pass the folder holding "
                                     f"'{split}/*.xml' as 'root'.")
         self._files = sorted(f for f in os.listdir(split_dir) if f.endswith(".xml"))
+        if not self._files:
+            raise FileNotFoundError(f"CommonRoad: no .xml file in '{split_dir}'")
         super().__init__(osp.expanduser(root), transform, pre_transform, pre_filter, log=log)
         records = self.records
         self._scenes = [s for f in self._files for s in records.get(f, {}).get("scenes", [])]

@@ -41,6 +41,7 @@ def evaluate_commonroad(path: str, root: str, split: str = "test", protocol: Opt
 
     Raises:
         ValueError: the protocol's future does not match the checkpoint, or no file gives a scene.
+        FileNotFoundError: ``root/<split>`` is missing or holds no ``.xml`` file.
     """
     from torch_geometric.loader import DataLoader
 
@@ -59,7 +60,7 @@ def evaluate_commonroad(path: str, root: str, split: str = "test", protocol: Opt
                     processed_dir=processed_dir, num_workers=num_workers, log=log)
     skipped = ds.skipped
     if len(ds) == 0:
-        reasons = "; ".join(f"{k}: {v}" for k, v in sorted(skipped.items())) or "no .xml file"
+        reasons = "; ".join(f"{k}: {v}" for k, v in sorted(skipped.items()))
         raise ValueError(f"no CommonRoad scene under '{ds.raw_dir}' for this protocol ({reasons})")
     loader = DataLoader(ds, batch_size=batch_size, shuffle=False)
     rows = {module.hparams.model: evaluate(module.model, loader, along_cross_track=True)}

@@ -271,6 +271,9 @@ def test_missing_folder_and_bad_arguments(tmp_path):
     with pytest.raises(FileNotFoundError, match="CommonRoad: no folder"):
         CommonRoad(str(tmp_path), split="nothing")
     (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="CommonRoad: no .xml file in"):
+        CommonRoad(str(tmp_path), split="empty")
+    (tmp_path / "empty" / "a.xml").write_text("<commonRoad/>")
     with pytest.raises(TypeError, match="'protocol' must be a ForecastProtocol, got dict"):
         CommonRoad(str(tmp_path), split="empty", protocol={"num_history": 5})
     with pytest.raises(ValueError, match="'spacing' must be a finite number > 0, got 0"):
