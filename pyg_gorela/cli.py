@@ -182,7 +182,7 @@ def _evaluate_commonroad(p: argparse.ArgumentParser, args: argparse.Namespace):
     from pyg_gorela.training.evaluate_commonroad import evaluate_commonroad
     try:
         rows, table, _ = evaluate_commonroad(args.checkpoint, args.root, split=args.split_folder or args.split,
-                                             processed_dir=args.processed_root, batch_size=args.batch_size,
+                                             processed_root=args.processed_root, batch_size=args.batch_size,
                                              baseline=not args.no_baseline)
     except (ValueError, FileNotFoundError) as e:  # no folder or scene, or a protocol the model does not predict
         p.exit(2, f"gorela evaluate: {e}\n")

@@ -520,8 +520,9 @@ class CommonRoad(Dataset):
         yellow_left_edge (bool, optional): Colour rule of line markings (see :func:`commonroad_map`).
             (default: :obj:`True`)
         scene_kwargs (dict, optional): More arguments of :func:`~pyg_gorela.data.build_scene_graph`.
-        processed_dir (str, optional): Where to store processed files.
-            (default: ``root/processed/<split>_<hash of the settings>``)
+        processed_root (str, optional): Where the processed folders go: the scenes are stored in
+            ``processed_root/<split>_<hash of the settings>``, so that other protocols never share them.
+            (default: ``root/processed``)
         num_workers (int, optional): Worker processes; ``0`` processes in this process.
             (default: ``min(8, os.cpu_count())``)
         transform (callable, optional): As in :class:`torch_geometric.data.Dataset`.
@@ -534,7 +535,7 @@ class CommonRoad(Dataset):
 
     def __init__(self, root: str, split: str = "train", protocol: Optional[ForecastProtocol] = None,
                  spacing: float = 3.0, yellow_left_edge: bool = True, scene_kwargs: Optional[Dict[str, Any]] = None,
-                 processed_dir: Optional[str] = None, num_workers: Optional[int] = None,
+                 processed_root: Optional[str] = None, num_workers: Optional[int] = None,
                  transform: Optional[Callable] = None, pre_transform: Optional[Callable] = None,
                  pre_filter: Optional[Callable] = None, log: bool = True) -> None:
         _require_commonroad()
@@ -547,7 +548,8 @@ class CommonRoad(Dataset):
         self.spacing = float(spacing)
         self.yellow_left_edge = bool(yellow_left_edge)
         self.scene_kwargs = dict(scene_kwargs or {})
-        self._processed_dir = processed_dir
+        self.processed_root = osp.join(osp.expanduser(root), "processed") if processed_root is None \
+            else osp.expanduser(processed_root)
         self.num_workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
         split_dir = osp.join(osp.expanduser(root), split)
         if not osp.isdir(split_dir):
@@ -572,10 +574,8 @@ class CommonRoad(Dataset):
 
     @property
     def processed_dir(self) -> str:
-        if self._processed_dir is not None:
-            return self._processed_dir
         digest = hashlib.sha1(json.dumps(self.settings(), sort_keys=True, default=str).encode()).hexdigest()[:10]
-        return osp.join(self.root, "processed", f"{self.split}_{digest}")
+        return osp.join(self.processed_root, f"{self.split}_{digest}")
 
     @property
     def raw_file_names(self) -> List[str]:

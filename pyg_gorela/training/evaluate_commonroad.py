@@ -25,7 +25,7 @@ def scene_settings_from_checkpoint(path: str) -> Tuple[ForecastProtocol, float, 
 
 
 def evaluate_commonroad(path: str, root: str, split: str = "test", protocol: Optional[ForecastProtocol] = None,
-                        batch_size: int = 8, baseline: bool = True, processed_dir: Optional[str] = None,
+                        batch_size: int = 8, baseline: bool = True, processed_root: Optional[str] = None,
                         num_workers: Optional[int] = None, log: bool = False
                         ) -> Tuple[Dict[str, Dict[str, float]], str, Dict[str, str]]:
     r"""Metrics of a checkpoint (and of constant velocity) on the CommonRoad files ``root/<split>/*.xml``.
@@ -57,7 +57,7 @@ def evaluate_commonroad(path: str, root: str, split: str = "test", protocol: Opt
         raise ValueError(f"the checkpoint predicts {module.hparams.num_future_steps} future steps but the "
                          f"protocol has {protocol.num_future}")
     ds = CommonRoad(root, split=split, protocol=protocol, spacing=spacing, scene_kwargs=scene_kwargs,
-                    processed_dir=processed_dir, num_workers=num_workers, log=log)
+                    processed_root=processed_root, num_workers=num_workers, log=log)
     skipped = ds.skipped
     if len(ds) == 0:
         reasons = "; ".join(f"{k}: {v}" for k, v in sorted(skipped.items()))

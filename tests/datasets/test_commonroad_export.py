@@ -76,7 +76,7 @@ def test_round_trip_scene_graphs(exported, tmp_path):
     root, _ = exported
     hs = HighwaySim(str(tmp_path / "hs"), split="test", num_scenes=4, seed=0, log=False)
     cr = CommonRoad(root, split="test", protocol=HIGHWAY_SIM_PROTOCOL, spacing=hs.lane_spacing, num_workers=0,
-                    processed_dir=str(tmp_path / "processed"), log=False)
+                    processed_root=str(tmp_path / "processed"), log=False)
     assert len(cr) == 4
     for i in range(4):
         a, b = hs[i], cr[i]
@@ -154,7 +154,7 @@ def test_evaluate_real_files(checkpoint, tmp_path, capsys):
     # 12 future steps at 0.3 s fit both: one window each, metrics of every model
     short = ForecastProtocol(num_history=5, num_future=12, history_dt=0.1, future_dt=0.3, stride=10.0)
     rows, table, skipped = evaluate_commonroad(checkpoint, str(tmp_path), split="real", protocol=short,
-                                               processed_dir=str(tmp_path / "p"))
+                                               processed_root=str(tmp_path / "p"))
     assert skipped == {} and "2 scenes from 2 of 2 files" in table
     assert rows["constant_velocity"]["num_agents"] > 0 and np.isfinite(rows["gorela"]["minFDE_6"])
     with pytest.raises(ValueError, match="the checkpoint predicts 12 future steps but the protocol has 20"):
