@@ -7,20 +7,91 @@ r"""The ``gorela`` command: ``gorela train``, ``gorela evaluate``, ``gorela subm
     gorela train --resume last                     # continue the run in --out from its last checkpoint
     gorela evaluate runs/gorela/checkpoints/last.ckpt [--split val]
     gorela submit CKPT --root /data/av2 --split test --output submission.parquet
+
+A mistake on the command line (a missing file, a value out of range, an unknown command) prints one line
+on stderr and exits with status 2; add --debug to any command for the full traceback.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
 import json
+import os
+import os.path as osp
 import sys
-from typing import List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
-__all__ = ["main", "train_main", "evaluate_main", "submit_main", "train_parser", "config_from_args"]
+__all__ = ["main", "train_main", "evaluate_main", "submit_main", "train_parser", "config_from_args",
+           "UsageError"]
 
 
-def _opt_int(v: str) -> Optional[int]:
-    return None if v.lower() in ("none", "all") else int(v)
+class UsageError(Exception):
+    r"""A mistake in a ``gorela`` command line (a flag's value, a missing file or folder, an unknown
+    command). :func:`main` prints its message as one line on stderr and returns 2; with ``--debug`` it is
+    raised with its traceback."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are :class:`UsageError` (one line) instead of usage + exit."""
+
+    def error(self, message: str):
+        command = self.prog[len("gorela "):] if self.prog.startswith("gorela ") else self.prog
+        raise UsageError(f"{command}: {message} (see '{self.prog} --help')")
+
+
+def _number(kind: Callable[[str], Any], low: Optional[float] = None, high: Optional[float] = None,
+            low_open: bool = False, all_is_none: bool = False, also: tuple = ()) -> Callable[[str], Any]:
+    r"""An argparse ``type`` that parses ``kind`` and checks the range; argparse names the flag in the
+    error ("argument --num-val: must be at least 1, got 0"). ``all_is_none``: "all" / "none" give None;
+    ``also``: further accepted values (e.g. ``-1`` for "no limit")."""
+    def parse(text: str):
+        if all_is_none and text.lower() in ("none", "all"):
+            return None
+        try:
+            value = kind(text)
+        except ValueError:
+            what = "an integer" if kind is int else "a number"
+            raise argparse.ArgumentTypeError(f"expected {what}{' or all' if all_is_none else ''}, got {text!r}")
+        if value in also:
+            return value
+        if low is not None and (value <= low if low_open else value < low):
+            raise argparse.ArgumentTypeError(f"must be {'above' if low_open else 'at least'} {low:g}, got {text}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"must be at most {high:g}, got {text}")
+        return value
+    return parse
+
+
+_count = _number(int, low=1)
+_opt_count = _number(int, low=1, all_is_none=True)
+_positive = _number(float, low=0, low_open=True)
+
+
+def _check_checkpoint(path: str, flag: Optional[str] = None) -> Dict[str, Any]:
+    r"""The checkpoint dict at ``path``, or a :class:`UsageError` naming the file (and ``flag``)."""
+    from pyg_gorela.training.evaluate_checkpoint import CheckpointError, read_checkpoint
+    try:
+        return read_checkpoint(path)
+    except CheckpointError as e:
+        raise UsageError(f"{flag}: {e}" if flag else str(e)) from e
+
+
+def _check_av2_root(root: Optional[str], splits: List[str], flag: str = "--root") -> None:
+    r"""A :class:`UsageError` unless ``root/<split>/`` holds scenario folders for every split."""
+    layout = "the folder holding <split>/<scenario_id>/scenario_<id>.parquet"
+    if root is None:
+        raise UsageError(f"--dataset av2 needs {flag}: {layout} (for example {flag} /data/av2)")
+    if not osp.isdir(root):
+        raise UsageError(f"{flag} '{root}' {'is not a folder' if osp.exists(root) else 'does not exist'}: pass "
+                         f"{layout}")
+    for split in splits:
+        folder = osp.join(root, split)
+        if not osp.isdir(folder):
+            raise UsageError(f"{flag} '{root}' has no '{split}' folder: pass {layout}, or name the split folder "
+                             f"with its flag (--train-split, --val-split, --split)")
+        if not any(osp.isdir(osp.join(folder, d)) for d in os.listdir(folder)):
+            raise UsageError(f"{flag}: '{folder}' holds no scenario folders: pass {layout}")
 
 
 class MissingExtraError(ImportError):
@@ -41,7 +112,7 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
     from pyg_gorela.training.module import MODEL_NAMES
     from pyg_gorela.training.run import SMALL
     d = SMALL
-    p = argparse.ArgumentParser(prog=prog, description="Train a GoRela variant and print its validation "
+    p = _Parser(prog=prog, description="Train a GoRela variant and print its validation "
                                 "metrics against constant velocity. Defaults: the small CPU run (HighwaySim); "
                                 "--full: the paper's configuration; --smoke: seconds (tests).")
     size = p.add_mutually_exclusive_group()
@@ -56,41 +127,42 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
     p.add_argument("--processed-root", help="av2: where processed files go (default: ROOT/processed)")
     p.add_argument("--train-split", help="av2 training split folder (default: train)")
     p.add_argument("--val-split", help="av2 validation split folder (default: val)")
-    p.add_argument("--num-train", type=_opt_int, help=f"training scenes (default: {d.num_train}; av2: 'all')")
-    p.add_argument("--num-val", type=_opt_int, help=f"validation scenes (default: {d.num_val})")
-    p.add_argument("--train-fraction", type=float, help="use this fraction of the training split")
-    p.add_argument("--hidden-channels", type=int, help=f"default: {d.hidden_channels} (paper: 128)")
-    p.add_argument("--num-layers", type=int, help=f"layers per graph stack (default: {d.num_layers}; paper: 3)")
-    p.add_argument("--max-train-agents", type=_opt_int,
+    p.add_argument("--num-train", type=_opt_count, help=f"training scenes (default: {d.num_train}; av2: 'all')")
+    p.add_argument("--num-val", type=_opt_count, help=f"validation scenes (default: {d.num_val})")
+    p.add_argument("--train-fraction", type=_number(float, low=0, high=1, low_open=True), help="use this fraction of the training split")
+    p.add_argument("--hidden-channels", type=_count, help=f"default: {d.hidden_channels} (paper: 128)")
+    p.add_argument("--num-layers", type=_count, help=f"layers per graph stack (default: {d.num_layers}; paper: 3)")
+    p.add_argument("--max-train-agents", type=_opt_count,
                    help=f"decoded agents per training scene, 'all' = paper (default: {d.max_train_agents})")
-    p.add_argument("--decoder-radius", type=lambda v: None if v.lower() in ("none", "all") else float(v),
+    p.add_argument("--decoder-radius", type=_number(float, low=0, low_open=True, all_is_none=True),
                    help=f"metres of map in each agent's decoder copy, 'all' = paper (default: {d.decoder_radius})")
-    p.add_argument("--decoder-reach", type=float, metavar="SECONDS",
+    p.add_argument("--decoder-reach", type=_positive, metavar="SECONDS",
                    help="also keep only the lane nodes each agent can reach in this time (e.g. the horizon)")
-    p.add_argument("--batch-size", type=int, help=f"scenes per batch and process (default: {d.batch_size}; "
+    p.add_argument("--batch-size", type=_count, help=f"scenes per batch and process (default: {d.batch_size}; "
                    "paper: 64 in total)")
-    p.add_argument("--lr", type=float, help="Adam learning rate (default: 5e-4, the paper's main text; its "
+    p.add_argument("--lr", type=_positive, help="Adam learning rate (default: 5e-4, the paper's main text; its "
                    "appendix says 1e-5)")
-    p.add_argument("--lr-step-size", type=int, help="StepLR period in epochs (default: 15)")
-    p.add_argument("--lr-gamma", type=float, help="StepLR factor (default: 0.25)")
+    p.add_argument("--lr-step-size", type=_count, help="StepLR period in epochs (default: 15)")
+    p.add_argument("--lr-gamma", type=_positive, help="StepLR factor (default: 0.25)")
     p.add_argument("--no-scale-augment", action="store_true", help="disable the 0.8-1.2 scale augmentation")
-    p.add_argument("--max-epochs", type=int, help=f"default: {d.max_epochs} (paper: 17)")
-    p.add_argument("--max-steps", type=int, help="stop after this many optimiser steps (default: -1, none)")
-    p.add_argument("--val-every", type=int, help="validate every N epochs during training (default: only at "
+    p.add_argument("--max-epochs", type=_count, help=f"default: {d.max_epochs} (paper: 17)")
+    p.add_argument("--max-steps", type=_number(int, low=1, also=(-1,)), help="stop after this many optimiser steps (default: -1, none)")
+    p.add_argument("--val-every", type=_count, help="validate every N epochs during training (default: only at "
                    "the end)")
-    p.add_argument("--checkpoint-every-steps", type=int, help="also checkpoint every N steps")
+    p.add_argument("--checkpoint-every-steps", type=_count, help="also checkpoint every N steps")
     p.add_argument("--accelerator", help="cpu, gpu, auto (default: auto)")
     p.add_argument("--devices", help="number of devices (processes) per node (default: 1)")
-    p.add_argument("--num-nodes", type=int, help="nodes (default: 1)")
+    p.add_argument("--num-nodes", type=_count, help="nodes (default: 1)")
     p.add_argument("--strategy", help="Lightning strategy (default: auto; DDP when devices * nodes > 1)")
     p.add_argument("--precision", help="Lightning precision, e.g. bf16-mixed")
-    p.add_argument("--num-workers", type=int, help="DataLoader workers")
-    p.add_argument("--threads", type=int, help="torch CPU threads per process")
+    p.add_argument("--num-workers", type=_number(int, low=0), help="DataLoader workers")
+    p.add_argument("--threads", type=_count, help="torch CPU threads per process")
     p.add_argument("--out", help=f"run folder: logs, checkpoints, metrics.json (default: {d.out})")
     p.add_argument("--resume", help="checkpoint to resume from, or 'last' (OUT/checkpoints/last.ckpt)")
-    p.add_argument("--seed", type=int, help="default: 0")
+    p.add_argument("--seed", type=_number(int, low=0), help="default: 0")
     p.add_argument("--no-baseline", action="store_true", help="skip the constant-velocity row")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (training and data generation)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     return p
 
 
@@ -118,32 +190,57 @@ def config_from_args(args: argparse.Namespace):
     return cfg
 
 
+def _check_train_args(args: argparse.Namespace) -> None:
+    r"""The mistakes :func:`train_main` finds before any slow work (data generation, training)."""
+    if args.dataset == "av2":
+        _check_av2_root(args.root, [args.train_split or "train", args.val_split or "val"])
+    elif args.root is not None and osp.exists(args.root) and not osp.isdir(args.root):
+        raise UsageError(f"--root '{args.root}' is a file: pass a folder (HighwaySim is generated there)")
+    if args.resume is not None:
+        if args.resume == "last":
+            from pyg_gorela.training.run import FULL, SMALL, SMOKE
+            out = args.out or (FULL if args.full else SMOKE if args.smoke else SMALL).out
+            path = osp.join(out, "checkpoints", "last.ckpt")
+            if not osp.isfile(path):
+                raise UsageError(f"--resume last: no checkpoint at '{path}' (no earlier run in --out '{out}'); "
+                                 f"drop --resume to start a new run")
+        else:
+            _check_checkpoint(args.resume, "--resume")
+
+
 def train_main(argv: Optional[List[str]] = None):
     _require_lightning()
     from pyg_gorela.training.run import train
     args = train_parser().parse_args(argv)
+    _check_train_args(args)
     return train(config_from_args(args))
 
 
 def evaluate_main(argv: Optional[List[str]] = None):
     r"""``gorela evaluate CKPT``: the metrics table of a checkpoint (and constant velocity) on a split."""
     _require_lightning()
-    p = argparse.ArgumentParser(prog="gorela evaluate", description="Metrics of a checkpoint on a split.")
+    p = _Parser(prog="gorela evaluate", description="Metrics of a checkpoint on a split.")
     p.add_argument("checkpoint")
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
     p.add_argument("--dataset", choices=["highway", "av2"], help="default: the checkpoint's")
     p.add_argument("--root", help="default: the checkpoint's")
     p.add_argument("--processed-root")
     p.add_argument("--split-folder", help="av2: the folder name of the split (default: the checkpoint's)")
-    p.add_argument("--num-scenes", type=_opt_int, help="scenes of the split (default: the checkpoint's)")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--num-scenes", type=_opt_count, help="scenes of the split (default: the checkpoint's)")
+    p.add_argument("--batch-size", type=_count, default=8)
     p.add_argument("--json", help="also write the metrics to this JSON file")
     p.add_argument("--no-baseline", action="store_true")
     p.add_argument("--bf16", action="store_true", help="run the model's weights in bfloat16 (geometry and "
                    "outputs stay float32): faster inference on CPUs with AVX512-BF16 or AMX")
     p.add_argument("--invariance", action="store_true", help="also report how far each agent's forecast moves "
                    "when every scene is rotated by 2 rad and shifted by (3, -7) km (modes matched as a set)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     args = p.parse_args(argv)
+    ckpt = _check_checkpoint(args.checkpoint)
+    saved = dict(ckpt.get("datamodule_hyper_parameters", {}))
+    if (args.dataset or saved.get("dataset")) == "av2":
+        folder = args.split_folder or saved.get(f"{args.split}_split") or args.split
+        _check_av2_root(args.root or saved.get("root"), [folder])
     import torch
 
     from pyg_gorela.training.evaluate_checkpoint import evaluate_checkpoint
@@ -162,7 +259,7 @@ def evaluate_main(argv: Optional[List[str]] = None):
 def submit_main(argv: Optional[List[str]] = None):
     r"""``gorela submit CKPT --root AV2 --split test --output submission.parquet``."""
     _require_lightning()
-    p = argparse.ArgumentParser(prog="gorela submit", description="Write an Argoverse 2 leaderboard submission "
+    p = _Parser(prog="gorela submit", description="Write an Argoverse 2 leaderboard submission "
                                 "(one parquet, av2's ChallengeSubmission format) from a checkpoint.")
     p.add_argument("checkpoint")
     p.add_argument("--root", required=True, help="folder holding <split>/<scenario_id>/")
@@ -171,8 +268,11 @@ def submit_main(argv: Optional[List[str]] = None):
     p.add_argument("--output", default="submission.parquet")
     p.add_argument("--tracks", choices=["focal", "scored"], default="focal",
                    help="focal: the single-agent leaderboard (default); scored: focal + scored tracks")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--batch-size", type=_count, default=8)
+    p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     args = p.parse_args(argv)
+    _check_checkpoint(args.checkpoint)
+    _check_av2_root(args.root, [args.split])
     from pyg_gorela.datasets.av2_submission import submission_from_checkpoint
     path = submission_from_checkpoint(args.checkpoint, args.root, args.split, args.output, tracks=args.tracks,
                                       processed_root=args.processed_root, batch_size=args.batch_size)
@@ -184,14 +284,26 @@ COMMANDS = {"train": train_main, "evaluate": evaluate_main, "submit": submit_mai
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    r"""The ``gorela`` entry point. Returns the exit status: 0, or 2 after printing a user mistake
+    (:class:`UsageError`, a missing extra) as one line on stderr; ``--debug`` shows its traceback instead."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+    debug = "--debug" in argv
+    if argv and argv[0] == "--debug":  # `gorela --debug CMD ...` as well as `gorela CMD ... --debug`
+        argv = argv[1:] + ["--debug"]
+    if not argv or argv[0] in ("-h", "--help"):
         print(__doc__.strip())
-        return 0 if not argv or argv[0] in ("-h", "--help") else 2
+        return 0
     try:
+        if argv[0] not in COMMANDS:
+            close = difflib.get_close_matches(argv[0], list(COMMANDS), n=1)
+            hint = f" (did you mean '{close[0]}'?)" if close else ""
+            raise UsageError(f"unknown command '{argv[0]}'{hint}; the commands are {', '.join(COMMANDS)} "
+                             f"(see 'gorela --help')")
         COMMANDS[argv[0]](argv[1:])
-    except MissingExtraError as e:
-        print(e, file=sys.stderr)
+    except (UsageError, MissingExtraError) as e:
+        if debug:
+            raise
+        print(f"gorela: error: {e}", file=sys.stderr)
         return 2
     return 0
 

@@ -1,6 +1,9 @@
 r"""Load a training checkpoint (model and data settings) and evaluate it on a split."""
 from __future__ import annotations
 
+import os.path as osp
+import pickle
+import zipfile
 from typing import Any, Dict, Optional, Tuple
 
 import torch
@@ -10,11 +13,53 @@ from pyg_gorela.training.evaluation import (HIGHWAY_TABLE_COLUMNS, INVARIANCE_TR
                                            invariance_summary, invariance_table, metrics_table)
 from pyg_gorela.training.module import ForecastingModule, build_model
 
-__all__ = ["load_checkpoint", "datamodule_from_checkpoint", "evaluate_checkpoint"]
+__all__ = ["CheckpointError", "read_checkpoint", "load_checkpoint", "datamodule_from_checkpoint",
+           "evaluate_checkpoint"]
+
+_WRITTEN_BY = "pass a .ckpt file written by `gorela train` (for example runs/gorela/checkpoints/last.ckpt)"
+
+
+class CheckpointError(ValueError):
+    r"""A checkpoint path that does not exist, cannot be read, or is not a checkpoint of
+    :class:`~pyg_gorela.training.ForecastingModule`; the message names the file and what to pass."""
+
+
+def read_checkpoint(path: str) -> Dict[str, Any]:
+    r"""The checkpoint dictionary at ``path`` (on the CPU), checked to come from
+    :class:`~pyg_gorela.training.ForecastingModule`.
+
+    Raises:
+        CheckpointError: ``path`` is missing, a folder, unreadable, not a PyTorch file, or a PyTorch file
+            without a ForecastingModule's ``state_dict`` and ``hyper_parameters``.
+    """
+    if not osp.exists(path):
+        raise CheckpointError(f"checkpoint '{path}' does not exist: {_WRITTEN_BY}")
+    if osp.isdir(path):
+        raise CheckpointError(f"checkpoint '{path}' is a folder, not a file: {_WRITTEN_BY}")
+    try:
+        with open(path, "rb"):
+            pass
+    except OSError as e:
+        raise CheckpointError(f"cannot read checkpoint '{path}' ({e.strerror or e}): check its permissions")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except (pickle.UnpicklingError, zipfile.BadZipFile, EOFError, RuntimeError, KeyError, ValueError,
+            AttributeError, ImportError, IndexError, TypeError, UnicodeDecodeError, OSError) as e:
+        raise CheckpointError(f"'{path}' is not a checkpoint (torch.load failed: {type(e).__name__}: {e}): "
+                              f"{_WRITTEN_BY}") from e
+    if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "model" not in ckpt.get("hyper_parameters", {}):
+        raise CheckpointError(f"'{path}' is a PyTorch file but not a gorela checkpoint (no ForecastingModule "
+                              f"state_dict and hyper_parameters): {_WRITTEN_BY}")
+    return ckpt
 
 
 def load_checkpoint(path: str, map_location: str = "cpu") -> ForecastingModule:
-    r"""The :class:`~pyg_gorela.training.ForecastingModule` of a checkpoint, in eval mode."""
+    r"""The :class:`~pyg_gorela.training.ForecastingModule` of a checkpoint, in eval mode.
+
+    Raises:
+        CheckpointError: ``path`` is not a readable gorela checkpoint (see :func:`read_checkpoint`).
+    """
+    read_checkpoint(path)
     module = ForecastingModule.load_from_checkpoint(path, map_location=map_location)
     return module.eval()
 
@@ -22,7 +67,7 @@ def load_checkpoint(path: str, map_location: str = "cpu") -> ForecastingModule:
 def datamodule_from_checkpoint(path: str, **overrides: Any) -> ForecastingDataModule:
     r"""The data settings a checkpoint was trained with (its saved datamodule hyper-parameters), with
     ``overrides`` (those that are not :obj:`None`)."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = read_checkpoint(path)
     hp = dict(ckpt.get("datamodule_hyper_parameters", {}))
     hp.update({k: v for k, v in overrides.items() if v is not None})
     return ForecastingDataModule(**hp)

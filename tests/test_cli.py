@@ -1,0 +1,98 @@
+"""Every ``gorela`` mistake prints one line on stderr naming the flag or file and exits with 2."""
+import os
+import os.path as osp
+import subprocess
+import sys
+
+import pytest
+import torch
+
+pytest.importorskip("lightning")
+
+from pyg_gorela import cli  # noqa: E402
+
+REPO = osp.dirname(osp.dirname(osp.abspath(__file__)))
+
+
+@pytest.fixture
+def files(tmp_path):
+    (tmp_path / "notes.txt").write_text("not a checkpoint\n")
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "tensor.pt")
+    torch.save({"state_dict": {}, "hyper_parameters": {"model": "gorela"},
+                "datamodule_hyper_parameters": {"dataset": "av2", "root": str(tmp_path / "gone")}},
+               tmp_path / "av2.ckpt")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "no_scenarios" / "train").mkdir(parents=True)
+    (tmp_path / "no_scenarios" / "val").mkdir(parents=True)
+    return tmp_path
+
+
+MISTAKES = [
+    (["trian"], "unknown command 'trian' (did you mean 'train'?); the commands are train, evaluate, submit"),
+    (["frobnicate", "--x"], "unknown command 'frobnicate'; the commands are train, evaluate, submit"),
+    (["evaluate", "{t}/missing.ckpt"], "checkpoint '{t}/missing.ckpt' does not exist: pass a .ckpt file written "
+                                       "by `gorela train`"),
+    (["evaluate", "{t}/notes.txt"], "'{t}/notes.txt' is not a checkpoint (torch.load failed: UnpicklingError"),
+    (["evaluate", "{t}/tensor.pt"], "'{t}/tensor.pt' is a PyTorch file but not a gorela checkpoint"),
+    (["evaluate", "{t}/empty"], "checkpoint '{t}/empty' is a folder, not a file"),
+    (["evaluate", "{t}/av2.ckpt"], "--root '{t}/gone' does not exist"),
+    (["evaluate"], "evaluate: the following arguments are required: checkpoint"),
+    (["evaluate", "x.ckpt", "--num-scenes", "0"], "evaluate: argument --num-scenes: must be at least 1, got 0"),
+    (["evaluate", "x.ckpt", "--split", "tset"], "evaluate: argument --split: invalid choice: 'tset'"),
+    (["submit", "{t}/missing.ckpt", "--root", "{t}"], "checkpoint '{t}/missing.ckpt' does not exist"),
+    (["submit", "x.ckpt", "--root", "{t}", "--batch-size", "0"],
+     "submit: argument --batch-size: must be at least 1, got 0"),
+    (["train", "--dataset", "av2"], "--dataset av2 needs --root: the folder holding <split>/<scenario_id>/"),
+    (["train", "--dataset", "av2", "--root", "{t}/gone"], "--root '{t}/gone' does not exist"),
+    (["train", "--dataset", "av2", "--root", "{t}/empty"], "--root '{t}/empty' has no 'train' folder"),
+    (["train", "--dataset", "av2", "--root", "{t}/no_scenarios"],
+     "--root: '{t}/no_scenarios/train' holds no scenario folders"),
+    (["train", "--root", "{t}/notes.txt"], "--root '{t}/notes.txt' is a file: pass a folder"),
+    (["train", "--num-val", "0"], "train: argument --num-val: must be at least 1, got 0 (see 'gorela train --help')"),
+    (["train", "--num-train", "-3"], "train: argument --num-train: must be at least 1, got -3"),
+    (["train", "--num-train", "many"], "train: argument --num-train: expected an integer or all, got 'many'"),
+    (["train", "--batch-size", "0"], "train: argument --batch-size: must be at least 1, got 0"),
+    (["train", "--max-epochs", "0"], "train: argument --max-epochs: must be at least 1, got 0"),
+    (["train", "--num-workers", "-1"], "train: argument --num-workers: must be at least 0, got -1"),
+    (["train", "--train-fraction", "0"], "train: argument --train-fraction: must be above 0, got 0"),
+    (["train", "--lr=-1e-3"], "train: argument --lr: must be above 0, got -1e-3"),
+    (["train", "--resume", "{t}/missing.ckpt"], "--resume: checkpoint '{t}/missing.ckpt' does not exist"),
+    (["train", "--resume", "last", "--out", "{t}/run"], "--resume last: no checkpoint at '{t}/run/checkpoints/"
+                                                        "last.ckpt'"),
+]
+
+
+@pytest.mark.parametrize("argv,message", MISTAKES, ids=[" ".join(a) for a, _ in MISTAKES])
+def test_mistake_is_one_line_and_exit_2(files, capsys, argv, message):
+    argv = [a.format(t=files) for a in argv]
+    assert cli.main(argv) == 2
+    out, err = capsys.readouterr()
+    assert err.endswith("\n") and err.count("\n") == 1, err
+    assert err.startswith("gorela: error: ") and message.format(t=files) in err, err
+    assert "Traceback" not in err and out == ""
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root reads every file")
+def test_unreadable_checkpoint(files, capsys):
+    path = files / "locked.ckpt"
+    path.write_bytes(b"x")
+    path.chmod(0)
+    assert cli.main(["evaluate", str(path)]) == 2
+    assert f"cannot read checkpoint '{path}' (Permission denied)" in capsys.readouterr().err
+
+
+def test_debug_shows_the_traceback(files):
+    with pytest.raises(cli.UsageError, match="does not exist"):
+        cli.main(["evaluate", str(files / "missing.ckpt"), "--debug"])
+    with pytest.raises(cli.UsageError, match="unknown command 'trian'"):
+        cli.main(["--debug", "trian"])
+
+
+def test_real_process_prints_one_line(files):
+    env = dict(os.environ, PYTHONPATH=REPO)
+    for argv, message in [(["trian"], "gorela: error: unknown command 'trian' (did you mean 'train'?)"),
+                          (["evaluate", str(files / "notes.txt")], "is not a checkpoint")]:
+        run = subprocess.run([sys.executable, "-m", "pyg_gorela.cli", *argv], capture_output=True, text=True,
+                             env=env, timeout=300)
+        assert run.returncode == 2 and run.stdout == ""
+        assert run.stderr.count("\n") == 1 and message in run.stderr, run.stderr
