@@ -250,6 +250,13 @@ class GoRela(Module):
         lane = lane_graph["lane"]
         ei = {e: lane_graph[e].edge_index for e in LANE_EDGE_TYPES
               if e in lane_graph.edge_types}
+        width = self.lane_input.in_features - (
+            0 if self.config.relative else GLOBAL_POSE_DIM)
+        if lane.x.dim() != 2 or lane.x.size(-1) != width:
+            raise ValueError(
+                f"data['lane'].x has shape {list(lane.x.shape)} but this "
+                f"GoRela expects [N, {width}] (LANE_FEATURE_DIM lane features "
+                f"of build_lane_graph)")
         x = lane.x.to(self.lane_input.weight.dtype)
         if not self.config.relative:
             x = torch.cat([x, _global_pose_features(lane.pose.to(x.dtype))], -1)
@@ -319,6 +326,13 @@ class GoRela(Module):
         agent = data["agent"]
         if self.config.relative:
             history = agent.x
+            width = history_feature_dim(self.config.num_freqs)
+            if history.dim() != 3 or history.size(-1) != width:
+                raise ValueError(
+                    f"data['agent'].x has shape {list(history.shape)} but "
+                    f"this GoRela (num_freqs={self.config.num_freqs}) "
+                    f"expects [A, T_h, {width}]: build the scenes with the "
+                    f"model's num_freqs")
         else:
             pose = agent.history_pose
             step = torch.diff(pose[..., :2], dim=1, prepend=pose[:, :1, :2])
@@ -488,6 +502,17 @@ class GoRela(Module):
     def predicted_agents(self, data: HeteroData) -> Tensor:
         return data["agent"].predict.nonzero().view(-1)
 
+    def _check_horizon(self, data: HeteroData) -> None:
+        # scenes with targets fix the horizon: never forecast another one
+        y = data["agent"].get("y")
+        if y is not None and y.dim() == 3 and \
+                y.size(1) != self.config.num_future_steps:
+            raise ValueError(
+                f"the scene's targets data['agent'].y have {y.size(1)} "
+                f"future steps but this GoRela forecasts num_future_steps="
+                f"{self.config.num_future_steps}: build the model with "
+                f"num_future_steps={y.size(1)}")
+
     def forward(self, data: HeteroData,
                 map_embedding: Union[None, Tensor, MapCache] = None
                 ) -> Forecast:
@@ -495,7 +520,10 @@ class GoRela(Module):
         every agent with ``data['agent'].predict``. ``map_embedding``: the
         scene's lane-graph encoding from :meth:`encode_map` (the lane
         encoder is skipped) or a :class:`MapCache` from :meth:`cache_map`
-        (the lane-lane edge terms are skipped too)."""
+        (the lane-lane edge terms are skipped too). Raises a
+        :class:`ValueError` when the scene's targets ``y`` have another
+        number of steps than ``num_future_steps``."""
+        self._check_horizon(data)
         agent_index = self.predicted_agents(data)
         x_dict = self.encode_scene(data, map_embedding)
         frame = self._frames(data["agent"].pose[agent_index])
@@ -541,6 +569,7 @@ class GoRela(Module):
             if key not in agent:
                 raise ValueError(f"data['agent'] has no '{key}': loss() needs "
                                  f"the scene's ground-truth future")
+        self._check_horizon(data)
         agent_index = self.predicted_agents(data)
         x_dict = self.encode_scene(data, map_embedding)
         frame = self._frames(agent.pose[agent_index])
