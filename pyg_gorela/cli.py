@@ -129,7 +129,8 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
     p.add_argument("--val-split", help="av2 validation split folder (default: val)")
     p.add_argument("--num-train", type=_opt_count, help=f"training scenes (default: {d.num_train}; av2: 'all')")
     p.add_argument("--num-val", type=_opt_count, help=f"validation scenes (default: {d.num_val})")
-    p.add_argument("--train-fraction", type=_number(float, low=0, high=1, low_open=True), help="use this fraction of the training split")
+    p.add_argument("--train-fraction", type=_number(float, low=0, high=1, low_open=True),
+                   help="use this fraction of the training split")
     p.add_argument("--hidden-channels", type=_count, help=f"default: {d.hidden_channels} (paper: 128)")
     p.add_argument("--num-layers", type=_count, help=f"layers per graph stack (default: {d.num_layers}; paper: 3)")
     p.add_argument("--max-train-agents", type=_opt_count,
@@ -146,7 +147,8 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
     p.add_argument("--lr-gamma", type=_positive, help="StepLR factor (default: 0.25)")
     p.add_argument("--no-scale-augment", action="store_true", help="disable the 0.8-1.2 scale augmentation")
     p.add_argument("--max-epochs", type=_count, help=f"default: {d.max_epochs} (paper: 17)")
-    p.add_argument("--max-steps", type=_number(int, low=1, also=(-1,)), help="stop after this many optimiser steps (default: -1, none)")
+    p.add_argument("--max-steps", type=_number(int, low=1, also=(-1,)),
+                   help="stop after this many optimiser steps (default: -1, none)")
     p.add_argument("--val-every", type=_count, help="validate every N epochs during training (default: only at "
                    "the end)")
     p.add_argument("--checkpoint-every-steps", type=_count, help="also checkpoint every N steps")

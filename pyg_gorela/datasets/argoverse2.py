@@ -119,11 +119,27 @@ def parse_av2_map(raw: Dict[str, Any], source: str = "map") -> Tuple[MapElements
     return m, dropped
 
 
+def _unique_keys(pairs: List[Tuple[str, Any]]) -> Dict[str, Any]:
+    """``object_pairs_hook`` of :func:`json.load` that refuses a key given twice in one object (plain
+    :mod:`json` would keep the last silently, e.g. one of two lane segments with the same id)."""
+    out: Dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise ValueError(f"the key {key!r} appears twice in one JSON object")
+        out[key] = value
+    return out
+
+
 def read_av2_map(path: str) -> MapElements:
-    """Read an AV2 ``log_map_archive_*.json`` into :class:`MapElements` (see :func:`parse_av2_map`)."""
+    """Read an AV2 ``log_map_archive_*.json`` into :class:`MapElements` (see :func:`parse_av2_map`).
+
+    Raises:
+        ScenarioReadError: the file is missing, empty, truncated, not JSON, has a key twice in one object,
+            or is not an AV2 map.
+    """
     try:
         with open(path, "r") as f:
-            raw = json.load(f)
+            raw = json.load(f, object_pairs_hook=_unique_keys)
     except (OSError, ValueError) as e:
         raise ScenarioReadError(f"could not read AV2 map '{path}': {e}") from e
     return parse_av2_map(raw, source=path)[0]
@@ -225,16 +241,43 @@ def build_av2_scene(scenario_dir: str, spacing: float = 3.0, require_future: boo
 
     With ``require_future=True`` (train and val scenarios) a scenario whose parquet has no future row for
     any focal or scored agent raises :class:`ScenarioReadError` instead of giving a scene without ``y``.
+    Agents other than the focal one that are not observed at the current step are dropped (counted in
+    ``data.num_dropped_agents``).
+
+    Raises:
+        ScenarioReadError: a file is missing or unreadable, the map or the tracks fail their checks
+            (:meth:`MapElements.validate`, :meth:`AgentTracks.validate`; the message names the file), there
+            is no focal or scored track, the focal track is not observed at the current step, or (with
+            ``require_future``) there is no future.
     """
     from pyg_gorela.data.lane_graph import build_lane_graph
     from pyg_gorela.data.scene_graph import build_scene_graph
     m, tracks, info = read_av2_scenario(scenario_dir)
+    parquet, map_json = scenario_paths(scenario_dir)
+    name = osp.basename(osp.normpath(scenario_dir))
+    try:
+        m.validate()
+    except ValueError as e:
+        raise ScenarioReadError(f"AV2 map '{map_json}': {e}") from e
+    try:
+        tracks.validate()
+    except ValueError as e:
+        raise ScenarioReadError(f"AV2 scenario parquet '{parquet}': {e}") from e
+    if not tracks.predict.any():
+        raise ScenarioReadError(f"AV2 scenario '{name}' has no focal or scored track (object_category 2 or 3 "
+                                f"and focal_track_id): there is nothing to forecast")
+    unseen = tracks.focal & ~tracks.history_observed[:, -1]
+    if unseen.any():
+        raise ScenarioReadError(f"AV2 scenario '{name}': the focal track "
+                                f"{tracks.track_ids[int(unseen.argmax())]!r} is not observed at the current step "
+                                f"(timestep {tracks.num_history - 1})")
     if require_future and (tracks.future_position is None or not tracks.future_valid[tracks.predict].any()):
-        raise ScenarioReadError(f"AV2 scenario '{osp.basename(osp.normpath(scenario_dir))}' has no future rows for its focal or "
+        raise ScenarioReadError(f"AV2 scenario '{name}' has no future rows for its focal or "
                                 f"scored agents (the parquet ends at the current step): a train or val "
                                 f"scenario needs them (only the test split is kept without 'y')")
-    data = build_scene_graph(build_lane_graph(m, spacing=spacing), tracks, scenario_id=info["scenario_id"],
-                             **scene_kwargs)
+    scene_kwargs.setdefault("validate", False)  # validated above, with the file names
+    data = build_scene_graph(build_lane_graph(m, spacing=spacing, validate=False), tracks,
+                             scenario_id=info["scenario_id"], **scene_kwargs)
     data.city = info.get("city", "")
     return data
 

@@ -11,7 +11,6 @@ import sys
 import textwrap
 
 import pytest
-import torch
 
 from pyg_gorela.data.batching import SceneLoader, check_batchable
 from pyg_gorela.datasets import Argoverse2
