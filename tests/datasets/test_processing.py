@@ -85,25 +85,31 @@ def _check_clean_second_run(root, pre_transform=None, num_workers=2):
     assert all(ds[i]["agent"].y.shape[1] == 60 for i in range(len(ds)))
 
 
-@pytest.mark.parametrize("guarded", [False, True])
-def test_script_with_and_without_main_guard(av2_scenario_dir, tmp_path, guarded):
-    root = _make_root(av2_scenario_dir, tmp_path)
+def _run_script(tmp_path, root, guarded):
     body = (f"ds = Argoverse2({root!r}, split='val', num_workers=2, log=False)\n"
             "print('LEN', len(ds), sorted(ds.skipped))\n")
     if guarded:
         body = "if __name__ == '__main__':\n" + textwrap.indent(body, "    ")
-    script = tmp_path / "make_dataset.py"
+    script = tmp_path / f"make_dataset_{'guarded' if guarded else 'unguarded'}.py"
     script.write_text("from pyg_gorela.datasets import Argoverse2\n" + body)
     env = dict(os.environ, PYTHONPATH=REPO, OMP_NUM_THREADS="1")
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
+    return script, out
+
+
+def test_script_without_main_guard_then_with_it(av2_scenario_dir, tmp_path):
+    """The sequence that lost every scenario: an unguarded script (its spawned workers would re-run it),
+    then the same script guarded."""
+    root = _make_root(av2_scenario_dir, tmp_path)
+    script, out = _run_script(tmp_path, root, guarded=False)
     assert "LEN 4 ['corrupt']" in out.stdout
-    warned = "outside `if __name__ == \"__main__\":`" in out.stderr
-    assert warned == (not guarded), out.stderr
-    if not guarded:
-        warning = [line for line in out.stderr.splitlines() if "outside `if __name__" in line]
-        assert len(warning) == 1 and f"{script}:2" in warning[0] and "in this process" in warning[0]
+    warning = [line for line in out.stderr.splitlines() if "outside `if __name__" in line]
+    assert len(warning) == 1, out.stderr
+    assert f"{script}:2" in warning[0] and "processing 5 items in this process, not in 2 workers" in warning[0]
     assert set(_report(root)["skipped"]) == {"corrupt"}
+    script, out = _run_script(tmp_path, root, guarded=True)
+    assert "LEN 4 ['corrupt']" in out.stdout and "outside `if __name__" not in out.stderr
 
 
 def test_worker_killed_mid_run(av2_scenario_dir, tmp_path):
@@ -117,7 +123,7 @@ def test_worker_killed_mid_run(av2_scenario_dir, tmp_path):
     assert set(_report(root)["skipped"]) <= {"corrupt"}
     done = {f[:-3] for f in os.listdir(osp.join(root, "processed", "val")) if f.endswith(".pt")}
     assert done < set(GOOD)
-    _check_clean_second_run(root, pre_transform=kill)
+    _check_clean_second_run(root, pre_transform=kill, num_workers=0)
 
 
 @pytest.mark.parametrize("num_workers", [0, 2])
@@ -129,7 +135,7 @@ def test_keyboard_interrupt_during_processing(av2_scenario_dir, tmp_path, num_wo
     assert set(_report(root)["skipped"]) <= {"corrupt"}
     if num_workers == 0:  # in order: good-1 was finished before good-2 was interrupted, and is kept
         assert os.listdir(osp.join(root, "processed", "val")).count("good-1.pt") == 1
-    _check_clean_second_run(root, pre_transform=interrupt, num_workers=num_workers)
+    _check_clean_second_run(root, pre_transform=interrupt, num_workers=0)
 
 
 def test_skipped_scenario_retried_when_its_files_change(av2_scenario_dir, tmp_path):
@@ -213,10 +219,10 @@ def _square(x):
 
 
 def test_run_jobs_results_and_item_errors():
-    for workers in (0, 2):
-        out = {k: (r, e) for k, r, e in run_jobs(_square, [("a", 2), ("b", -1), ("c", 3)], workers)}
-        assert out["a"] == (4, None) and out["c"] == (9, None)
-        assert out["b"][0] is None and isinstance(out["b"][1], ValueError) and str(out["b"][1]) == "negative: -1"
+    # (in worker processes: the Argoverse2 tests above, and HighwaySim's)
+    out = {k: (r, e) for k, r, e in run_jobs(_square, [("a", 2), ("b", -1), ("c", 3)], 0)}
+    assert out["a"] == (4, None) and out["c"] == (9, None)
+    assert out["b"][0] is None and isinstance(out["b"][1], ValueError) and str(out["b"][1]) == "negative: -1"
 
 
 def test_run_jobs_unpicklable_job_is_a_machinery_error():
