@@ -143,13 +143,10 @@ def test_evaluate_real_files(checkpoint, tmp_path, capsys):
     for p in files:
         os.symlink(p, tmp_path / "real" / osp.basename(p))
     # HighwaySim's protocol needs 6.4 s: both urban recordings (4 s, 6 s) are reported as too short
-    code = None
-    try:
-        cli.evaluate_main([checkpoint, "--dataset", "commonroad", "--root", str(tmp_path), "--split-folder", "real"])
-    except SystemExit as e:
-        code = e.code
+    code = cli.main(["evaluate", checkpoint, "--dataset", "commonroad", "--root", str(tmp_path), "--split-folder",
+                     "real"])
     err = capsys.readouterr().err
-    assert code == 2 and "no CommonRoad scene under" in err
+    assert code == 2 and "gorela: error: evaluate: no CommonRoad scene under" in err
     assert "USA_Lanker-1_1_T-1.xml: RecordingTooShortError" in err and "spans 4.00 s" in err
     # 12 future steps at 0.3 s fit both: one window each, metrics of every model
     short = ForecastProtocol(num_history=5, num_future=12, history_dt=0.1, future_dt=0.3, stride=10.0)
@@ -170,14 +167,16 @@ def test_protocol_from_checkpoint(checkpoint, tmp_path):
         protocol_from_checkpoint(str(tmp_path / "other.pt"))
 
 
-def test_cli_commonroad_argument_errors(checkpoint, exported, capsys):
+def test_cli_commonroad_argument_errors(checkpoint, exported, tmp_path, capsys):
     from pyg_gorela import cli
-    with pytest.raises(SystemExit) as e:
-        cli.evaluate_main([checkpoint, "--dataset", "commonroad"])
-    assert e.value.code == 2 and "--dataset commonroad needs --root" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as e:
-        cli.evaluate_main([checkpoint, "--dataset", "commonroad", "--root", exported[0], "--bf16"])
-    assert e.value.code == 2 and "not supported with --dataset commonroad" in capsys.readouterr().err
+    assert cli.main(["evaluate", checkpoint, "--dataset", "commonroad"]) == 2
+    assert "evaluate: --dataset commonroad needs --root" in capsys.readouterr().err
+    assert cli.main(["evaluate", checkpoint, "--dataset", "commonroad", "--root", exported[0], "--bf16"]) == 2
+    assert "not supported with --dataset commonroad" in capsys.readouterr().err
+    assert cli.main(["evaluate", checkpoint, "--dataset", "commonroad", "--root", str(tmp_path)]) == 2
+    assert "CommonRoad: no folder" in capsys.readouterr().err
+    assert cli.main(["export", str(tmp_path / "x"), "--maps", "0"]) == 2
+    assert "argument --maps: must be at least 1, got 0" in capsys.readouterr().err
 
 
 def test_missing_extra_is_named(monkeypatch, tmp_path, capsys):
