@@ -314,7 +314,7 @@ def export_main(argv: Optional[List[str]] = None):
     args = p.parse_args(argv)
     _require_commonroad()
 
-    from pyg_gorela.sim.commonroad_export import export_highway_sim
+    from pyg_gorela.datasets.commonroad_export import export_highway_sim
     out = []
     for i in range(args.maps):
         info = export_highway_sim(osp.join(args.out_dir, f"highway_sim_{args.split}_{i:04d}.xml"), seed=args.seed,

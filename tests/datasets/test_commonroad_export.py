@@ -16,7 +16,7 @@ from pyg_gorela.datasets import HIGHWAY_SIM_PROTOCOL, CommonRoad, ForecastProtoc
 from pyg_gorela.datasets.commonroad import TrackRecording, cut_windows, read_commonroad  # noqa: E402
 from pyg_gorela.datasets.highway_sim import map_seeds  # noqa: E402
 from pyg_gorela.sim import HighwayMapConfig, SceneProtocol, generate_highway_map, simulate_scenes  # noqa: E402
-from pyg_gorela.sim.commonroad_export import export_highway_sim, to_commonroad  # noqa: E402
+from pyg_gorela.datasets.commonroad_export import export_highway_sim, to_commonroad  # noqa: E402
 
 REPO = osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__))))
 SHARED = os.environ.get("PYG_GORELA_COMMONROAD_DIR", osp.join(REPO, "..", "shared", "data", "commonroad"))
@@ -201,7 +201,7 @@ def test_cli_export(tmp_path, capsys):
 
 def test_lane_types_crosswalks_and_intersections_round_trip(tmp_path):
     from pyg_gorela.data.map import Crosswalk
-    from pyg_gorela.sim.commonroad_export import write_commonroad
+    from pyg_gorela.datasets.commonroad_export import write_commonroad
     line = np.stack([np.linspace(0.0, 30.0, 7), np.zeros(7)], 1)
     lanes = [Lane(id=1, centerline=line, successors=[2], lane_type="VEHICLE", left_mark="DOUBLE_SOLID_YELLOW",
                   right_mark="DASHED_WHITE", right_neighbor=3, speed_limit=13.5),
