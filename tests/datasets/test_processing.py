@@ -257,3 +257,19 @@ def test_unguarded_main_line_is_none_under_pytest():
     # pytest's own entry point is guarded, and this is not a script's top level
     assert unguarded_main_line() is None
     assert pickle.loads(pickle.dumps(ProcessingError("x"))).args == ("x",)
+
+
+def test_highway_sim_in_workers_survives_a_killed_worker(tmp_path):
+    """HighwaySim generates through the same runner: a killed worker raises ProcessingError, and the next
+    run (in worker processes) completes the split with the scenes a single process generates."""
+    from pyg_gorela.datasets import HighwaySim
+    kwargs = dict(warmup_seconds=8.0, scenes_per_map=2, maps_per_batch=1, log=False)
+    kill = KillWorker(tmp_path / "killed")
+    with pytest.raises(ProcessingError, match="HighwaySim: a worker process died"):
+        HighwaySim(str(tmp_path / "workers"), "train", num_scenes=4, num_workers=2, pre_transform=kill, **kwargs)
+    ds = HighwaySim(str(tmp_path / "workers"), "train", num_scenes=4, num_workers=2, pre_transform=kill, **kwargs)
+    ref = HighwaySim(str(tmp_path / "serial"), "train", num_scenes=4, num_workers=0, **kwargs)
+    assert len(ds) == 4 and len(ds.stats) == 4
+    for i in range(4):
+        assert ds[i].scenario_id == ref[i].scenario_id
+        assert (ds[i]["agent"].y == ref[i]["agent"].y).all()
