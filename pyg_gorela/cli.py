@@ -81,7 +81,7 @@ def _check_av2_root(root: Optional[str], splits: List[str], flag: str = "--root"
     r"""A :class:`UsageError` unless ``root/<split>/`` holds scenario folders for every split."""
     layout = "the folder holding <split>/<scenario_id>/scenario_<id>.parquet"
     if root is None:
-        raise UsageError(f"--dataset av2 needs {flag}: {layout} (for example {flag} /data/av2)")
+        raise UsageError(f"--dataset av2 needs --root: {layout} (for example --root /data/av2)")
     if not osp.isdir(root):
         raise UsageError(f"{flag} '{root}' {'is not a folder' if osp.exists(root) else 'does not exist'}: pass "
                          f"{layout}")
@@ -240,17 +240,24 @@ def evaluate_main(argv: Optional[List[str]] = None):
     args = p.parse_args(argv)
     ckpt = _check_checkpoint(args.checkpoint)
     saved = dict(ckpt.get("datamodule_hyper_parameters", {}))
+    same_data = args.dataset is None or args.dataset == saved.get("dataset")
     if (args.dataset or saved.get("dataset")) == "av2":
-        folder = args.split_folder or saved.get(f"{args.split}_split") or args.split
-        _check_av2_root(args.root or saved.get("root"), [folder])
+        folder = args.split_folder or (saved.get(f"{args.split}_split") if same_data else None) or args.split
+        if args.root is None and same_data and saved.get("root") is not None:
+            _check_av2_root(saved["root"], [folder], flag="the checkpoint's --root")
+        else:
+            _check_av2_root(args.root, [folder])
     import torch
 
-    from pyg_gorela.training.evaluate_checkpoint import evaluate_checkpoint
-    rows, table = evaluate_checkpoint(args.checkpoint, split=args.split, dataset=args.dataset, root=args.root,
-                                      processed_root=args.processed_root, split_folder=args.split_folder,
-                                      num_scenes=args.num_scenes, batch_size=args.batch_size,
-                                      baseline=not args.no_baseline,
-                                      dtype=torch.bfloat16 if args.bf16 else None, invariance=args.invariance)
+    from pyg_gorela.training.evaluate_checkpoint import CheckpointError, evaluate_checkpoint
+    try:
+        rows, table = evaluate_checkpoint(args.checkpoint, split=args.split, dataset=args.dataset, root=args.root,
+                                          processed_root=args.processed_root, split_folder=args.split_folder,
+                                          num_scenes=args.num_scenes, batch_size=args.batch_size,
+                                          baseline=not args.no_baseline,
+                                          dtype=torch.bfloat16 if args.bf16 else None, invariance=args.invariance)
+    except CheckpointError as e:  # the checkpoint does not fit the data asked for
+        raise UsageError(str(e)) from e
     print(table)
     if args.json:
         with open(args.json, "w") as f:

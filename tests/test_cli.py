@@ -81,6 +81,32 @@ def test_unreadable_checkpoint(files, capsys):
     assert f"cannot read checkpoint '{path}' (Permission denied)" in capsys.readouterr().err
 
 
+@pytest.fixture
+def checkpoint(tmp_path):
+    """A real (untrained) ForecastingModule checkpoint on HighwaySim with no test split."""
+    import lightning
+
+    from pyg_gorela.training import ForecastingDataModule, ForecastingModule
+    module = ForecastingModule(model="gorela", num_future_steps=12,
+                               model_kwargs=dict(hidden_channels=8, num_lane_layers=1, num_scene_layers=1,
+                                                 num_decoder_layers=1))
+    dm = ForecastingDataModule(dataset="highway", root=str(tmp_path / "hs"), num_train=4, num_val=2, num_test=0)
+    path = tmp_path / "real.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "datamodule_hyper_parameters": dict(dm.hparams),
+                "pytorch-lightning_version": lightning.__version__}, path)
+    return str(path)
+
+
+def test_checkpoint_that_does_not_fit_the_data(checkpoint, capsys):
+    assert cli.main(["evaluate", checkpoint, "--split", "test"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the 'test' split has no scenes in the checkpoint's data settings: pass " \
+        "num_scenes (gorela evaluate --num-scenes N)" in err, err
+    assert cli.main(["evaluate", checkpoint, "--dataset", "av2"]) == 2
+    assert "--dataset av2 needs --root" in capsys.readouterr().err
+
+
 def test_debug_shows_the_traceback(files):
     with pytest.raises(cli.UsageError, match="does not exist"):
         cli.main(["evaluate", str(files / "missing.ckpt"), "--debug"])

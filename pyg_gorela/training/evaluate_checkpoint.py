@@ -20,8 +20,9 @@ _WRITTEN_BY = "pass a .ckpt file written by `gorela train` (for example runs/gor
 
 
 class CheckpointError(ValueError):
-    r"""A checkpoint path that does not exist, cannot be read, or is not a checkpoint of
-    :class:`~pyg_gorela.training.ForecastingModule`; the message names the file and what to pass."""
+    r"""A checkpoint path that does not exist, cannot be read, is not a checkpoint of
+    :class:`~pyg_gorela.training.ForecastingModule`, or does not fit the data asked for (another horizon,
+    an empty split); the message names the file or setting and what to pass."""
 
 
 def read_checkpoint(path: str) -> Dict[str, Any]:
@@ -97,10 +98,11 @@ def evaluate_checkpoint(path: str, split: str = "val", dataset: Optional[str] = 
         over[f"num_{split}"] = num_scenes
     dm = datamodule_from_checkpoint(path, **over)
     if dm.num_future_steps != module.hparams.num_future_steps:
-        raise ValueError(f"the checkpoint predicts {module.hparams.num_future_steps} steps but the data has "
-                         f"{dm.num_future_steps}")
+        raise CheckpointError(f"the checkpoint '{path}' predicts {module.hparams.num_future_steps} steps but the "
+                              f"data has {dm.num_future_steps}: evaluate it on the dataset it was trained on")
     if dm._sizes()[split] == 0:
-        raise ValueError(f"the '{split}' split has no scenes in this configuration: pass num_scenes")
+        raise CheckpointError(f"the '{split}' split has no scenes in the checkpoint's data settings: pass "
+                              f"num_scenes (gorela evaluate --num-scenes N)")
     loader = dm.eval_loader(split, transform=transform)
     act = dm.along_cross_track
     rows = {module.hparams.model: evaluate(module.model, loader, along_cross_track=act)}
