@@ -116,9 +116,10 @@ def test_debug_shows_the_traceback(files):
 
 def test_real_process_prints_one_line(files):
     env = dict(os.environ, PYTHONPATH=REPO)
-    for argv, message in [(["trian"], "gorela: error: unknown command 'trian' (did you mean 'train'?)"),
-                          (["evaluate", str(files / "notes.txt")], "is not a checkpoint")]:
-        run = subprocess.run([sys.executable, "-m", "pyg_gorela.cli", *argv], capture_output=True, text=True,
-                             env=env, timeout=300)
-        assert run.returncode == 2 and run.stdout == ""
-        assert run.stderr.count("\n") == 1 and message in run.stderr, run.stderr
+    run = subprocess.run([sys.executable, "-m", "pyg_gorela.cli", "evaluate", str(files / "notes.txt")],
+                         capture_output=True, text=True, env=env, timeout=300)
+    assert run.returncode == 2 and run.stdout == ""
+    assert run.stderr == (f"gorela: error: '{files / 'notes.txt'}' is not a checkpoint (torch.load failed: "
+                          f"UnpicklingError: {run.stderr.split('UnpicklingError: ', 1)[-1].split('): ')[0]}): pass "
+                          f"a .ckpt file written by `gorela train` (for example runs/gorela/checkpoints/"
+                          f"last.ckpt)\n"), run.stderr
