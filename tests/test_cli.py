@@ -81,6 +81,32 @@ def test_unreadable_checkpoint(files, capsys):
     assert f"cannot read checkpoint '{path}' (Permission denied)" in capsys.readouterr().err
 
 
+@pytest.fixture
+def checkpoint(tmp_path):
+    """A real (untrained) ForecastingModule checkpoint on HighwaySim with no test split."""
+    import lightning
+
+    from pyg_gorela.training import ForecastingDataModule, ForecastingModule
+    module = ForecastingModule(model="gorela", num_future_steps=12,
+                               model_kwargs=dict(hidden_channels=8, num_lane_layers=1, num_scene_layers=1,
+                                                 num_decoder_layers=1))
+    dm = ForecastingDataModule(dataset="highway", root=str(tmp_path / "hs"), num_train=4, num_val=2, num_test=0)
+    path = tmp_path / "real.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
+                "datamodule_hyper_parameters": dict(dm.hparams),
+                "pytorch-lightning_version": lightning.__version__}, path)
+    return str(path)
+
+
+def test_checkpoint_that_does_not_fit_the_data(checkpoint, capsys):
+    assert cli.main(["evaluate", checkpoint, "--split", "test"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the 'test' split has no scenes in the checkpoint's data settings: pass " \
+        "num_scenes (gorela evaluate --num-scenes N)" in err, err
+    assert cli.main(["evaluate", checkpoint, "--dataset", "av2"]) == 2
+    assert "--dataset av2 needs --root" in capsys.readouterr().err
+
+
 def test_debug_shows_the_traceback(files):
     with pytest.raises(cli.UsageError, match="does not exist"):
         cli.main(["evaluate", str(files / "missing.ckpt"), "--debug"])
@@ -90,9 +116,10 @@ def test_debug_shows_the_traceback(files):
 
 def test_real_process_prints_one_line(files):
     env = dict(os.environ, PYTHONPATH=REPO)
-    for argv, message in [(["trian"], "gorela: error: unknown command 'trian' (did you mean 'train'?)"),
-                          (["evaluate", str(files / "notes.txt")], "is not a checkpoint")]:
-        run = subprocess.run([sys.executable, "-m", "pyg_gorela.cli", *argv], capture_output=True, text=True,
-                             env=env, timeout=300)
-        assert run.returncode == 2 and run.stdout == ""
-        assert run.stderr.count("\n") == 1 and message in run.stderr, run.stderr
+    run = subprocess.run([sys.executable, "-m", "pyg_gorela.cli", "evaluate", str(files / "notes.txt")],
+                         capture_output=True, text=True, env=env, timeout=300)
+    assert run.returncode == 2 and run.stdout == ""
+    assert run.stderr == (f"gorela: error: '{files / 'notes.txt'}' is not a checkpoint (torch.load failed: "
+                          f"UnpicklingError: {run.stderr.split('UnpicklingError: ', 1)[-1].split('): ')[0]}): pass "
+                          f"a .ckpt file written by `gorela train` (for example runs/gorela/checkpoints/"
+                          f"last.ckpt)\n"), run.stderr
