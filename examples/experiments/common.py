@@ -138,9 +138,10 @@ def paired_difference(variant: list, reference: list, metric: str = "brier_minFD
     return diff(np.arange(num_seeds), np.arange(num_batches)), float(boot[tail]), float(boot[resamples - 1 - tail])
 
 
-def learning_curve(out: str, metric: str = "brier_minFDE_6") -> list:
+def learning_curve(out: str, steps_per_epoch: int, total_steps: int, metric: str = "brier_minFDE_6") -> list:
     """``[(step, value)]`` of ``val/<metric>`` from a run folder's CSV logs (every version, so resumed runs
-    count), sorted by step."""
+    count): each validation at the end of an epoch placed at that epoch's last step (the final validation of
+    the finished run is the last point), sorted by step."""
     import csv
     import glob
     points = {}
@@ -149,7 +150,7 @@ def learning_curve(out: str, metric: str = "brier_minFDE_6") -> list:
             for row in csv.DictReader(f):
                 value = row.get(f"val/{metric}")
                 if value not in (None, ""):
-                    points[int(row["step"])] = float(value)
+                    points[min(total_steps, (int(row["epoch"]) + 1) * steps_per_epoch)] = float(value)
     return sorted(points.items())
 
 

@@ -14,6 +14,7 @@ the checkpoints).
 """
 import argparse
 import dataclasses
+import math
 import os.path as osp
 import sys
 import time
@@ -86,6 +87,8 @@ def main(argv=None):
     args = p.parse_args(argv)
     cfg = base_config(args)
     curve_every = max(1, cfg.max_epochs // max(1, args.curve_points))
+    steps_per_epoch = math.ceil(round(cfg.train_fraction * cfg.num_train) / cfg.batch_size)
+    total_steps = cfg.max_steps if cfg.max_steps > 0 else cfg.max_epochs * steps_per_epoch
     states, curves, params = {}, {}, {}
     for model in args.models:
         for seed in args.seeds:
@@ -101,7 +104,7 @@ def main(argv=None):
                 net, _ = train_or_load(cfg, model, seed, run, **changes)
                 st = val_states(net, cfg, osp.join(run, "val_states.json"))
                 if curve:
-                    curves[model] = learning_curve(run)
+                    curves[model] = learning_curve(run, steps_per_epoch, total_steps)
             params[model] = parameter_count(net)
             states.setdefault(model, []).append(st)
             print(f"{model} seed {seed}: brier_minFDE_6 = {metrics_of(st)['brier_minFDE_6']:.3f} "

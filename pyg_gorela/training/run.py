@@ -101,8 +101,10 @@ SMALL = TrainConfig()
 FULL = dataclasses.replace(SMALL, hidden_channels=128, num_layers=3, max_train_agents=None, decoder_radius=None,
                            decoder_reach=None, num_train=60000,
                            num_val=5000, batch_size=64, max_epochs=17, num_workers=4, out=osp.join("runs", "full"))
-#: Seconds-sized (tests, CI): 16 / 8 scenes, hidden 16, 1 layer, 2 steps per epoch.
-SMOKE = dataclasses.replace(SMALL, hidden_channels=16, num_layers=1, max_train_agents=2, num_train=16, num_val=8,
+#: Seconds-sized (tests, CI): 16 / 8 scenes, hidden 16, 1 layer, 2 steps per epoch, 250 m decoder copies (a
+#: 2-step model's goals are near ties: on the few nodes of reach-restricted copies bfloat16 rounding flips them,
+#: and the tests compare a bfloat16 evaluation with the float32 one).
+SMOKE = dataclasses.replace(SMALL, hidden_channels=16, num_layers=1, max_train_agents=2, decoder_reach=None, num_train=16, num_val=8,
                             batch_size=8, max_epochs=2, out=osp.join("runs", "smoke"), progress=False)
 
 
