@@ -6,6 +6,7 @@ from torch.nn import Module, ModuleList
 from torch_geometric.typing import EdgeType, NodeType
 
 from pyg_gorela.models.baselines import GRAPH_LAYERS
+from pyg_gorela.models.fast_hmp import edge_terms, fast_hmp
 from pyg_gorela.nn import HeteroHMP
 
 #: ``"hmp"`` or a name of :data:`~pyg_gorela.models.baselines.GRAPH_LAYERS`.
@@ -82,7 +83,8 @@ class GraphStack(Module):
         edge_term_dicts: Optional[List[Dict[EdgeType, Tensor]]] = None,
         row_edge_index_dict: Optional[Dict[EdgeType, Tensor]] = None,
     ) -> Dict[NodeType, Tensor]:
-        r"""As :meth:`~pyg_gorela.nn.HeteroHMP.forward`; ``x_index_dict``
+        r"""As :func:`~pyg_gorela.models.fast_hmp.fast_hmp`;
+        ``x_index_dict``
         (nodes that are copies of feature rows) and ``row_edge_index_dict``
         (relations whose copies hold every edge of their rows) are used by
         the first HMP layer, the baselines gather the copies up front and
@@ -102,13 +104,15 @@ class GraphStack(Module):
         if self.kind == "hmp":
             for i, layer in enumerate(self.layers):
                 # The graph does not change between layers: check it once.
-                x_dict = layer(x_dict, edge_index_dict, edge_attr_dict,
-                               edge_attr_index_dict, validate=i == 0,
-                               x_index_dict=x_index_dict if i == 0 else None,
-                               edge_term_dict=edge_term_dicts[i]
-                               if edge_term_dicts is not None else None,
-                               row_edge_index_dict=row_edge_index_dict
-                               if i == 0 else None)
+                x_dict = fast_hmp(layer, x_dict, edge_index_dict,
+                                  edge_attr_dict, edge_attr_index_dict,
+                                  validate=i == 0,
+                                  x_index_dict=x_index_dict if i == 0
+                                  else None,
+                                  edge_term_dict=edge_term_dicts[i]
+                                  if edge_term_dicts is not None else None,
+                                  row_edge_index_dict=row_edge_index_dict
+                                  if i == 0 else None)
             return x_dict
         # The baselines have no shared-row path: gather the copies up front
         # and give every edge its attributes.
@@ -119,11 +123,11 @@ class GraphStack(Module):
 
     def edge_terms(self, edge_attr_dict: Dict[EdgeType, Tensor]
                    ) -> List[Dict[EdgeType, Tensor]]:
-        r"""Per layer, :meth:`~pyg_gorela.nn.HeteroHMP.edge_terms` of
+        r"""Per layer, :func:`~pyg_gorela.models.fast_hmp.edge_terms` of
         ``edge_attr_dict`` (HMP only): for relations whose geometry is fixed,
         computed once and passed as ``edge_term_dicts``."""
         self._check_kind("edge terms")
-        return [layer.edge_terms(edge_attr_dict) for layer in self.layers]
+        return [edge_terms(layer, edge_attr_dict) for layer in self.layers]
 
     def _check_kind(self, what: str) -> None:
         if self.kind != "hmp":

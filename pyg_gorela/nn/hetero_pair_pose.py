@@ -40,6 +40,9 @@ class HeteroPairPose(Module):
         - **input:** ``pose_dict`` ``{type: (|V_t|, 3)}``, ``edge_index_dict``
           ``{rel: (2, |E_r|)}``
         - **output:** ``{rel: (|E_r|, F_out)}`` for every relation present
+
+    Relations of ``edge_types`` missing from the input are left out of the
+    output; a relation the layer does not know is an error.
     """
     def __init__(self, out_channels: int, edge_types: List[EdgeType],
                  num_freqs: int = 16, hidden_channels: Optional[int] = None,
@@ -107,6 +110,12 @@ class HeteroPairPose(Module):
     def forward(self, pose_dict: Dict[NodeType, Tensor],
                 edge_index_dict: Dict[EdgeType, Tensor]
                 ) -> Dict[EdgeType, Tensor]:
+        unknown = [e for e in edge_index_dict
+                   if tuple(e) not in self.edge_types]
+        if unknown:
+            raise ValueError(f"edge_index_dict has relations {unknown} that "
+                             f"this layer has no weights for; its relations "
+                             f"are {self.edge_types}")
         present = [e for e in self.edge_types if e in edge_index_dict]
         if not present:
             return {}

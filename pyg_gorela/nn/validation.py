@@ -79,7 +79,8 @@ def check_edge_indices(checks: Sequence[Tuple[Tensor, int, int, str]]
 def check_edge_attr(edge_attr: Optional[Tensor], num_edges: int,
                     edge_dim: Optional[int], name: str = "edge_attr") -> None:
     r"""Raises if ``edge_attr`` does not match ``[num_edges, edge_dim]``
-    (``num_edges=-1`` checks the width only)."""
+    (``num_edges=-1`` checks the width only, ``edge_dim=-1``, a width to be
+    inferred, the number of rows only)."""
     if edge_dim is None:
         if edge_attr is not None:
             raise ValueError(f"{name} was given but the layer was built with "
@@ -88,8 +89,10 @@ def check_edge_attr(edge_attr: Optional[Tensor], num_edges: int,
     if edge_attr is None:
         raise ValueError(f"{name} is required (the layer was built with "
                          f"edge_dim={edge_dim})")
-    if edge_attr.dim() != 2 or edge_attr.size(1) != edge_dim:
-        raise ValueError(f"{name} must have shape [E, {edge_dim}], got "
+    if edge_attr.dim() != 2 or edge_dim >= 0 and edge_attr.size(1) != \
+            edge_dim:
+        width = edge_dim if edge_dim >= 0 else "D"
+        raise ValueError(f"{name} must have shape [E, {width}], got "
                          f"{list(edge_attr.shape)}")
     if num_edges >= 0 and edge_attr.size(0) != num_edges:
         raise ValueError(f"{name} has {edge_attr.size(0)} rows but there are "
