@@ -126,11 +126,8 @@ def main():
                           homo.edge_type, homo.edge_attr)], heat),
     }
     if args.compile:
-        # validate=False: the index checks read values (.item()), which
-        # would break the compiled graph into pieces
         compile_runs = {
-            "HeteroHMP (exact)": (lambda: hmp(x_dict, ei_dict, ea_dict,
-                                              validate=False).values(), hmp),
+            "HeteroHMP (exact)": runs["HeteroHMP (exact)"],
             "HeteroConv(GATv2Conv)": runs["HeteroConv(GATv2Conv)"],
         }
         for name, (run, module) in compile_runs.items():

@@ -7,6 +7,7 @@ from pyg_gorela.nn.pair_pose import (
     pair_pose_features,
     pair_pose_frequencies,
 )
+from pyg_gorela.nn.scatter_max import scatter_max
 
 __all__ = [
     "PairPose",
@@ -17,4 +18,5 @@ __all__ = [
     "HMPConv",
     "HeteroHMP",
     "HMPUpdate",
+    "scatter_max",
 ]

@@ -7,8 +7,8 @@ from torch.nn import GRUCell, Identity, LayerNorm, Module, ModuleDict
 from torch_geometric.nn.conv import MessagePassing
 from torch_geometric.nn.dense.linear import Linear
 from torch_geometric.typing import EdgeType, NodeType
-from torch_geometric.utils import scatter
 
+from pyg_gorela.nn.scatter_max import scatter_max
 from pyg_gorela.nn.validation import (check_edge_attr, check_edge_index,
                                       check_edge_indices)
 
@@ -194,7 +194,9 @@ class HeteroHMP(Module):
     for nodes without edges of that relation, and those zeros enter the
     cross-relation max. Nodes with no incoming edges at all get
     :math:`\mathbf{m}_j = \mathbf{0}` and are still updated, so every node type
-    in ``in_channels`` always has an output. Relations of ``edge_types``
+    in ``in_channels`` always has an output. The max is
+    :func:`~pyg_gorela.nn.scatter_max`, whose backward gives each output's
+    gradient to one maximising message. Relations of ``edge_types``
     missing from the input send nothing (an empty graph is legitimate); a
     relation the layer has no weights for is an error.
 
@@ -265,9 +267,12 @@ class HeteroHMP(Module):
         r"""The messages ``[E_r, out_channels]`` of one relation with source
         nodes ``src`` ``[E_r]``: :math:`\mathbf{W}^{r}_x \mathbf{x}_i +
         \mathbf{W}^{r}_e \mathbf{e}_{i \to j} + \mathbf{b}^r`, the sources
-        projected once per node."""
+        projected once per node (or per edge, where that is fewer)."""
         key = _key(edge_type)
-        out = self.lin_src[key](x_src).index_select(0, src)
+        if src.numel() < x_src.size(0):  # project only the rows that send
+            out = self.lin_src[key](x_src.index_select(0, src))
+        else:
+            out = self.lin_src[key](x_src).index_select(0, src)
         if self.edge_dim[edge_type] is None:
             return out + self.bias[key]
         return out + self.lin_edge[key](edge_attr)
@@ -301,9 +306,8 @@ class HeteroHMP(Module):
             if node_type in messages:
                 # The one max over the messages of all incoming relations
                 # (0 where none arrives).
-                aggr = scatter(torch.cat(messages[node_type]),
-                               torch.cat(targets[node_type]), dim=0,
-                               dim_size=x.size(0), reduce="max")
+                aggr = scatter_max(torch.cat(messages[node_type]),
+                                   torch.cat(targets[node_type]), x.size(0))
             else:
                 aggr = x.new_zeros(x.size(0), self.out_channels)
             out_dict[node_type] = update(aggr, x)

@@ -9,7 +9,7 @@ from torch_geometric.utils import scatter
 
 from pyg_gorela.models.fast_hmp import (RelationMessages, _update,
                                         edge_terms, fast_hmp,
-                                        fused_message_max, scatter_max)
+                                        fused_message_max)
 from pyg_gorela.nn import HeteroHMP
 from pyg_gorela.nn.hmp import HMPUpdate
 
@@ -95,21 +95,6 @@ def test_fast_hmp_refuses_relations_the_layer_does_not_know():
     with pytest.raises(ValueError, match="edge_attr_dict has relations"):
         edge_terms(layer, {typo: torch.zeros(14, 4)})
 
-
-def test_scatter_max_matches_pyg_and_has_valid_subgradient():
-    torch.manual_seed(0)
-    src = torch.randn(50, 6, dtype=torch.float64, requires_grad=True)
-    index = torch.randint(0, 9, (50, ))
-    index[index == 4] = 3  # node 4 gets nothing
-    out = scatter_max(src, index, 10)
-    assert torch.equal(out, scatter(src, index, 0, 10, reduce="max"))
-    assert torch.equal(out[4], torch.zeros(6, dtype=torch.float64))
-    assert torch.autograd.gradcheck(lambda s: scatter_max(s, index, 10),
-                                    (src, ))
-    # Ties: the whole gradient goes to one of the tied edges.
-    tied = torch.ones(3, 2, requires_grad=True)
-    scatter_max(tied, torch.zeros(3, dtype=torch.long), 1).sum().backward()
-    assert torch.equal(tied.grad.sum(0), torch.ones(2))
 
 def test_fused_message_max_matches_concatenated_scatter_and_gradcheck():
     torch.manual_seed(0)

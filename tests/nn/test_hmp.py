@@ -9,7 +9,7 @@ from torch_geometric.testing import get_random_edge_index, withDevice
 from torch_geometric.utils import scatter
 
 from pyg_gorela.geometry import transform_poses
-from pyg_gorela.nn import HeteroHMP, HeteroPairPose, HMPConv
+from pyg_gorela.nn import HeteroHMP, HeteroPairPose, HMPConv, scatter_max
 from pyg_gorela.nn.hmp import HMPUpdate
 
 EDGE_TYPES = [("lane", "succ", "lane"), ("lane", "left", "lane"),
@@ -310,6 +310,21 @@ def test_edge_index_checks_read_back_once_and_name_the_bad_relation(
     with pytest.raises(IndexError, match=r"'to_agent', 'agent'\)\] holds "
                        r"negative node indices"):
         layer(data.x_dict, ei, data.edge_attr_dict)
+
+def test_scatter_max_matches_pyg_and_has_valid_subgradient():
+    torch.manual_seed(0)
+    src = torch.randn(50, 6, dtype=torch.float64, requires_grad=True)
+    index = torch.randint(0, 9, (50, ))
+    index[index == 4] = 3  # node 4 gets nothing
+    out = scatter_max(src, index, 10)
+    assert torch.equal(out, scatter(src, index, 0, 10, reduce="max"))
+    assert torch.equal(out[4], torch.zeros(6, dtype=torch.float64))
+    assert torch.autograd.gradcheck(lambda s: scatter_max(s, index, 10),
+                                    (src, ))
+    # Ties: the whole gradient goes to one of the tied edges.
+    tied = torch.ones(3, 2, requires_grad=True)
+    scatter_max(tied, torch.zeros(3, dtype=torch.long), 1).sum().backward()
+    assert torch.equal(tied.grad.sum(0), torch.ones(2))
 
 @withDevice
 def test_runs_on_device(device):
