@@ -1,5 +1,5 @@
 """Full-model inference latency with glibc's default allocator settings
-versus :func:`pyg_gorela.performance.retain_freed_memory`.
+versus :func:`allocator.retain_freed_memory` (this folder).
 
 The setting is process-wide and cannot be undone, so the two are measured in
 separate child processes, alternated (default, retained, default, ...) so
@@ -28,7 +28,7 @@ from bench_support import interleaved_median_ms
 
 def child(args) -> None:
     from pyg_gorela.models import GoRela
-    from pyg_gorela.performance import retain_freed_memory
+    from allocator import retain_freed_memory
     if args.retain and not retain_freed_memory():
         raise SystemExit("retain_freed_memory() needs glibc")
     torch.set_num_threads(args.threads)

@@ -1,4 +1,7 @@
-r"""Process-level settings that make CPU inference and training faster."""
+r"""A process-level allocator setting that makes CPU inference faster,
+measured by bench_allocator.py. It lives with the benchmarks, not in the
+library: it changes the whole process (glibc's heap) and cannot be undone,
+and the environment variables named below do the same without code."""
 import ctypes
 import ctypes.util
 import platform
@@ -25,7 +28,7 @@ def retain_freed_memory(limit: int = 1 << 30) -> bool:
     environment), so blocks up to ``limit`` bytes come from the heap and
     freed memory stays mapped. The cost: the process keeps its peak memory
     (resident set) until it exits. It affects the whole process and cannot
-    be undone; a library never calls it for you.
+    be undone.
 
     Args:
         limit (int, optional): Blocks up to this many bytes are served from

@@ -1,17 +1,25 @@
+"""benchmarks/allocator.py: glibc keeps freed memory after
+retain_freed_memory()."""
+import os.path as osp
 import platform
 import subprocess
 import sys
 
 import pytest
 
-from pyg_gorela.performance import retain_freed_memory
+BENCHMARKS = osp.join(osp.dirname(osp.dirname(osp.abspath(__file__))),
+                      "benchmarks")
+sys.path.insert(0, BENCHMARKS)
+
+from allocator import retain_freed_memory  # noqa: E402
 
 # Minor page faults of refilling a 48 MiB tensor of the size of one just
 # freed, before and after retain_freed_memory(), in a fresh process (the
 # allocator's state depends on everything the process did before).
 PROBE = """
-import resource, torch
-from pyg_gorela.performance import retain_freed_memory
+import resource, sys, torch
+sys.path.insert(0, sys.argv[1])
+from allocator import retain_freed_memory
 def refill(num_bytes=48 << 20):
     torch.ones(num_bytes // 4).sum()
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -25,7 +33,8 @@ print(default, refill(), applied, resource.getpagesize())
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc only")
 def test_freed_memory_is_reused_without_page_faults():
-    out = subprocess.run([sys.executable, "-c", PROBE], check=True,
+    out = subprocess.run([sys.executable, "-c", PROBE, BENCHMARKS],
+                         check=True,
                          capture_output=True, text=True).stdout.split()
     default, retained, applied, page = int(out[0]), int(out[1]), out[2], \
         int(out[3])
