@@ -19,7 +19,7 @@ class MapCache:
 
     Besides the lane-graph encoder's output it holds, for every HMP layer of
     the scene encoder and of the goal decoder, the edge part of the messages
-    of every lane-lane relation (:meth:`~pyg_gorela.nn.HeteroHMP.edge_terms`
+    of every lane-lane relation (:func:`~pyg_gorela.models.fast_hmp.edge_terms`
     of their PairPose embeddings). All of it is viewpoint invariant, so one
     cache serves every frame. It is about
     ``num_layers x hidden x 4`` bytes per lane edge in float32 (18 MB on the
