@@ -9,7 +9,8 @@ from torch_geometric.testing import get_random_edge_index, withDevice
 from torch_geometric.utils import scatter
 
 from pyg_gorela.geometry import transform_poses
-from pyg_gorela.nn import HeteroHMP, HeteroPairPose, HMPConv, scatter_max
+from pyg_gorela.nn import (HeteroHMP, HeteroPairPose, HMPConv, PairPose,
+                           scatter_max)
 from pyg_gorela.nn.hmp import HMPUpdate
 
 EDGE_TYPES = [("lane", "succ", "lane"), ("lane", "left", "lane"),
@@ -378,7 +379,10 @@ class LazyNet(torch.nn.Module):
 def test_lazy_sizes_under_to_hetero_with_node_types_of_different_widths():
     torch.manual_seed(0)
     data = make_scene(channels=(8, 6))  # lanes 8 wide, agents 6
-    edge_attr = {e: torch.randn(v.size(1), 3 if e[0] == "lane" else 5)
+    # edge embeddings of two widths: PairPose(3) from lanes, PairPose(5)
+    # from agents
+    encoders = {"lane": PairPose(3), "agent": PairPose(5)}
+    edge_attr = {e: encoders[e[0]]((data[e[0]].pose, data[e[2]].pose), v)
                  for e, v in data.edge_index_dict.items()}
     model = to_hetero(LazyNet(), data.metadata(), aggr="max")
     out = model(data.x_dict, data.edge_index_dict, edge_attr)
