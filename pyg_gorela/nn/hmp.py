@@ -315,22 +315,19 @@ class HeteroHMP(Module):
 
     def check_inputs(self, x_dict: Dict[NodeType, Tensor],
                      edge_index_dict: Dict[EdgeType, Tensor],
-                     edge_attr_dict: Dict[EdgeType, Tensor],
-                     num_nodes: Optional[Dict[NodeType, int]] = None
+                     edge_attr_dict: Dict[EdgeType, Tensor]
                      ) -> List[EdgeType]:
         r"""Raises unless the inputs fit the layer (node types with
         features, known relations, edge indices in range, edge attributes
         of the right shape); returns the layer's relations present in
-        ``edge_index_dict``, in the layer's order. ``num_nodes`` overrides
-        the node counts of ``x_dict``."""
+        ``edge_index_dict``, in the layer's order."""
         self.check_relations(edge_index_dict, "edge_index_dict")
         self.check_relations(edge_attr_dict, "edge_attr_dict")
         missing = [t for t in self.update_fn if t not in x_dict]
         if missing:
             raise ValueError(f"x_dict has no features for node types "
                              f"{missing}")
-        num_nodes = {**{t: x.size(0) for t, x in x_dict.items()},
-                     **(num_nodes or {})}
+        num_nodes = {t: x.size(0) for t, x in x_dict.items()}
         present = [e for e in self.edge_types if e in edge_index_dict]
         check_edge_indices([(edge_index_dict[e], num_nodes[e[0]],
                              num_nodes[e[2]], f"edge_index_dict[{e}]")
