@@ -3,7 +3,7 @@ numbers as the layer's forward, computed with less work on GoRela's graphs.
 
 The one entry point is :func:`fast_hmp` (and :func:`edge_terms` for the map
 cache); :class:`~pyg_gorela.models.graph_stack.GraphStack` calls it for
-every HMP layer. Three facts of GoRela's graphs are exploited, each
+every HMP layer. Four properties of GoRela's graphs are used, each
 optional:
 
 * **copies** (``x_index_dict``): the goal decoder's map copies are copies
@@ -12,8 +12,9 @@ optional:
   side) is computed once per row and gathered;
 * **row edges** (``row_edge_index_dict``): full copies hold every edge of
   their rows, so the lane-lane messages and their max are computed once per
-  lane node; **shared geometry** (``edge_attr_index_dict``): copied edges
-  gather their edge term from the scene's edge;
+  lane node;
+* **shared geometry** (``edge_attr_index_dict``): copied edges gather their
+  edge term from the scene's edge;
 * **fixed geometry** (``edge_term_dict``): a map's edge terms
   :math:`\mathbf W^r_e \mathbf e + \mathbf b^r` are computed once
   (:class:`~pyg_gorela.models.MapCache`).
