@@ -1,4 +1,4 @@
-"""Max aggregation whose backward costs O(nodes), not O(edges)."""
+"""Max aggregation with a backward that costs O(nodes), not O(edges)."""
 from typing import Tuple
 
 import torch
@@ -15,15 +15,13 @@ def max_with_argmax(src: Tensor, index: Tensor,
     # include_self=False leaves rows without any message at 0.
     out = src.new_zeros(dim_size, channels).scatter_reduce_(
         0, expanded, src, "amax", include_self=False)
-    # Ids travel as floats because the float amax scatter is ~20x faster
-    # than the integer ones on CPU; float32 holds ids exactly up to 2**24
-    # edges, float64 beyond.
+    # Ids travel as floats (the float amax scatter is much faster than the
+    # integer ones on CPU); float32 holds ids exactly up to 2**24 edges.
     id_dtype = (torch.float32 if num_edges < 2**24
                 and src.dtype != torch.float64 else torch.float64)
     edge_id = torch.arange(1, num_edges + 1, dtype=id_dtype,
                            device=src.device).view(-1, 1)
-    # The comparison is written as 0/1 into the gathered maxima themselves
-    # (no bool mask to convert): 7 % of bench_layers' HMP forward+backward.
+    # the comparison written as 0/1 into the gathered maxima themselves
     winner = out.index_select(0, index)
     winner = torch.eq(src, winner, out=winner).to(id_dtype).mul_(edge_id)
     argmax = torch.zeros(dim_size, channels, dtype=id_dtype,
@@ -55,9 +53,8 @@ def scatter_max(src: Tensor, index: Tensor, dim_size: int) -> Tensor:
     The result equals :obj:`torch_geometric.utils.scatter(..., reduce="max")`.
     The backward routes each output gradient to one maximising edge (a valid
     subgradient; ties go to the highest edge id) instead of splitting it among
-    tied edges, which makes it a single ``[dim_size, C]`` scatter: on CPU the
-    stock ``amax`` backward costs about 10x its forward and dominates
-    training.
+    tied edges, which makes it a single ``[dim_size, C]`` scatter (on CPU the
+    stock ``amax`` backward costs several times its forward).
     """
     if src.dim() != 2:
         raise ValueError(f"src must have shape [E, C], got {list(src.shape)}")
