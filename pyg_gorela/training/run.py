@@ -69,7 +69,7 @@ class TrainConfig:
     lr_gamma: float = 0.25
     lr_step_size: Optional[int] = None
     scale_augment: Optional[List[float]] = field(default_factory=lambda: [0.8, 1.2])
-    max_epochs: int = 8
+    max_epochs: int = 10
     max_steps: int = -1
     accelerator: str = "auto"
     devices: Any = 1
@@ -93,7 +93,7 @@ class TrainConfig:
 
 
 #: The default: HighwaySim 384 / 64 scenes, hidden 64, 2 layers per stack, every agent decoded, each decoder
-#: copy restricted to the lane nodes its agent can reach within the 6 s horizon (and 250 m), batch 8, 8
+#: copy restricted to the lane nodes its agent can reach within the 6 s horizon (and 250 m), batch 8, 10
 #: epochs with the rate decayed by 0.25 at 15/17 of the steps.
 SMALL = TrainConfig()
 #: The paper's configuration (Sec. IV, appendix): hidden 128, 3 layers, every agent decoded, total batch 64,
