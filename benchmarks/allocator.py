@@ -2,6 +2,7 @@ r"""A process-level allocator setting that makes CPU inference faster,
 measured by bench_allocator.py. It lives with the benchmarks, not in the
 library: it changes the whole process (glibc's heap) and cannot be undone,
 and the environment variables named below do the same without code."""
+
 import ctypes
 import ctypes.util
 import platform
@@ -39,13 +40,10 @@ def retain_freed_memory(limit: int = 1 << 30) -> bool:
         bool: :obj:`True` if applied, :obj:`False` where the C library is
         not glibc (e.g. macOS, musl), where it does nothing.
     """
-    if isinstance(limit, bool) or not isinstance(limit, int) or \
-            not 0 < limit < 2**31:
-        raise ValueError(f"limit must be an int in [1, 2**31 - 1] bytes, "
-                         f"got {limit!r}")
+    if isinstance(limit, bool) or not isinstance(limit, int) or not 0 < limit < 2**31:
+        raise ValueError(f"limit must be an int in [1, 2**31 - 1] bytes, got {limit!r}")
     if platform.libc_ver()[0] != "glibc":
         return False
     libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
     # mallopt returns 1 on success
-    return bool(libc.mallopt(_M_MMAP_THRESHOLD, limit)) and \
-        bool(libc.mallopt(_M_TRIM_THRESHOLD, limit))
+    return bool(libc.mallopt(_M_MMAP_THRESHOLD, limit)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, limit))

@@ -11,6 +11,7 @@ over the children of each kind and the ratio. Run::
 
     python benchmarks/bench_allocator.py --pairs 5
 """
+
 import argparse
 import copy
 import json
@@ -29,6 +30,7 @@ from bench_support import interleaved_median_ms
 def child(args) -> None:
     from pyg_gorela.models import GoRela
     from allocator import retain_freed_memory
+
     if args.retain and not retain_freed_memory():
         raise SystemExit("retain_freed_memory() needs glibc")
     torch.set_num_threads(args.threads)
@@ -46,15 +48,12 @@ def child(args) -> None:
             rows += [
                 (name, "faithful decoder", lambda s=scene: faithful(s)),
                 (name, "decoder_reach=6", lambda s=scene: model(s)),
-                (name, "decoder_reach=6 + map cache",
-                 lambda s=scene, c=cache: model(s, map_embedding=c)),
-                (name, "decoder_reach=6, bfloat16 + map cache",
-                 lambda s=scene, c=low_cache: low(s, map_embedding=c)),
+                (name, "decoder_reach=6 + map cache", lambda s=scene, c=cache: model(s, map_embedding=c)),
+                (name, "decoder_reach=6, bfloat16 + map cache", lambda s=scene, c=low_cache: low(s, map_embedding=c)),
             ]
         ms = interleaved_median_ms([r[2] for r in rows], 2, args.repeats)
         faults = [page_faults(r[2]) for r in rows]
-    print(json.dumps([[r[0], r[1], t, f]
-                      for r, t, f in zip(rows, ms, faults)]))
+    print(json.dumps([[r[0], r[1], t, f] for r, t, f in zip(rows, ms, faults)]))
 
 
 def page_faults(forward, runs: int = 3) -> float:
@@ -62,8 +61,7 @@ def page_faults(forward, runs: int = 3) -> float:
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(runs):
         forward()
-    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt -
-            before) / runs
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / runs
 
 
 def main():
@@ -76,27 +74,37 @@ def main():
     args = parser.parse_args()
     if args.child:
         return child(args)
-    cmd = [sys.executable, os.path.abspath(__file__), "--child", "--threads",
-           str(args.threads), "--repeats", str(args.repeats)]
+    cmd = [
+        sys.executable,
+        os.path.abspath(__file__),
+        "--child",
+        "--threads",
+        str(args.threads),
+        "--repeats",
+        str(args.repeats),
+    ]
     results = {False: [], True: []}
     for _ in range(args.pairs):
         for retain in (False, True):
-            out = subprocess.run(cmd + (["--retain"] if retain else []),
-                                 check=True, capture_output=True, text=True)
+            out = subprocess.run(cmd + (["--retain"] if retain else []), check=True, capture_output=True, text=True)
             results[retain].append(json.loads(out.stdout.splitlines()[-1]))
-    print(f"{args.pairs} child processes of each kind, alternated; "
-          f"{args.threads} threads, median of {args.repeats} per child")
-    print("| scene | model | ms, default | ms, retain_freed_memory() | "
-          "ratio | page faults per forward, default / retained |")
+    print(
+        f"{args.pairs} child processes of each kind, alternated; "
+        f"{args.threads} threads, median of {args.repeats} per child"
+    )
+    print(
+        "| scene | model | ms, default | ms, retain_freed_memory() | "
+        "ratio | page faults per forward, default / retained |"
+    )
     print("|---|---|---:|---:|---:|---:|")
     for i, (scene, label, _, _) in enumerate(results[False][0]):
-        default, retained = (statistics.median(r[i][2] for r in results[k])
-                             for k in (False, True))
-        faults = [statistics.median(r[i][3] for r in results[k])
-                  for k in (False, True)]
-        print(f"| {scene} | {label} | {default:.1f} | {retained:.1f} | "
-              f"{retained / default:.2f}x | {faults[0]:,.0f} / "
-              f"{faults[1]:,.0f} |")
+        default, retained = (statistics.median(r[i][2] for r in results[k]) for k in (False, True))
+        faults = [statistics.median(r[i][3] for r in results[k]) for k in (False, True)]
+        print(
+            f"| {scene} | {label} | {default:.1f} | {retained:.1f} | "
+            f"{retained / default:.2f}x | {faults[0]:,.0f} / "
+            f"{faults[1]:,.0f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ synthetic maps made of ``k`` translated copies of its map (k = 1, 2, 5, 10), wit
 
     python benchmarks/bench_builders.py [--repeats 30] [--scales 1 2 5 10]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,19 +48,19 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     d = av2_dir()
-    print(f"scenario {osp.basename(d)}, torch {torch.__version__}, 1 thread, {args.repeats} repeats, "
-          "median [IQR] ms")
+    print(f"scenario {osp.basename(d)}, torch {torch.__version__}, 1 thread, {args.repeats} repeats, median [IQR] ms")
     med, lo, hi, (m, tracks, info) = timeit(lambda: read_av2_scenario(d), args.repeats)
     print(f"{'read parquet + map json':<34} {med:8.2f} [{lo:.2f}, {hi:.2f}]")
     print(f"{'map':<10}{'lanes':>7}{'nodes':>8}{'edges':>9}{'lane graph':>22}{'scene graph':>22}{'sum':>8}")
     for k in args.scales:
         mk = tiled_map(m, k)
         ml, ll, lh, lg = timeit(lambda: build_lane_graph(mk), args.repeats)
-        ms, sl, sh, sg = timeit(lambda: build_scene_graph(lg, tracks, scenario_id=info["scenario_id"]),
-                                args.repeats)
+        ms, sl, sh, sg = timeit(lambda: build_scene_graph(lg, tracks, scenario_id=info["scenario_id"]), args.repeats)
         edges = sum(lg[et].num_edges for et in lg.edge_types)
-        print(f"{'AV2 x' + str(k):<10}{len(mk.lanes):>7}{lg['lane'].num_nodes:>8}{edges:>9}"
-              f"{ml:>9.2f} [{ll:5.2f},{lh:6.2f}]{ms:>9.2f} [{sl:5.2f},{sh:6.2f}]{ml + ms:>8.2f}")
+        print(
+            f"{'AV2 x' + str(k):<10}{len(mk.lanes):>7}{lg['lane'].num_nodes:>8}{edges:>9}"
+            f"{ml:>9.2f} [{ll:5.2f},{lh:6.2f}]{ms:>9.2f} [{sl:5.2f},{sh:6.2f}]{ml + ms:>8.2f}"
+        )
 
 
 if __name__ == "__main__":

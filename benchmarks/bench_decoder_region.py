@@ -11,6 +11,7 @@ the real Argoverse 2 scenario (``PYG_GORELA_AV2_DIR``, default
 
     python benchmarks/bench_decoder_region.py [--num-scenes 64] [--radius 50] [--reach 6]
 """
+
 import argparse
 import tempfile
 
@@ -24,6 +25,7 @@ from bench_support import av2_scenario_dirs
 
 def av2_scenes():
     from pyg_gorela.datasets.argoverse2 import build_av2_scene
+
     return [build_av2_scene(d) for d in av2_scenario_dirs()]
 
 
@@ -57,9 +59,11 @@ def main():
     av2 = av2_scenes()
     if av2:
         datasets[f"Argoverse 2 ({len(av2)} real scenario)"] = av2
-    configs = {"faithful (every lane node)": {},
-               f"decoder_radius={args.radius:g}": dict(decoder_radius=args.radius),
-               f"decoder_reach={args.reach:g}": dict(decoder_reach=args.reach)}
+    configs = {
+        "faithful (every lane node)": {},
+        f"decoder_radius={args.radius:g}": dict(decoder_radius=args.radius),
+        f"decoder_reach={args.reach:g}": dict(decoder_reach=args.reach),
+    }
     print("| data | decoder | copies per predicted agent | goal coverage | agents with a goal |")
     print("|---|---|---:|---:|---:|")
     with torch.no_grad():

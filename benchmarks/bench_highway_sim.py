@@ -10,6 +10,7 @@ timings include everything a user waits for in ``HighwaySim(...)`` the first tim
 start-up too). Repeats are interleaved (every measurement once, then again), so a change of machine load
 affects all rows alike.
 """
+
 import argparse
 import shutil
 import statistics
@@ -42,7 +43,7 @@ def main():
     torch.set_num_threads(1)
     proto = SceneProtocol(scenes_per_map=args.scenes_per_map)
     n_maps = -(-args.num_scenes // args.scenes_per_map)
-    stage_maps = min(n_maps, args.maps_per_batch or 128)   # one batch, as HighwaySim(num_workers=0) runs it
+    stage_maps = min(n_maps, args.maps_per_batch or 128)  # one batch, as HighwaySim(num_workers=0) runs it
     seeds = map_seeds(0, "train", stage_maps)
     wall, cpu = defaultdict(list), defaultdict(list)
     units = {}
@@ -66,10 +67,10 @@ def main():
             root = tempfile.mkdtemp()
             try:
                 kw = dict(num_scenes=args.num_scenes, scenes_per_map=args.scenes_per_map, log=False)
-                _, dt, dc = _timed(lambda: HighwaySim(root, "train", num_workers=w,
-                                                      maps_per_batch=args.maps_per_batch, **kw))
-                add(f"HighwaySim end to end, num_workers={w}", args.num_scenes, "scenes/s", dt,
-                    dc if w == 0 else None)
+                _, dt, dc = _timed(
+                    lambda: HighwaySim(root, "train", num_workers=w, maps_per_batch=args.maps_per_batch, **kw)
+                )
+                add(f"HighwaySim end to end, num_workers={w}", args.num_scenes, "scenes/s", dt, dc if w == 0 else None)
                 _, dt, _ = _timed(lambda: HighwaySim(root, "train", **kw))
                 add("HighwaySim reopen (cached on disk)", 1, "opens/s", dt)
             finally:
@@ -78,8 +79,10 @@ def main():
     def fmt(v):
         return f"{statistics.median(v):.1f} ({min(v):.1f}-{max(v):.1f})" if v else "-"
 
-    print(f"| measurement ({args.num_scenes} scenes, {args.scenes_per_map} per map, median (min-max) of "
-          f"{args.repeats}) | wall clock | CPU time (one core) |")
+    print(
+        f"| measurement ({args.num_scenes} scenes, {args.scenes_per_map} per map, median (min-max) of "
+        f"{args.repeats}) | wall clock | CPU time (one core) |"
+    )
     print("|---|---|---|")
     for name in wall:
         print(f"| {name} | {fmt(wall[name])} {units[name]} | {fmt(cpu[name])} {units[name] if cpu[name] else ''} |")

@@ -10,6 +10,7 @@ HMP/GATv2 and HMP/HEAT, all measured in the same run::
 needs a C++ compiler; about a minute of compiling on 2 cores), checked
 against their eager outputs and gradients before they are timed.
 """
+
 import argparse
 
 import torch
@@ -41,17 +42,19 @@ def make_graph(channels: int, edge_dim: int, seed: int = 0) -> HeteroData:
     for node_type, num in NUM_NODES.items():
         data[node_type].x = torch.randn(num, channels, generator=gen)
     for (src, rel, dst), num in RELATIONS.items():
-        data[src, rel, dst].edge_index = torch.stack([
-            torch.randint(NUM_NODES[src], (num, ), generator=gen),
-            torch.randint(NUM_NODES[dst], (num, ), generator=gen),
-        ])
-        data[src, rel, dst].edge_attr = torch.randn(num, edge_dim,
-                                                    generator=gen)
+        data[src, rel, dst].edge_index = torch.stack(
+            [
+                torch.randint(NUM_NODES[src], (num,), generator=gen),
+                torch.randint(NUM_NODES[dst], (num,), generator=gen),
+            ]
+        )
+        data[src, rel, dst].edge_attr = torch.randn(num, edge_dim, generator=gen)
     return data
 
 
 def steps_of(run, params):
     """Forward (no grad) and forward+backward steps of one layer."""
+
     def forward():
         with torch.no_grad():
             run()
@@ -82,8 +85,7 @@ def compiled(name, run, module):
     (want, want_grad), (got, got_grad) = grads
     for a, b in zip(want + want_grad, got + got_grad):
         if not torch.allclose(a, b, rtol=1e-3, atol=1e-4):
-            raise SystemExit(f"{name}: torch.compile differs from eager by "
-                             f"{(a - b).abs().max().item():.2e}")
+            raise SystemExit(f"{name}: torch.compile differs from eager by {(a - b).abs().max().item():.2e}")
     return fast
 
 
@@ -94,8 +96,7 @@ def main():
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=30)
-    parser.add_argument("--compile", action="store_true",
-                        help="also time HMP and GATv2 under torch.compile")
+    parser.add_argument("--compile", action="store_true", help="also time HMP and GATv2 under torch.compile")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -104,26 +105,28 @@ def main():
     c, d = args.channels, args.edge_dim
 
     hmp = HeteroHMP(c, c, edge_types, edge_dim=d)
-    gat = HeteroConv({
-        e: GATv2Conv(c, c, edge_dim=d, add_self_loops=False)
-        for e in edge_types
-    }, aggr="max")
+    gat = HeteroConv({e: GATv2Conv(c, c, edge_dim=d, add_self_loops=False) for e in edge_types}, aggr="max")
     homo = data.to_homogeneous()
-    heat = HEATConv(c, c, num_node_types=len(NUM_NODES),
-                    num_edge_types=len(edge_types), edge_type_emb_dim=16,
-                    edge_dim=d, edge_attr_emb_dim=16, heads=1)
+    heat = HEATConv(
+        c,
+        c,
+        num_node_types=len(NUM_NODES),
+        num_edge_types=len(edge_types),
+        edge_type_emb_dim=16,
+        edge_dim=d,
+        edge_attr_emb_dim=16,
+        heads=1,
+    )
 
     x_dict, ei_dict = data.x_dict, data.edge_index_dict
     ea_dict = data.edge_attr_dict
     runs = {
-        "HeteroHMP (exact)": (
-            lambda: hmp(x_dict, ei_dict, ea_dict).values(), hmp),
-        "HeteroConv(GATv2Conv)": (
-            lambda: gat(x_dict, ei_dict, edge_attr_dict=ea_dict).values(),
-            gat),
+        "HeteroHMP (exact)": (lambda: hmp(x_dict, ei_dict, ea_dict).values(), hmp),
+        "HeteroConv(GATv2Conv)": (lambda: gat(x_dict, ei_dict, edge_attr_dict=ea_dict).values(), gat),
         "HEATConv (homogeneous)": (
-            lambda: [heat(homo.x, homo.edge_index, homo.node_type,
-                          homo.edge_type, homo.edge_attr)], heat),
+            lambda: [heat(homo.x, homo.edge_index, homo.node_type, homo.edge_type, homo.edge_attr)],
+            heat,
+        ),
     }
     if args.compile:
         compile_runs = {
@@ -131,27 +134,27 @@ def main():
             "HeteroConv(GATv2Conv)": runs["HeteroConv(GATv2Conv)"],
         }
         for name, (run, module) in compile_runs.items():
-            runs[f"{name} + torch.compile"] = (compiled(name, run, module),
-                                               module)
-    steps = [step for run, module in runs.values()
-             for step in steps_of(run, list(module.parameters()))]
+            runs[f"{name} + torch.compile"] = (compiled(name, run, module), module)
+    steps = [step for run, module in runs.values() for step in steps_of(run, list(module.parameters()))]
     medians = interleaved_median_ms(steps, args.warmup, args.repeats)
-    rows = {name: (medians[2 * i], medians[2 * i + 1])
-            for i, name in enumerate(runs)}
+    rows = {name: (medians[2 * i], medians[2 * i + 1]) for i, name in enumerate(runs)}
     num_edges = sum(RELATIONS.values())
-    print(f"graph: {sum(NUM_NODES.values())} nodes, {num_edges} edges, "
-          f"{len(RELATIONS)} relations, hidden {c}, edge_dim {d}, "
-          f"{args.threads} threads, median of {args.repeats} interleaved runs; "
-          f"float32 GEMM speed {gemm_gmacs():.0f} GMAC/s")
-    print(f"| layer | forward ms | forward+backward ms |")
-    print(f"|---|---:|---:|")
+    print(
+        f"graph: {sum(NUM_NODES.values())} nodes, {num_edges} edges, "
+        f"{len(RELATIONS)} relations, hidden {c}, edge_dim {d}, "
+        f"{args.threads} threads, median of {args.repeats} interleaved runs; "
+        f"float32 GEMM speed {gemm_gmacs():.0f} GMAC/s"
+    )
+    print("| layer | forward ms | forward+backward ms |")
+    print("|---|---:|---:|")
     for name, (fwd, fwd_bwd) in rows.items():
         print(f"| {name} | {fwd:.1f} | {fwd_bwd:.1f} |")
-    pairs = [("HeteroHMP (exact)", "HeteroConv(GATv2Conv)"),
-             ("HeteroHMP (exact)", "HEATConv (homogeneous)")]
+    pairs = [("HeteroHMP (exact)", "HeteroConv(GATv2Conv)"), ("HeteroHMP (exact)", "HEATConv (homogeneous)")]
     if args.compile:
-        pairs += [("HeteroHMP (exact) + torch.compile", peer) for peer in (
-            "HeteroConv(GATv2Conv) + torch.compile", "HeteroConv(GATv2Conv)")]
+        pairs += [
+            ("HeteroHMP (exact) + torch.compile", peer)
+            for peer in ("HeteroConv(GATv2Conv) + torch.compile", "HeteroConv(GATv2Conv)")
+        ]
     for name, peer in pairs:
         (f, fb), (pf, pfb) = rows[name], rows[peer]
         label = "HMP" if name == "HeteroHMP (exact)" else "compiled HMP"

@@ -25,6 +25,7 @@ weights (``model.to(torch.bfloat16)``). Run::
 
     python benchmarks/bench_runtime_scaling.py --threads 2
 """
+
 import argparse
 import copy
 import statistics
@@ -38,12 +39,19 @@ from pyg_gorela.data import build_scene_graph
 from pyg_gorela.models import GoRela
 from pyg_gorela.testing import transform_scene
 
-from bench_support import (av2_scenario_dirs, gemm_gmacs, gemm_macs, interleaved_median_ms,
-                           interleaved_times_ms, paired_ratio_interval)
+from bench_support import (
+    av2_scenario_dirs,
+    gemm_gmacs,
+    gemm_macs,
+    interleaved_median_ms,
+    interleaved_times_ms,
+    paired_ratio_interval,
+)
 
 
-def make_scene(num_lane_nodes: int, num_agents: int, num_predicted: int,
-               extent: float = 60.0, spacing: float = 3.0, seed: int = 0):
+def make_scene(
+    num_lane_nodes: int, num_agents: int, num_predicted: int, extent: float = 60.0, spacing: float = 3.0, seed: int = 0
+):
     """A grid of straight roads (half east-west, half north-south) spanning
     ``extent`` metres and holding about ``num_lane_nodes`` lane nodes, with
     agents driving along them at 2-15 m/s."""
@@ -55,10 +63,8 @@ def make_scene(num_lane_nodes: int, num_agents: int, num_predicted: int,
     roads = []  # (start, direction)
     for i in range(num_roads):
         offset = gap * (i // 2) + (0.5 * gap if i % 2 else 0.0)
-        roads.append(((0.0, offset), (1.0, 0.0)) if i % 2 == 0 else
-                     ((offset, 0.0), (0.0, 1.0)))
-    lanes = [Lane(i, np.array([start, np.add(start, np.multiply(d, length))]))
-             for i, (start, d) in enumerate(roads)]
+        roads.append(((0.0, offset), (1.0, 0.0)) if i % 2 == 0 else ((offset, 0.0), (0.0, 1.0)))
+    lanes = [Lane(i, np.array([start, np.add(start, np.multiply(d, length))])) for i, (start, d) in enumerate(roads)]
     lane_graph = build_lane_graph(MapElements(lanes), spacing=spacing)
     T, F = 50, 60
     road = rng.integers(0, num_roads, num_agents)
@@ -80,10 +86,15 @@ def make_scene(num_lane_nodes: int, num_agents: int, num_predicted: int,
     tracks = AgentTracks(
         track_ids=[str(i) for i in range(num_agents)],
         object_type=np.zeros(num_agents, dtype=np.int64),
-        history_position=hist, history_yaw=yaw, history_velocity=velocity,
+        history_position=hist,
+        history_yaw=yaw,
+        history_velocity=velocity,
         history_observed=np.ones((num_agents, T), dtype=bool),
-        size=np.tile([4.5, 2.0], (num_agents, 1)), predict=predict,
-        future_position=fut, future_valid=np.ones((num_agents, F), bool))
+        size=np.tile([4.5, 2.0], (num_agents, 1)),
+        predict=predict,
+        future_position=fut,
+        future_valid=np.ones((num_agents, F), bool),
+    )
     return build_scene_graph(lane_graph, tracks)
 
 
@@ -96,8 +107,7 @@ def per_agent_batch(scene):
         angle = -float(pose[a, 2])
         moved = transform_scene(scene, angle)
         shift = -moved["agent"].pose[a, :2].clone()
-        for node_type, key in (("lane", "pose"), ("agent", "pose"),
-                               ("agent", "history_pose")):
+        for node_type, key in (("lane", "pose"), ("agent", "pose"), ("agent", "history_pose")):
             value = moved[node_type][key].clone()
             value[..., :2] += shift
             moved[node_type][key] = value
@@ -105,8 +115,7 @@ def per_agent_batch(scene):
     return Batch.from_data_list(copies)
 
 
-def encoder_rows(shared_model, per_agent_model, scenes, warmup, repeats,
-                 shared_repeats):
+def encoder_rows(shared_model, per_agent_model, scenes, warmup, repeats, shared_repeats):
     """(shared ms, per-agent ms) per scene, and the shared rows' times of
     every round. The shared rows are timed interleaved with each other, then
     the per-agent rows with each other (an allocation-heavy per-agent batch
@@ -114,50 +123,50 @@ def encoder_rows(shared_model, per_agent_model, scenes, warmup, repeats,
     batches = [per_agent_batch(scene) for scene in scenes]
     with torch.no_grad():
         shared_times = interleaved_times_ms(
-            [lambda s=s: shared_model.encode_scene(s) for s in scenes],
-            warmup, shared_repeats)
+            [lambda s=s: shared_model.encode_scene(s) for s in scenes], warmup, shared_repeats
+        )
         per_agent = interleaved_median_ms(
-            [lambda b=b: per_agent_model.encode_scene(b) for b in batches],
-            warmup, repeats)
+            [lambda b=b: per_agent_model.encode_scene(b) for b in batches], warmup, repeats
+        )
     shared = [statistics.median(t) for t in shared_times]
     return list(zip(shared, per_agent)), shared_times
 
 
 def print_table(title, key, rows, shared_times):
     print(f"\n{title}")
-    print(f"| {key} | shared ms | per-agent ms | shared ratio | "
-          f"per-agent ratio |")
+    print(f"| {key} | shared ms | per-agent ms | shared ratio | per-agent ratio |")
     print("|---:|---:|---:|---:|---:|")
     base_s, base_p = rows[0][1], rows[0][2]
     for value, shared, per_agent in rows:
-        print(f"| {value} | {shared:.1f} | {per_agent:.1f} | "
-              f"{shared / base_s:.2f}x | {per_agent / base_p:.2f}x |")
+        print(f"| {value} | {shared:.1f} | {per_agent:.1f} | {shared / base_s:.2f}x | {per_agent / base_p:.2f}x |")
     # One run's ratio moves with the machine's drift: the same ratio per
     # round (largest against smallest case) and how well its median is known.
-    median, low, high = paired_ratio_interval(shared_times[-1],
-                                              shared_times[0])
-    print(f"shared ratio {rows[-1][0]} vs {rows[0][0]}, per round: median "
-          f"{median:.2f}x, 90% bootstrap interval {low:.2f}x-{high:.2f}x "
-          f"({len(shared_times[0])} rounds)")
+    median, low, high = paired_ratio_interval(shared_times[-1], shared_times[0])
+    print(
+        f"shared ratio {rows[-1][0]} vs {rows[0][0]}, per round: median "
+        f"{median:.2f}x, 90% bootstrap interval {low:.2f}x-{high:.2f}x "
+        f"({len(shared_times[0])} rounds)"
+    )
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--hidden", type=int, default=128)
-    parser.add_argument("--agents", type=int, nargs="+",
-                        default=[1, 5, 10, 20, 40])
-    parser.add_argument("--lane-nodes", type=int, nargs="+",
-                        default=[10, 100, 250, 500, 1000])
+    parser.add_argument("--agents", type=int, nargs="+", default=[1, 5, 10, 20, 40])
+    parser.add_argument("--lane-nodes", type=int, nargs="+", default=[10, 100, 250, 500, 1000])
     parser.add_argument("--decoder-radius", type=float, default=50.0)
-    parser.add_argument("--decoder-reach", type=float, default=6.0,
-                        help="seconds (the AV2 horizon)")
+    parser.add_argument("--decoder-reach", type=float, default=6.0, help="seconds (the AV2 horizon)")
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--shared-repeats", type=int, default=31,
-                        help="repeats of the shared-encoder rows: cheap, and "
-                        "their ratio (the target) needs more samples than "
-                        "the machine's drift allows at 7")
+    parser.add_argument(
+        "--shared-repeats",
+        type=int,
+        default=31,
+        help="repeats of the shared-encoder rows: cheap, and "
+        "their ratio (the target) needs more samples than "
+        "the machine's drift allows at 7",
+    )
     parser.add_argument("--skip-scaling", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -165,34 +174,39 @@ def main():
     shared_model = GoRela(hidden_channels=args.hidden).eval()
     # The per-agent variant: the same encoders fed agent-centric inputs.
     per_agent_model = GoRela.variant("m4", hidden_channels=args.hidden).eval()
-    print(f"GoRela hidden {args.hidden}, {args.threads} threads, median of "
-          f"{args.repeats} (shared encoder rows: {args.shared_repeats}); "
-          f"float32 GEMM speed {gemm_gmacs():.0f} GMAC/s")
+    print(
+        f"GoRela hidden {args.hidden}, {args.threads} threads, median of "
+        f"{args.repeats} (shared encoder rows: {args.shared_repeats}); "
+        f"float32 GEMM speed {gemm_gmacs():.0f} GMAC/s"
+    )
     if not args.skip_scaling:
         scenes = [make_scene(250, n, n) for n in args.agents]
-        rows, times = encoder_rows(shared_model, per_agent_model, scenes,
-                                   args.warmup, args.repeats,
-                                   args.shared_repeats)
-        print_table("Encoder runtime vs agents (250 lane nodes)", "agents",
-                    [(n, *r) for n, r in zip(args.agents, rows)], times)
+        rows, times = encoder_rows(
+            shared_model, per_agent_model, scenes, args.warmup, args.repeats, args.shared_repeats
+        )
+        print_table(
+            "Encoder runtime vs agents (250 lane nodes)", "agents", [(n, *r) for n, r in zip(args.agents, rows)], times
+        )
         scenes = [make_scene(n, 40, 40) for n in args.lane_nodes]
-        rows, times = encoder_rows(shared_model, per_agent_model, scenes,
-                                   args.warmup, args.repeats,
-                                   args.shared_repeats)
-        print_table("Encoder runtime vs lane nodes (40 agents)", "lane nodes",
-                    [(s["lane"].num_nodes, *r) for s, r in zip(scenes, rows)],
-                    times)
+        rows, times = encoder_rows(
+            shared_model, per_agent_model, scenes, args.warmup, args.repeats, args.shared_repeats
+        )
+        print_table(
+            "Encoder runtime vs lane nodes (40 agents)",
+            "lane nodes",
+            [(s["lane"].num_nodes, *r) for s, r in zip(scenes, rows)],
+            times,
+        )
 
     scenes = latency_scenes()
     print("\nFull-model inference (AV2-sized scenes, 30 predicted agents)")
-    print("| scene | lane nodes | agents | decoder | map copies | GEMM GMAC "
-          "| ms |")
+    print("| scene | lane nodes | agents | decoder | map copies | GEMM GMAC | ms |")
     print("|---|---:|---:|---|---:|---:|---:|")
-    decoders = (("faithful (full map copy per agent)", {}),
-                (f"decoder_radius={args.decoder_radius:g}",
-                 dict(decoder_radius=args.decoder_radius)),
-                (f"decoder_reach={args.decoder_reach:g}",
-                 dict(decoder_reach=args.decoder_reach)))
+    decoders = (
+        ("faithful (full map copy per agent)", {}),
+        (f"decoder_radius={args.decoder_radius:g}", dict(decoder_radius=args.decoder_radius)),
+        (f"decoder_reach={args.decoder_reach:g}", dict(decoder_reach=args.decoder_reach)),
+    )
     runs = []
     for name, scene in scenes.items():
         for label, kwargs in decoders:
@@ -201,35 +215,47 @@ def main():
             with torch.no_grad():
                 agents = model.predicted_agents(scene)
                 copies = model.build_decoder_graph(scene, agents).num_copies
-            runs.append((name, scene, label, copies,
-                         lambda m=model, s=scene: m(s)))
+            runs.append((name, scene, label, copies, lambda m=model, s=scene: m(s)))
         # Deployment on a known map: the map's work is done offline, the
         # lane encoder's output alone (encode_map) or with the lane-lane
         # edge terms of every layer (cache_map).
         cache = model.cache_map(scene)
         emb = cache.embedding  # what encode_map returns
-        runs.append((name, scene, f"{label} + cached lane embedding", copies,
-                     lambda m=model, s=scene, e=emb: m(s, map_embedding=e)))
-        runs.append((name, scene, f"{label} + map cache", copies,
-                     lambda m=model, s=scene, c=cache: m(s, map_embedding=c)))
+        runs.append(
+            (
+                name,
+                scene,
+                f"{label} + cached lane embedding",
+                copies,
+                lambda m=model, s=scene, e=emb: m(s, map_embedding=e),
+            )
+        )
+        runs.append(
+            (name, scene, f"{label} + map cache", copies, lambda m=model, s=scene, c=cache: m(s, map_embedding=c))
+        )
         # bfloat16 weights (the scene and the outputs stay float32).
         low = copy.deepcopy(model).to(torch.bfloat16)
         low_cache = low.cache_map(scene)
-        runs.append((name, scene, f"{label}, bfloat16", copies,
-                     lambda m=low, s=scene: m(s)))
-        runs.append((name, scene, f"{label}, bfloat16 + map cache", copies,
-                     lambda m=low, s=scene, c=low_cache:
-                     m(s, map_embedding=c)))
+        runs.append((name, scene, f"{label}, bfloat16", copies, lambda m=low, s=scene: m(s)))
+        runs.append(
+            (
+                name,
+                scene,
+                f"{label}, bfloat16 + map cache",
+                copies,
+                lambda m=low, s=scene, c=low_cache: m(s, map_embedding=c),
+            )
+        )
     with torch.no_grad():
-        ms = interleaved_median_ms([r[-1] for r in runs], args.warmup,
-                                   args.repeats)
+        ms = interleaved_median_ms([r[-1] for r in runs], args.warmup, args.repeats)
         gmacs = [gemm_macs(r[-1]) / 1e9 for r in runs]
     for (name, scene, label, copies, _), t, g in zip(runs, ms, gmacs):
-        print(f"| {name} | {scene['lane'].num_nodes} | "
-              f"{scene['agent'].num_nodes} | {label} | {copies} | {g:.2f} | "
-              f"{t:.1f} |")
-    print(f"float32 GEMM speed after the latency rows: {gemm_gmacs():.0f} "
-          f"GMAC/s")
+        print(
+            f"| {name} | {scene['lane'].num_nodes} | "
+            f"{scene['agent'].num_nodes} | {label} | {copies} | {g:.2f} | "
+            f"{t:.1f} |"
+        )
+    print(f"float32 GEMM speed after the latency rows: {gemm_gmacs():.0f} GMAC/s")
 
 
 def latency_scenes():
@@ -251,6 +277,7 @@ def av2_scene(num_predicted: int):
     if not dirs:
         return None
     from pyg_gorela.datasets.argoverse2 import build_av2_scene
+
     scene = build_av2_scene(dirs[0])
     predict = torch.zeros(scene["agent"].num_nodes, dtype=torch.bool)
     predict[:num_predicted] = True

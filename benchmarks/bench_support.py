@@ -1,5 +1,6 @@
 """What the benchmark scripts share (imported as ``bench_support``: the scripts run from this folder):
 an interleaved timer, a probe of the machine's speed, and where the real Argoverse 2 data is."""
+
 import os
 import os.path as osp
 import random
@@ -28,8 +29,9 @@ def interleaved_median_ms(fns: Sequence[Callable[[], object]], warmup: int, repe
     return [statistics.median(bucket) for bucket in interleaved_times_ms(fns, warmup, repeats)]
 
 
-def paired_ratio_interval(num: Sequence[float], den: Sequence[float], level: float = 0.9,
-                          resamples: int = 2000, seed: int = 0) -> Tuple[float, float, float]:
+def paired_ratio_interval(
+    num: Sequence[float], den: Sequence[float], level: float = 0.9, resamples: int = 2000, seed: int = 0
+) -> Tuple[float, float, float]:
     """``(median, low, high)`` of the per-round ratios ``num[r] / den[r]`` of two interleaved peers, with a
     bootstrap ``level`` interval of that median (``resamples`` resamples of the rounds, seeded, so the same
     times print the same interval): how far one run's ratio can be trusted on a machine whose speed drifts."""
@@ -49,8 +51,9 @@ def gemm_gmacs(repeats: int = 50) -> float:
     the size of a GRU gate GEMM of GoRela's decoder), printed next to timings so that runs taken while the
     virtual machine is slow can be told apart."""
     import torch
+
     a, b = torch.randn(3386, 128), torch.randn(128, 384)
-    (ms, ) = interleaved_median_ms([lambda: torch.mm(a, b)], 5, repeats)
+    (ms,) = interleaved_median_ms([lambda: torch.mm(a, b)], 5, repeats)
     return 3386 * 128 * 384 / ms / 1e6
 
 
@@ -59,6 +62,7 @@ def gemm_macs(fn: Callable[[], object]) -> int:
     convolutions that one call of ``fn`` runs, counted from ``torch.profiler`` input shapes: the work no
     implementation of the same model can skip, whatever the machine."""
     from torch.profiler import profile
+
     with profile(record_shapes=True) as prof:
         fn()
     total = 0
@@ -89,8 +93,9 @@ def gemm_macs(fn: Callable[[], object]) -> int:
 def av2_scenario_dirs() -> List[str]:
     """The real AV2 scenario folders under ``$PYG_GORELA_AV2_DIR`` (default ``<repo>/../shared/data/av2``), sorted;
     empty when the folder is not there."""
-    root = os.environ.get("PYG_GORELA_AV2_DIR",
-                          osp.join(osp.dirname(osp.abspath(__file__)), "..", "..", "shared", "data", "av2"))
+    root = os.environ.get(
+        "PYG_GORELA_AV2_DIR", osp.join(osp.dirname(osp.abspath(__file__)), "..", "..", "shared", "data", "av2")
+    )
     if not osp.isdir(root):
         return []
     return [osp.join(root, d) for d in sorted(os.listdir(root)) if osp.isdir(osp.join(root, d))]

@@ -10,6 +10,7 @@ Recipes: ``previous`` is the main job before the recipe change (4 decoded agents
 copies); ``current`` is :data:`pyg_gorela.training.SMALL` (every agent decoded, copies restricted to the lane
 nodes an agent can reach within the horizon). Both are hidden 64, 2 layers a stack, batch 8.
 """
+
 import argparse
 import dataclasses
 import os.path as osp
@@ -32,8 +33,9 @@ RECIPES = {"previous": PREVIOUS, "current": SMALL}
 def training_step(cfg, root: str, num_scenes: int):
     """A closure running one optimisation step of ``cfg`` on the next batch, and the supervised agents and
     matrix-product multiply-adds of a step (averaged over the batches)."""
-    cfg = dataclasses.replace(cfg, root=root, num_train=num_scenes, num_val=0, progress=False,
-                              batch_size=cfg.batch_size)
+    cfg = dataclasses.replace(
+        cfg, root=root, num_train=num_scenes, num_val=0, progress=False, batch_size=cfg.batch_size
+    )
     dm = make_datamodule(cfg)
     dm.prepare_data()
     dm.setup("fit")
@@ -74,10 +76,14 @@ def main(argv=None):
         gmacs_before = gemm_gmacs()
         times = interleaved_times_ms([r[0] for r in runs.values()], args.warmup, args.repeats)
         gmacs_after = gemm_gmacs()
-    print(f"torch {torch.__version__}, {args.threads} threads; float32 GEMM {gmacs_before:.0f} GMAC/s before, "
-          f"{gmacs_after:.0f} after; median of {args.repeats} interleaved steps of batch {SMALL.batch_size}\n")
-    print("| recipe | decoded agents / step | step (ms) | agents / s | GEMM work (GMAC) | "
-          "GEMM-bound step (ms) | share of the step |")
+    print(
+        f"torch {torch.__version__}, {args.threads} threads; float32 GEMM {gmacs_before:.0f} GMAC/s before, "
+        f"{gmacs_after:.0f} after; median of {args.repeats} interleaved steps of batch {SMALL.batch_size}\n"
+    )
+    print(
+        "| recipe | decoded agents / step | step (ms) | agents / s | GEMM work (GMAC) | "
+        "GEMM-bound step (ms) | share of the step |"
+    )
     print("|---|---|---|---|---|---|---|")
     gmacs = (gmacs_before + gmacs_after) / 2
     rates = {}
@@ -85,13 +91,17 @@ def main(argv=None):
         ms = statistics.median(bucket)
         rates[name] = agents / ms * 1e3
         bound = macs / gmacs / 1e6
-        print(f"| {name} | {agents:.1f} | {ms:.0f} | {rates[name]:.1f} | {macs / 1e9:.2f} | {bound:.0f} | "
-              f"{bound / ms:.0%} |")
+        print(
+            f"| {name} | {agents:.1f} | {ms:.0f} | {rates[name]:.1f} | {macs / 1e9:.2f} | {bound:.0f} | "
+            f"{bound / ms:.0%} |"
+        )
     names = list(runs)
     per_round = [[runs[n][1] / t for t in bucket] for n, bucket in zip(names, times)]
     median, low, high = paired_ratio_interval(per_round[1], per_round[0])
-    print(f"\ncurrent / previous agents per second: {median:.2f}x (90% bootstrap interval over the "
-          f"{args.repeats} rounds: {low:.2f}-{high:.2f}x)")
+    print(
+        f"\ncurrent / previous agents per second: {median:.2f}x (90% bootstrap interval over the "
+        f"{args.repeats} rounds: {low:.2f}-{high:.2f}x)"
+    )
     return rates
 
 

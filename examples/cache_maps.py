@@ -9,6 +9,7 @@ forecasts.
     python examples/cache_maps.py                                              # an untrained GoRela
     python examples/cache_maps.py --checkpoint runs/gorela/checkpoints/last.ckpt --out map_cache.pt
 """
+
 import argparse
 import dataclasses
 import os.path as osp
@@ -40,14 +41,20 @@ def main(argv: Optional[List[str]] = None) -> List[dict]:
     p.add_argument("--scenes", type=int, default=4, help="scenes on that map (default: 4)")
     p.add_argument("--out", help="where to save the cache (default: a temporary file)")
     p.add_argument("--repeats", type=int, default=5, help="timed forwards per scene and setting (default: 5)")
-    p.add_argument("--decoder-reach", type=float, default=6.0, metavar="SECONDS",
-                   help="decode only the lane nodes each agent can reach in this time (default: 6, the "
-                   "horizon; 0: the paper's full map copy per agent)")
+    p.add_argument(
+        "--decoder-reach",
+        type=float,
+        default=6.0,
+        metavar="SECONDS",
+        help="decode only the lane nodes each agent can reach in this time (default: 6, the "
+        "horizon; 0: the paper's full map copy per agent)",
+    )
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: 2)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.checkpoint:
         from pyg_gorela.training.evaluate_checkpoint import load_checkpoint
+
         model = load_checkpoint(args.checkpoint).model
     else:
         torch.manual_seed(0)
@@ -70,8 +77,10 @@ def main(argv: Optional[List[str]] = None) -> List[dict]:
     # Online: every scene on that map (each in its own frame) reuses the cache.
     rows = []
     terms = [t for layers in cache.edge_terms.values() for layer in layers for t in layer.values()]
-    print(f"map {args.map_seed}: {lane_graph['lane'].num_nodes} lane nodes; cache: "
-          f"{sum(t.numel() * t.element_size() for t in terms) / 2**20:.1f} MB of edge terms")
+    print(
+        f"map {args.map_seed}: {lane_graph['lane'].num_nodes} lane nodes; cache: "
+        f"{sum(t.numel() * t.element_size() for t in terms) / 2**20:.1f} MB of edge terms"
+    )
     print("| scene | agents | ms without cache | ms with cache | largest difference (m) |")
     print("|---:|---:|---:|---:|---:|")
     with torch.inference_mode():
@@ -79,13 +88,18 @@ def main(argv: Optional[List[str]] = None) -> List[dict]:
             scene = build_scene_graph(lane_graph, sc.tracks)
             plain = model(scene)
             cached = model(scene, map_embedding=cache)
-            row = dict(scene=sc.scene_index, agents=scene["agent"].num_nodes,
-                       ms_plain=median_ms(lambda: model(scene), args.repeats),
-                       ms_cached=median_ms(lambda: model(scene, map_embedding=cache), args.repeats),
-                       difference=float((plain.trajectories - cached.trajectories).abs().max()))
+            row = dict(
+                scene=sc.scene_index,
+                agents=scene["agent"].num_nodes,
+                ms_plain=median_ms(lambda: model(scene), args.repeats),
+                ms_cached=median_ms(lambda: model(scene, map_embedding=cache), args.repeats),
+                difference=float((plain.trajectories - cached.trajectories).abs().max()),
+            )
             rows.append(row)
-            print(f"| {row['scene']} | {row['agents']} | {row['ms_plain']:.1f} | {row['ms_cached']:.1f} | "
-                  f"{row['difference']:.1e} |")
+            print(
+                f"| {row['scene']} | {row['agents']} | {row['ms_plain']:.1f} | {row['ms_cached']:.1f} | "
+                f"{row['difference']:.1e} |"
+            )
     return rows
 
 

@@ -9,6 +9,7 @@ node classification::
 
     python examples/compose_hetero.py --steps 20
 """
+
 import argparse
 import math
 import random
@@ -35,21 +36,17 @@ def add_random_poses(data, seed=0):
 class MyHeteroGNN(torch.nn.Module):
     """Two HeteroConv rounds; the first edge type uses SAGEConv, the rest
     HMPConv with PairPose edge embeddings."""
+
     def __init__(self, metadata, in_channels, hidden, out_channels, target):
         super().__init__()
         node_types, edge_types = metadata
         self.target = target
         self.sage_edge = edge_types[0]
-        self.proj = torch.nn.ModuleDict({
-            t: Linear(in_channels[t], hidden) for t in node_types
-        })
+        self.proj = torch.nn.ModuleDict({t: Linear(in_channels[t], hidden) for t in node_types})
         self.pair_pose = PairPose(hidden)
         self.convs = torch.nn.ModuleList()
         for _ in range(2):
-            convs = {
-                e: HMPConv(hidden, hidden, edge_dim=hidden)
-                for e in edge_types
-            }
+            convs = {e: HMPConv(hidden, hidden, edge_dim=hidden) for e in edge_types}
             convs[self.sage_edge] = SAGEConv(hidden, hidden)
             self.convs.append(HeteroConv(convs, aggr="max"))
         self.head = Linear(hidden, out_channels)
@@ -59,7 +56,8 @@ class MyHeteroGNN(torch.nn.Module):
         # One PairPose embedding per edge, shared by both rounds.
         edge_attr = {
             e: self.pair_pose((pose_dict[e[0]], pose_dict[e[2]]), ei)
-            for e, ei in edge_index_dict.items() if e != self.sage_edge
+            for e, ei in edge_index_dict.items()
+            if e != self.sage_edge
         }
         for conv in self.convs:
             out = conv(x_dict, edge_index_dict, edge_attr_dict=edge_attr)
@@ -74,14 +72,14 @@ def main(argv=None):
     args = parser.parse_args(argv)
     random.seed(0)  # FakeHeteroDataset draws its edge types with `random`
     torch.manual_seed(0)
-    dataset = FakeHeteroDataset(num_graphs=1, num_node_types=3,
-                                num_edge_types=6, avg_num_nodes=60,
-                                num_classes=NUM_CLASSES)
+    dataset = FakeHeteroDataset(
+        num_graphs=1, num_node_types=3, num_edge_types=6, avg_num_nodes=60, num_classes=NUM_CLASSES
+    )
     data = add_random_poses(dataset[0])
     target = data.node_types[0]
-    model = MyHeteroGNN(data.metadata(),
-                        {t: data[t].x.size(-1) for t in data.node_types},
-                        args.hidden, NUM_CLASSES, target)
+    model = MyHeteroGNN(
+        data.metadata(), {t: data[t].x.size(-1) for t in data.node_types}, args.hidden, NUM_CLASSES, target
+    )
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
     pose_dict = {t: data[t].pose for t in data.node_types}
     for step in range(1, args.steps + 1):
@@ -92,8 +90,7 @@ def main(argv=None):
         optimizer.step()
         if step == 1 or step % 5 == 0:
             acc = (logits.argmax(-1) == data[target].y).float().mean()
-            print(f"step {step:3d}  loss {loss.item():.4f}  "
-                  f"train acc {acc.item():.2f}")
+            print(f"step {step:3d}  loss {loss.item():.4f}  train acc {acc.item():.2f}")
     return loss.item()
 
 

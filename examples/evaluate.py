@@ -7,6 +7,7 @@ highway) on a split, next to constant velocity.
 
 Same as `gorela evaluate`.
 """
+
 import sys
 
 from pyg_gorela.cli import evaluate_main

@@ -9,6 +9,7 @@
 
 Same as the `gorela train` console command; `--help` lists every option.
 """
+
 import sys
 
 from pyg_gorela.cli import train_main

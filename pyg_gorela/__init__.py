@@ -1,5 +1,6 @@
 r"""pyg-gorela: viewpoint-invariant heterogeneous GNNs (GoRela) on PyTorch
 Geometric."""
+
 from pyg_gorela import geometry, nn
 
 __version__ = "0.1.0"

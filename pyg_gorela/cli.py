@@ -1,6 +1,6 @@
 r"""The ``gorela`` command: ``gorela train``, ``gorela evaluate``, ``gorela submit``, ``gorela export``.
 
-    gorela train                                   # the main job: HighwaySim, ~10 min on 2 CPU cores
+    gorela train                                   # the main job: HighwaySim, 8 min on 2 CPU cores
     gorela train --full                            # the paper's configuration
     gorela train --dataset av2 --root /data/av2    # Argoverse 2 (root/train/<id>/, root/val/<id>/)
     gorela train --devices 4 --accelerator gpu     # DDP, no code change
@@ -13,6 +13,7 @@ r"""The ``gorela`` command: ``gorela train``, ``gorela evaluate``, ``gorela subm
 A mistake on the command line (a missing file, a value out of range, an unknown command) prints one line
 on stderr and exits with status 2; add --debug to any command for the full traceback.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,8 +25,16 @@ import os.path as osp
 import sys
 from typing import Any, Callable, Dict, List, Optional
 
-__all__ = ["main", "train_main", "evaluate_main", "submit_main", "export_main", "train_parser", "config_from_args",
-           "UsageError"]
+__all__ = [
+    "main",
+    "train_main",
+    "evaluate_main",
+    "submit_main",
+    "export_main",
+    "train_parser",
+    "config_from_args",
+    "UsageError",
+]
 
 
 class UsageError(Exception):
@@ -38,15 +47,22 @@ class _Parser(argparse.ArgumentParser):
     """An argument parser whose errors are :class:`UsageError` (one line) instead of usage + exit."""
 
     def error(self, message: str):
-        command = self.prog[len("gorela "):] if self.prog.startswith("gorela ") else self.prog
+        command = self.prog[len("gorela ") :] if self.prog.startswith("gorela ") else self.prog
         raise UsageError(f"{command}: {message} (see '{self.prog} --help')")
 
 
-def _number(kind: Callable[[str], Any], low: Optional[float] = None, high: Optional[float] = None,
-            low_open: bool = False, all_is_none: bool = False, also: tuple = ()) -> Callable[[str], Any]:
+def _number(
+    kind: Callable[[str], Any],
+    low: Optional[float] = None,
+    high: Optional[float] = None,
+    low_open: bool = False,
+    all_is_none: bool = False,
+    also: tuple = (),
+) -> Callable[[str], Any]:
     r"""An argparse ``type`` that parses ``kind`` and checks the range; argparse names the flag in the
     error ("argument --num-val: must be at least 1, got 0"). ``all_is_none``: "all" / "none" give None;
     ``also``: further accepted values (e.g. ``-1`` for "no limit")."""
+
     def parse(text: str):
         if all_is_none and text.lower() in ("none", "all"):
             return None
@@ -62,6 +78,7 @@ def _number(kind: Callable[[str], Any], low: Optional[float] = None, high: Optio
         if high is not None and value > high:
             raise argparse.ArgumentTypeError(f"must be at most {high:g}, got {text}")
         return value
+
     return parse
 
 
@@ -73,6 +90,7 @@ _positive = _number(float, low=0, low_open=True)
 def _check_checkpoint(path: str, flag: Optional[str] = None) -> Dict[str, Any]:
     r"""The checkpoint dict at ``path``, or a :class:`UsageError` naming the file (and ``flag``)."""
     from pyg_gorela.training.evaluate_checkpoint import CheckpointError, read_checkpoint
+
     try:
         return read_checkpoint(path)
     except CheckpointError as e:
@@ -85,13 +103,16 @@ def _check_av2_root(root: Optional[str], splits: List[str], flag: str = "--root"
     if root is None:
         raise UsageError(f"--dataset av2 needs --root: {layout} (for example --root /data/av2)")
     if not osp.isdir(root):
-        raise UsageError(f"{flag} '{root}' {'is not a folder' if osp.exists(root) else 'does not exist'}: pass "
-                         f"{layout}")
+        raise UsageError(
+            f"{flag} '{root}' {'is not a folder' if osp.exists(root) else 'does not exist'}: pass {layout}"
+        )
     for split in splits:
         folder = osp.join(root, split)
         if not osp.isdir(folder):
-            raise UsageError(f"{flag} '{root}' has no '{split}' folder: pass {layout}, or name the split folder "
-                             f"with its flag (--train-split, --val-split, --split)")
+            raise UsageError(
+                f"{flag} '{root}' has no '{split}' folder: pass {layout}, or name the split folder "
+                f"with its flag (--train-split, --val-split, --split)"
+            )
         if not any(osp.isdir(osp.join(folder, d)) for d in os.listdir(folder)):
             raise UsageError(f"{flag}: '{folder}' holds no scenario folders: pass {layout}")
 
@@ -106,59 +127,97 @@ def _require_lightning() -> None:
     try:
         import lightning  # noqa: F401
     except ImportError as e:
-        raise MissingExtraError(f"gorela needs PyTorch Lightning, which is not installed ({e}): pip install "
-                                f"'pyg-gorela[train]' (or pip install lightning)") from e
+        raise MissingExtraError(
+            f"gorela needs PyTorch Lightning, which is not installed ({e}): pip install "
+            f"'pyg-gorela[train]' (or pip install lightning)"
+        ) from e
 
 
 def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
     from pyg_gorela.training.module import MODEL_NAMES
     from pyg_gorela.training.run import SMALL
+
     d = SMALL
-    p = _Parser(prog=prog, description="Train a GoRela variant and print its validation "
-                                "metrics against constant velocity. Defaults: the small CPU run (HighwaySim); "
-                                "--full: the paper's configuration; --smoke: seconds (tests).")
+    p = _Parser(
+        prog=prog,
+        description="Train a GoRela variant and print its validation "
+        "metrics against constant velocity. Defaults: the small CPU run (HighwaySim); "
+        "--full: the paper's configuration; --smoke: seconds (tests).",
+    )
     size = p.add_mutually_exclusive_group()
-    size.add_argument("--full", action="store_true", help="the paper's configuration (hidden 128, 3 layers, "
-                      "all agents decoded, batch 64, 17 epochs, 60k/5k scenes)")
+    size.add_argument(
+        "--full",
+        action="store_true",
+        help="the paper's configuration (hidden 128, 3 layers, all agents decoded, batch 64, 17 epochs, 60k/5k scenes)",
+    )
     size.add_argument("--smoke", action="store_true", help="a seconds-long run (CI)")
     trainable = [m for m in MODEL_NAMES if m != "constant_velocity"]
     p.add_argument("--model", choices=trainable, help=f"variant (default: {d.model})")
     p.add_argument("--dataset", choices=["highway", "av2"], help="default: highway")
-    p.add_argument("--root", help="data folder (highway: generated there, default data/highway_sim; av2: "
-                   "the folder holding <split>/<scenario_id>/)")
+    p.add_argument(
+        "--root",
+        help="data folder (highway: generated there, default data/highway_sim; av2: "
+        "the folder holding <split>/<scenario_id>/)",
+    )
     p.add_argument("--processed-root", help="av2: where processed files go (default: ROOT/processed)")
     p.add_argument("--train-split", help="av2 training split folder (default: train)")
     p.add_argument("--val-split", help="av2 validation split folder (default: val)")
     p.add_argument("--num-train", type=_opt_count, help=f"training scenes (default: {d.num_train}; av2: 'all')")
     p.add_argument("--num-val", type=_opt_count, help=f"validation scenes (default: {d.num_val})")
-    p.add_argument("--train-fraction", type=_number(float, low=0, high=1, low_open=True),
-                   help="use this fraction of the training split")
+    p.add_argument(
+        "--train-fraction",
+        type=_number(float, low=0, high=1, low_open=True),
+        help="use this fraction of the training split",
+    )
     p.add_argument("--hidden-channels", type=_count, help=f"default: {d.hidden_channels} (paper: 128)")
     p.add_argument("--num-layers", type=_count, help=f"layers per graph stack (default: {d.num_layers}; paper: 3)")
-    p.add_argument("--max-train-agents", type=_opt_count,
-                   help=f"decoded agents per training scene, 'all' = paper (default: {d.max_train_agents})")
-    p.add_argument("--decoder-radius", type=_number(float, low=0, low_open=True, all_is_none=True),
-                   help=f"metres of map in each agent's decoder copy, 'all' = paper (default: {d.decoder_radius})")
-    p.add_argument("--decoder-reach", type=_positive, metavar="SECONDS",
-                   help="also keep only the lane nodes each agent can reach in this time (e.g. the horizon)")
-    p.add_argument("--batch-size", type=_count, help=f"scenes per batch and process (default: {d.batch_size}; "
-                   "paper: 64 in total)")
-    p.add_argument("--lr", type=_positive, help="Adam learning rate (default: 5e-4, the paper's main text; its "
-                   "appendix says 1e-5)")
-    p.add_argument("--lr-schedule", choices=["step", "cosine"], help="by optimisation step: 'step' decays by "
-                   "--lr-gamma at --lr-decay-at of the run, 'cosine' anneals to --lr-gamma (default: step)")
-    p.add_argument("--lr-decay-at", type=_number(float, low=0, low_open=True, high=1),
-                   help="fraction of the run's steps where 'step' decays (default: 15/17, the paper's epoch 15 "
-                   "of 17)")
+    p.add_argument(
+        "--max-train-agents",
+        type=_opt_count,
+        help=f"decoded agents per training scene, 'all' = paper (default: {d.max_train_agents})",
+    )
+    p.add_argument(
+        "--decoder-radius",
+        type=_number(float, low=0, low_open=True, all_is_none=True),
+        help=f"metres of map in each agent's decoder copy, 'all' = paper (default: {d.decoder_radius})",
+    )
+    p.add_argument(
+        "--decoder-reach",
+        type=_positive,
+        metavar="SECONDS",
+        help="also keep only the lane nodes each agent can reach in this time (e.g. the horizon)",
+    )
+    p.add_argument(
+        "--batch-size", type=_count, help=f"scenes per batch and process (default: {d.batch_size}; paper: 64 in total)"
+    )
+    p.add_argument(
+        "--lr", type=_positive, help="Adam learning rate (default: 5e-4, the paper's main text; its appendix says 1e-5)"
+    )
+    p.add_argument(
+        "--lr-schedule",
+        choices=["step", "cosine"],
+        help="by optimisation step: 'step' decays by "
+        "--lr-gamma at --lr-decay-at of the run, 'cosine' anneals to --lr-gamma (default: step)",
+    )
+    p.add_argument(
+        "--lr-decay-at",
+        type=_number(float, low=0, low_open=True, high=1),
+        help="fraction of the run's steps where 'step' decays (default: 15/17, the paper's epoch 15 of 17)",
+    )
     p.add_argument("--lr-gamma", type=_positive, help="decay factor (default: 0.25)")
-    p.add_argument("--lr-step-size", type=_count, help="StepLR by epoch with this period instead (the paper "
-                   "read literally)")
+    p.add_argument(
+        "--lr-step-size", type=_count, help="StepLR by epoch with this period instead (the paper read literally)"
+    )
     p.add_argument("--no-scale-augment", action="store_true", help="disable the 0.8-1.2 scale augmentation")
     p.add_argument("--max-epochs", type=_count, help=f"default: {d.max_epochs} (paper: 17)")
-    p.add_argument("--max-steps", type=_number(int, low=1, also=(-1,)),
-                   help="stop after this many optimiser steps (default: -1, none)")
-    p.add_argument("--val-every", type=_count, help="validate every N epochs during training (default: only at "
-                   "the end)")
+    p.add_argument(
+        "--max-steps",
+        type=_number(int, low=1, also=(-1,)),
+        help="stop after this many optimiser steps (default: -1, none)",
+    )
+    p.add_argument(
+        "--val-every", type=_count, help="validate every N epochs during training (default: only at the end)"
+    )
     p.add_argument("--checkpoint-every-steps", type=_count, help="also checkpoint every N steps")
     p.add_argument("--accelerator", help="cpu, gpu, auto (default: auto)")
     p.add_argument("--devices", help="number of devices (processes) per node (default: 1)")
@@ -170,8 +229,9 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
     p.add_argument("--out", help=f"run folder: logs, checkpoints, metrics.json (default: {d.out})")
     p.add_argument("--resume", help="checkpoint to resume from, or 'last' (OUT/checkpoints/last.ckpt)")
     p.add_argument("--seed", type=_number(int, low=0), help="default: 0")
-    p.add_argument("--val-seed", type=_number(int, low=0),
-                   help="seed of the HighwaySim validation split (default: --seed)")
+    p.add_argument(
+        "--val-seed", type=_number(int, low=0), help="seed of the HighwaySim validation split (default: --seed)"
+    )
     p.add_argument("--no-baseline", action="store_true", help="skip the constant-velocity row")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (training and data generation)")
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
@@ -180,6 +240,7 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace):
     from pyg_gorela.training.run import FULL, SMALL, SMOKE
+
     cfg = FULL if args.full else SMOKE if args.smoke else SMALL
     names = {f.name for f in dataclasses.fields(cfg)}
     changes = {}
@@ -211,11 +272,14 @@ def _check_train_args(args: argparse.Namespace) -> None:
     if args.resume is not None:
         if args.resume == "last":
             from pyg_gorela.training.run import FULL, SMALL, SMOKE
+
             out = args.out or (FULL if args.full else SMOKE if args.smoke else SMALL).out
             path = osp.join(out, "checkpoints", "last.ckpt")
             if not osp.isfile(path):
-                raise UsageError(f"--resume last: no checkpoint at '{path}' (no earlier run in --out '{out}'); "
-                                 f"drop --resume to start a new run")
+                raise UsageError(
+                    f"--resume last: no checkpoint at '{path}' (no earlier run in --out '{out}'); "
+                    f"drop --resume to start a new run"
+                )
         else:
             _check_checkpoint(args.resume, "--resume")
 
@@ -223,6 +287,7 @@ def _check_train_args(args: argparse.Namespace) -> None:
 def train_main(argv: Optional[List[str]] = None):
     _require_lightning()
     from pyg_gorela.training.run import train
+
     args = train_parser().parse_args(argv)
     _check_train_args(args)
     return train(config_from_args(args))
@@ -234,8 +299,11 @@ def evaluate_main(argv: Optional[List[str]] = None):
     p = _Parser(prog="gorela evaluate", description="Metrics of a checkpoint on a split.")
     p.add_argument("checkpoint")
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
-    p.add_argument("--dataset", choices=["highway", "av2", "commonroad"], help="default: the checkpoint's; "
-                   "commonroad: ROOT/SPLIT/*.xml cut into windows of the checkpoint's protocol")
+    p.add_argument(
+        "--dataset",
+        choices=["highway", "av2", "commonroad"],
+        help="default: the checkpoint's; commonroad: ROOT/SPLIT/*.xml cut into windows of the checkpoint's protocol",
+    )
     p.add_argument("--root", help="default: the checkpoint's")
     p.add_argument("--processed-root")
     p.add_argument("--split-folder", help="av2: the folder name of the split (default: the checkpoint's)")
@@ -243,10 +311,18 @@ def evaluate_main(argv: Optional[List[str]] = None):
     p.add_argument("--batch-size", type=_count, default=8)
     p.add_argument("--json", help="also write the metrics to this JSON file")
     p.add_argument("--no-baseline", action="store_true")
-    p.add_argument("--bf16", action="store_true", help="run the model's weights in bfloat16 (geometry and "
-                   "outputs stay float32): faster inference on CPUs with AVX512-BF16 or AMX")
-    p.add_argument("--invariance", action="store_true", help="also report how far each agent's forecast moves "
-                   "when every scene is rotated by 2 rad and shifted by (3, -7) km (modes matched as a set)")
+    p.add_argument(
+        "--bf16",
+        action="store_true",
+        help="run the model's weights in bfloat16 (geometry and "
+        "outputs stay float32): faster inference on CPUs with AVX512-BF16 or AMX",
+    )
+    p.add_argument(
+        "--invariance",
+        action="store_true",
+        help="also report how far each agent's forecast moves "
+        "when every scene is rotated by 2 rad and shifted by (3, -7) km (modes matched as a set)",
+    )
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     args = p.parse_args(argv)
     ckpt = _check_checkpoint(args.checkpoint)
@@ -263,12 +339,21 @@ def evaluate_main(argv: Optional[List[str]] = None):
     if args.dataset == "commonroad":
         return _evaluate_commonroad(args)
     from pyg_gorela.training.evaluate_checkpoint import CheckpointError, evaluate_checkpoint
+
     try:
-        rows, table = evaluate_checkpoint(args.checkpoint, split=args.split, dataset=args.dataset, root=args.root,
-                                          processed_root=args.processed_root, split_folder=args.split_folder,
-                                          num_scenes=args.num_scenes, batch_size=args.batch_size,
-                                          baseline=not args.no_baseline,
-                                          dtype=torch.bfloat16 if args.bf16 else None, invariance=args.invariance)
+        rows, table = evaluate_checkpoint(
+            args.checkpoint,
+            split=args.split,
+            dataset=args.dataset,
+            root=args.root,
+            processed_root=args.processed_root,
+            split_folder=args.split_folder,
+            num_scenes=args.num_scenes,
+            batch_size=args.batch_size,
+            baseline=not args.no_baseline,
+            dtype=torch.bfloat16 if args.bf16 else None,
+            invariance=args.invariance,
+        )
     except CheckpointError as e:  # the checkpoint does not fit the data asked for
         raise UsageError(str(e)) from e
     print(table)
@@ -283,8 +368,10 @@ def _require_commonroad() -> None:
     try:
         import commonroad  # noqa: F401
     except ImportError as e:
-        raise MissingExtraError(f"reading and writing CommonRoad files needs commonroad-io, which is not installed "
-                                f"({e}): pip install 'pyg-gorela[commonroad]' (or pip install commonroad-io)") from e
+        raise MissingExtraError(
+            f"reading and writing CommonRoad files needs commonroad-io, which is not installed "
+            f"({e}): pip install 'pyg-gorela[commonroad]' (or pip install commonroad-io)"
+        ) from e
 
 
 def _evaluate_commonroad(args: argparse.Namespace):
@@ -292,13 +379,18 @@ def _evaluate_commonroad(args: argparse.Namespace):
     if args.root is None:
         raise UsageError("evaluate: --dataset commonroad needs --root, the folder holding <split>/*.xml")
     if args.bf16 or args.invariance or args.num_scenes is not None:
-        raise UsageError("evaluate: --bf16, --invariance and --num-scenes are not supported with --dataset "
-                         "commonroad")
+        raise UsageError("evaluate: --bf16, --invariance and --num-scenes are not supported with --dataset commonroad")
     from pyg_gorela.training.evaluate_commonroad import evaluate_commonroad
+
     try:
-        rows, table, _ = evaluate_commonroad(args.checkpoint, args.root, split=args.split_folder or args.split,
-                                             processed_root=args.processed_root, batch_size=args.batch_size,
-                                             baseline=not args.no_baseline)
+        rows, table, _ = evaluate_commonroad(
+            args.checkpoint,
+            args.root,
+            split=args.split_folder or args.split,
+            processed_root=args.processed_root,
+            batch_size=args.batch_size,
+            baseline=not args.no_baseline,
+        )
     except (ValueError, FileNotFoundError) as e:  # no folder or scene, or a protocol the model does not predict
         raise UsageError(f"evaluate: {e}") from e
     print(table)
@@ -310,24 +402,38 @@ def _evaluate_commonroad(args: argparse.Namespace):
 
 def export_main(argv: Optional[List[str]] = None):
     r"""``gorela export OUT_DIR --maps N``: HighwaySim maps with their traffic as CommonRoad XML files."""
-    p = _Parser(prog="gorela export", description="Write HighwaySim maps and their simulated traffic (every "
-                "step, all scenes of the map) as CommonRoad XML, one file per map.")
+    p = _Parser(
+        prog="gorela export",
+        description="Write HighwaySim maps and their simulated traffic (every "
+        "step, all scenes of the map) as CommonRoad XML, one file per map.",
+    )
     p.add_argument("out_dir")
     p.add_argument("--maps", type=_count, default=1, help="number of maps (default: 1)")
     p.add_argument("--seed", type=_number(int, low=0), default=0, help="HighwaySim seed (default: 0)")
-    p.add_argument("--split", default="test", choices=["train", "val", "test"], help="HighwaySim split whose "
-                   "maps are exported (default: test)")
+    p.add_argument(
+        "--split",
+        default="test",
+        choices=["train", "val", "test"],
+        help="HighwaySim split whose maps are exported (default: test)",
+    )
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     args = p.parse_args(argv)
     _require_commonroad()
 
     from pyg_gorela.datasets.commonroad_export import export_highway_sim
+
     out = []
     for i in range(args.maps):
-        info = export_highway_sim(osp.join(args.out_dir, f"highway_sim_{args.split}_{i:04d}.xml"), seed=args.seed,
-                                  split=args.split, map_index=i)
-        print(f"wrote {info['path']}: {info['num_lanes']} lanes, {info['num_vehicles']} vehicles, "
-              f"{info['duration']:.1f} s")
+        info = export_highway_sim(
+            osp.join(args.out_dir, f"highway_sim_{args.split}_{i:04d}.xml"),
+            seed=args.seed,
+            split=args.split,
+            map_index=i,
+        )
+        print(
+            f"wrote {info['path']}: {info['num_lanes']} lanes, {info['num_vehicles']} vehicles, "
+            f"{info['duration']:.1f} s"
+        )
         out.append(info)
     return out
 
@@ -335,23 +441,38 @@ def export_main(argv: Optional[List[str]] = None):
 def submit_main(argv: Optional[List[str]] = None):
     r"""``gorela submit CKPT --root AV2 --split test --output submission.parquet``."""
     _require_lightning()
-    p = _Parser(prog="gorela submit", description="Write an Argoverse 2 leaderboard submission "
-                                "(one parquet, av2's ChallengeSubmission format) from a checkpoint.")
+    p = _Parser(
+        prog="gorela submit",
+        description="Write an Argoverse 2 leaderboard submission "
+        "(one parquet, av2's ChallengeSubmission format) from a checkpoint.",
+    )
     p.add_argument("checkpoint")
     p.add_argument("--root", required=True, help="folder holding <split>/<scenario_id>/")
     p.add_argument("--split", default="test", help="split folder (default: test)")
     p.add_argument("--processed-root")
     p.add_argument("--output", default="submission.parquet")
-    p.add_argument("--tracks", choices=["focal", "scored"], default="focal",
-                   help="focal: the single-agent leaderboard (default); scored: focal + scored tracks")
+    p.add_argument(
+        "--tracks",
+        choices=["focal", "scored"],
+        default="focal",
+        help="focal: the single-agent leaderboard (default); scored: focal + scored tracks",
+    )
     p.add_argument("--batch-size", type=_count, default=8)
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     args = p.parse_args(argv)
     _check_checkpoint(args.checkpoint)
     _check_av2_root(args.root, [args.split])
     from pyg_gorela.training.av2_submission import submission_from_checkpoint
-    path = submission_from_checkpoint(args.checkpoint, args.root, args.split, args.output, tracks=args.tracks,
-                                      processed_root=args.processed_root, batch_size=args.batch_size)
+
+    path = submission_from_checkpoint(
+        args.checkpoint,
+        args.root,
+        args.split,
+        args.output,
+        tracks=args.tracks,
+        processed_root=args.processed_root,
+        batch_size=args.batch_size,
+    )
     print(f"wrote {path}")
     return path
 
@@ -373,8 +494,9 @@ def main(argv: Optional[List[str]] = None) -> int:
         if argv[0] not in COMMANDS:
             close = difflib.get_close_matches(argv[0], list(COMMANDS), n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
-            raise UsageError(f"unknown command '{argv[0]}'{hint}; the commands are {', '.join(COMMANDS)} "
-                             f"(see 'gorela --help')")
+            raise UsageError(
+                f"unknown command '{argv[0]}'{hint}; the commands are {', '.join(COMMANDS)} (see 'gorela --help')"
+            )
         COMMANDS[argv[0]](argv[1:])
     except (UsageError, MissingExtraError) as e:
         if debug:

@@ -5,6 +5,7 @@ Everything here is a plain differentiable tensor function that works in any
 floating dtype, so that the city-frame work can stay in ``float64`` until a
 scene has been re-centred on a local origin.
 """
+
 import math
 from typing import Tuple
 
@@ -26,8 +27,7 @@ def heading_vector(yaw: Tensor) -> Tensor:
 def rotation_matrix(yaw: Tensor) -> Tensor:
     r"""Rotation matrices ``[..., 2, 2]`` that rotate a vector by ``yaw``."""
     cos, sin = torch.cos(yaw), torch.sin(yaw)
-    return torch.stack([torch.stack([cos, -sin], -1),
-                        torch.stack([sin, cos], -1)], -2)
+    return torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)
 
 
 def to_local(points: Tensor, pose: Tensor) -> Tensor:
@@ -35,8 +35,7 @@ def to_local(points: Tensor, pose: Tensor) -> Tensor:
     (origin at the pose's centroid, x-axis along its heading)."""
     delta = points - pose[..., :2]
     cos, sin = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
-    return torch.stack([cos * delta[..., 0] + sin * delta[..., 1],
-                        -sin * delta[..., 0] + cos * delta[..., 1]], dim=-1)
+    return torch.stack([cos * delta[..., 0] + sin * delta[..., 1], -sin * delta[..., 0] + cos * delta[..., 1]], dim=-1)
 
 
 def to_global(points: Tensor, pose: Tensor) -> Tensor:
@@ -44,8 +43,7 @@ def to_global(points: Tensor, pose: Tensor) -> Tensor:
     frame of ``pose`` ``[..., 3]`` back to the frame the pose lives in."""
     cos, sin = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
     x, y = points[..., 0], points[..., 1]
-    return torch.stack([cos * x - sin * y + pose[..., 0],
-                        sin * x + cos * y + pose[..., 1]], dim=-1)
+    return torch.stack([cos * x - sin * y + pose[..., 0], sin * x + cos * y + pose[..., 1]], dim=-1)
 
 
 def rotate_vectors(vectors: Tensor, angle: Tensor) -> Tensor:
@@ -55,24 +53,19 @@ def rotate_vectors(vectors: Tensor, angle: Tensor) -> Tensor:
     return torch.stack([cos * x - sin * y, sin * x + cos * y], dim=-1)
 
 
-def transform_poses(pose: Tensor, rotation: float | Tensor,
-                    translation: Tuple[float, float] | Tensor) -> Tensor:
+def transform_poses(pose: Tensor, rotation: float | Tensor, translation: Tuple[float, float] | Tensor) -> Tensor:
     r"""Applies the rigid motion :math:`p \mapsto R(\theta) p + t` to poses
     ``[..., 3]``: centroids are rotated and translated, yaws are shifted by
     :math:`\theta` (and wrapped)."""
     rotation = torch.as_tensor(rotation, dtype=pose.dtype, device=pose.device)
-    translation = torch.as_tensor(translation, dtype=pose.dtype,
-                                  device=pose.device)
+    translation = torch.as_tensor(translation, dtype=pose.dtype, device=pose.device)
     xy = rotate_vectors(pose[..., :2], rotation) + translation
     yaw = wrap_angle(pose[..., 2] + rotation)
     return torch.cat([xy, yaw.unsqueeze(-1)], dim=-1)
 
 
-def transform_points(points: Tensor, rotation: float | Tensor,
-                     translation: Tuple[float, float] | Tensor) -> Tensor:
+def transform_points(points: Tensor, rotation: float | Tensor, translation: Tuple[float, float] | Tensor) -> Tensor:
     r"""Applies :math:`p \mapsto R(\theta) p + t` to points ``[..., 2]``."""
-    rotation = torch.as_tensor(rotation, dtype=points.dtype,
-                               device=points.device)
-    translation = torch.as_tensor(translation, dtype=points.dtype,
-                                  device=points.device)
+    rotation = torch.as_tensor(rotation, dtype=points.dtype, device=points.device)
+    translation = torch.as_tensor(translation, dtype=points.dtype, device=points.device)
     return rotate_vectors(points, rotation) + translation

@@ -17,6 +17,7 @@ agent is ignored). Every term averages over the agents it supervises, so all
 agents weigh the same; with no supervised agent a term is an exact ``0`` that
 still depends on the inputs (``backward()`` works and gives zero gradients).
 """
+
 from __future__ import annotations
 
 from typing import Dict, Optional
@@ -26,41 +27,50 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch_geometric.utils import scatter, softmax
 
-__all__ = ['goal_focal_loss', 'goal_offset_loss', 'trajectory_loss',
-           'goal_softmax', 'goal_candidate_index', 'GoRelaLoss']
+__all__ = [
+    'goal_focal_loss',
+    'goal_offset_loss',
+    'trajectory_loss',
+    'goal_softmax',
+    'goal_candidate_index',
+    'GoRelaLoss',
+]
 
 
-def _check_goal_target(agent_index: Tensor, target: Tensor, M: int,
-                       name: str = 'target') -> Tensor:
+def _check_goal_target(agent_index: Tensor, target: Tensor, M: int, name: str = 'target') -> Tensor:
     """Validates a per-agent candidate index; returns the supervised mask."""
     if target.dim() != 1 or target.dtype != torch.long:
-        raise TypeError(f"'{name}' must be a 1-D int64 tensor [P] "
-                        f"(got {target.dtype} {list(target.shape)})")
-    if agent_index.dim() != 1 or agent_index.numel() != M or \
-            agent_index.dtype != torch.long:
-        raise ValueError(f"'agent_index' must be a 1-D int64 tensor [M] with "
-                         f"M = {M} (got {agent_index.dtype} "
-                         f"{list(agent_index.shape)})")
+        raise TypeError(f"'{name}' must be a 1-D int64 tensor [P] (got {target.dtype} {list(target.shape)})")
+    if agent_index.dim() != 1 or agent_index.numel() != M or agent_index.dtype != torch.long:
+        raise ValueError(
+            f"'agent_index' must be a 1-D int64 tensor [M] with "
+            f"M = {M} (got {agent_index.dtype} "
+            f"{list(agent_index.shape)})"
+        )
     P = target.numel()
     if M > 0 and (agent_index.min() < 0 or agent_index.max() >= P):
-        raise ValueError(f"'agent_index' must lie in [0, P) with P = {P} "
-                         f"(the length of '{name}')")
+        raise ValueError(f"'agent_index' must lie in [0, P) with P = {P} (the length of '{name}')")
     if (target < -1).any() or (target >= M).any():
-        raise ValueError(f"'{name}' must be -1 or a candidate index in "
-                         f"[0, {M})")
+        raise ValueError(f"'{name}' must be -1 or a candidate index in [0, {M})")
     supervised = target >= 0
     own = agent_index[target[supervised]]
     agents = torch.arange(P, device=target.device)[supervised]
     if not torch.equal(own, agents):
         bad = agents[own != agents][0].item()
-        raise ValueError(f"'{name}[{bad}]' points to a candidate of another "
-                         f"agent (agent_index[{name}[{bad}]] != {bad})")
+        raise ValueError(
+            f"'{name}[{bad}]' points to a candidate of another agent (agent_index[{name}[{bad}]] != {bad})"
+        )
     return supervised
 
 
-def goal_focal_loss(logits: Tensor, agent_index: Tensor, target: Tensor,
-                    gamma: float = 2.0, mode: str = 'softmax',
-                    alpha: Optional[float] = None) -> Tensor:
+def goal_focal_loss(
+    logits: Tensor,
+    agent_index: Tensor,
+    target: Tensor,
+    gamma: float = 2.0,
+    mode: str = 'softmax',
+    alpha: Optional[float] = None,
+) -> Tensor:
     r"""Focal loss for goal classification over each agent's lane-node
     candidates (`Lin et al., 2017 <https://arxiv.org/abs/1708.02002>`_).
 
@@ -106,8 +116,7 @@ def goal_focal_loss(logits: Tensor, agent_index: Tensor, target: Tensor,
     if gamma < 0:
         raise ValueError(f"'gamma' must be >= 0 (got {gamma})")
     if logits.dim() != 1:
-        raise ValueError(f"'logits' must have shape [M] "
-                         f"(got {list(logits.shape)})")
+        raise ValueError(f"'logits' must have shape [M] (got {list(logits.shape)})")
     if not torch.isfinite(logits).all():
         raise ValueError("'logits' contains NaN or infinite values")
     M, P = logits.numel(), target.numel()
@@ -116,11 +125,9 @@ def goal_focal_loss(logits: Tensor, agent_index: Tensor, target: Tensor,
     if num_sup == 0:
         return logits.sum() * 0.0  # keeps a grad path for DDP / backward()
     if mode == 'softmax':
-        group_max = scatter(logits.detach(), agent_index, 0, dim_size=P,
-                            reduce='max')
+        group_max = scatter(logits.detach(), agent_index, 0, dim_size=P, reduce='max')
         shifted = logits - group_max[agent_index]
-        log_norm = scatter(shifted.exp(), agent_index, 0, dim_size=P,
-                           reduce='sum').log()
+        log_norm = scatter(shifted.exp(), agent_index, 0, dim_size=P, reduce='sum').log()
         t = target[supervised]
         log_pt = shifted[t] - log_norm[supervised]
         pt = log_pt.exp()
@@ -140,16 +147,14 @@ def goal_focal_loss(logits: Tensor, agent_index: Tensor, target: Tensor,
     return loss.sum() / num_sup
 
 
-def goal_softmax(logits: Tensor, agent_index: Tensor,
-                 num_agents: Optional[int] = None) -> Tensor:
+def goal_softmax(logits: Tensor, agent_index: Tensor, num_agents: Optional[int] = None) -> Tensor:
     r"""Per-agent softmax of the goal logits ``[M]`` (a thin wrapper of
     :func:`torch_geometric.utils.softmax`), the probabilities the greedy
     sampler consumes."""
     return softmax(logits, agent_index, num_nodes=num_agents)
 
 
-def goal_offset_loss(offset: Tensor, target: Tensor, target_offset: Tensor,
-                     delta: float = 1.0) -> Tensor:
+def goal_offset_loss(offset: Tensor, target: Tensor, target_offset: Tensor, delta: float = 1.0) -> Tensor:
     r"""Huber loss on the goal offset of the target candidate only.
 
     .. math::
@@ -170,29 +175,25 @@ def goal_offset_loss(offset: Tensor, target: Tensor, target_offset: Tensor,
         delta (float, optional): Huber threshold. (default: :obj:`1.0`)
     """
     if offset.dim() != 2 or offset.size(-1) != 2:
-        raise ValueError(f"'offset' must have shape [M, 2] "
-                         f"(got {list(offset.shape)})")
+        raise ValueError(f"'offset' must have shape [M, 2] (got {list(offset.shape)})")
     P = target.numel()
     if target_offset.shape != (P, 2):
-        raise ValueError(f"'target_offset' must have shape [P, 2] = {[P, 2]} "
-                         f"(got {list(target_offset.shape)})")
+        raise ValueError(f"'target_offset' must have shape [P, 2] = {[P, 2]} (got {list(target_offset.shape)})")
     if target.dtype != torch.long or ((target < -1) | (target >= offset.size(0))).any():
-        raise ValueError(f"'target' must be int64 with values in "
-                         f"[-1, {offset.size(0)})")
+        raise ValueError(f"'target' must be int64 with values in [-1, {offset.size(0)})")
     supervised = target >= 0
     if not supervised.any():
         return offset.sum() * 0.0
     pred = offset[target[supervised]]
     true = target_offset[supervised]
     if not torch.isfinite(pred).all() or not torch.isfinite(true).all():
-        raise ValueError("'offset' or 'target_offset' contains NaN or "
-                         "infinite values at supervised agents")
+        raise ValueError("'offset' or 'target_offset' contains NaN or infinite values at supervised agents")
     return F.huber_loss(pred, true.to(pred.dtype), delta=delta)
 
 
-def trajectory_loss(pred: Tensor, target: Tensor, mask: Optional[Tensor] = None,
-                    valid: Optional[Tensor] = None,
-                    delta: float = 1.0) -> Tensor:
+def trajectory_loss(
+    pred: Tensor, target: Tensor, mask: Optional[Tensor] = None, valid: Optional[Tensor] = None, delta: float = 1.0
+) -> Tensor:
     r"""Huber loss on every waypoint coordinate (agent frame), agents weighted
     equally.
 
@@ -216,42 +217,34 @@ def trajectory_loss(pred: Tensor, target: Tensor, mask: Optional[Tensor] = None,
         delta (float, optional): Huber threshold. (default: :obj:`1.0`)
     """
     if pred.dim() != 3 or pred.size(-1) != 2:
-        raise ValueError(f"'pred' must have shape [P, T, 2] "
-                         f"(got {list(pred.shape)})")
+        raise ValueError(f"'pred' must have shape [P, T, 2] (got {list(pred.shape)})")
     P, T, _ = pred.shape
     if target.shape != pred.shape:
-        raise ValueError(f"'target' must have the shape of 'pred' {list(pred.shape)} "
-                         f"(got {list(target.shape)})")
+        raise ValueError(f"'target' must have the shape of 'pred' {list(pred.shape)} (got {list(target.shape)})")
     if mask is None:
         mask = torch.ones(P, dtype=torch.bool, device=pred.device)
     if mask.shape != (P,) or mask.dtype != torch.bool:
-        raise ValueError(f"'mask' must be a bool tensor [P] = {[P]} "
-                         f"(got {mask.dtype} {list(mask.shape)})")
+        raise ValueError(f"'mask' must be a bool tensor [P] = {[P]} (got {mask.dtype} {list(mask.shape)})")
     if valid is None:
         valid = torch.ones(P, T, dtype=torch.bool, device=pred.device)
     if valid.shape != (P, T) or valid.dtype != torch.bool:
-        raise ValueError(f"'valid' must be a bool tensor [P, T] = {[P, T]} "
-                         f"(got {valid.dtype} {list(valid.shape)})")
+        raise ValueError(f"'valid' must be a bool tensor [P, T] = {[P, T]} (got {valid.dtype} {list(valid.shape)})")
     step_ok = valid & mask[:, None]
     steps = step_ok.sum(dim=1)
     agents = steps > 0
     if not agents.any():
         return pred.sum() * 0.0
-    if not torch.isfinite(pred[step_ok]).all() or \
-            not torch.isfinite(target[step_ok]).all():
-        raise ValueError("'pred' or 'target' contains NaN or infinite values "
-                         "at supervised steps")
+    if not torch.isfinite(pred[step_ok]).all() or not torch.isfinite(target[step_ok]).all():
+        raise ValueError("'pred' or 'target' contains NaN or infinite values at supervised steps")
     # where(), not a product: NaN padding must not reach the gradient.
-    safe_target = torch.where(step_ok[..., None], target.to(pred.dtype),
-                              pred.detach())
+    safe_target = torch.where(step_ok[..., None], target.to(pred.dtype), pred.detach())
     err = F.huber_loss(pred, safe_target, delta=delta, reduction='none').sum(-1)
     err = torch.where(step_ok, err, torch.zeros_like(err))
     per_agent = err.sum(dim=1)[agents] / (2.0 * steps[agents])
     return per_agent.mean()
 
 
-def goal_candidate_index(goal_node: Tensor, candidate_node: Tensor,
-                         agent_index: Tensor) -> Tensor:
+def goal_candidate_index(goal_node: Tensor, candidate_node: Tensor, agent_index: Tensor) -> Tensor:
     r"""Maps each agent's ground-truth goal lane node to its position in the
     flat candidate list.
 
@@ -268,8 +261,7 @@ def goal_candidate_index(goal_node: Tensor, candidate_node: Tensor,
         missing or not among the agent's candidates.
     """
     if candidate_node.shape != agent_index.shape:
-        raise ValueError("'candidate_node' and 'agent_index' must have the "
-                         "same shape [M]")
+        raise ValueError("'candidate_node' and 'agent_index' must have the same shape [M]")
     P = goal_node.numel()
     if agent_index.numel() and (agent_index.min() < 0 or agent_index.max() >= P):
         raise ValueError(f"'agent_index' must lie in [0, P) with P = {P}")
@@ -277,8 +269,7 @@ def goal_candidate_index(goal_node: Tensor, candidate_node: Tensor,
     out = torch.full((P,), -1, dtype=torch.long, device=goal_node.device)
     m = torch.arange(candidate_node.numel(), device=goal_node.device)
     # Several copies of the goal node: keep the first candidate.
-    first = scatter(torch.where(hit, m, candidate_node.numel()), agent_index, 0,
-                    dim_size=P, reduce='min')
+    first = scatter(torch.where(hit, m, candidate_node.numel()), agent_index, 0, dim_size=P, reduce='min')
     found = first < candidate_node.numel()
     out[found] = first[found]
     return out
@@ -306,13 +297,19 @@ class GoRelaLoss(torch.nn.Module):
         ``{'goal_cls', 'goal_reg', 'traj', 'total'}`` scalar tensors; ``total``
         is the weighted sum of the three others.
     """
-    def __init__(self, cls_weight: float = 1.0, reg_weight: float = 1.0,
-                 traj_weight: float = 1.0, gamma: float = 2.0,
-                 focal_mode: str = 'softmax', delta: float = 1.0) -> None:
+
+    def __init__(
+        self,
+        cls_weight: float = 1.0,
+        reg_weight: float = 1.0,
+        traj_weight: float = 1.0,
+        gamma: float = 2.0,
+        focal_mode: str = 'softmax',
+        delta: float = 1.0,
+    ) -> None:
         super().__init__()
         if focal_mode not in ('softmax', 'sigmoid'):
-            raise ValueError(f"'focal_mode' must be 'softmax' or 'sigmoid' "
-                             f"(got {focal_mode!r})")
+            raise ValueError(f"'focal_mode' must be 'softmax' or 'sigmoid' (got {focal_mode!r})")
         self.cls_weight = float(cls_weight)
         self.reg_weight = float(reg_weight)
         self.traj_weight = float(traj_weight)
@@ -320,11 +317,18 @@ class GoRelaLoss(torch.nn.Module):
         self.focal_mode = focal_mode
         self.delta = float(delta)
 
-    def forward(self, goal_logits: Tensor, goal_offset: Tensor,
-                agent_index: Tensor, goal_target: Tensor,
-                goal_target_offset: Tensor, traj_pred: Tensor,
-                traj_target: Tensor, supervise: Optional[Tensor] = None,
-                traj_valid: Optional[Tensor] = None) -> Dict[str, Tensor]:
+    def forward(
+        self,
+        goal_logits: Tensor,
+        goal_offset: Tensor,
+        agent_index: Tensor,
+        goal_target: Tensor,
+        goal_target_offset: Tensor,
+        traj_pred: Tensor,
+        traj_target: Tensor,
+        supervise: Optional[Tensor] = None,
+        traj_valid: Optional[Tensor] = None,
+    ) -> Dict[str, Tensor]:
         r"""
         Args:
             goal_logits (torch.Tensor): ``[M]``.
@@ -341,23 +345,22 @@ class GoRelaLoss(torch.nn.Module):
             traj_valid (torch.Tensor, optional): ``[P, T]`` valid steps.
         """
         if supervise is not None:
-            if supervise.shape != goal_target.shape or \
-                    supervise.dtype != torch.bool:
-                raise ValueError(f"'supervise' must be a bool tensor of shape "
-                                 f"{list(goal_target.shape)} (got "
-                                 f"{supervise.dtype} {list(supervise.shape)})")
+            if supervise.shape != goal_target.shape or supervise.dtype != torch.bool:
+                raise ValueError(
+                    f"'supervise' must be a bool tensor of shape "
+                    f"{list(goal_target.shape)} (got "
+                    f"{supervise.dtype} {list(supervise.shape)})"
+                )
             goal_target = torch.where(supervise, goal_target, -1)
-        cls = goal_focal_loss(goal_logits, agent_index, goal_target,
-                              self.gamma, self.focal_mode)
-        reg = goal_offset_loss(goal_offset, goal_target, goal_target_offset,
-                               self.delta)
-        traj = trajectory_loss(traj_pred, traj_target, supervise, traj_valid,
-                               self.delta)
-        total = (self.cls_weight * cls + self.reg_weight * reg +
-                 self.traj_weight * traj)
+        cls = goal_focal_loss(goal_logits, agent_index, goal_target, self.gamma, self.focal_mode)
+        reg = goal_offset_loss(goal_offset, goal_target, goal_target_offset, self.delta)
+        traj = trajectory_loss(traj_pred, traj_target, supervise, traj_valid, self.delta)
+        total = self.cls_weight * cls + self.reg_weight * reg + self.traj_weight * traj
         return {'goal_cls': cls, 'goal_reg': reg, 'traj': traj, 'total': total}
 
     def __repr__(self) -> str:
-        return (f'{self.__class__.__name__}(cls={self.cls_weight}, '
-                f'reg={self.reg_weight}, traj={self.traj_weight}, '
-                f'gamma={self.gamma}, focal_mode={self.focal_mode!r})')
+        return (
+            f'{self.__class__.__name__}(cls={self.cls_weight}, '
+            f'reg={self.reg_weight}, traj={self.traj_weight}, '
+            f'gamma={self.gamma}, focal_mode={self.focal_mode!r})'
+        )

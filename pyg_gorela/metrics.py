@@ -42,6 +42,7 @@ count only includes evaluated agents): FDE, MR and the Brier scores are
 defined at the horizon only. For the others, ADE averages over the valid
 steps.
 """
+
 from __future__ import annotations
 
 from typing import Dict, List, Optional, Sequence
@@ -49,8 +50,7 @@ from typing import Dict, List, Optional, Sequence
 import torch
 from torch import Tensor
 
-__all__ = ['ForecastMetrics', 'forecast_errors', 'select_modes',
-           'target_heading_from_trajectory']
+__all__ = ['ForecastMetrics', 'forecast_errors', 'select_modes', 'target_heading_from_trajectory']
 
 
 def _check_finite(name: str, value: Tensor) -> None:
@@ -58,38 +58,29 @@ def _check_finite(name: str, value: Tensor) -> None:
         raise ValueError(f"'{name}' contains NaN or infinite values")
 
 
-def _validate(pred: Tensor, prob: Tensor, target: Tensor,
-              valid: Optional[Tensor], prob_atol: float) -> Tensor:
+def _validate(pred: Tensor, prob: Tensor, target: Tensor, valid: Optional[Tensor], prob_atol: float) -> Tensor:
     """Checks shapes and values; returns a boolean ``[P, T]`` valid mask."""
     for name, value in (('pred', pred), ('prob', prob), ('target', target)):
         if not isinstance(value, Tensor):
-            raise TypeError(f"'{name}' must be a torch.Tensor "
-                            f"(got {type(value).__name__})")
+            raise TypeError(f"'{name}' must be a torch.Tensor (got {type(value).__name__})")
         if not value.is_floating_point():
-            raise TypeError(f"'{name}' must be floating point "
-                            f"(got {value.dtype})")
+            raise TypeError(f"'{name}' must be floating point (got {value.dtype})")
     if pred.dim() != 4 or pred.size(-1) != 2:
-        raise ValueError(f"'pred' must have shape [P, K, T, 2] "
-                         f"(got {list(pred.shape)})")
+        raise ValueError(f"'pred' must have shape [P, K, T, 2] (got {list(pred.shape)})")
     P, K, T, _ = pred.shape
     if K < 1 or T < 1:
-        raise ValueError(f"'pred' needs K >= 1 modes and T >= 1 steps "
-                         f"(got {list(pred.shape)})")
+        raise ValueError(f"'pred' needs K >= 1 modes and T >= 1 steps (got {list(pred.shape)})")
     if prob.shape != (P, K):
-        raise ValueError(f"'prob' must have shape [P, K] = {[P, K]} "
-                         f"(got {list(prob.shape)})")
+        raise ValueError(f"'prob' must have shape [P, K] = {[P, K]} (got {list(prob.shape)})")
     if target.shape != (P, T, 2):
-        raise ValueError(f"'target' must have shape [P, T, 2] = {[P, T, 2]} "
-                         f"(got {list(target.shape)})")
+        raise ValueError(f"'target' must have shape [P, T, 2] = {[P, T, 2]} (got {list(target.shape)})")
     if valid is None:
         valid = torch.ones(P, T, dtype=torch.bool, device=pred.device)
     else:
         if not isinstance(valid, Tensor):
-            raise TypeError(f"'valid' must be a torch.Tensor "
-                            f"(got {type(valid).__name__})")
+            raise TypeError(f"'valid' must be a torch.Tensor (got {type(valid).__name__})")
         if valid.shape != (P, T):
-            raise ValueError(f"'valid' must have shape [P, T] = {[P, T]} "
-                             f"(got {list(valid.shape)})")
+            raise ValueError(f"'valid' must have shape [P, T] = {[P, T]} (got {list(valid.shape)})")
         if valid.dtype != torch.bool:
             raise TypeError(f"'valid' must be a bool tensor (got {valid.dtype})")
     _check_finite('pred', pred)
@@ -102,9 +93,11 @@ def _validate(pred: Tensor, prob: Tensor, target: Tensor,
         total = prob.sum(dim=-1, dtype=torch.float64)
         worst = (total - 1).abs().max().item()
         if worst > prob_atol:
-            raise ValueError(f"'prob' must sum to 1 over the K modes of each "
-                             f"agent (largest deviation {worst:.3g} > "
-                             f"prob_atol={prob_atol:g})")
+            raise ValueError(
+                f"'prob' must sum to 1 over the K modes of each "
+                f"agent (largest deviation {worst:.3g} > "
+                f"prob_atol={prob_atol:g})"
+            )
     return valid
 
 
@@ -133,8 +126,7 @@ def select_modes(pred: Tensor, prob: Tensor, k: int) -> tuple[Tensor, Tensor]:
     return pred_k, prob_k
 
 
-def target_heading_from_trajectory(target: Tensor, valid: Tensor,
-                                   min_motion: float = 0.01) -> Tensor:
+def target_heading_from_trajectory(target: Tensor, valid: Tensor, min_motion: float = 0.01) -> Tensor:
     r"""Ground-truth heading at the horizon, as unit vectors ``[P, 2]``.
 
     The direction of the last displacement :math:`y_t - y_{t-1}` whose two
@@ -153,8 +145,7 @@ def target_heading_from_trajectory(target: Tensor, valid: Tensor,
     if T < 2 or P == 0:
         return heading
     delta = target[:, 1:] - target[:, :-1]
-    delta = torch.where((valid[:, 1:] & valid[:, :-1])[..., None], delta,
-                        torch.zeros_like(delta))
+    delta = torch.where((valid[:, 1:] & valid[:, :-1])[..., None], delta, torch.zeros_like(delta))
     length = delta.norm(dim=-1)
     ok = length > min_motion
     # Index of the last usable step: argmax over (index + 1) * ok.
@@ -162,19 +153,22 @@ def target_heading_from_trajectory(target: Tensor, valid: Tensor,
     last = (steps * ok).argmax(dim=1)
     has = ok.any(dim=1)
     chosen = delta[torch.arange(P, device=target.device), last]
-    chosen = chosen / length[torch.arange(P, device=target.device), last,
-                             None].clamp_min(1e-12)
+    chosen = chosen / length[torch.arange(P, device=target.device), last, None].clamp_min(1e-12)
     return torch.where(has[:, None], chosen, heading)
 
 
-def forecast_errors(pred: Tensor, prob: Tensor, target: Tensor,
-                    valid: Optional[Tensor] = None,
-                    ks: Sequence[int] = (1, 6),
-                    miss_threshold: float = 2.0,
-                    along_cross_track: bool = False,
-                    target_heading: Optional[Tensor] = None,
-                    min_motion: float = 0.01,
-                    prob_atol: float = 1e-4) -> tuple[Dict[str, Tensor], Tensor]:
+def forecast_errors(
+    pred: Tensor,
+    prob: Tensor,
+    target: Tensor,
+    valid: Optional[Tensor] = None,
+    ks: Sequence[int] = (1, 6),
+    miss_threshold: float = 2.0,
+    along_cross_track: bool = False,
+    target_heading: Optional[Tensor] = None,
+    min_motion: float = 0.01,
+    prob_atol: float = 1e-4,
+) -> tuple[Dict[str, Tensor], Tensor]:
     r"""Per-agent metric values (``float64``) and the mask of evaluated agents.
 
     See the module docstring for the definitions; :class:`ForecastMetrics`
@@ -198,8 +192,7 @@ def forecast_errors(pred: Tensor, prob: Tensor, target: Tensor,
             heading = target_heading_from_trajectory(target, valid, min_motion)
         else:
             if target_heading.shape != (P,):
-                raise ValueError(f"'target_heading' must have shape [P] = "
-                                 f"{[P]} (got {list(target_heading.shape)})")
+                raise ValueError(f"'target_heading' must have shape [P] = {[P]} (got {list(target_heading.shape)})")
             _check_finite('target_heading', target_heading)
             yaw = target_heading[evaluated].double()
             heading = torch.stack([yaw.cos(), yaw.sin()], dim=-1)
@@ -275,15 +268,21 @@ class ForecastMetrics:
         - **valid:** :math:`(P, T)` bool, optional
         - **target_heading:** :math:`(P,)` radians, optional
     """
-    def __init__(self, ks: Sequence[int] = (1, 6), miss_threshold: float = 2.0,
-                 along_cross_track: bool = False, min_motion: float = 0.01,
-                 prob_atol: float = 1e-4, dist_sync: bool = True) -> None:
+
+    def __init__(
+        self,
+        ks: Sequence[int] = (1, 6),
+        miss_threshold: float = 2.0,
+        along_cross_track: bool = False,
+        min_motion: float = 0.01,
+        prob_atol: float = 1e-4,
+        dist_sync: bool = True,
+    ) -> None:
         ks = tuple(int(k) for k in ks)
         if len(ks) == 0 or any(k < 1 for k in ks) or len(set(ks)) != len(ks):
             raise ValueError(f"'ks' must be distinct integers >= 1 (got {ks})")
         if not miss_threshold > 0:
-            raise ValueError(f"'miss_threshold' must be > 0 "
-                             f"(got {miss_threshold})")
+            raise ValueError(f"'miss_threshold' must be > 0 (got {miss_threshold})")
         self.ks = ks
         self.miss_threshold = float(miss_threshold)
         self.along_cross_track = bool(along_cross_track)
@@ -292,19 +291,16 @@ class ForecastMetrics:
         self.dist_sync = bool(dist_sync)
         names: List[str] = []
         for k in ks:
-            names += [f'minADE_{k}', f'minFDE_{k}', f'MR_{k}',
-                      f'brier_minFDE_{k}']
+            names += [f'minADE_{k}', f'minFDE_{k}', f'MR_{k}', f'brier_minFDE_{k}']
             if along_cross_track:
-                names += [f'minATE_{k}', f'minCTE_{k}', f'brier_minATE_{k}',
-                          f'brier_minCTE_{k}']
+                names += [f'minATE_{k}', f'minCTE_{k}', f'brier_minATE_{k}', f'brier_minCTE_{k}']
         self.names: List[str] = names
         self.reset()
 
     def reset(self) -> None:
         r"""Clears the state."""
         device = getattr(self, 'sums', torch.zeros(0)).device
-        self.sums = torch.zeros(len(self.names), dtype=torch.float64,
-                                device=device)
+        self.sums = torch.zeros(len(self.names), dtype=torch.float64, device=device)
         self.count = torch.zeros((), dtype=torch.float64, device=device)
 
     def to(self, device: torch.device | str) -> 'ForecastMetrics':
@@ -314,15 +310,27 @@ class ForecastMetrics:
         return self
 
     @torch.no_grad()
-    def update(self, pred: Tensor, prob: Tensor, target: Tensor,
-               valid: Optional[Tensor] = None,
-               target_heading: Optional[Tensor] = None) -> None:
+    def update(
+        self,
+        pred: Tensor,
+        prob: Tensor,
+        target: Tensor,
+        valid: Optional[Tensor] = None,
+        target_heading: Optional[Tensor] = None,
+    ) -> None:
         r"""Adds the agents of one batch (see the class's Shapes)."""
         values, evaluated = forecast_errors(
-            pred.detach(), prob.detach(), target.detach(), valid, self.ks,
-            self.miss_threshold, self.along_cross_track,
+            pred.detach(),
+            prob.detach(),
+            target.detach(),
+            valid,
+            self.ks,
+            self.miss_threshold,
+            self.along_cross_track,
             None if target_heading is None else target_heading.detach(),
-            self.min_motion, self.prob_atol)
+            self.min_motion,
+            self.prob_atol,
+        )
         device = self.sums.device
         batch_sums = torch.stack([values[n].sum() for n in self.names])
         self.sums += batch_sums.to(device)
@@ -336,18 +344,15 @@ class ForecastMetrics:
     def load_state(self, state: Tensor) -> None:
         r"""Replaces the state by a vector from :meth:`state`."""
         if state.shape != (len(self.names) + 1,):
-            raise ValueError(f"'state' must have shape [{len(self.names) + 1}] "
-                             f"(got {list(state.shape)})")
+            raise ValueError(f"'state' must have shape [{len(self.names) + 1}] (got {list(state.shape)})")
         state = state.to(self.sums.device, torch.float64)
         self.sums = state[:-1].clone()
         self.count = state[-1].clone()
 
     def merge(self, other: 'ForecastMetrics') -> None:
         r"""Adds another accumulator's state (same configuration) to this one."""
-        if other.names != self.names or \
-                other.miss_threshold != self.miss_threshold:
-            raise ValueError("'other' must be a ForecastMetrics with the same "
-                             "configuration")
+        if other.names != self.names or other.miss_threshold != self.miss_threshold:
+            raise ValueError("'other' must be a ForecastMetrics with the same configuration")
         self.sums += other.sums.to(self.sums.device)
         self.count += other.count.to(self.count.device)
 
@@ -361,8 +366,7 @@ class ForecastMetrics:
         if not (dist.is_available() and dist.is_initialized()):
             return state
         device = state.device
-        if 'nccl' in str(dist.get_backend(process_group)) and \
-                device.type != 'cuda':
+        if 'nccl' in str(dist.get_backend(process_group)) and device.type != 'cuda':
             # NCCL reduces CUDA tensors only; the state may live on the CPU.
             state = state.to(torch.device('cuda', torch.cuda.current_device()))
         dist.all_reduce(state, op=dist.ReduceOp.SUM, group=process_group)
@@ -375,14 +379,15 @@ class ForecastMetrics:
         state = self.sync(process_group) if self.dist_sync else self.state()
         count = state[-1].item()
         if count == 0:
-            raise RuntimeError("ForecastMetrics.compute() called before any "
-                               "agent with a valid final step was added")
+            raise RuntimeError("ForecastMetrics.compute() called before any agent with a valid final step was added")
         means = (state[:-1] / count).tolist()
         out = dict(zip(self.names, means))
         out['num_agents'] = float(count)
         return out
 
     def __repr__(self) -> str:
-        return (f'{self.__class__.__name__}(ks={self.ks}, '
-                f'miss_threshold={self.miss_threshold}, '
-                f'along_cross_track={self.along_cross_track})')
+        return (
+            f'{self.__class__.__name__}(ks={self.ks}, '
+            f'miss_threshold={self.miss_threshold}, '
+            f'along_cross_track={self.along_cross_track})'
+        )

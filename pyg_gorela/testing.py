@@ -3,6 +3,7 @@ r"""Testing tools for viewpoint invariance, usable on any forecaster.
 Modelled on ``e3nn.util.test.assert_equivariant``: transform the input, run
 the model, map the output back, and report the largest difference.
 """
+
 import copy
 import itertools
 import math
@@ -18,13 +19,12 @@ from pyg_gorela.models.forecast import Forecast
 # Attributes of the scene schema that are positions or poses in the scene
 # frame (everything else is viewpoint invariant by construction).
 POSE_KEYS = (("lane", "pose"), ("agent", "pose"), ("agent", "history_pose"))
-POINT_KEYS = (("agent", "y"), )
+POINT_KEYS = (("agent", "y"),)
 #: Largest number of modes matched exactly (by trying every permutation).
 MAX_MATCHED_MODES = 8
 
 
-def transform_scene(data: HeteroData, angle: float,
-                    translation: Sequence[float] = (0.0, 0.0)) -> HeteroData:
+def transform_scene(data: HeteroData, angle: float, translation: Sequence[float] = (0.0, 0.0)) -> HeteroData:
     r"""The scene seen after the rigid motion
     :math:`p \mapsto R(\theta) p + t` of the map (city) frame.
 
@@ -51,8 +51,7 @@ def transform_scene(data: HeteroData, angle: float,
     if "origin" in data:
         origin = data.origin.to(torch.float64)
         theta = torch.tensor(angle, dtype=torch.float64)
-        out.origin = rotate_vectors(origin, theta) + torch.as_tensor(
-            translation, dtype=torch.float64)
+        out.origin = rotate_vectors(origin, theta) + torch.as_tensor(translation, dtype=torch.float64)
     return out
 
 
@@ -62,8 +61,9 @@ def _city_trajectories(forecast: Forecast, data: HeteroData) -> Tensor:
     return forecast.trajectories.to(torch.float64)
 
 
-def mode_set_distance(traj: Tensor, prob: Tensor, other_traj: Tensor,
-                      other_prob: Tensor, match_modes: bool = True) -> Tensor:
+def mode_set_distance(
+    traj: Tensor, prob: Tensor, other_traj: Tensor, other_prob: Tensor, match_modes: bool = True
+) -> Tensor:
     r"""``[A]`` per agent, the largest distance between two forecasts of the
     same agents: over its modes, the largest waypoint distance (metres) or
     probability difference, whichever is larger.
@@ -85,35 +85,39 @@ def mode_set_distance(traj: Tensor, prob: Tensor, other_traj: Tensor,
             (default: :obj:`True`)
     """
     if traj.dim() != 4 or traj.shape != other_traj.shape:
-        raise ValueError(f"traj and other_traj must both have shape "
-                         f"[A, K, T, 2], got {list(traj.shape)} and "
-                         f"{list(other_traj.shape)}")
+        raise ValueError(
+            f"traj and other_traj must both have shape "
+            f"[A, K, T, 2], got {list(traj.shape)} and "
+            f"{list(other_traj.shape)}"
+        )
     if prob.shape != traj.shape[:2] or other_prob.shape != prob.shape:
-        raise ValueError(f"prob and other_prob must have shape "
-                         f"{list(traj.shape[:2])}, got {list(prob.shape)} "
-                         f"and {list(other_prob.shape)}")
+        raise ValueError(
+            f"prob and other_prob must have shape "
+            f"{list(traj.shape[:2])}, got {list(prob.shape)} "
+            f"and {list(other_prob.shape)}"
+        )
     num_modes = traj.size(1)
     if not match_modes:
         dist = (traj - other_traj).norm(dim=-1).amax(dim=-1)
-        return torch.maximum(dist, (prob - other_prob).abs().to(dist.dtype)
-                             ).amax(dim=1)
+        return torch.maximum(dist, (prob - other_prob).abs().to(dist.dtype)).amax(dim=1)
     if num_modes > MAX_MATCHED_MODES:
-        raise ValueError(f"match_modes tries every permutation of the modes, "
-                         f"at most {MAX_MATCHED_MODES} of them; got "
-                         f"{num_modes} (pass match_modes=False)")
+        raise ValueError(
+            f"match_modes tries every permutation of the modes, "
+            f"at most {MAX_MATCHED_MODES} of them; got "
+            f"{num_modes} (pass match_modes=False)"
+        )
     # cost[a, k, j]: mode k of the first forecast against mode j of the other
     dist = (traj.unsqueeze(2) - other_traj.unsqueeze(1)).norm(dim=-1)
-    cost = torch.maximum(dist.amax(dim=-1), (prob.unsqueeze(2) -
-                         other_prob.unsqueeze(1)).abs().to(dist.dtype))
-    perms = torch.tensor(list(itertools.permutations(range(num_modes))),
-                         device=cost.device)  # [P, K]
+    cost = torch.maximum(dist.amax(dim=-1), (prob.unsqueeze(2) - other_prob.unsqueeze(1)).abs().to(dist.dtype))
+    perms = torch.tensor(list(itertools.permutations(range(num_modes))), device=cost.device)  # [P, K]
     rows = torch.arange(num_modes, device=cost.device)
     # agents in chunks, so that [chunk, P, K] stays small for 8 modes
     chunk = max(1, (1 << 22) // perms.numel())
-    return torch.cat([
-        part[:, rows, perms].amax(dim=2).amin(dim=1)
-        for part in cost.split(chunk)
-    ]) if cost.size(0) else cost.new_zeros(0)
+    return (
+        torch.cat([part[:, rows, perms].amax(dim=2).amin(dim=1) for part in cost.split(chunk)])
+        if cost.size(0)
+        else cost.new_zeros(0)
+    )
 
 
 def se2_invariance_distances(
@@ -148,12 +152,15 @@ def se2_invariance_distances(
         forecast = model(moved)
     city = _city_trajectories(forecast, moved)
     back = rotate_vectors(
-        city - torch.as_tensor(translation, dtype=torch.float64),
-        torch.tensor(-angle, dtype=torch.float64))
-    return mode_set_distance(_city_trajectories(reference, data),
-                             reference.probabilities.to(torch.float64), back,
-                             forecast.probabilities.to(torch.float64),
-                             match_modes)
+        city - torch.as_tensor(translation, dtype=torch.float64), torch.tensor(-angle, dtype=torch.float64)
+    )
+    return mode_set_distance(
+        _city_trajectories(reference, data),
+        reference.probabilities.to(torch.float64),
+        back,
+        forecast.probabilities.to(torch.float64),
+        match_modes,
+    )
 
 
 def se2_invariance_error(
@@ -194,16 +201,14 @@ def se2_invariance_error(
         reference = model(data)
     errors = [torch.zeros(1, dtype=torch.float64)]
     for angle, translation in transforms:
-        errors.append(se2_invariance_distances(model, data, angle,
-                                               translation, match_modes,
-                                               reference))
+        errors.append(se2_invariance_distances(model, data, angle, translation, match_modes, reference))
     # torch's max propagates NaN (Python's max would drop it)
     return float(torch.cat(errors).max())
 
 
-def assert_se2_invariant(model: Callable[[HeteroData], Forecast],
-                         data: HeteroData, atol: float = 1e-3,
-                         **kwargs) -> float:
+def assert_se2_invariant(
+    model: Callable[[HeteroData], Forecast], data: HeteroData, atol: float = 1e-3, **kwargs
+) -> float:
     r"""Asserts :func:`se2_invariance_error` ``<= atol`` (metres); returns
     the error. Raises :class:`AssertionError` naming the error otherwise."""
     error = se2_invariance_error(model, data, **kwargs)
@@ -211,9 +216,9 @@ def assert_se2_invariant(model: Callable[[HeteroData], Forecast],
         raise AssertionError(
             f"model is not SE(2) invariant: its forecasts moved by "
             f"{error:.3g} m (or probability) under rotation + translation, "
-            f"more than atol={atol:g}")
+            f"more than atol={atol:g}"
+        )
     return error
-
 
 
 #: The decoder relation whose edges carry each copy's pose relative to its
@@ -231,6 +236,7 @@ def goal_logit_change(model, data: HeteroData, seed: int = 0) -> float:
     (each copy has exactly one agent edge). The model is any
     :class:`~pyg_gorela.models.GoRela` with a goal decoder and PairPose, with
     any graph layer; runs in eval mode."""
+
     def permute(module, inputs, output):
         if AGENT_TO_COPY in output:
             attr = output[AGENT_TO_COPY]
@@ -240,8 +246,7 @@ def goal_logit_change(model, data: HeteroData, seed: int = 0) -> float:
         return output
 
     if getattr(model, "decoder_pair_pose", None) is None:
-        raise ValueError("goal_logit_change needs a model with a goal decoder "
-                         "and PairPose (decoder_pair_pose)")
+        raise ValueError("goal_logit_change needs a model with a goal decoder and PairPose (decoder_pair_pose)")
     was_training = model.training
     model.eval()
     try:
@@ -258,9 +263,7 @@ def goal_logit_change(model, data: HeteroData, seed: int = 0) -> float:
     return float((logits - permuted).abs().max())
 
 
-def assert_geometry_reaches_output(model, data: HeteroData,
-                                   min_change: float = 1e-6,
-                                   **kwargs) -> float:
+def assert_geometry_reaches_output(model, data: HeteroData, min_change: float = 1e-6, **kwargs) -> float:
     r"""Asserts that :func:`goal_logit_change` exceeds ``min_change``;
     returns the change. Raises :class:`AssertionError` naming it otherwise."""
     change = goal_logit_change(model, data, **kwargs)
@@ -269,5 +272,6 @@ def assert_geometry_reaches_output(model, data: HeteroData,
             f"the goal logits changed by {change:.3g} when the agent-to-copy "
             f"relative poses were permuted among the copies (at most "
             f"min_change={min_change:g}): the agent-map geometry does not "
-            f"reach the output")
+            f"reach the output"
+        )
     return change

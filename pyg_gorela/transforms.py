@@ -6,6 +6,7 @@ batch. Both take an optional :class:`torch.Generator`, so that a training loop c
 from the step count (what :class:`pyg_gorela.training.ForecastingModule` does: a resumed run draws the same
 augmentations as an uninterrupted one).
 """
+
 from __future__ import annotations
 
 import copy
@@ -20,8 +21,15 @@ from torch_geometric.transforms import BaseTransform
 from pyg_gorela.data.lane_graph import LANE_FEATURE_NAMES
 from pyg_gorela.data.scene_graph import agent_history_features
 
-__all__ = ["scale_scene", "RandomSceneScale", "sample_predicted_agents", "SamplePredictedAgents",
-           "LANE_LENGTH_FEATURES", "LANE_INVERSE_LENGTH_FEATURES", "LANE_SPEED_FEATURES"]
+__all__ = [
+    "scale_scene",
+    "RandomSceneScale",
+    "sample_predicted_agents",
+    "SamplePredictedAgents",
+    "LANE_LENGTH_FEATURES",
+    "LANE_INVERSE_LENGTH_FEATURES",
+    "LANE_SPEED_FEATURES",
+]
 
 #: Columns of ``data['lane'].x`` measured in metres (multiplied by the scale factor).
 LANE_LENGTH_FEATURES: Tuple[str, ...] = ("length", "width", "left_boundary_distance", "right_boundary_distance")
@@ -37,8 +45,10 @@ def _num_freqs(width: int) -> int:
     # F_hist = 2 * (4 + 2 n) + 5 (see history_feature_dim)
     n = ((width - 5) / 2 - 4) / 2
     if n < 0 or n != int(n):
-        raise ValueError(f"data['agent'].x has {width} features per step, which is not 2 * (4 + 2 n) + 5 "
-                         f"for any number of PairPose frequencies n")
+        raise ValueError(
+            f"data['agent'].x has {width} features per step, which is not 2 * (4 + 2 n) + 5 "
+            f"for any number of PairPose frequencies n"
+        )
     return int(n)
 
 
@@ -120,15 +130,17 @@ def scale_scene(data: HeteroData, factor: Union[float, Tensor], freq_mode: str =
             n = _num_freqs(x.size(-1))
             p = 4 + 2 * n
             observed = agent.history_observed.bool()
-            v_local = x[..., 2 * p:2 * p + 2].double()
+            v_local = x[..., 2 * p : 2 * p + 2].double()
             yaw = hist[..., 2]
             cos, sin = torch.cos(yaw), torch.sin(yaw)
             # back to the scene frame: v = R(yaw) v_local
-            vel = torch.stack([cos * v_local[..., 0] - sin * v_local[..., 1],
-                               sin * v_local[..., 0] + cos * v_local[..., 1]], dim=-1)
-            size = dst.size.double() if "size" in agent else x[:, -1, 2 * p + 2:2 * p + 4].double()
-            dst.x = agent_history_features(hist[..., :2], yaw, vel * fa[:, None, None], observed, size,
-                                           num_freqs=n, freq_mode=freq_mode).to(x.dtype)
+            vel = torch.stack(
+                [cos * v_local[..., 0] - sin * v_local[..., 1], sin * v_local[..., 0] + cos * v_local[..., 1]], dim=-1
+            )
+            size = dst.size.double() if "size" in agent else x[:, -1, 2 * p + 2 : 2 * p + 4].double()
+            dst.x = agent_history_features(
+                hist[..., :2], yaw, vel * fa[:, None, None], observed, size, num_freqs=n, freq_mode=freq_mode
+            ).to(x.dtype)
 
     if "origin" in data:
         origin = data.origin
@@ -152,8 +164,13 @@ class RandomSceneScale(BaseTransform):
         generator (torch.Generator, optional): Random source (CPU). (default: the global one)
     """
 
-    def __init__(self, low: float = 0.8, high: float = 1.2, freq_mode: str = "inverse",
-                 generator: Optional[torch.Generator] = None) -> None:
+    def __init__(
+        self,
+        low: float = 0.8,
+        high: float = 1.2,
+        freq_mode: str = "inverse",
+        generator: Optional[torch.Generator] = None,
+    ) -> None:
         if not (math.isfinite(low) and math.isfinite(high) and 0 < low <= high):
             raise ValueError(f"'low' and 'high' must satisfy 0 < low <= high, got low={low}, high={high}")
         self.low, self.high, self.freq_mode, self.generator = float(low), float(high), freq_mode, generator
@@ -167,8 +184,9 @@ class RandomSceneScale(BaseTransform):
         return f"{self.__class__.__name__}(low={self.low}, high={self.high})"
 
 
-def sample_predicted_agents(data: HeteroData, max_agents: int,
-                            generator: Optional[torch.Generator] = None) -> HeteroData:
+def sample_predicted_agents(
+    data: HeteroData, max_agents: int, generator: Optional[torch.Generator] = None
+) -> HeteroData:
     r"""Keeps ``predict`` (and ``supervise``) on at most ``max_agents`` randomly chosen predicted agents of
     each scene. The graph is unchanged, every agent still takes part in the message passing; only the
     per-agent goal decoder, whose cost grows with (predicted agents x map nodes), runs for fewer agents.

@@ -2,18 +2,23 @@
 
 Needs matplotlib, the ``viz`` extra: ``pip install pyg-gorela[viz]``.
 """
+
 from __future__ import annotations
 
 from typing import Any, Optional, Sequence, Union
 
 import numpy as np
-import torch
 from torch import Tensor
 
 from pyg_gorela.data.tracks import OBJECT_TYPES
 
-_TYPE_COLORS = {"vehicle": "tab:blue", "bus": "tab:purple", "motorcyclist": "tab:green",
-                "pedestrian": "tab:red", "cyclist": "tab:olive"}
+_TYPE_COLORS = {
+    "vehicle": "tab:blue",
+    "bus": "tab:purple",
+    "motorcyclist": "tab:green",
+    "pedestrian": "tab:red",
+    "cyclist": "tab:olive",
+}
 
 
 def _require_matplotlib():
@@ -41,11 +46,19 @@ def _box(pose: np.ndarray, size: np.ndarray) -> np.ndarray:
     return local @ np.array([[c, s], [-s, c]]) + pose[:2]
 
 
-def plot_scene(data: Any, ax: Optional[Any] = None, forecasts: Optional[Union[Tensor, np.ndarray]] = None,
-               probabilities: Optional[Union[Tensor, np.ndarray]] = None,
-               forecast_agents: Optional[Sequence[int]] = None, show_future: bool = True,
-               show_lane_nodes: bool = False, highlight: Optional[Sequence[int]] = None,
-               title: Optional[str] = None, legend: bool = True, radius: Optional[float] = None) -> Any:
+def plot_scene(
+    data: Any,
+    ax: Optional[Any] = None,
+    forecasts: Optional[Union[Tensor, np.ndarray]] = None,
+    probabilities: Optional[Union[Tensor, np.ndarray]] = None,
+    forecast_agents: Optional[Sequence[int]] = None,
+    show_future: bool = True,
+    show_lane_nodes: bool = False,
+    highlight: Optional[Sequence[int]] = None,
+    title: Optional[str] = None,
+    legend: bool = True,
+    radius: Optional[float] = None,
+) -> Any:
     r"""Draw one scene graph (the schema of :func:`pyg_gorela.data.build_scene_graph`).
 
     Lanes are drawn from the ``successor_1`` edges of the lane nodes (their centerlines), agents as boxes at
@@ -84,6 +97,7 @@ def plot_scene(data: Any, ax: Optional[Any] = None, forecasts: Optional[Union[Te
         ei = _np(data[et].edge_index)
         segs = np.stack([lane_pose[ei[0], :2], lane_pose[ei[1], :2]], 1)
         from matplotlib.collections import LineCollection
+
         ax.add_collection(LineCollection(segs, colors="0.75", linewidths=1.0, zorder=1))
     if show_lane_nodes or et not in data.edge_types:
         ax.scatter(lane_pose[:, 0], lane_pose[:, 1], s=3, c="0.6", zorder=1)
@@ -101,8 +115,18 @@ def plot_scene(data: Any, ax: Optional[Any] = None, forecasts: Optional[Union[Te
             color = "tab:orange" if a in highlight else _TYPE_COLORS.get(name, "tab:gray")
             label = None if name in seen_types else name
             seen_types.add(name)
-            ax.add_patch(Polygon(_box(pose[a], size[a]), closed=True, facecolor=color, edgecolor="k",
-                                 linewidth=0.5, alpha=0.9, zorder=4, label=label))
+            ax.add_patch(
+                Polygon(
+                    _box(pose[a], size[a]),
+                    closed=True,
+                    facecolor=color,
+                    edgecolor="k",
+                    linewidth=0.5,
+                    alpha=0.9,
+                    zorder=4,
+                    label=label,
+                )
+            )
             if hist is not None:
                 h = hist[a][obs[a]] if obs is not None else hist[a]
                 ax.plot(h[:, 0], h[:, 1], "-", color=color, linewidth=2.0, zorder=3)
@@ -128,8 +152,15 @@ def plot_scene(data: Any, ax: Optional[Any] = None, forecasts: Optional[Union[Te
             for k in range(fc.shape[1]):
                 p = 1.0 / fc.shape[1] if prob is None else float(prob[row, k])
                 traj = np.concatenate([start[None], fc[row, k]])
-                ax.plot(traj[:, 0], traj[:, 1], "-", color=cmap(k / max(fc.shape[1] - 1, 1)),
-                        alpha=0.3 + 0.7 * min(max(p, 0.0), 1.0), linewidth=1.5, zorder=5)
+                ax.plot(
+                    traj[:, 0],
+                    traj[:, 1],
+                    "-",
+                    color=cmap(k / max(fc.shape[1] - 1, 1)),
+                    alpha=0.3 + 0.7 * min(max(p, 0.0), 1.0),
+                    linewidth=1.5,
+                    zorder=5,
+                )
                 if prob is not None:
                     ax.annotate(f"{p:.2f}", traj[-1], fontsize=7, zorder=6)
     if legend and seen_types:

@@ -1,5 +1,6 @@
 """benchmarks/allocator.py: glibc keeps freed memory after
 retain_freed_memory()."""
+
 import os.path as osp
 import platform
 import subprocess
@@ -7,8 +8,7 @@ import sys
 
 import pytest
 
-BENCHMARKS = osp.join(osp.dirname(osp.dirname(osp.abspath(__file__))),
-                      "benchmarks")
+BENCHMARKS = osp.join(osp.dirname(osp.dirname(osp.abspath(__file__))), "benchmarks")
 sys.path.insert(0, BENCHMARKS)
 
 from allocator import retain_freed_memory  # noqa: E402
@@ -33,11 +33,10 @@ print(default, refill(), applied, resource.getpagesize())
 
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc only")
 def test_freed_memory_is_reused_without_page_faults():
-    out = subprocess.run([sys.executable, "-c", PROBE, BENCHMARKS],
-                         check=True,
-                         capture_output=True, text=True).stdout.split()
-    default, retained, applied, page = int(out[0]), int(out[1]), out[2], \
-        int(out[3])
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE, BENCHMARKS], check=True, capture_output=True, text=True
+    ).stdout.split()
+    default, retained, applied, page = int(out[0]), int(out[1]), out[2], int(out[3])
     pages = (48 << 20) // page
     # 48 MiB is beyond glibc's largest adaptive mmap threshold (32 MiB): by
     # default the block is mmapped and every refill faults its pages in

@@ -1,4 +1,5 @@
 """The benchmarks' shared timing helpers (benchmarks/bench_support.py)."""
+
 import os.path as osp
 import sys
 

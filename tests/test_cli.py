@@ -1,4 +1,5 @@
 """Every ``gorela`` mistake prints one line on stderr naming the flag or file and exits with 2."""
+
 import os
 import os.path as osp
 import subprocess
@@ -18,9 +19,14 @@ REPO = osp.dirname(osp.dirname(osp.abspath(__file__)))
 def files(tmp_path):
     (tmp_path / "notes.txt").write_text("not a checkpoint\n")
     torch.save({"weights": torch.zeros(2)}, tmp_path / "tensor.pt")
-    torch.save({"state_dict": {}, "hyper_parameters": {"model": "gorela"},
-                "datamodule_hyper_parameters": {"dataset": "av2", "root": str(tmp_path / "gone")}},
-               tmp_path / "av2.ckpt")
+    torch.save(
+        {
+            "state_dict": {},
+            "hyper_parameters": {"model": "gorela"},
+            "datamodule_hyper_parameters": {"dataset": "av2", "root": str(tmp_path / "gone")},
+        },
+        tmp_path / "av2.ckpt",
+    )
     (tmp_path / "empty").mkdir()
     (tmp_path / "no_scenarios" / "train").mkdir(parents=True)
     (tmp_path / "no_scenarios" / "val").mkdir(parents=True)
@@ -30,8 +36,10 @@ def files(tmp_path):
 MISTAKES = [
     (["trian"], "unknown command 'trian' (did you mean 'train'?); the commands are train, evaluate, submit"),
     (["frobnicate", "--x"], "unknown command 'frobnicate'; the commands are train, evaluate, submit"),
-    (["evaluate", "{t}/missing.ckpt"], "checkpoint '{t}/missing.ckpt' does not exist: pass a .ckpt file written "
-                                       "by `gorela train`"),
+    (
+        ["evaluate", "{t}/missing.ckpt"],
+        "checkpoint '{t}/missing.ckpt' does not exist: pass a .ckpt file written by `gorela train`",
+    ),
     (["evaluate", "{t}/notes.txt"], "'{t}/notes.txt' is not a checkpoint (torch.load failed: UnpicklingError"),
     (["evaluate", "{t}/tensor.pt"], "'{t}/tensor.pt' is a PyTorch file but not a gorela checkpoint"),
     (["evaluate", "{t}/empty"], "checkpoint '{t}/empty' is a folder, not a file"),
@@ -40,13 +48,17 @@ MISTAKES = [
     (["evaluate", "x.ckpt", "--num-scenes", "0"], "evaluate: argument --num-scenes: must be at least 1, got 0"),
     (["evaluate", "x.ckpt", "--split", "tset"], "evaluate: argument --split: invalid choice: 'tset'"),
     (["submit", "{t}/missing.ckpt", "--root", "{t}"], "checkpoint '{t}/missing.ckpt' does not exist"),
-    (["submit", "x.ckpt", "--root", "{t}", "--batch-size", "0"],
-     "submit: argument --batch-size: must be at least 1, got 0"),
+    (
+        ["submit", "x.ckpt", "--root", "{t}", "--batch-size", "0"],
+        "submit: argument --batch-size: must be at least 1, got 0",
+    ),
     (["train", "--dataset", "av2"], "--dataset av2 needs --root: the folder holding <split>/<scenario_id>/"),
     (["train", "--dataset", "av2", "--root", "{t}/gone"], "--root '{t}/gone' does not exist"),
     (["train", "--dataset", "av2", "--root", "{t}/empty"], "--root '{t}/empty' has no 'train' folder"),
-    (["train", "--dataset", "av2", "--root", "{t}/no_scenarios"],
-     "--root: '{t}/no_scenarios/train' holds no scenario folders"),
+    (
+        ["train", "--dataset", "av2", "--root", "{t}/no_scenarios"],
+        "--root: '{t}/no_scenarios/train' holds no scenario folders",
+    ),
     (["train", "--root", "{t}/notes.txt"], "--root '{t}/notes.txt' is a file: pass a folder"),
     (["train", "--num-val", "0"], "train: argument --num-val: must be at least 1, got 0 (see 'gorela train --help')"),
     (["train", "--num-train", "-3"], "train: argument --num-train: must be at least 1, got -3"),
@@ -57,8 +69,10 @@ MISTAKES = [
     (["train", "--train-fraction", "0"], "train: argument --train-fraction: must be above 0, got 0"),
     (["train", "--lr=-1e-3"], "train: argument --lr: must be above 0, got -1e-3"),
     (["train", "--resume", "{t}/missing.ckpt"], "--resume: checkpoint '{t}/missing.ckpt' does not exist"),
-    (["train", "--resume", "last", "--out", "{t}/run"], "--resume last: no checkpoint at '{t}/run/checkpoints/"
-                                                        "last.ckpt'"),
+    (
+        ["train", "--resume", "last", "--out", "{t}/run"],
+        "--resume last: no checkpoint at '{t}/run/checkpoints/last.ckpt'",
+    ),
 ]
 
 
@@ -87,22 +101,35 @@ def checkpoint(tmp_path):
     import lightning
 
     from pyg_gorela.training import ForecastingDataModule, ForecastingModule
-    module = ForecastingModule(model="gorela", num_future_steps=12,
-                               model_kwargs=dict(hidden_channels=8, num_lane_layers=1, num_scene_layers=1,
-                                                 num_decoder_layers=1))
+
+    module = ForecastingModule(
+        model="gorela",
+        num_future_steps=12,
+        model_kwargs=dict(hidden_channels=8, num_lane_layers=1, num_scene_layers=1, num_decoder_layers=1),
+    )
     dm = ForecastingDataModule(dataset="highway", root=str(tmp_path / "hs"), num_train=4, num_val=2, num_test=0)
     path = tmp_path / "real.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams),
-                "datamodule_hyper_parameters": dict(dm.hparams),
-                "pytorch-lightning_version": lightning.__version__}, path)
+    torch.save(
+        {
+            "state_dict": module.state_dict(),
+            "hyper_parameters": dict(module.hparams),
+            "datamodule_hyper_parameters": dict(dm.hparams),
+            "pytorch-lightning_version": lightning.__version__,
+        },
+        path,
+    )
     return str(path)
 
 
 def test_checkpoint_that_does_not_fit_the_data(checkpoint, capsys):
     assert cli.main(["evaluate", checkpoint, "--split", "test"]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "the 'test' split has no scenes in the checkpoint's data settings: pass " \
-        "num_scenes (gorela evaluate --num-scenes N)" in err, err
+    assert (
+        err.count("\n") == 1
+        and "the 'test' split has no scenes in the checkpoint's data settings: pass "
+        "num_scenes (gorela evaluate --num-scenes N)"
+        in err
+    ), err
     assert cli.main(["evaluate", checkpoint, "--dataset", "av2"]) == 2
     assert "--dataset av2 needs --root" in capsys.readouterr().err
 
@@ -116,10 +143,17 @@ def test_debug_shows_the_traceback(files):
 
 def test_real_process_prints_one_line(files):
     env = dict(os.environ, PYTHONPATH=REPO)
-    run = subprocess.run([sys.executable, "-m", "pyg_gorela.cli", "evaluate", str(files / "notes.txt")],
-                         capture_output=True, text=True, env=env, timeout=300)
+    run = subprocess.run(
+        [sys.executable, "-m", "pyg_gorela.cli", "evaluate", str(files / "notes.txt")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert run.returncode == 2 and run.stdout == ""
-    assert run.stderr == (f"gorela: error: '{files / 'notes.txt'}' is not a checkpoint (torch.load failed: "
-                          f"UnpicklingError: {run.stderr.split('UnpicklingError: ', 1)[-1].split('): ')[0]}): pass "
-                          f"a .ckpt file written by `gorela train` (for example runs/gorela/checkpoints/"
-                          f"last.ckpt)\n"), run.stderr
+    assert run.stderr == (
+        f"gorela: error: '{files / 'notes.txt'}' is not a checkpoint (torch.load failed: "
+        f"UnpicklingError: {run.stderr.split('UnpicklingError: ', 1)[-1].split('): ')[0]}): pass "
+        f"a .ckpt file written by `gorela train` (for example runs/gorela/checkpoints/"
+        f"last.ckpt)\n"
+    ), run.stderr

@@ -5,6 +5,7 @@ directory, so a page reads (and runs) like a script. A block that is a fragment
 on purpose has the line ``<!-- skip-test: why -->`` right before its fence; it is
 reported as skipped with that reason. Bash and plain blocks are not run.
 """
+
 import glob
 import importlib.util
 import os
@@ -54,7 +55,7 @@ def read_blocks(path: str) -> List[Block]:
                 skip = marker.group(1).strip()
                 if not skip:
                     raise ValueError(f"{page}:{i + 1}: skip-test marker without a reason")
-            code = "\n".join(line[len(indent):] for line in lines[i + 1:end])
+            code = "\n".join(line[len(indent) :] for line in lines[i + 1 : end])
             blocks.append(Block(page, i + 2, code, skip))
         i = end + 1
     return blocks
@@ -91,11 +92,16 @@ def test_skipped_block(block):
 def test_blocks_are_found_and_markers_read(tmp_path):
     assert "README.md" in PAGES_WITH_CODE and "docs/layers.md" in PAGES_WITH_CODE
     page = tmp_path / "page.md"
-    page.write_text("text\n\n```python\nx = 1\n```\n\n<!-- skip-test: needs a GPU -->\n```python\n"
-                    "x = 2\n```\n```bash\nls\n```\n  ```py\n  y = x\n  ```\n")
+    page.write_text(
+        "text\n\n```python\nx = 1\n```\n\n<!-- skip-test: needs a GPU -->\n```python\n"
+        "x = 2\n```\n```bash\nls\n```\n  ```py\n  y = x\n  ```\n"
+    )
     blocks = read_blocks(str(page))
-    assert [(b.line, b.code, b.skip) for b in blocks] == [(4, "x = 1", None), (9, "x = 2", "needs a GPU"),
-                                                          (15, "y = x", None)]
+    assert [(b.line, b.code, b.skip) for b in blocks] == [
+        (4, "x = 1", None),
+        (9, "x = 2", "needs a GPU"),
+        (15, "y = x", None),
+    ]
     assert run_page(blocks)["y"] == 1
     page.write_text("<!-- skip-test -->\n```python\nx = 1\n```\n")
     with pytest.raises(ValueError, match="skip-test marker without a reason"):
@@ -120,36 +126,80 @@ def _rst_markup():
 
 def test_rst_markup_becomes_markdown():
     convert = _rst_markup().convert
-    text = ("From `\"GoRela\"\n<https://arxiv.org/abs/2211.02545>`_:\n\n.. math::\n    a &= b\n\n    c &= d\n\n"
-            "Width :math:`F_{in}` of :class:`~pyg_gorela.nn.PairPose`, :obj:`None` or :meth:`forward`.\n\n"
-            "Args:\n    x (int): Size.\n\n        .. math::\n            y = x^2\n")
+    text = (
+        "From `\"GoRela\"\n<https://arxiv.org/abs/2211.02545>`_:\n\n.. math::\n    a &= b\n\n    c &= d\n\n"
+        "Width :math:`F_{in}` of :class:`~pyg_gorela.nn.PairPose`, :obj:`None` or :meth:`forward`.\n\n"
+        "Args:\n    x (int): Size.\n\n        .. math::\n            y = x^2\n"
+    )
     assert convert(text).split("\n") == [
-        'From ["GoRela"](https://arxiv.org/abs/2211.02545):', "", "", "$$", r"\begin{aligned}", "a &= b \\\\",
-        "c &= d", r"\end{aligned}", "$$", "", "",
+        'From ["GoRela"](https://arxiv.org/abs/2211.02545):',
+        "",
+        "",
+        "$$",
+        r"\begin{aligned}",
+        "a &= b \\\\",
+        "c &= d",
+        r"\end{aligned}",
+        "$$",
+        "",
+        "",
         'Width $F_{in}$ of <autoref identifier="pyg_gorela.nn.PairPose" optional><code>PairPose</code></autoref>, '
-        '`None` or <autoref identifier="forward" optional><code>forward</code></autoref>.', "",
-        "Args:", "    x (int): Size.", "", "", "        $$", "        y = x^2", "        $$", "", ""]
+        '`None` or <autoref identifier="forward" optional><code>forward</code></autoref>.',
+        "",
+        "Args:",
+        "    x (int): Size.",
+        "",
+        "",
+        "        $$",
+        "        y = x^2",
+        "        $$",
+        "",
+        "",
+    ]
 
 
 def test_code_block_directive_becomes_a_fence():
     convert = _rst_markup().convert
     assert convert("Use:\n\n.. code-block:: python\n\n    x = 1\n      y\n\nDone.").split("\n") == [
-        "Use:", "", "", "```python", "x = 1", "  y", "```", "", "", "Done."]
+        "Use:",
+        "",
+        "",
+        "```python",
+        "x = 1",
+        "  y",
+        "```",
+        "",
+        "",
+        "Done.",
+    ]
 
 
 def test_note_directive_becomes_an_admonition():
     convert = _rst_markup().convert
     assert convert("Text.\n\n.. note::\n    Mind\n    this.\n\nMore.").split("\n") == [
-        "Text.", "", "", '!!! note "Note"', "    Mind", "    this.", "", "", "More."]
+        "Text.",
+        "",
+        "",
+        '!!! note "Note"',
+        "    Mind",
+        "    this.",
+        "",
+        "",
+        "More.",
+    ]
 
 
 def test_site_builds_strict_with_rendered_math_and_references(tmp_path):
     pytest.importorskip("mkdocs")
     pytest.importorskip("mkdocstrings_handlers.python")
     site = tmp_path / "site"
-    result = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)],
-                            cwd=REPO, capture_output=True, text=True,
-                            env={**os.environ, "NO_MKDOCS_2_WARNING": "1"})
+    result = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     literal = re.compile(r"\.\. [a-z-]+::|:(?:class|obj|meth|func|math|mod|attr|data|exc):`")
     pages = glob.glob(str(site / "**" / "*.html"), recursive=True)

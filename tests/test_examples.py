@@ -1,4 +1,5 @@
 """The examples run as a user runs them (small settings)."""
+
 import importlib.util
 from pathlib import Path
 

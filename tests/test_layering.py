@@ -5,6 +5,7 @@ itself and the layers before it. Every ``import`` statement counts, the lazy
 ones inside functions included (a lazy import hides a cycle, it does not
 remove it). The imports are read with :mod:`ast`, nothing is executed.
 """
+
 import ast
 import os
 import os.path as osp
@@ -18,8 +19,10 @@ LAYERS: Tuple[Tuple[str, Tuple[str, ...]], ...] = (
     # in the bottom layer.
     ("nn", ("pyg_gorela", "pyg_gorela.geometry", "pyg_gorela.nn", "pyg_gorela.performance")),
     ("data", ("pyg_gorela.data", "pyg_gorela.sim", "pyg_gorela.transforms")),
-    ("models", ("pyg_gorela.models", "pyg_gorela.losses", "pyg_gorela.metrics", "pyg_gorela.testing",
-                "pyg_gorela.viz")),
+    (
+        "models",
+        ("pyg_gorela.models", "pyg_gorela.losses", "pyg_gorela.metrics", "pyg_gorela.testing", "pyg_gorela.viz"),
+    ),
     ("datasets", ("pyg_gorela.datasets",)),
     ("training", ("pyg_gorela.training",)),
     ("cli", ("pyg_gorela.cli",)),
@@ -60,7 +63,7 @@ def import_edges(modules: Dict[str, str]) -> List[Edge]:
                 base = node.module or ""
                 if node.level:  # relative: from the importing module's package
                     package = module.split(".")
-                    package = package[:len(package) - node.level + (1 if is_package else 0)]
+                    package = package[: len(package) - node.level + (1 if is_package else 0)]
                     base = ".".join(package + ([base] if base else []))
                 for alias in node.names:
                     sub = f"{base}.{alias.name}"
@@ -86,8 +89,11 @@ def layer_of(module: str, layers: Sequence[Tuple[str, Tuple[str, ...]]] = LAYERS
 
 def upward_imports(edges: Sequence[Edge], layers=LAYERS) -> List[str]:
     names = [name for name, _ in layers]
-    return [f"{src} ({names[layer_of(src, layers)]}) imports {dst} ({names[layer_of(dst, layers)]}), "
-            f"line {line}" for src, dst, line in edges if layer_of(dst, layers) > layer_of(src, layers)]
+    return [
+        f"{src} ({names[layer_of(src, layers)]}) imports {dst} ({names[layer_of(dst, layers)]}), line {line}"
+        for src, dst, line in edges
+        if layer_of(dst, layers) > layer_of(src, layers)
+    ]
 
 
 def find_cycle(edges: Sequence[Edge]) -> Optional[List[str]]:
@@ -103,7 +109,7 @@ def find_cycle(edges: Sequence[Edge]) -> Optional[List[str]]:
         path.append(node)
         for nxt in sorted(graph.get(node, ())):
             if state.get(nxt) == 1:
-                return path[path.index(nxt):] + [nxt]
+                return path[path.index(nxt) :] + [nxt]
             if nxt not in state:
                 cycle = visit(nxt)
                 if cycle:
@@ -147,9 +153,12 @@ def test_the_checks_see_lazy_upward_imports_and_cycles(tmp_path):
     modules = find_modules(str(package))
     assert sorted(modules) == ["pkg", "pkg.high", "pkg.low", "pkg.low.a"]
     edges = import_edges(modules)
-    assert sorted(edges) == [("pkg.high", "pkg.low.a", 1), ("pkg.high", "pkg.low.a", 2),
-                             ("pkg.low", "pkg.low.a", 1), ("pkg.low.a", "pkg.high", 2)]
+    assert sorted(edges) == [
+        ("pkg.high", "pkg.low.a", 1),
+        ("pkg.high", "pkg.low.a", 2),
+        ("pkg.low", "pkg.low.a", 1),
+        ("pkg.low.a", "pkg.high", 2),
+    ]
     layers = (("low", ("pkg", "pkg.low")), ("high", ("pkg.high",)))
     assert upward_imports(edges, layers) == ["pkg.low.a (low) imports pkg.high (high), line 2"]
     assert find_cycle(edges) == ["pkg.high", "pkg.low.a", "pkg.high"]
-

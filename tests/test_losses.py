@@ -3,15 +3,19 @@ import math
 import pytest
 import torch
 
-from pyg_gorela.losses import (GoRelaLoss, goal_candidate_index,
-                               goal_focal_loss, goal_offset_loss,
-                               goal_softmax, trajectory_loss)
+from pyg_gorela.losses import (
+    GoRelaLoss,
+    goal_candidate_index,
+    goal_focal_loss,
+    goal_offset_loss,
+    goal_softmax,
+    trajectory_loss,
+)
 
 
 def candidates(sizes, seed=0):
     gen = torch.Generator().manual_seed(seed)
-    agent_index = torch.cat([torch.full((n,), a, dtype=torch.long)
-                             for a, n in enumerate(sizes)])
+    agent_index = torch.cat([torch.full((n,), a, dtype=torch.long) for a, n in enumerate(sizes)])
     perm = torch.randperm(agent_index.numel(), generator=gen)  # unsorted
     agent_index = agent_index[perm]
     logits = 3 * torch.randn(agent_index.numel(), generator=gen)
@@ -36,7 +40,7 @@ def softmax_focal_reference(logits, agent_index, target, gamma):
         own = (agent_index == a).nonzero().view(-1).tolist()
         z = [logits[m].item() for m in own]
         p = math.exp(logits[t].item()) / sum(math.exp(v) for v in z)
-        terms.append(-(1 - p) ** gamma * math.log(p))
+        terms.append(-((1 - p) ** gamma) * math.log(p))
     return sum(terms) / len(terms)
 
 
@@ -74,8 +78,7 @@ def test_softmax_focal_matches_reference(gamma):
 def test_sigmoid_focal_matches_reference(alpha):
     logits, agent_index = candidates([4, 6, 2], seed=2)
     target = pick_targets(agent_index, 3, missing=(1,))
-    loss = goal_focal_loss(logits, agent_index, target, mode='sigmoid',
-                           alpha=alpha)
+    loss = goal_focal_loss(logits, agent_index, target, mode='sigmoid', alpha=alpha)
     ref = sigmoid_focal_reference(logits, agent_index, target, 2.0, alpha)
     assert loss.item() == pytest.approx(ref, rel=1e-5)
 
@@ -110,8 +113,7 @@ def test_focal_gradients_and_degenerate_cases():
     assert logits.grad[single].item() == 0.0
     # Gradient agrees with finite differences.
     check = logits.detach().double().requires_grad_(True)
-    assert torch.autograd.gradcheck(
-        lambda z: goal_focal_loss(z, agent_index, target), (check,))
+    assert torch.autograd.gradcheck(lambda z: goal_focal_loss(z, agent_index, target), (check,))
     for mode in ('softmax', 'sigmoid'):
         z = logits.detach().clone().requires_grad_(True)
         none = torch.full((3,), -1, dtype=torch.long)
@@ -157,14 +159,14 @@ def test_goal_softmax_sums_to_one_per_agent():
 
 
 def test_goal_offset_loss():
-    offset = torch.tensor([[0.0, 0.0], [1.0, 2.0], [5.0, 5.0], [0.5, 0.5]],
-                          requires_grad=True)
+    offset = torch.tensor([[0.0, 0.0], [1.0, 2.0], [5.0, 5.0], [0.5, 0.5]], requires_grad=True)
     target = torch.tensor([1, -1, 3])
     target_offset = torch.tensor([[1.5, 0.0], [9.0, 9.0], [0.5, 0.5]])
     loss = goal_offset_loss(offset, target, target_offset)
 
     def huber(x):
         return 0.5 * x * x if abs(x) < 1 else abs(x) - 0.5
+
     ref = (huber(-0.5) + huber(2.0) + huber(0.0) + huber(0.0)) / 4
     assert loss.item() == pytest.approx(ref)
     loss.backward()
@@ -181,9 +183,7 @@ def test_trajectory_loss_masks_and_weights_agents_equally():
     gen = torch.Generator().manual_seed(7)
     pred = torch.randn(3, 4, 2, generator=gen, requires_grad=True)
     target = torch.randn(3, 4, 2, generator=gen)
-    valid = torch.tensor([[True, True, True, True],
-                          [True, False, False, False],
-                          [True, True, True, True]])
+    valid = torch.tensor([[True, True, True, True], [True, False, False, False], [True, True, True, True]])
     mask = torch.tensor([True, True, False])
     target = torch.where(valid[..., None], target, float('nan'))  # padding
     loss = trajectory_loss(pred, target, mask, valid)
@@ -221,20 +221,15 @@ def test_gorela_loss_combines_terms():
     traj, traj_t = torch.randn(3, 6, 2), torch.randn(3, 6, 2)
     supervise = torch.tensor([True, False, True])
     fn = GoRelaLoss(cls_weight=1.0, reg_weight=2.0, traj_weight=0.5)
-    out = fn(logits, offset, agent_index, target, target_offset, traj, traj_t,
-             supervise)
+    out = fn(logits, offset, agent_index, target, target_offset, traj, traj_t, supervise)
     assert set(out) == {'goal_cls', 'goal_reg', 'traj', 'total'}
     masked = torch.where(supervise, target, -1)
-    assert out['goal_cls'].item() == pytest.approx(
-        goal_focal_loss(logits, agent_index, masked).item())
-    assert out['goal_reg'].item() == pytest.approx(
-        goal_offset_loss(offset, masked, target_offset).item())
-    assert out['traj'].item() == pytest.approx(
-        trajectory_loss(traj, traj_t, supervise).item())
+    assert out['goal_cls'].item() == pytest.approx(goal_focal_loss(logits, agent_index, masked).item())
+    assert out['goal_reg'].item() == pytest.approx(goal_offset_loss(offset, masked, target_offset).item())
+    assert out['traj'].item() == pytest.approx(trajectory_loss(traj, traj_t, supervise).item())
     assert out['total'].item() == pytest.approx(
-        out['goal_cls'].item() + 2 * out['goal_reg'].item() + 0.5 * out['traj'].item())
-    default = GoRelaLoss()(logits, offset, agent_index, target, target_offset,
-                           traj, traj_t)
-    assert default['total'].item() == pytest.approx(
-        sum(default[k].item() for k in ('goal_cls', 'goal_reg', 'traj')))
+        out['goal_cls'].item() + 2 * out['goal_reg'].item() + 0.5 * out['traj'].item()
+    )
+    default = GoRelaLoss()(logits, offset, agent_index, target, target_offset, traj, traj_t)
+    assert default['total'].item() == pytest.approx(sum(default[k].item() for k in ('goal_cls', 'goal_reg', 'traj')))
     assert 'GoRelaLoss' in str(fn)

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from pyg_gorela.metrics import (ForecastMetrics, forecast_errors, select_modes,
-                                target_heading_from_trajectory)
+from pyg_gorela.metrics import ForecastMetrics, forecast_errors, select_modes, target_heading_from_trajectory
 
 
 def random_inputs(P=7, K=6, T=12, seed=0, spread=3.0):
@@ -36,17 +35,25 @@ def numpy_reference(pred, prob, target, valid, ks, miss=2.0, heading=None):
             fde = err[:, -1]
             ade = err[:, valid[p]].mean(-1)
             b = int(np.argmin(fde))
-            vals = {f'minADE_{k}': ade[b], f'minFDE_{k}': fde[b],
-                    f'MR_{k}': float(fde.min() > miss),
-                    f'brier_minFDE_{k}': fde[b] + (1 - probs[b]) ** 2}
+            vals = {
+                f'minADE_{k}': ade[b],
+                f'minFDE_{k}': fde[b],
+                f'MR_{k}': float(fde.min() > miss),
+                f'brier_minFDE_{k}': fde[b] + (1 - probs[b]) ** 2,
+            }
             if heading is not None:
                 e = modes[b, -1] - target[p, -1]
                 h = np.array([math.cos(heading[p]), math.sin(heading[p])])
                 ate = abs(e @ h)
                 cte = abs(-e[0] * h[1] + e[1] * h[0])
-                vals.update({f'minATE_{k}': ate, f'minCTE_{k}': cte,
-                             f'brier_minATE_{k}': ate + (1 - probs[b]) ** 2,
-                             f'brier_minCTE_{k}': cte + (1 - probs[b]) ** 2})
+                vals.update(
+                    {
+                        f'minATE_{k}': ate,
+                        f'minCTE_{k}': cte,
+                        f'brier_minATE_{k}': ate + (1 - probs[b]) ** 2,
+                        f'brier_minCTE_{k}': cte + (1 - probs[b]) ** 2,
+                    }
+                )
             for n, v in vals.items():
                 out[n] = out.get(n, 0.0) + v
     return {n: v / count for n, v in out.items()}, count
@@ -74,7 +81,7 @@ def test_against_numpy_reference_with_mask():
 
 def test_miss_rate_and_best_mode_by_endpoint():
     target = torch.zeros(1, 4, 2)
-    target[0, :, 0] = torch.arange(1., 5.)
+    target[0, :, 0] = torch.arange(1.0, 5.0)
     pred = torch.zeros(1, 2, 4, 2)
     pred[0, 0] = target[0]  # perfect path but ...
     pred[0, 0, -1, 1] = 3.0  # ... a 3 m endpoint error
@@ -85,7 +92,7 @@ def test_miss_rate_and_best_mode_by_endpoint():
     # even though mode 0 has a smaller ADE.
     assert vals['minFDE_2'].item() == pytest.approx(2.5)
     assert vals['minADE_2'].item() == pytest.approx(2.5)
-    assert vals['brier_minFDE_2'].item() == pytest.approx(2.5 + 0.7 ** 2)
+    assert vals['brier_minFDE_2'].item() == pytest.approx(2.5 + 0.7**2)
     assert vals['MR_2'].item() == 1.0
     assert vals['minFDE_1'].item() == pytest.approx(3.0)
     assert vals['minADE_1'].item() == pytest.approx(0.75)
@@ -96,7 +103,7 @@ def test_miss_rate_and_best_mode_by_endpoint():
 def test_along_cross_track():
     # Ground truth drives along +y; the endpoint is 3 m ahead, 1 m to the left.
     target = torch.zeros(1, 5, 2)
-    target[0, :, 1] = torch.arange(5.)
+    target[0, :, 1] = torch.arange(5.0)
     pred = target[:, None].clone()
     pred[0, 0, -1] += torch.tensor([-1.0, 3.0])
     prob = torch.ones(1, 1)
@@ -105,8 +112,7 @@ def test_along_cross_track():
     assert vals['minCTE_1'].item() == pytest.approx(1.0)
     assert vals['brier_minATE_1'].item() == pytest.approx(3.0)
     heading = torch.tensor([0.0])  # override: along the x-axis instead
-    vals, _ = forecast_errors(pred, prob, target, ks=(1,), along_cross_track=True,
-                              target_heading=heading)
+    vals, _ = forecast_errors(pred, prob, target, ks=(1,), along_cross_track=True, target_heading=heading)
     assert vals['minATE_1'].item() == pytest.approx(1.0)
     assert vals['minCTE_1'].item() == pytest.approx(3.0)
 
@@ -121,23 +127,25 @@ def test_along_cross_track_random_against_reference():
     metrics = ForecastMetrics(ks=(1, 6), along_cross_track=True)
     metrics.update(pred, prob, target, valid)
     out = metrics.compute()
-    ref, _ = numpy_reference(pred, prob, target, valid, (1, 6),
-                             heading=yaw.double().numpy())
+    ref, _ = numpy_reference(pred, prob, target, valid, (1, 6), heading=yaw.double().numpy())
     for name, value in ref.items():
         assert out[name] == pytest.approx(value, abs=1e-6), name
     # ATE^2 + CTE^2 = FDE^2 per agent.
     vals, _ = forecast_errors(pred, prob, target, along_cross_track=True)
-    assert torch.allclose(vals['minATE_6'] ** 2 + vals['minCTE_6'] ** 2,
-                          vals['minFDE_6'] ** 2)
+    assert torch.allclose(vals['minATE_6'] ** 2 + vals['minCTE_6'] ** 2, vals['minFDE_6'] ** 2)
 
 
 def test_heading_skips_stationary_and_invalid_steps():
-    target = torch.tensor([[[0., 0.], [0., 1.], [0., 1.], [0., 1.]],
-                           [[0., 0.], [0., 0.], [0., 0.], [0., 0.]],
-                           [[0., 0.], [1., 0.], [9., 9.], [1., 1.]]])
+    target = torch.tensor(
+        [
+            [[0.0, 0.0], [0.0, 1.0], [0.0, 1.0], [0.0, 1.0]],
+            [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]],
+            [[0.0, 0.0], [1.0, 0.0], [9.0, 9.0], [1.0, 1.0]],
+        ]
+    )
     valid = torch.tensor([[True] * 4, [True] * 4, [True, True, False, True]])
     h = target_heading_from_trajectory(target, valid)
-    assert torch.allclose(h, torch.tensor([[0., 1.], [1., 0.], [1., 0.]]))
+    assert torch.allclose(h, torch.tensor([[0.0, 1.0], [1.0, 0.0], [1.0, 0.0]]))
 
 
 def test_accumulating_batches_equals_one_batch():
@@ -233,14 +241,18 @@ def test_real_two_process_gloo(tmp_path):
         pytest.skip('torch.distributed is not available in this build')
     import subprocess
     import sys
+
     script = tmp_path / 'dist_metrics.py'
     script.write_text(DIST_SCRIPT)
     repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, OMP_NUM_THREADS='1',
-               PYTHONPATH=os.pathsep.join([repo, os.environ.get('PYTHONPATH', '')]))
-    proc = subprocess.run([sys.executable, str(script), str(tmp_path / 'init'),
-                           str(tmp_path / 'out.pt'), str(tmp_path / 'whole.pt')],
-                          env=env, capture_output=True, text=True, timeout=120)
+    env = dict(os.environ, OMP_NUM_THREADS='1', PYTHONPATH=os.pathsep.join([repo, os.environ.get('PYTHONPATH', '')]))
+    proc = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / 'init'), str(tmp_path / 'out.pt'), str(tmp_path / 'whole.pt')],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     out, whole = torch.load(tmp_path / 'out.pt'), torch.load(tmp_path / 'whole.pt')
     assert out.keys() == whole.keys()
@@ -296,14 +308,15 @@ def test_bad_inputs_raise():
 
 # --- cross-check against the av2 package (only where it is installed) ---------
 
+
 def test_against_av2_reference():
     av2_metrics = pytest.importorskip(
         'av2.datasets.motion_forecasting.eval.metrics',
         reason='the av2 package is not installed (pip install av2); the '
-               'numpy reference test above covers the same definitions')
+        'numpy reference test above covers the same definitions',
+    )
     for seed in range(3):
-        pred, prob, target = random_inputs(P=25, K=6, T=60, seed=10 + seed,
-                                           spread=3.0)
+        pred, prob, target = random_inputs(P=25, K=6, T=60, seed=10 + seed, spread=3.0)
         metrics = ForecastMetrics(ks=(1, 6))
         metrics.update(pred, prob, target)
         out = metrics.compute()
@@ -322,10 +335,8 @@ def test_against_av2_reference():
                 vals = {
                     f'minADE_{k}': av2_metrics.compute_ade(modes, gt)[best],
                     f'minFDE_{k}': fde[best],
-                    f'MR_{k}': float(av2_metrics.compute_is_missed_prediction(
-                        modes, gt, 2.0).all()),
-                    f'brier_minFDE_{k}': av2_metrics.compute_brier_fde(
-                        modes, gt, probs)[best],
+                    f'MR_{k}': float(av2_metrics.compute_is_missed_prediction(modes, gt, 2.0).all()),
+                    f'brier_minFDE_{k}': av2_metrics.compute_brier_fde(modes, gt, probs)[best],
                 }
                 for n, v in vals.items():
                     ref[n] = ref.get(n, 0.0) + v / pred.shape[0]

@@ -15,6 +15,7 @@ Markdown, so before it parses a docstring this extension rewrites
 The docstrings themselves stay as they are. Enabled in ``mkdocs.yml`` under
 the python handler's ``extensions``.
 """
+
 from __future__ import annotations
 
 import html
@@ -58,7 +59,7 @@ def convert_blocks(text: str) -> str:
             continue
         pad, kind, arg = match.group(1), match.group(2), match.group(3)
         end = _directive_body(lines, i, len(pad))
-        body = [line.strip() for line in lines[i + 1:end]]
+        body = [line.strip() for line in lines[i + 1 : end]]
         if kind == "math":
             equations, current = [], []
             for line in body + [""]:
@@ -73,12 +74,12 @@ def convert_blocks(text: str) -> str:
                 math = equations
             out += ["", pad + "$$"] + [pad + m for line in math for m in line.split("\n")] + [pad + "$$", ""]
         elif kind != "code-block":  # an admonition; its text may start on the directive's line
-            text = ([arg] if arg else []) + [line.strip() for line in lines[i + 1:end]]
+            text = ([arg] if arg else []) + [line.strip() for line in lines[i + 1 : end]]
             title = "See also" if kind == "seealso" else kind.capitalize()
             out += ["", f'{pad}!!! {"info" if kind == "seealso" else kind} "{title}"']
             out += [pad + "    " + t if t else "" for t in text] + [""]
         else:
-            code = lines[i + 1:end]
+            code = lines[i + 1 : end]
             while code and not code[0].strip():
                 code.pop(0)
             inner = min((_indent(c) for c in code if c.strip()), default=len(pad))
@@ -106,8 +107,7 @@ def _resolve(name: str, obj: Optional[griffe.Object], loader: Optional[griffe.Gr
     return name
 
 
-def convert_roles(text: str, obj: Optional[griffe.Object] = None,
-                  loader: Optional[griffe.GriffeLoader] = None) -> str:
+def convert_roles(text: str, obj: Optional[griffe.Object] = None, loader: Optional[griffe.GriffeLoader] = None) -> str:
     r"""Inline reST: links, math and cross-reference roles."""
     text = LINK.sub(lambda m: f"[{' '.join(m.group(1).split())}]({m.group(2)})", text)
     text = MATH_ROLE.sub(lambda m: f"${m.group(1).strip()}$", text)
@@ -125,14 +125,12 @@ def convert_roles(text: str, obj: Optional[griffe.Object] = None,
         if target in LITERALS or match.group(1) == "obj" and not re.match(r"^[\w.]+$", target):
             return f"`{title}`"
         identifier = _resolve(target.rstrip("()"), obj, loader)
-        return (f'<autoref identifier="{html.escape(identifier)}" optional>'
-                f"<code>{html.escape(title)}</code></autoref>")
+        return f'<autoref identifier="{html.escape(identifier)}" optional><code>{html.escape(title)}</code></autoref>'
 
     return ROLE.sub(role, text)
 
 
-def convert(text: str, obj: Optional[griffe.Object] = None,
-            loader: Optional[griffe.GriffeLoader] = None) -> str:
+def convert(text: str, obj: Optional[griffe.Object] = None, loader: Optional[griffe.GriffeLoader] = None) -> str:
     r"""A PyG-style docstring as Markdown that mkdocstrings and arithmatex render."""
     return convert_roles(convert_blocks(text), obj, loader)
 

@@ -1,5 +1,6 @@
 """Shared pieces of the experiment scripts: the run configuration, training a variant, and writing the
 results folder and the docs page (every number and figure in docs/experiments/ comes from here)."""
+
 from __future__ import annotations
 
 import argparse
@@ -46,11 +47,24 @@ def base_config(args: argparse.Namespace) -> TrainConfig:
     """The main job's configuration (smoke / small / full) on the fixed validation set, changed by the
     command line's options."""
     from pyg_gorela.training import FULL
+
     cfg = SMOKE if args.smoke else FULL if args.full else SMALL
     if not args.smoke:
         cfg = dataclasses.replace(cfg, val_seed=VAL_SEED, num_val=max(cfg.num_val, NUM_VAL))
-    changes = {k: getattr(args, k) for k in ("root", "max_epochs", "max_steps", "num_train", "num_val", "threads",
-                                             "accelerator", "hidden_channels") if getattr(args, k, None) is not None}
+    changes = {
+        k: getattr(args, k)
+        for k in (
+            "root",
+            "max_epochs",
+            "max_steps",
+            "num_train",
+            "num_val",
+            "threads",
+            "accelerator",
+            "hidden_channels",
+        )
+        if getattr(args, k, None) is not None
+    }
     return dataclasses.replace(cfg, compare_constant_velocity=False, progress=False, **changes)
 
 
@@ -65,8 +79,10 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
         current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
         # options added since that run count as their defaults (a new option must not orphan old runs)
         defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig()), default=str))
-        if {**{k: defaults[k] for k in current if k not in saved.get("config", {})}, **saved.get("config", {})} \
-                == current:
+        if {
+            **{k: defaults[k] for k in current if k not in saved.get("config", {})},
+            **saved.get("config", {}),
+        } == current:
             return (load_checkpoint(saved["checkpoint"]).model if need_model else None), saved["metrics"]
     result = train(cfg, print_table=False)
     return (load_checkpoint(result.checkpoint).model if need_model else None), result.metrics
@@ -92,6 +108,7 @@ def val_states(model, cfg: TrainConfig, path: str) -> np.ndarray:
 def batch_states(model, cfg: TrainConfig, transform=None) -> np.ndarray:
     """The rows of :func:`val_states`, computed."""
     import torch
+
     dm = datamodule(cfg)
     rows = []
     was_training = getattr(model, "training", False)
@@ -113,16 +130,21 @@ def batch_states(model, cfg: TrainConfig, transform=None) -> np.ndarray:
 METRIC_NAMES = ForecastMetrics(along_cross_track=True).names
 
 
-def paired_difference(variant: list, reference: list, metric: str = "brier_minFDE_6", level: float = 0.9,
-                      resamples: int = 2000, seed: int = 0) -> tuple:
+def paired_difference(
+    variant: list,
+    reference: list,
+    metric: str = "brier_minFDE_6",
+    level: float = 0.9,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> tuple:
     """``(difference, low, high)``: the mean over seeds of ``metric(variant) - metric(reference)`` on the
     fixed validation set, paired by seed (run ``i`` of both lists used the same training seed) and by
     validation batch, with a ``level`` bootstrap interval that resamples both the seeds and the validation
     batches (seeded: the same runs print the same interval), so that it covers the spread of training seeds
     and of the scenes alike."""
     if len(variant) != len(reference) or not variant:
-        raise ValueError(f"need the same number (>= 1) of runs of both models, got {len(variant)} and "
-                         f"{len(reference)}")
+        raise ValueError(f"need the same number (>= 1) of runs of both models, got {len(variant)} and {len(reference)}")
     col = METRIC_NAMES.index(metric)
     a, b = np.stack(variant), np.stack(reference)  # [seeds, batches, metrics + 1]
 
@@ -132,8 +154,12 @@ def paired_difference(variant: list, reference: list, metric: str = "brier_minFD
 
     rng = np.random.default_rng(seed)
     num_seeds, num_batches = a.shape[0], a.shape[1]
-    boot = np.sort([diff(rng.integers(0, num_seeds, num_seeds), rng.integers(0, num_batches, num_batches))
-                    for _ in range(resamples)])
+    boot = np.sort(
+        [
+            diff(rng.integers(0, num_seeds, num_seeds), rng.integers(0, num_batches, num_batches))
+            for _ in range(resamples)
+        ]
+    )
     tail = int(round((1 - level) / 2 * resamples))
     return diff(np.arange(num_seeds), np.arange(num_batches)), float(boot[tail]), float(boot[resamples - 1 - tail])
 
@@ -144,6 +170,7 @@ def learning_curve(out: str, steps_per_epoch: int, total_steps: int, metric: str
     the finished run is the last point), sorted by step."""
     import csv
     import glob
+
     points = {}
     for path in sorted(glob.glob(osp.join(out, "logs", "version_*", "metrics.csv"))):
         with open(path) as f:
@@ -156,6 +183,7 @@ def learning_curve(out: str, steps_per_epoch: int, total_steps: int, metric: str
 
 def datamodule(cfg: TrainConfig) -> ForecastingDataModule:
     from pyg_gorela.training.run import make_datamodule
+
     return make_datamodule(cfg)
 
 
@@ -167,6 +195,7 @@ def protocol(cfg: TrainConfig) -> tuple:
 
 def constant_velocity_metrics(cfg: TrainConfig, loader, transform=None) -> Dict[str, float]:
     from pyg_gorela.training import build_model
+
     dm = datamodule(cfg)
     cv = build_model("constant_velocity", *protocol(cfg))
     return evaluate(cv, loader, along_cross_track=dm.along_cross_track, transform=transform)
@@ -197,18 +226,34 @@ def scale_label(cfg: TrainConfig, extra: str = "") -> str:
     if cfg.decoder_reach is not None:
         copies += f" and reachable in {cfg.decoder_reach:g} s"
     budget = f"{cfg.max_steps} steps" if cfg.max_steps and cfg.max_steps > 0 else f"{cfg.max_epochs} epochs"
-    schedule = (f"StepLR({cfg.lr_step_size} epochs, {cfg.lr_gamma:g})" if cfg.lr_step_size else
-                f"x{cfg.lr_gamma:g} at {cfg.lr_decay_at:.0%} of the steps" if cfg.lr_schedule == "step" else
-                f"cosine to x{cfg.lr_gamma:g}")
+    schedule = (
+        f"StepLR({cfg.lr_step_size} epochs, {cfg.lr_gamma:g})"
+        if cfg.lr_step_size
+        else f"x{cfg.lr_gamma:g} at {cfg.lr_decay_at:.0%} of the steps"
+        if cfg.lr_schedule == "step"
+        else f"cosine to x{cfg.lr_gamma:g}"
+    )
     val = f"validation seed {cfg.val_seed}" if cfg.val_seed is not None else "validation seed = training seed"
-    return (f"HighwaySim {cfg.num_train} train / {cfg.num_val} val scenes ({val}); hidden {cfg.hidden_channels}, "
-            f"{cfg.num_layers} layers per stack, {agents} decoded agents per training scene, decoder map copies "
-            f"{copies}, batch {cfg.batch_size}, {budget}, Adam {cfg.lr:g} + {schedule}, scale augmentation "
-            f"{cfg.scale_augment}{extra}")
+    return (
+        f"HighwaySim {cfg.num_train} train / {cfg.num_val} val scenes ({val}); hidden {cfg.hidden_channels}, "
+        f"{cfg.num_layers} layers per stack, {agents} decoded agents per training scene, decoder map copies "
+        f"{copies}, batch {cfg.batch_size}, {budget}, Adam {cfg.lr:g} + {schedule}, scale augmentation "
+        f"{cfg.scale_augment}{extra}"
+    )
 
 
-def write_results(out: str, name: str, table: str, data: dict, figure: Optional[str], title: str, intro: str,
-                  cfg: TrainConfig, docs: bool, scale_note: str = "") -> None:
+def write_results(
+    out: str,
+    name: str,
+    table: str,
+    data: dict,
+    figure: Optional[str],
+    title: str,
+    intro: str,
+    cfg: TrainConfig,
+    docs: bool,
+    scale_note: str = "",
+) -> None:
     os.makedirs(out, exist_ok=True)
     with open(osp.join(out, "table.md"), "w") as f:
         f.write(table + "\n")
@@ -223,14 +268,32 @@ def write_results(out: str, name: str, table: str, data: dict, figure: Optional[
     if figure is not None:
         img = f"experiment_{name}.png"
         import shutil
+
         shutil.copyfile(figure, osp.join(DOCS, "img", img))
-    lines = [f"# {title}", "", intro, "", "## Result", "",
-             f"Scale: {scale_label(cfg)}.{(' ' + scale_note) if scale_note else ''}", "", table, ""]
+    lines = [
+        f"# {title}",
+        "",
+        intro,
+        "",
+        "## Result",
+        "",
+        f"Scale: {scale_label(cfg)}.{(' ' + scale_note) if scale_note else ''}",
+        "",
+        table,
+        "",
+    ]
     if img:
         lines += [f"![{title}](../img/{img})", ""]
-    lines += ["Produced by (this page, its table and its figure are written by the script):", "", "```bash",
-              command_line(), "```", "",
-              "Metrics in metres (MR: miss rate at 2 m; brier-minFDE adds (1 - p)^2 of the best mode), on the "
-              "validation split, in the scene frame, over every predicted agent.", ""]
+    lines += [
+        "Produced by (this page, its table and its figure are written by the script):",
+        "",
+        "```bash",
+        command_line(),
+        "```",
+        "",
+        "Metrics in metres (MR: miss rate at 2 m; brier-minFDE adds (1 - p)^2 of the best mode), on the "
+        "validation split, in the scene frame, over every predicted agent.",
+        "",
+    ]
     with open(osp.join(DOCS, "experiments", f"{name}.md"), "w") as f:
         f.write("\n".join(lines))

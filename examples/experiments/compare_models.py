@@ -12,6 +12,7 @@ Every run lands in OUT/<model>_seed<s>/ with its checkpoint, logs and validation
 done, so an interrupted comparison resumes where it stopped (viewpoint_sensitivity.py and qualitative.py reuse
 the checkpoints).
 """
+
 import argparse
 import dataclasses
 import math
@@ -21,15 +22,34 @@ import time
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 
-from common import (add_common_args, base_config, batch_states, learning_curve, mean_std, metrics_of,  # noqa: E402
-                    paired_difference, parameter_count, protocol, train_or_load, val_states, write_results)
+from common import (
+    add_common_args,
+    base_config,
+    batch_states,
+    learning_curve,
+    mean_std,
+    metrics_of,  # noqa: E402
+    paired_difference,
+    parameter_count,
+    protocol,
+    train_or_load,
+    val_states,
+    write_results,
+)
 
 from pyg_gorela.training import HIGHWAY_TABLE_COLUMNS, build_model, metrics_table  # noqa: E402
 
 MODELS = ["gorela", "heat", "gatv2", "m1", "m2", "m3", "m4"]
-LABELS = {"gorela": "GoRela (HMP)", "heat": "HEAT layers", "gatv2": "GATv2 layers", "m1": "M1: no scene encoder",
-          "m2": "M2: MLP decoder", "m3": "M3: top-k sampler", "m4": "M4: no PairPose (global frame)",
-          "constant_velocity": "constant velocity"}
+LABELS = {
+    "gorela": "GoRela (HMP)",
+    "heat": "HEAT layers",
+    "gatv2": "GATv2 layers",
+    "m1": "M1: no scene encoder",
+    "m2": "M2: MLP decoder",
+    "m3": "M3: top-k sampler",
+    "m4": "M4: no PairPose (global frame)",
+    "constant_velocity": "constant velocity",
+}
 
 
 def topk_of_gorela(cfg, seed, out, **changes):
@@ -43,14 +63,18 @@ def topk_of_gorela(cfg, seed, out, **changes):
 
 def figure(mean, std, curves, path):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     names = list(mean)
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 3.4), gridspec_kw={"width_ratios": [1.1, 1]})
     vals = [mean[n]["brier_minFDE_6"] for n in names]
     errs = [std.get(n, {}).get("brier_minFDE_6", 0.0) for n in names]
-    colors = ["tab:orange" if n.startswith("GoRela") else "tab:gray" if n == "constant velocity" else "tab:blue"
-              for n in names]
+    colors = [
+        "tab:orange" if n.startswith("GoRela") else "tab:gray" if n == "constant velocity" else "tab:blue"
+        for n in names
+    ]
     ax.barh(range(len(names)), vals, xerr=errs, color=colors, capsize=3)
     ax.set_yticks(range(len(names)))
     ax.set_yticklabels(names, fontsize=8)
@@ -62,8 +86,7 @@ def figure(mean, std, curves, path):
             steps, values = zip(*points)
             bx.plot(steps, values, marker="o", color=COLORS[name], label=LABELS[name])
     if "constant velocity" in mean:
-        bx.axhline(mean["constant velocity"]["brier_minFDE_6"], color="gray", ls="--", lw=1,
-                   label="constant velocity")
+        bx.axhline(mean["constant velocity"]["brier_minFDE_6"], color="gray", ls="--", lw=1, label="constant velocity")
     bx.set_xlabel("training step")
     bx.set_ylabel("validation brier-minFDE (K=6), m")
     bx.set_title("learning curves (first seed)", fontsize=9)
@@ -82,8 +105,12 @@ def main(argv=None):
     add_common_args(p, osp.join("results", "compare_models"))
     p.add_argument("--models", nargs="+", default=MODELS, choices=MODELS)
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--curve-points", type=int, default=6, help="validations during training of the learning-"
-                   "curve models (GoRela, GATv2, HEAT, M4)")
+    p.add_argument(
+        "--curve-points",
+        type=int,
+        default=6,
+        help="validations during training of the learning-curve models (GoRela, GATv2, HEAT, M4)",
+    )
     args = p.parse_args(argv)
     cfg = base_config(args)
     curve_every = max(1, cfg.max_epochs // max(1, args.curve_points))
@@ -107,8 +134,11 @@ def main(argv=None):
                     curves[model] = learning_curve(run, steps_per_epoch, total_steps)
             params[model] = parameter_count(net)
             states.setdefault(model, []).append(st)
-            print(f"{model} seed {seed}: brier_minFDE_6 = {metrics_of(st)['brier_minFDE_6']:.3f} "
-                  f"({time.perf_counter() - t0:.0f} s)", flush=True)
+            print(
+                f"{model} seed {seed}: brier_minFDE_6 = {metrics_of(st)['brier_minFDE_6']:.3f} "
+                f"({time.perf_counter() - t0:.0f} s)",
+                flush=True,
+            )
     # One fixed validation set: constant velocity scores the same on every seed.
     cv_states = batch_states(build_model("constant_velocity", *protocol(cfg)), cfg)
     states["constant_velocity"] = [cv_states] * len(args.seeds)
@@ -119,8 +149,11 @@ def main(argv=None):
         mean[LABELS[model]], std[LABELS[model]] = mean_std(r)
     table = metrics_table(mean, HIGHWAY_TABLE_COLUMNS, spread=std if len(args.seeds) > 1 else None)
     reference = states.get("gorela")
-    lines = ["| model | parameters | brier-minFDE (K=6) - GoRela's, m (90 % interval) | minFDE (K=1) - GoRela's, "
-             "m (90 % interval) |", "|---|---:|---|---|"]
+    lines = [
+        "| model | parameters | brier-minFDE (K=6) - GoRela's, m (90 % interval) | minFDE (K=1) - GoRela's, "
+        "m (90 % interval) |",
+        "|---|---:|---|---|",
+    ]
     differences = {}
     for model, st in states.items():
         cells = []
@@ -135,22 +168,34 @@ def main(argv=None):
     table = table + "\n\n" + "\n".join(lines)
     fig = osp.join(args.out, "compare_models.png")
     figure(mean, std, curves, fig)
-    seeds = (f"{len(args.seeds)} training seeds ({', '.join(map(str, args.seeds))}) on one fixed validation "
-             f"set; cells are mean ± standard deviation over seeds; the second table gives each variant's "
-             f"paired difference to GoRela (mean over seeds) with a 90 % bootstrap interval that resamples the "
-             f"seeds and the validation batches")
-    intro = ("Every variant is trained on the same HighwaySim training split with the same recipe and budget "
-             "and scored on the same fixed validation set. The HEAT and GATv2 rows swap the graph layer of the "
-             "scene encoder and goal decoder (paper Table III; the lane-graph encoder stays HMP, see "
-             "[the model page](../model.md#graph-layer-baselines)); M1-M4 are the paper's ablations "
-             "(Table II): M1 bypasses the scene encoder, M2 replaces the goal decoder by an MLP, M3 replaces "
-             "the greedy goal sampler by top-k, M4 removes PairPose (geometry as global-frame node features). "
-             "M3 differs from GoRela only at inference (the sampler is not trained): it is each GoRela run "
-             "scored with the top-k sampler, so it has the same weights and the same K=1 columns.")
-    write_results(args.out, "compare_models", table,
-                  {"mean": mean, "std": std, "runs": runs, "params": params, "differences": differences,
-                   "curves": curves}, fig, "Model comparison and ablations", intro, cfg, args.docs,
-                  scale_note=seeds + ".")
+    seeds = (
+        f"{len(args.seeds)} training seeds ({', '.join(map(str, args.seeds))}) on one fixed validation "
+        f"set; cells are mean ± standard deviation over seeds; the second table gives each variant's "
+        f"paired difference to GoRela (mean over seeds) with a 90 % bootstrap interval that resamples the "
+        f"seeds and the validation batches"
+    )
+    intro = (
+        "Every variant is trained on the same HighwaySim training split with the same recipe and budget "
+        "and scored on the same fixed validation set. The HEAT and GATv2 rows swap the graph layer of the "
+        "scene encoder and goal decoder (paper Table III; the lane-graph encoder stays HMP, see "
+        "[the model page](../model.md#graph-layer-baselines)); M1-M4 are the paper's ablations "
+        "(Table II): M1 bypasses the scene encoder, M2 replaces the goal decoder by an MLP, M3 replaces "
+        "the greedy goal sampler by top-k, M4 removes PairPose (geometry as global-frame node features). "
+        "M3 differs from GoRela only at inference (the sampler is not trained): it is each GoRela run "
+        "scored with the top-k sampler, so it has the same weights and the same K=1 columns."
+    )
+    write_results(
+        args.out,
+        "compare_models",
+        table,
+        {"mean": mean, "std": std, "runs": runs, "params": params, "differences": differences, "curves": curves},
+        fig,
+        "Model comparison and ablations",
+        intro,
+        cfg,
+        args.docs,
+        scale_note=seeds + ".",
+    )
     return mean
 
 

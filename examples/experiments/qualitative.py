@@ -5,6 +5,7 @@ GoRela and M4 side by side.
     python examples/experiments/qualitative.py --smoke
     python examples/experiments/qualitative.py --checkpoints results/compare_models --docs
 """
+
 import argparse
 import os.path as osp
 import sys
@@ -35,10 +36,12 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from pyg_gorela.viz import plot_scene
+
     cfg = base_config(args)
     models = {}
     for key, label in MODELS.items():
@@ -55,23 +58,33 @@ def main(argv=None):
         for col, (label, model) in enumerate(models.items()):
             fc = model.eval()(data)
             where = (fc.agent_index == agent).nonzero().view(-1)
-            plot_scene(data, ax=axes[row, col], forecasts=fc.trajectories[where], probabilities=fc.probabilities[where],
-                       forecast_agents=[agent], highlight=[agent], radius=150.0, legend=row == 0 and col == 0,
-                       title=f"{label}: {data.scenario_id}, agent {agent}")
+            plot_scene(
+                data,
+                ax=axes[row, col],
+                forecasts=fc.trajectories[where],
+                probabilities=fc.probabilities[where],
+                forecast_agents=[agent],
+                highlight=[agent],
+                radius=150.0,
+                legend=row == 0 and col == 0,
+                title=f"{label}: {data.scenario_id}, agent {agent}",
+            )
         shown.append({"scenario_id": data.scenario_id, "agent": agent})
     fig.tight_layout()
     path = osp.join(args.out, "qualitative.png")
     import os
+
     os.makedirs(args.out, exist_ok=True)
     fig.savefig(path, dpi=60)
     plt.close(fig)
     table = "| scene | agent |\n|---|---|\n" + "\n".join(f"| {s['scenario_id']} | {s['agent']} |" for s in shown)
-    intro = ("Validation scenes with the lane graph (grey), the agents at t = 0 (boxes) with their 0.5 s "
-             "histories, the ground-truth 6 s future (dashed) and the 6 forecasts of the highlighted (orange) "
-             "agent, opacity and label by probability. Left: GoRela; right: M4. The agent shown is the one "
-             "that travels farthest in its future.")
-    write_results(args.out, "qualitative", table, {"shown": shown}, path, "Qualitative results", intro, cfg,
-                  args.docs)
+    intro = (
+        "Validation scenes with the lane graph (grey), the agents at t = 0 (boxes) with their 0.5 s "
+        "histories, the ground-truth 6 s future (dashed) and the 6 forecasts of the highlighted (orange) "
+        "agent, opacity and label by probability. Left: GoRela; right: M4. The agent shown is the one "
+        "that travels farthest in its future."
+    )
+    write_results(args.out, "qualitative", table, {"shown": shown}, path, "Qualitative results", intro, cfg, args.docs)
     return shown
 
 

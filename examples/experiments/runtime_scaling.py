@@ -6,6 +6,7 @@ the number of agents and the number of lane nodes.
     python examples/experiments/runtime_scaling.py --docs                   # runs the benchmark (minutes)
     python examples/experiments/runtime_scaling.py --from bench.txt --docs  # plots a saved benchmark output
 """
+
 import argparse
 import os
 import os.path as osp
@@ -18,8 +19,22 @@ sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 from common import DOCS, REPO, command_line  # noqa: E402
 
 BENCH = osp.join(REPO, "benchmarks", "bench_runtime_scaling.py")
-SMOKE_ARGS = ["--hidden", "16", "--agents", "1", "4", "--lane-nodes", "10", "40", "--warmup", "0", "--repeats", "1",
-              "--shared-repeats", "1"]
+SMOKE_ARGS = [
+    "--hidden",
+    "16",
+    "--agents",
+    "1",
+    "4",
+    "--lane-nodes",
+    "10",
+    "40",
+    "--warmup",
+    "0",
+    "--repeats",
+    "1",
+    "--shared-repeats",
+    "1",
+]
 
 
 def parse_tables(text: str):
@@ -41,8 +56,10 @@ def parse_tables(text: str):
 
 def figure(tables, path):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
     for ax, (title, rows) in zip(axes, tables.items()):
         x = [r[0] for r in rows]
@@ -50,8 +67,9 @@ def figure(tables, path):
         # the paper normalises the node plot by the shared model's smallest case, the agent plot per model
         by_nodes = title.startswith("Encoder runtime vs lane nodes")
         ax.plot(x, [r[1] / base_s for r in rows], marker="o", label="shared scene encoding (GoRela)")
-        ax.plot(x, [r[2] / (base_s if by_nodes else base_p) for r in rows], marker="s",
-                label="per-agent scene encoding")
+        ax.plot(
+            x, [r[2] / (base_s if by_nodes else base_p) for r in rows], marker="s", label="per-agent scene encoding"
+        )
         ax.set_xlabel("lane nodes" if by_nodes else "agents")
         ax.set_ylabel("runtime relative to the smallest case")
         ax.set_title(title, fontsize=9)
@@ -83,14 +101,30 @@ def main(argv=None):
     print(text)
     if args.docs:
         import shutil
+
         os.makedirs(osp.join(DOCS, "experiments"), exist_ok=True)
         shutil.copyfile(path, osp.join(DOCS, "img", "experiment_runtime_scaling.png"))
-        page = ["# Runtime scaling", "", "Encoder runtime (history, lane-graph and scene encoders) of one scene "
-                "when the scene is encoded once for all agents (GoRela) and when it is re-encoded in every agent's "
-                "frame (a non-invariant, agent-centric model, as one batch of copies), relative to the smallest "
-                "case. Measured on this project's shared 2-core CPU machine, so the absolute numbers are noisy.",
-                "", "```", text.strip(), "```", "", "![Runtime scaling](../img/experiment_runtime_scaling.png)", "",
-                "Produced by:", "", "```bash", command_line(), "```", ""]
+        page = [
+            "# Runtime scaling",
+            "",
+            "Encoder runtime (history, lane-graph and scene encoders) of one scene "
+            "when the scene is encoded once for all agents (GoRela) and when it is re-encoded in every agent's "
+            "frame (a non-invariant, agent-centric model, as one batch of copies), relative to the smallest "
+            "case. Measured on this project's shared 2-core CPU machine, so the absolute numbers are noisy.",
+            "",
+            "```",
+            text.strip(),
+            "```",
+            "",
+            "![Runtime scaling](../img/experiment_runtime_scaling.png)",
+            "",
+            "Produced by:",
+            "",
+            "```bash",
+            command_line(),
+            "```",
+            "",
+        ]
         with open(osp.join(DOCS, "experiments", "runtime_scaling.md"), "w") as f:
             f.write("\n".join(page))
     return tables

@@ -6,6 +6,7 @@ full validation split.
     python examples/experiments/sample_efficiency.py --docs
     python examples/experiments/sample_efficiency.py --full
 """
+
 import argparse
 import dataclasses
 import json
@@ -15,8 +16,14 @@ import sys
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 
-from common import (add_common_args, base_config, constant_velocity_metrics, datamodule, train_or_load,  # noqa: E402
-                    write_results)
+from common import (
+    add_common_args,
+    base_config,
+    constant_velocity_metrics,
+    datamodule,
+    train_or_load,  # noqa: E402
+    write_results,
+)
 
 FRACTIONS = [0.1, 0.25, 0.5, 1.0]
 MODELS = {"gorela": "GoRela", "m4": "M4 (no PairPose)"}
@@ -24,8 +31,10 @@ MODELS = {"gorela": "GoRela", "m4": "M4 (no PairPose)"}
 
 def figure(curves, fractions, cv, path):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(5, 3.2))
     for name, vals in curves.items():
         ax.plot([100 * f for f in fractions], vals, marker="o", label=name)
@@ -46,15 +55,18 @@ def main(argv=None):
     add_common_args(p, osp.join("results", "sample_efficiency"))
     p.add_argument("--fractions", nargs="+", type=float, default=FRACTIONS)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--full-split-runs", default=None,
-                   help="compare_models.py results folder: take the 100 %% points from its <model>_seed<s> runs "
-                        "(the same training when its epochs x steps per epoch equal this budget)")
+    p.add_argument(
+        "--full-split-runs",
+        default=None,
+        help="compare_models.py results folder: take the 100 %% points from its <model>_seed<s> runs "
+        "(the same training when its epochs x steps per epoch equal this budget)",
+    )
     args = p.parse_args(argv)
     cfg = base_config(args)
     # the same budget for every fraction: as many steps as the full split's epochs take
     steps = cfg.max_epochs * math.ceil(cfg.num_train / cfg.batch_size)
     label_cfg = cfg  # "N epochs" of the full split, for the docs
-    cfg = dataclasses.replace(cfg, max_epochs=10 ** 6, max_steps=steps)
+    cfg = dataclasses.replace(cfg, max_epochs=10**6, max_steps=steps)
     curves, rows = {label: [] for label in MODELS.values()}, []
     for frac in args.fractions:
         for key, label in MODELS.items():
@@ -72,22 +84,36 @@ def main(argv=None):
             rows.append((label, frac, m))
             print(f"{label} {frac:g}: brier_minFDE_6 {m['brier_minFDE_6']:.3f}", flush=True)
     cv = constant_velocity_metrics(cfg, datamodule(cfg).eval_loader("val"))["brier_minFDE_6"]
-    head = ("| model | " + " | ".join(f"{100 * f:g}% ({max(1, round(f * cfg.num_train))} scenes)"
-                                      for f in args.fractions) + " |")
+    head = (
+        "| model | "
+        + " | ".join(f"{100 * f:g}% ({max(1, round(f * cfg.num_train))} scenes)" for f in args.fractions)
+        + " |"
+    )
     lines = [head, "|---" * (len(args.fractions) + 1) + "|"]
     for name, vals in curves.items():
         lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
-    lines.append(f"| constant velocity | " + " | ".join(f"{cv:.2f}" for _ in args.fractions) + " |")
+    lines.append("| constant velocity | " + " | ".join(f"{cv:.2f}" for _ in args.fractions) + " |")
     table = "\n".join(lines)
     fig = osp.join(args.out, "sample_efficiency.png")
     figure(curves, args.fractions, cv, fig)
-    intro = (f"GoRela and M4 are trained on the first 10-100 % of the training split, each for the same "
-             f"{steps} optimiser steps (so a smaller split is seen for more epochs; the learning-rate schedule "
-             f"runs by step, so it is the same for every fraction), and evaluated on the fixed validation set. Cells: brier-minFDE at K=6 (m).")
-    write_results(args.out, "sample_efficiency", table, {"curves": curves, "fractions": args.fractions,
-                                                          "constant_velocity": cv, "steps": steps}, fig,
-                  "Sample efficiency", intro, label_cfg, args.docs,
-                  scale_note=f"{steps} steps per run (the epochs above are those of the full split).")
+    intro = (
+        f"GoRela and M4 are trained on the first 10-100 % of the training split, each for the same "
+        f"{steps} optimiser steps (so a smaller split is seen for more epochs; the learning-rate schedule "
+        f"runs by step, so it is the same for every fraction), and evaluated on the fixed validation set. "
+        f"Cells: brier-minFDE at K=6 (m)."
+    )
+    write_results(
+        args.out,
+        "sample_efficiency",
+        table,
+        {"curves": curves, "fractions": args.fractions, "constant_velocity": cv, "steps": steps},
+        fig,
+        "Sample efficiency",
+        intro,
+        label_cfg,
+        args.docs,
+        scale_note=f"{steps} steps per run (the epochs above are those of the full split).",
+    )
     return curves
 
 

@@ -9,6 +9,7 @@ PairPose, geometry in a global frame) and constant velocity, with a line plot an
 With ``--checkpoints DIR`` the models trained by compare_models.py (DIR/<model>_seed0/) are used; otherwise
 they are trained here with the same configuration.
 """
+
 import argparse
 import math
 import os
@@ -20,8 +21,14 @@ sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from common import (add_common_args, base_config, constant_velocity_metrics, datamodule, train_or_load,  # noqa: E402
-                    write_results)
+from common import (
+    add_common_args,
+    base_config,
+    constant_velocity_metrics,
+    datamodule,
+    train_or_load,  # noqa: E402
+    write_results,
+)
 
 from pyg_gorela.testing import transform_scene  # noqa: E402
 from pyg_gorela.training import evaluate  # noqa: E402
@@ -44,8 +51,10 @@ class RotateInBucket:
 
 def figure(per_bucket, path):
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2), gridspec_kw={"width_ratios": [1.6, 1]})
     centers = [45 * i + 22.5 for i in range(NUM_BUCKETS)]
     names = list(per_bucket)
@@ -94,13 +103,24 @@ def main(argv=None):
     table = "\n".join(lines)
     fig = osp.join(args.out, "viewpoint_sensitivity.png")
     figure(per_bucket, fig)
-    intro = ("Every validation scene is rotated about its scene origin by a random angle inside each 45° bucket "
-             "(all scenes in every bucket, so the buckets differ only by the rotation; the paper instead puts "
-             "different scenes in each bucket and rotates about the SDV). Cells: brier-minFDE at K=6 (m). GoRela "
-             "and constant velocity are invariant by construction, so their rows are flat up to float32 "
-             "rounding; M4 sees the geometry in the scene frame and was trained on unrotated scenes only.")
-    write_results(args.out, "viewpoint_sensitivity", table, {"per_bucket": per_bucket}, fig,
-                  "Viewpoint sensitivity", intro, cfg, args.docs)
+    intro = (
+        "Every validation scene is rotated about its scene origin by a random angle inside each 45° bucket "
+        "(all scenes in every bucket, so the buckets differ only by the rotation; the paper instead puts "
+        "different scenes in each bucket and rotates about the SDV). Cells: brier-minFDE at K=6 (m). GoRela "
+        "and constant velocity are invariant by construction, so their rows are flat up to float32 "
+        "rounding; M4 sees the geometry in the scene frame and was trained on unrotated scenes only."
+    )
+    write_results(
+        args.out,
+        "viewpoint_sensitivity",
+        table,
+        {"per_bucket": per_bucket},
+        fig,
+        "Viewpoint sensitivity",
+        intro,
+        cfg,
+        args.docs,
+    )
     return per_bucket
 
 

@@ -1,14 +1,26 @@
 """Map and track containers and the HeteroData builders of pyg-gorela."""
+
 from pyg_gorela.data.map import LANE_TYPES, MARK_TYPES, Crosswalk, Lane, MapElements
 from pyg_gorela.data.tracks import DEFAULT_BOX_SIZE, OBJECT_TYPES, AgentTracks, default_box_size
-from pyg_gorela.data.lane_graph import (LANE_FEATURE_DIM, LANE_FEATURE_NAMES, LANE_RELATIONS,
-                                        build_lane_graph)
-from pyg_gorela.data.scene_graph import (agent_history_features, build_scene_graph, global_goal_node,
-                                         history_feature_dim)
+from pyg_gorela.data.lane_graph import LANE_FEATURE_DIM, LANE_FEATURE_NAMES, LANE_RELATIONS, build_lane_graph
+from pyg_gorela.data.scene_graph import agent_history_features, build_scene_graph, global_goal_node, history_feature_dim
 
 __all__ = [
-    "Lane", "Crosswalk", "MapElements", "LANE_TYPES", "MARK_TYPES",
-    "AgentTracks", "OBJECT_TYPES", "DEFAULT_BOX_SIZE", "default_box_size",
-    "build_lane_graph", "LANE_RELATIONS", "LANE_FEATURE_NAMES", "LANE_FEATURE_DIM",
-    "build_scene_graph", "agent_history_features", "history_feature_dim", "global_goal_node",
+    "Lane",
+    "Crosswalk",
+    "MapElements",
+    "LANE_TYPES",
+    "MARK_TYPES",
+    "AgentTracks",
+    "OBJECT_TYPES",
+    "DEFAULT_BOX_SIZE",
+    "default_box_size",
+    "build_lane_graph",
+    "LANE_RELATIONS",
+    "LANE_FEATURE_NAMES",
+    "LANE_FEATURE_DIM",
+    "build_scene_graph",
+    "agent_history_features",
+    "history_feature_dim",
+    "global_goal_node",
 ]

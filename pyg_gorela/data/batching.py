@@ -4,6 +4,7 @@
 starts with a scene without targets (``y``, a test-split scene) silently loses the targets of every other
 scene, and one that starts with a scene with targets fails with a bare ``KeyError: 'y'``.
 """
+
 from __future__ import annotations
 
 from typing import Any, List, Optional, Sequence
@@ -46,11 +47,14 @@ def check_batchable(data_list: Sequence[BaseData]) -> None:
         a, b = _name(data_list[0], 0), _name(data, i)
         if ("agent", "y") in first ^ keys:
             with_y, without_y = (a, b) if ("agent", "y") in first else (b, a)
-            raise ValueError(f"cannot batch scenes with targets and scenes without: {with_y} has 'agent.y', "
-                             f"{without_y} has not (a test-split scene, which has no future); batch the "
-                             f"test split separately or drop the scenes without 'y'")
-        raise ValueError(f"cannot batch scenes with different attributes: {a} alone has {only_first}, "
-                         f"{b} alone has {only_this}")
+            raise ValueError(
+                f"cannot batch scenes with targets and scenes without: {with_y} has 'agent.y', "
+                f"{without_y} has not (a test-split scene, which has no future); batch the "
+                f"test split separately or drop the scenes without 'y'"
+            )
+        raise ValueError(
+            f"cannot batch scenes with different attributes: {a} alone has {only_first}, {b} alone has {only_this}"
+        )
 
 
 class SceneCollater(Collater):
@@ -69,9 +73,14 @@ class SceneLoader(DataLoader):
     ``KeyError`` or a batch that silently lacks ``y``. Takes the arguments of
     :class:`~torch_geometric.loader.DataLoader`."""
 
-    def __init__(self, dataset: Any, batch_size: int = 1, shuffle: bool = False,
-                 follow_batch: Optional[List[str]] = None, exclude_keys: Optional[List[str]] = None,
-                 **kwargs: Any) -> None:
-        super().__init__(dataset, batch_size, shuffle, follow_batch=follow_batch, exclude_keys=exclude_keys,
-                         **kwargs)
+    def __init__(
+        self,
+        dataset: Any,
+        batch_size: int = 1,
+        shuffle: bool = False,
+        follow_batch: Optional[List[str]] = None,
+        exclude_keys: Optional[List[str]] = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(dataset, batch_size, shuffle, follow_batch=follow_batch, exclude_keys=exclude_keys, **kwargs)
         self.collate_fn = SceneCollater(dataset, follow_batch, exclude_keys)

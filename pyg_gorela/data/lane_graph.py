@@ -4,6 +4,7 @@ Centerlines are cut into lane-segment nodes of about ``spacing`` metres; crosswa
 on a grid of the same pitch. Everything is vectorised over all lanes at once (a Python loop over lanes
 only to collect their arrays), so the cost grows linearly with the map.
 """
+
 from __future__ import annotations
 
 import math
@@ -20,14 +21,21 @@ from pyg_gorela.data.spatial import first_minimum_per_group, radius_pairs
 #: ``successor_k``: edge ``i -> j`` when ``j`` is reached from ``i`` in ``k`` successor hops;
 #: ``predecessor_k`` is its reverse; ``left``/``right``: ``j`` is the nearest node of the left/right
 #: neighbour lane of ``i``'s lane; ``conflict``: both directions, see :func:`build_lane_graph`.
-LANE_RELATIONS: Tuple[str, ...] = tuple([f"successor_{k}" for k in range(1, 6)]
-                                        + [f"predecessor_{k}" for k in range(1, 6)]
-                                        + ["left", "right", "conflict"])
+LANE_RELATIONS: Tuple[str, ...] = tuple(
+    [f"successor_{k}" for k in range(1, 6)] + [f"predecessor_{k}" for k in range(1, 6)] + ["left", "right", "conflict"]
+)
 
 #: Mark colours and patterns (one-hot each; ``NONE`` is all zeros).
 MARK_COLORS: Tuple[str, ...] = ("WHITE", "YELLOW", "BLUE")
-MARK_PATTERNS: Tuple[str, ...] = ("SOLID", "DASHED", "DOUBLE_SOLID", "DOUBLE_DASH", "DASH_SOLID",
-                                  "SOLID_DASH", "UNKNOWN")
+MARK_PATTERNS: Tuple[str, ...] = (
+    "SOLID",
+    "DASHED",
+    "DOUBLE_SOLID",
+    "DOUBLE_DASH",
+    "DASH_SOLID",
+    "SOLID_DASH",
+    "UNKNOWN",
+)
 
 
 def _mark_table() -> np.ndarray:
@@ -55,11 +63,21 @@ _MARK_FEATURES = [f"{c.lower()}" for c in MARK_COLORS] + [p.lower() for p in MAR
 
 #: Column names of ``data['lane'].x``.
 LANE_FEATURE_NAMES: Tuple[str, ...] = tuple(
-    ["length", "width", "curvature", "speed_limit", "speed_limit_known",
-     "left_boundary_distance", "right_boundary_distance"]
-    + [f"left_mark_{f}" for f in _MARK_FEATURES] + [f"right_mark_{f}" for f in _MARK_FEATURES]
-    + ["is_intersection", "is_crosswalk"] + [f"lane_type_{t.lower()}" for t in LANE_TYPES]
-    + [f"degree_{r}" for r in LANE_RELATIONS])
+    [
+        "length",
+        "width",
+        "curvature",
+        "speed_limit",
+        "speed_limit_known",
+        "left_boundary_distance",
+        "right_boundary_distance",
+    ]
+    + [f"left_mark_{f}" for f in _MARK_FEATURES]
+    + [f"right_mark_{f}" for f in _MARK_FEATURES]
+    + ["is_intersection", "is_crosswalk"]
+    + [f"lane_type_{t.lower()}" for t in LANE_TYPES]
+    + [f"degree_{r}" for r in LANE_RELATIONS]
+)
 LANE_FEATURE_DIM: int = len(LANE_FEATURE_NAMES)
 
 DEFAULT_LANE_WIDTH = 3.5  # metres, used when a lane has neither width nor boundaries
@@ -69,8 +87,7 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _point_polyline_distance(points: np.ndarray, point_group: np.ndarray,
-                             polylines: List[np.ndarray]) -> np.ndarray:
+def _point_polyline_distance(points: np.ndarray, point_group: np.ndarray, polylines: List[np.ndarray]) -> np.ndarray:
     """Distance of each point to the polyline ``polylines[point_group[i]]`` (vectorised over groups).
 
     ``point_group`` must be sorted. Returns ``[len(points)]`` float64."""
@@ -113,14 +130,14 @@ def _resample_lanes(map: MapElements, spacing: float) -> Dict[str, np.ndarray]:
     for lane in map.lanes:
         c = lane.centerline
         keep = np.ones(len(c), dtype=bool)
-        keep[1:] = np.abs(np.diff(c, axis=0)).sum(1) > 0   # repair: drop repeated consecutive points
+        keep[1:] = np.abs(np.diff(c, axis=0)).sum(1) > 0  # repair: drop repeated consecutive points
         lines.append(c[keep])
     counts = np.array([len(c) for c in lines], dtype=np.int64)
     pts = np.concatenate(lines)
     lane_of_pt = np.repeat(np.arange(len(lines)), counts)
     pt_start = np.cumsum(counts) - counts
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    seg[pt_start[1:] - 1] = 0.0   # no arc length between the end of one lane and the start of the next
+    seg[pt_start[1:] - 1] = 0.0  # no arc length between the end of one lane and the start of the next
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     lane_len = cum[pt_start + counts - 1] - cum[pt_start]
     # global, strictly increasing arc length: lane l occupies [off_l, off_l + len_l], gaps of 1 m between
@@ -147,8 +164,7 @@ def _resample_lanes(map: MapElements, spacing: float) -> Dict[str, np.ndarray]:
     i0 = np.clip(np.searchsorted(s_glob, s0, side="right") - 1, first_seg, last_seg)
     i1 = np.clip(np.searchsorted(s_glob, s1, side="left") - 1, first_seg, last_seg)
     curvature = _wrap(seg_dir[i1] - seg_dir[i0]) / step[node_lane]
-    return dict(pos=pm, yaw=yaw, length=step[node_lane], curvature=curvature, lane=node_lane,
-                n_seg=n_seg)
+    return dict(pos=pm, yaw=yaw, length=step[node_lane], curvature=curvature, lane=node_lane, n_seg=n_seg)
 
 
 def _sample_crosswalks(map: MapElements, spacing: float) -> Dict[str, np.ndarray]:
@@ -184,8 +200,13 @@ def _sample_crosswalks(map: MapElements, spacing: float) -> Dict[str, np.ndarray
     if not pos:
         z = np.zeros(0)
         return dict(pos=np.zeros((0, 2)), yaw=z, length=z, width=z, crosswalk=np.zeros(0, np.int64))
-    return dict(pos=np.concatenate(pos), yaw=np.concatenate(yaw), length=np.concatenate(length),
-                width=np.concatenate(width), crosswalk=np.concatenate(owner))
+    return dict(
+        pos=np.concatenate(pos),
+        yaw=np.concatenate(yaw),
+        length=np.concatenate(length),
+        width=np.concatenate(width),
+        crosswalk=np.concatenate(owner),
+    )
 
 
 def _points_in_polygon(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
@@ -229,8 +250,13 @@ def _dilate(hop1: np.ndarray, num: int, n: int) -> List[np.ndarray]:
     return out
 
 
-def build_lane_graph(map: MapElements, spacing: float = 3.0, crosswalk_spacing: float | None = None,
-                     conflict_radius: float = 2.5, validate: bool = True) -> HeteroData:
+def build_lane_graph(
+    map: MapElements,
+    spacing: float = 3.0,
+    crosswalk_spacing: float | None = None,
+    conflict_radius: float = 2.5,
+    validate: bool = True,
+) -> HeteroData:
     r"""Builds the lane graph of a map: lane-segment and crosswalk nodes and the lane relations of
     `"GoRela" <https://arxiv.org/abs/2211.02545>`_ (Sec. IV, appendix "Input features").
 
@@ -306,8 +332,14 @@ def build_lane_graph(map: MapElements, spacing: float = 3.0, crosswalk_spacing: 
 
     # left / right: each node -> nearest node of the neighbour lane
     for side in ("left", "right"):
-        lp = np.array([(i, index_of[getattr(lane, f"{side}_neighbor")]) for i, lane in enumerate(lanes)
-                       if getattr(lane, f"{side}_neighbor") in index_of], dtype=np.int64).reshape(-1, 2)
+        lp = np.array(
+            [
+                (i, index_of[getattr(lane, f"{side}_neighbor")])
+                for i, lane in enumerate(lanes)
+                if getattr(lane, f"{side}_neighbor") in index_of
+            ],
+            dtype=np.int64,
+        ).reshape(-1, 2)
         lp = lp[lp[:, 0] != lp[:, 1]]
         if len(lp) == 0:
             edges[side] = np.zeros((2, 0), dtype=np.int64)
@@ -354,8 +386,9 @@ def build_lane_graph(map: MapElements, spacing: float = 3.0, crosswalk_spacing: 
         if node_has.any():
             polys = [getattr(lane, f"{side}_boundary") for lane in lanes]
             group = np.cumsum(has) - 1
-            dd[node_has] = _point_polyline_distance(ln["pos"][node_has], group[lane_node_lane[node_has]],
-                                                    [p for p in polys if p is not None])
+            dd[node_has] = _point_polyline_distance(
+                ln["pos"][node_has], group[lane_node_lane[node_has]], [p for p in polys if p is not None]
+            )
         dist[side] = dd
     both = ~np.isnan(dist["left"]) & ~np.isnan(dist["right"])
     width = np.where(both, dist["left"] + dist["right"], DEFAULT_LANE_WIDTH)
@@ -378,7 +411,7 @@ def build_lane_graph(map: MapElements, spacing: float = 3.0, crosswalk_spacing: 
     for side in ("left", "right"):
         marks = np.array([_MARK_INDEX[getattr(lane, f"{side}_mark")] for lane in lanes], dtype=np.int64)
         c0 = col[f"{side}_mark_{_MARK_FEATURES[0]}"]
-        x[:n_lane_nodes, c0:c0 + nm] = _MARK_TABLE[marks[lane_node_lane]]
+        x[:n_lane_nodes, c0 : c0 + nm] = _MARK_TABLE[marks[lane_node_lane]]
     inter = np.array([bool(lane.is_intersection) for lane in lanes])
     x[:n_lane_nodes, col["is_intersection"]] = inter[lane_node_lane]
     x[n_lane_nodes:, col["is_crosswalk"]] = 1.0
@@ -400,5 +433,6 @@ def build_lane_graph(map: MapElements, spacing: float = 3.0, crosswalk_spacing: 
     store.map_id = torch.from_numpy(ids[entity])
     for r in LANE_RELATIONS:
         data["lane", r, "lane"].edge_index = torch.from_numpy(
-            np.ascontiguousarray(_by_destination(edges[r]), dtype=np.int64))
+            np.ascontiguousarray(_by_destination(edges[r]), dtype=np.int64)
+        )
     return data

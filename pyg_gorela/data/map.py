@@ -4,6 +4,7 @@ All coordinates are float64 metres in the *map frame* (e.g. AV2 city coordinates
 tensor: the containers are the exchange format between readers (Argoverse 2, HighwaySim, networkx) and the
 graph builders (:func:`pyg_gorela.data.build_lane_graph`).
 """
+
 from __future__ import annotations
 
 import copy
@@ -15,9 +16,22 @@ import numpy as np
 
 #: Lane boundary mark names (Argoverse 2 ``LaneMarkType``). Colour and pattern are parsed from the name.
 MARK_TYPES: Tuple[str, ...] = (
-    "DASH_SOLID_YELLOW", "DASH_SOLID_WHITE", "DASHED_WHITE", "DASHED_YELLOW", "DOUBLE_SOLID_YELLOW",
-    "DOUBLE_SOLID_WHITE", "DOUBLE_DASH_YELLOW", "DOUBLE_DASH_WHITE", "SOLID_YELLOW", "SOLID_WHITE",
-    "SOLID_DASH_WHITE", "SOLID_DASH_YELLOW", "SOLID_BLUE", "NONE", "UNKNOWN")
+    "DASH_SOLID_YELLOW",
+    "DASH_SOLID_WHITE",
+    "DASHED_WHITE",
+    "DASHED_YELLOW",
+    "DOUBLE_SOLID_YELLOW",
+    "DOUBLE_SOLID_WHITE",
+    "DOUBLE_DASH_YELLOW",
+    "DOUBLE_DASH_WHITE",
+    "SOLID_YELLOW",
+    "SOLID_WHITE",
+    "SOLID_DASH_WHITE",
+    "SOLID_DASH_YELLOW",
+    "SOLID_BLUE",
+    "NONE",
+    "UNKNOWN",
+)
 
 #: Lane types (Argoverse 2 ``LaneType``).
 LANE_TYPES: Tuple[str, ...] = ("VEHICLE", "BIKE", "BUS")
@@ -52,6 +66,7 @@ class Lane:
         width (float, optional): Lane width in metres; when :obj:`None` it is derived from the
             boundaries (see :meth:`resolved_width`). (default: :obj:`None`)
     """
+
     id: int
     centerline: np.ndarray
     left_boundary: Optional[np.ndarray] = None
@@ -110,6 +125,7 @@ class Crosswalk:
         polygon (np.ndarray): Outline ``[P, 2]`` float64, map frame, metres, ``P >= 3`` (AV2 gives
             the two long edges; see :func:`pyg_gorela.datasets.argoverse2.read_av2_map`).
     """
+
     id: int
     polygon: np.ndarray
 
@@ -139,6 +155,7 @@ class MapElements:
         lanes (list[Lane]): Lane segments.
         crosswalks (list[Crosswalk]): Pedestrian crossings. (default: ``[]``)
     """
+
     lanes: List[Lane]
     crosswalks: List[Crosswalk] = field(default_factory=list)
 
@@ -179,25 +196,34 @@ class MapElements:
         if (counts < 2).any() or not (lengths > 0).all():
             i = int(np.flatnonzero((counts < 2) | ~(lengths > 0))[0])
             c = self.lanes[i].centerline
-            raise ValueError(f"lane {self.lanes[i].id}: centerline needs at least two distinct points (a "
-                             f"positive length), got {len(c)} point(s), {len(np.unique(c, axis=0))} distinct")
+            raise ValueError(
+                f"lane {self.lanes[i].id}: centerline needs at least two distinct points (a "
+                f"positive length), got {len(c)} point(s), {len(np.unique(c, axis=0))} distinct"
+            )
         for lane in self.lanes:
             if lane.lane_type not in LANE_TYPES:
                 raise ValueError(f"lane {lane.id}: 'lane_type' must be one of {LANE_TYPES}, got {lane.lane_type!r}")
             for name in ("left_mark", "right_mark"):
                 if getattr(lane, name) not in MARK_TYPES:
-                    raise ValueError(f"lane {lane.id}: '{name}' must be one of {MARK_TYPES}, "
-                                     f"got {getattr(lane, name)!r}")
+                    raise ValueError(
+                        f"lane {lane.id}: '{name}' must be one of {MARK_TYPES}, got {getattr(lane, name)!r}"
+                    )
             if lane.speed_limit is not None and not (math.isfinite(lane.speed_limit) and lane.speed_limit >= 0):
                 raise ValueError(f"lane {lane.id}: 'speed_limit' must be finite and >= 0, got {lane.speed_limit}")
             if lane.width is not None and not (math.isfinite(lane.width) and lane.width > 0):
                 raise ValueError(f"lane {lane.id}: 'width' must be finite and > 0, got {lane.width}")
-            for rel, ids in (("successors", lane.successors), ("predecessors", lane.predecessors),
-                             ("left_neighbor", [lane.left_neighbor]), ("right_neighbor", [lane.right_neighbor])):
+            for rel, ids in (
+                ("successors", lane.successors),
+                ("predecessors", lane.predecessors),
+                ("left_neighbor", [lane.left_neighbor]),
+                ("right_neighbor", [lane.right_neighbor]),
+            ):
                 for other in ids:
                     if other is not None and other not in seen:
-                        raise ValueError(f"lane {lane.id}: '{rel}' refers to lane id {other}, which does not "
-                                         f"exist (repair with MapElements.drop_dangling_references())")
+                        raise ValueError(
+                            f"lane {lane.id}: '{rel}' refers to lane id {other}, which does not "
+                            f"exist (repair with MapElements.drop_dangling_references())"
+                        )
         cw_seen = set()
         for cw in self.crosswalks:
             if cw.id in cw_seen:
@@ -250,6 +276,7 @@ class MapElements:
         ``graph.graph["crosswalks"]`` as a list of ``{"id", "polygon"}`` dicts.
         """
         import networkx as nx
+
         g = nx.DiGraph()
         for lane in self.lanes:
             g.add_node(lane.id, **{name: copy.deepcopy(getattr(lane, name)) for name in _LANE_FIELDS})
@@ -271,22 +298,27 @@ class MapElements:
         ``graph.graph["crosswalks"]`` if present.
         """
         import networkx as nx
+
         if not isinstance(graph, nx.DiGraph):
             raise TypeError(f"'graph' must be a networkx.DiGraph, got {type(graph).__name__}")
         lanes = []
         for node, attrs in graph.nodes(data=True):
             if isinstance(node, (bool, np.bool_)) or not isinstance(node, (int, np.integer)):
-                raise TypeError(f"'graph' node keys must be integer lane ids, got {node!r}; relabel with "
-                                "networkx.convert_node_labels_to_integers(graph, label_attribute='name')")
+                raise TypeError(
+                    f"'graph' node keys must be integer lane ids, got {node!r}; relabel with "
+                    "networkx.convert_node_labels_to_integers(graph, label_attribute='name')"
+                )
             if "centerline" not in attrs:
                 raise ValueError(f"lane {node}: node has no 'centerline' attribute")
             kwargs = {k: copy.deepcopy(v) for k, v in attrs.items() if k in _LANE_FIELDS}
             kwargs["id"] = int(node)
-            kwargs["successors"] = [int(v) for _, v, r in graph.out_edges(node, data="relation")
-                                    if r in (None, "successor")]
+            kwargs["successors"] = [
+                int(v) for _, v, r in graph.out_edges(node, data="relation") if r in (None, "successor")
+            ]
             if "predecessors" not in attrs:
-                kwargs["predecessors"] = [int(u) for u, _, r in graph.in_edges(node, data="relation")
-                                          if r in (None, "successor")]
+                kwargs["predecessors"] = [
+                    int(u) for u, _, r in graph.in_edges(node, data="relation") if r in (None, "successor")
+                ]
             lanes.append(Lane(**kwargs))
         crosswalks = [Crosswalk(id=c["id"], polygon=c["polygon"]) for c in graph.graph.get("crosswalks", [])]
         return cls(lanes=lanes, crosswalks=crosswalks)

@@ -5,6 +5,7 @@ Work happens in float64 in the map frame; the scene is then re-centred on a loca
 no rotation) and only then cast to float32, so that city coordinates thousands of metres from the map
 origin lose no precision.
 """
+
 from __future__ import annotations
 
 import copy
@@ -27,8 +28,15 @@ def history_feature_dim(num_freqs: int = 16) -> int:
     return 2 * (4 + 2 * num_freqs) + 5
 
 
-def agent_history_features(position: Tensor, yaw: Tensor, velocity: Tensor, observed: Tensor, size: Tensor,
-                           num_freqs: int = 16, freq_mode: str = "inverse") -> Tensor:
+def agent_history_features(
+    position: Tensor,
+    yaw: Tensor,
+    velocity: Tensor,
+    observed: Tensor,
+    size: Tensor,
+    num_freqs: int = 16,
+    freq_mode: str = "inverse",
+) -> Tensor:
     r"""Viewpoint-invariant history inputs of the GoRela agent encoder (appendix "Input features").
 
     For each agent and past step :math:`t` (the last step is the current time 0) the row is
@@ -81,8 +89,11 @@ def agent_history_features(position: Tensor, yaw: Tensor, velocity: Tensor, obse
 
 def _only_lanes_and_edge_index(lane_graph: HeteroData) -> bool:
     """True when a shallow copy of ``lane_graph`` holds exactly what a scene takes from it."""
-    return (lane_graph.node_types == ["lane"] and len(lane_graph._global_store) == 0
-            and all(list(lane_graph[et].keys()) == ["edge_index"] for et in lane_graph.edge_types))
+    return (
+        lane_graph.node_types == ["lane"]
+        and len(lane_graph._global_store) == 0
+        and all(list(lane_graph[et].keys()) == ["edge_index"] for et in lane_graph.edge_types)
+    )
 
 
 def global_goal_node(batch: HeteroData) -> Tensor:
@@ -97,10 +108,17 @@ def global_goal_node(batch: HeteroData) -> Tensor:
     return torch.where(goal >= 0, goal + offset, goal)
 
 
-def build_scene_graph(lane_graph: HeteroData, tracks: AgentTracks, origin: Optional[Sequence[float]] = None,
-                      agent_radius: float = 100.0, num_freqs: int = 16, freq_mode: str = "inverse",
-                      supervise_radius: float = 10.0, scenario_id: str = "", validate: bool = True
-                      ) -> HeteroData:
+def build_scene_graph(
+    lane_graph: HeteroData,
+    tracks: AgentTracks,
+    origin: Optional[Sequence[float]] = None,
+    agent_radius: float = 100.0,
+    num_freqs: int = 16,
+    freq_mode: str = "inverse",
+    supervise_radius: float = 10.0,
+    scenario_id: str = "",
+    validate: bool = True,
+) -> HeteroData:
     r"""Builds the heterogeneous scene graph of `"GoRela" <https://arxiv.org/abs/2211.02545>`_: the lane
     graph plus ``agent`` nodes with their history inputs, agent-agent edges and agent <-> lane edges.
 
@@ -135,8 +153,10 @@ def build_scene_graph(lane_graph: HeteroData, tracks: AgentTracks, origin: Optio
     if lane_pose64.numel() == 0:
         raise ValueError("'lane_graph' has no lane nodes: a scene needs at least one lane")
     if lane_pose64.dtype != torch.float64:
-        raise TypeError("'lane_graph': lane.pose must be float64 in the map frame (pass a graph from "
-                        "build_lane_graph, not a scene graph)")
+        raise TypeError(
+            "'lane_graph': lane.pose must be float64 in the map frame (pass a graph from "
+            "build_lane_graph, not a scene graph)"
+        )
     for name, val in (("agent_radius", agent_radius), ("supervise_radius", supervise_radius)):
         if not (math.isfinite(val) and val > 0):
             raise ValueError(f"'{name}' must be finite and > 0, got {val}")
@@ -148,12 +168,14 @@ def build_scene_graph(lane_graph: HeteroData, tracks: AgentTracks, origin: Optio
     current = tracks.history_observed[:, -1]
     num_dropped = int((~current).sum())
     if not current.any():
-        raise ValueError(f"'tracks': none of the {tracks.num_agents} agents is observed at t = 0 (the last "
-                         "history step); a scene needs at least one")
+        raise ValueError(
+            f"'tracks': none of the {tracks.num_agents} agents is observed at t = 0 (the last "
+            "history step); a scene needs at least one"
+        )
     if num_dropped:
         tracks = tracks.select(current)
 
-    cur_pos = tracks.history_position[:, -1]                       # [A, 2] float64 map frame
+    cur_pos = tracks.history_position[:, -1]  # [A, 2] float64 map frame
     if origin is None:
         sel = tracks.predict if tracks.predict.any() else np.ones(tracks.num_agents, dtype=bool)
         origin_np = cur_pos[sel].mean(0)
@@ -176,9 +198,14 @@ def build_scene_graph(lane_graph: HeteroData, tracks: AgentTracks, origin: Optio
 
     # agents --------------------------------------------------------------------------------------
     hist = agent_history_features(
-        torch.from_numpy(tracks.history_position), torch.from_numpy(tracks.history_yaw),
-        torch.from_numpy(tracks.history_velocity), torch.from_numpy(tracks.history_observed),
-        torch.from_numpy(tracks.size), num_freqs, freq_mode)
+        torch.from_numpy(tracks.history_position),
+        torch.from_numpy(tracks.history_yaw),
+        torch.from_numpy(tracks.history_velocity),
+        torch.from_numpy(tracks.history_observed),
+        torch.from_numpy(tracks.size),
+        num_freqs,
+        freq_mode,
+    )
     obs = tracks.history_observed
     hp = np.concatenate([tracks.history_position - origin_np, tracks.history_yaw[..., None]], axis=-1)
     hp[..., 2] = (hp[..., 2] + np.pi) % (2 * np.pi) - np.pi
@@ -206,7 +233,7 @@ def build_scene_graph(lane_graph: HeteroData, tracks: AgentTracks, origin: Optio
     if tracks.future_position is not None:
         goal_pts = tracks.future_position[tracks.future_valid[:, -1], -1]
     near_all, near_d_all = nearest(np.concatenate([cur_pos, goal_pts]), lane_xy)
-    near, near_d = near_all[:tracks.num_agents], near_d_all[:tracks.num_agents]
+    near, near_d = near_all[: tracks.num_agents], near_d_all[: tracks.num_agents]
     ar = np.arange(tracks.num_agents)
     data["agent", "to_lane", "lane"].edge_index = torch.from_numpy(np.stack([ar, near]))
     data["lane", "to_agent", "agent"].edge_index = torch.from_numpy(np.stack([near, ar]))
@@ -223,7 +250,7 @@ def build_scene_graph(lane_graph: HeteroData, tracks: AgentTracks, origin: Optio
         has_goal = valid[:, -1]
         if has_goal.any():
             g = fut[has_goal, -1]
-            gn = near_all[tracks.num_agents:]
+            gn = near_all[tracks.num_agents :]
             goal_node[has_goal] = gn
             d = g - lane_xy[gn]
             c, s = np.cos(lane_np[gn, 2]), np.sin(lane_np[gn, 2])

@@ -3,6 +3,7 @@
 Points are binned into square cells of side ``r``; a query only looks at the 3 x 3 cells around it, so the
 cost grows with the number of points and the number of returned pairs, never with their product.
 """
+
 from __future__ import annotations
 
 from typing import Tuple
@@ -56,7 +57,7 @@ def radius_pairs(query: np.ndarray, points: np.ndarray, r: float) -> Tuple[np.nd
     kp_sorted = kp[order]
     kq = cq[:, 0] * ny + cq[:, 1]
     # The three cells (x + dx, y - 1 .. y + 1) are consecutive keys: one range per column, three per query.
-    keys = (kq[:, None] + (np.arange(-1, 2) * ny)[None, :]).reshape(-1)          # [Q * 3]
+    keys = (kq[:, None] + (np.arange(-1, 2) * ny)[None, :]).reshape(-1)  # [Q * 3]
     start = np.searchsorted(kp_sorted, keys - 1, side="left")
     stop = np.searchsorted(kp_sorted, keys + 1, side="right")
     owner, pos = _expand_ranges(start, stop)
@@ -70,8 +71,9 @@ def radius_pairs(query: np.ndarray, points: np.ndarray, r: float) -> Tuple[np.nd
     return qi[srt], pi[srt], d[srt]
 
 
-def nearest(query: np.ndarray, points: np.ndarray, search_radius: float = 25.0,
-            chunk: int = 4096, exact: bool = True) -> Tuple[np.ndarray, np.ndarray]:
+def nearest(
+    query: np.ndarray, points: np.ndarray, search_radius: float = 25.0, chunk: int = 4096, exact: bool = True
+) -> Tuple[np.ndarray, np.ndarray]:
     """Index and distance of the nearest point of ``points`` ``[P, 2]`` for each ``query`` ``[Q, 2]``.
 
     Candidates come from :func:`radius_pairs` within ``search_radius``; the few queries with none
@@ -96,7 +98,7 @@ def nearest(query: np.ndarray, points: np.ndarray, search_radius: float = 25.0,
         dist[qi[hit]] = d[hit]
     missing = np.flatnonzero(idx < 0) if exact else np.zeros(0, dtype=np.int64)
     for s in range(0, len(missing), chunk):
-        m = missing[s:s + chunk]
+        m = missing[s : s + chunk]
         dd = np.linalg.norm(query[m, None, :] - points[None, :, :], axis=-1)
         j = dd.argmin(1)
         idx[m] = j

@@ -3,6 +3,7 @@
 Arrays are numpy, float64, map frame, metres / radians / m/s. Time index ``T_h - 1`` of the history is the
 current time t = 0; earlier indices are the past at ``history_dt`` spacing.
 """
+
 from __future__ import annotations
 
 import copy
@@ -13,8 +14,18 @@ from typing import Dict, Iterable, List, Optional, Tuple
 import numpy as np
 
 #: Object type names (Argoverse 2's, in this order); ``AgentTracks.object_type`` indexes into it.
-OBJECT_TYPES: Tuple[str, ...] = ("vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static",
-                                 "background", "construction", "riderless_bicycle", "unknown")
+OBJECT_TYPES: Tuple[str, ...] = (
+    "vehicle",
+    "pedestrian",
+    "motorcyclist",
+    "cyclist",
+    "bus",
+    "static",
+    "background",
+    "construction",
+    "riderless_bicycle",
+    "unknown",
+)
 
 #: Box size (length, width) in metres used when a dataset gives none (AV2 ships no box sizes).
 #: Typical dimensions of each class; only used as a shape input, never as a target.
@@ -57,6 +68,7 @@ class AgentTracks:
         future_dt (float): Seconds between future steps. (default: ``0.1``)
         focal (np.ndarray, optional): ``[A]`` bool (AV2 focal track). (default: :obj:`None`)
     """
+
     track_ids: List[str]
     object_type: np.ndarray
     history_position: np.ndarray
@@ -108,15 +120,25 @@ class AgentTracks:
             raise ValueError("'tracks' has no agents: a scene needs at least one agent")
         if len(set(self.track_ids)) != a:
             raise ValueError("'track_ids' has duplicate ids")
-        if self.history_position.ndim != 3 or self.history_position.shape[0] != a or \
-                self.history_position.shape[2] != 2:
-            raise ValueError(f"'history_position' must have shape [A={a}, T_h, 2], got "
-                             f"{tuple(self.history_position.shape)}")
+        if (
+            self.history_position.ndim != 3
+            or self.history_position.shape[0] != a
+            or self.history_position.shape[2] != 2
+        ):
+            raise ValueError(
+                f"'history_position' must have shape [A={a}, T_h, 2], got {tuple(self.history_position.shape)}"
+            )
         t = self.history_position.shape[1]
         if t < 1:
             raise ValueError("'history_position' needs at least one timestep")
-        expect = {"object_type": (a,), "history_yaw": (a, t), "history_velocity": (a, t, 2),
-                  "history_observed": (a, t), "size": (a, 2), "predict": (a,)}
+        expect = {
+            "object_type": (a,),
+            "history_yaw": (a, t),
+            "history_velocity": (a, t, 2),
+            "history_observed": (a, t),
+            "size": (a, 2),
+            "predict": (a,),
+        }
         if self.focal is not None:
             expect["focal"] = (a,)
         for name, shape in expect.items():
@@ -125,13 +147,17 @@ class AgentTracks:
         if ((self.object_type < 0) | (self.object_type >= len(OBJECT_TYPES))).any():
             raise ValueError(f"'object_type' must index OBJECT_TYPES (0..{len(OBJECT_TYPES) - 1})")
         obs = self.history_observed
-        for name, val in (("history_position", self.history_position), ("history_velocity", self.history_velocity),
-                          ("history_yaw", self.history_yaw[..., None])):
+        for name, val in (
+            ("history_position", self.history_position),
+            ("history_velocity", self.history_velocity),
+            ("history_yaw", self.history_yaw[..., None]),
+        ):
             bad = obs & ~np.isfinite(val).all(-1)
             if bad.any():
                 i = int(np.argwhere(bad)[0, 0])
-                raise ValueError(f"'{name}' has NaN or infinite values at observed steps of track "
-                                 f"{self.track_ids[i]!r}")
+                raise ValueError(
+                    f"'{name}' has NaN or infinite values at observed steps of track {self.track_ids[i]!r}"
+                )
         if not (np.isfinite(self.size).all() and (self.size > 0).all()):
             raise ValueError("'size' must be finite and positive")
         for name in ("history_dt", "future_dt"):
@@ -143,21 +169,33 @@ class AgentTracks:
             if fp.ndim != 3 or fp.shape[0] != a or fp.shape[2] != 2:
                 raise ValueError(f"'future_position' must have shape [A={a}, T_f, 2], got {list(fp.shape)}")
             if tuple(self.future_valid.shape) != fp.shape[:2]:
-                raise ValueError(f"'future_valid' must have shape {list(fp.shape[:2])}, "
-                                 f"got {list(self.future_valid.shape)}")
+                raise ValueError(
+                    f"'future_valid' must have shape {list(fp.shape[:2])}, got {list(self.future_valid.shape)}"
+                )
             bad = self.future_valid & ~np.isfinite(fp).all(-1)
             if bad.any():
                 i = int(np.argwhere(bad)[0, 0])
-                raise ValueError(f"'future_position' has NaN or infinite values at valid steps of track "
-                                 f"{self.track_ids[i]!r}")
+                raise ValueError(
+                    f"'future_position' has NaN or infinite values at valid steps of track {self.track_ids[i]!r}"
+                )
 
     def select(self, index: np.ndarray) -> "AgentTracks":
         """Return the tracks of the agents ``index`` (bool mask or int indices)."""
         idx = np.arange(self.num_agents)[np.asarray(index)]
         out = copy.copy(self)
         out.track_ids = [self.track_ids[i] for i in idx]
-        for name in ("object_type", "history_position", "history_yaw", "history_velocity", "history_observed",
-                     "size", "predict", "future_position", "future_valid", "focal"):
+        for name in (
+            "object_type",
+            "history_position",
+            "history_yaw",
+            "history_velocity",
+            "history_observed",
+            "size",
+            "predict",
+            "future_position",
+            "future_valid",
+            "focal",
+        ):
             v = getattr(self, name)
             if v is not None:
                 setattr(out, name, v[idx].copy())

@@ -3,6 +3,7 @@
 Reading needs :mod:`pyarrow` only (the ``av2`` extra: ``pip install pyg-gorela[av2]``); the map JSON is read
 with the standard library. The ``av2`` package itself is never imported.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,8 +30,17 @@ AV2_NUM_HISTORY, AV2_NUM_FUTURE, AV2_DT = 50, 60, 0.1
 #: AV2's ``NUM_CENTERLINE_INTERP_PTS``: centerline points derived from lane boundaries.
 NUM_CENTERLINE_INTERP_PTS = 10
 
-_COLUMNS = ["track_id", "object_type", "object_category", "timestep", "position_x", "position_y",
-            "heading", "velocity_x", "velocity_y"]
+_COLUMNS = [
+    "track_id",
+    "object_type",
+    "object_category",
+    "timestep",
+    "position_x",
+    "position_y",
+    "heading",
+    "velocity_x",
+    "velocity_y",
+]
 
 
 class ScenarioReadError(ValueError):
@@ -41,8 +51,10 @@ def _require_pyarrow():
     try:
         import pyarrow.parquet as pq
     except ImportError as e:  # pragma: no cover - exercised only without pyarrow
-        raise ImportError("Reading Argoverse 2 scenarios needs pyarrow, which is not installed. Install the "
-                          "extra with `pip install pyg-gorela[av2]` (or `pip install pyarrow`).") from e
+        raise ImportError(
+            "Reading Argoverse 2 scenarios needs pyarrow, which is not installed. Install the "
+            "extra with `pip install pyg-gorela[av2]` (or `pip install pyarrow`)."
+        ) from e
     return pq
 
 
@@ -58,8 +70,9 @@ def _xy(points: Any, what: str, z: bool = False) -> np.ndarray:
     return arr.reshape(-1, 3 if z else 2)
 
 
-def centerline_from_boundaries(left: np.ndarray, right: np.ndarray,
-                               num_points: int = NUM_CENTERLINE_INTERP_PTS) -> np.ndarray:
+def centerline_from_boundaries(
+    left: np.ndarray, right: np.ndarray, num_points: int = NUM_CENTERLINE_INTERP_PTS
+) -> np.ndarray:
     """The centerline the av2 API derives from two lane boundaries (``compute_midpoint_line``): both
     boundaries resampled to ``num_points`` points equally spaced in arc length and averaged; a boundary of
     a single point (cul-de-sac) is pivoted around, giving ``len(other)`` midpoints. Boundaries may be
@@ -95,16 +108,24 @@ def parse_av2_map(raw: Dict[str, Any], source: str = "map") -> Tuple[MapElements
                     raise ScenarioReadError(f"{source}: lane {lane_id} has no centerline and an empty boundary")
                 center = centerline_from_boundaries(
                     _xy(seg["left_lane_boundary"], f"{source}: lane {lane_id}", z=True),
-                    _xy(seg["right_lane_boundary"], f"{source}: lane {lane_id}", z=True))
-            lanes.append(Lane(
-                id=lane_id, centerline=center, left_boundary=left if len(left) else None,
-                right_boundary=right if len(right) else None,
-                successors=list(seg.get("successors") or []), predecessors=list(seg.get("predecessors") or []),
-                left_neighbor=seg.get("left_neighbor_id"), right_neighbor=seg.get("right_neighbor_id"),
-                lane_type=str(seg.get("lane_type", "VEHICLE")),
-                left_mark=str(seg.get("left_lane_mark_type", "NONE")),
-                right_mark=str(seg.get("right_lane_mark_type", "NONE")),
-                is_intersection=bool(seg.get("is_intersection", False))))
+                    _xy(seg["right_lane_boundary"], f"{source}: lane {lane_id}", z=True),
+                )
+            lanes.append(
+                Lane(
+                    id=lane_id,
+                    centerline=center,
+                    left_boundary=left if len(left) else None,
+                    right_boundary=right if len(right) else None,
+                    successors=list(seg.get("successors") or []),
+                    predecessors=list(seg.get("predecessors") or []),
+                    left_neighbor=seg.get("left_neighbor_id"),
+                    right_neighbor=seg.get("right_neighbor_id"),
+                    lane_type=str(seg.get("lane_type", "VEHICLE")),
+                    left_mark=str(seg.get("left_lane_mark_type", "NONE")),
+                    right_mark=str(seg.get("right_lane_mark_type", "NONE")),
+                    is_intersection=bool(seg.get("is_intersection", False)),
+                )
+            )
         except KeyError as e:
             raise ScenarioReadError(f"{source}: lane segment {key} misses key {e}") from e
     crosswalks = []
@@ -146,8 +167,9 @@ def read_av2_map(path: str) -> MapElements:
 
 
 # --- tracks --------------------------------------------------------------------------------------
-def read_av2_tracks(path: str, num_history: int = AV2_NUM_HISTORY,
-                    num_future: int = AV2_NUM_FUTURE) -> Tuple[AgentTracks, Dict[str, Any]]:
+def read_av2_tracks(
+    path: str, num_history: int = AV2_NUM_HISTORY, num_future: int = AV2_NUM_FUTURE
+) -> Tuple[AgentTracks, Dict[str, Any]]:
     """Read an AV2 ``scenario_*.parquet`` into :class:`AgentTracks`.
 
     Timesteps ``0 .. num_history-1`` are the history (the last is t = 0), the next ``num_future`` the
@@ -177,7 +199,7 @@ def read_av2_tracks(path: str, num_history: int = AV2_NUM_HISTORY,
     if table.num_rows == 0:
         raise ScenarioReadError(f"'{path}' has no rows")
     ids, first, inv = np.unique(col["track_id"].astype(str), return_index=True, return_inverse=True)
-    order = np.argsort(first, kind="stable")            # file order
+    order = np.argsort(first, kind="stable")  # file order
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     a = rank[inv]
@@ -203,24 +225,32 @@ def read_av2_tracks(path: str, num_history: int = AV2_NUM_HISTORY,
     focal = np.array([tid == meta.get("focal_track_id") for tid in track_ids]) | (category == FOCAL_TRACK)
     has_future = bool(seen[:, num_history:].any())
     tracks = AgentTracks(
-        track_ids=track_ids, object_type=otype,
-        history_position=pos[:, :num_history], history_yaw=yaw[:, :num_history],
-        history_velocity=vel[:, :num_history], history_observed=seen[:, :num_history],
-        size=default_box_size(otype), predict=focal | (category == SCORED_TRACK), history_dt=AV2_DT,
+        track_ids=track_ids,
+        object_type=otype,
+        history_position=pos[:, :num_history],
+        history_yaw=yaw[:, :num_history],
+        history_velocity=vel[:, :num_history],
+        history_observed=seen[:, :num_history],
+        size=default_box_size(otype),
+        predict=focal | (category == SCORED_TRACK),
+        history_dt=AV2_DT,
         future_position=pos[:, num_history:] if has_future else None,
-        future_valid=seen[:, num_history:] if has_future else None, future_dt=AV2_DT, focal=focal)
+        future_valid=seen[:, num_history:] if has_future else None,
+        future_dt=AV2_DT,
+        focal=focal,
+    )
     return tracks, meta
 
 
 def scenario_paths(scenario_dir: str) -> Tuple[str, str]:
     """``(parquet, map json)`` paths of an AV2 scenario folder ``<dir>/<id>/``."""
     sid = osp.basename(osp.normpath(scenario_dir))
-    return (osp.join(scenario_dir, f"scenario_{sid}.parquet"),
-            osp.join(scenario_dir, f"log_map_archive_{sid}.json"))
+    return (osp.join(scenario_dir, f"scenario_{sid}.parquet"), osp.join(scenario_dir, f"log_map_archive_{sid}.json"))
 
 
-def read_av2_scenario(scenario_dir: str, num_history: int = AV2_NUM_HISTORY,
-                      num_future: int = AV2_NUM_FUTURE) -> Tuple[MapElements, AgentTracks, Dict[str, Any]]:
+def read_av2_scenario(
+    scenario_dir: str, num_history: int = AV2_NUM_HISTORY, num_future: int = AV2_NUM_FUTURE
+) -> Tuple[MapElements, AgentTracks, Dict[str, Any]]:
     """Read an AV2 scenario folder (``scenario_<id>.parquet`` + ``log_map_archive_<id>.json``).
 
     Returns:
@@ -235,8 +265,9 @@ def read_av2_scenario(scenario_dir: str, num_history: int = AV2_NUM_HISTORY,
     return read_av2_map(map_json), tracks, info
 
 
-def build_av2_scene(scenario_dir: str, spacing: float = 3.0, require_future: bool = False,
-                    **scene_kwargs: Any) -> HeteroData:
+def build_av2_scene(
+    scenario_dir: str, spacing: float = 3.0, require_future: bool = False, **scene_kwargs: Any
+) -> HeteroData:
     """Read an AV2 scenario folder and build its scene graph (lane graph + agents, scene frame).
 
     With ``require_future=True`` (train and val scenarios) a scenario whose parquet has no future row for
@@ -252,6 +283,7 @@ def build_av2_scene(scenario_dir: str, spacing: float = 3.0, require_future: boo
     """
     from pyg_gorela.data.lane_graph import build_lane_graph
     from pyg_gorela.data.scene_graph import build_scene_graph
+
     m, tracks, info = read_av2_scenario(scenario_dir)
     parquet, map_json = scenario_paths(scenario_dir)
     name = osp.basename(osp.normpath(scenario_dir))
@@ -264,20 +296,27 @@ def build_av2_scene(scenario_dir: str, spacing: float = 3.0, require_future: boo
     except ValueError as e:
         raise ScenarioReadError(f"AV2 scenario parquet '{parquet}': {e}") from e
     if not tracks.predict.any():
-        raise ScenarioReadError(f"AV2 scenario '{name}' has no focal or scored track (object_category 2 or 3 "
-                                f"and focal_track_id): there is nothing to forecast")
+        raise ScenarioReadError(
+            f"AV2 scenario '{name}' has no focal or scored track (object_category 2 or 3 "
+            f"and focal_track_id): there is nothing to forecast"
+        )
     unseen = tracks.focal & ~tracks.history_observed[:, -1]
     if unseen.any():
-        raise ScenarioReadError(f"AV2 scenario '{name}': the focal track "
-                                f"{tracks.track_ids[int(unseen.argmax())]!r} is not observed at the current step "
-                                f"(timestep {tracks.num_history - 1})")
+        raise ScenarioReadError(
+            f"AV2 scenario '{name}': the focal track "
+            f"{tracks.track_ids[int(unseen.argmax())]!r} is not observed at the current step "
+            f"(timestep {tracks.num_history - 1})"
+        )
     if require_future and (tracks.future_position is None or not tracks.future_valid[tracks.predict].any()):
-        raise ScenarioReadError(f"AV2 scenario '{name}' has no future rows for its focal or "
-                                f"scored agents (the parquet ends at the current step): a train or val "
-                                f"scenario needs them (only the test split is kept without 'y')")
+        raise ScenarioReadError(
+            f"AV2 scenario '{name}' has no future rows for its focal or "
+            f"scored agents (the parquet ends at the current step): a train or val "
+            f"scenario needs them (only the test split is kept without 'y')"
+        )
     scene_kwargs.setdefault("validate", False)  # validated above, with the file names
-    data = build_scene_graph(build_lane_graph(m, spacing=spacing, validate=False), tracks,
-                             scenario_id=info["scenario_id"], **scene_kwargs)
+    data = build_scene_graph(
+        build_lane_graph(m, spacing=spacing, validate=False), tracks, scenario_id=info["scenario_id"], **scene_kwargs
+    )
     data.city = info.get("city", "")
     return data
 
@@ -287,8 +326,9 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def _process_one(args: Tuple[str, str, float, Dict[str, Any], bool, Optional[Callable], Optional[Callable]]
-                 ) -> Optional[str]:
+def _process_one(
+    args: Tuple[str, str, float, Dict[str, Any], bool, Optional[Callable], Optional[Callable]],
+) -> Optional[str]:
     """Worker: build one scenario and save it atomically. Returns the reason it is skipped, or None. A bad
     file raises (reported by :func:`~pyg_gorela.datasets.processing.run_jobs` as the item's error)."""
     scenario_dir, out_path, spacing, scene_kwargs, require_future, pre_filter, pre_transform = args
@@ -341,11 +381,20 @@ class Argoverse2(Dataset):
             to one; the message names the cause and the remedy.
     """
 
-    def __init__(self, root: str, split: str = "train", spacing: float = 3.0,
-                 scene_kwargs: Optional[Dict[str, Any]] = None, processed_dir: Optional[str] = None,
-                 num_workers: Optional[int] = None, transform: Optional[Callable] = None,
-                 pre_transform: Optional[Callable] = None, pre_filter: Optional[Callable] = None,
-                 log: bool = True, require_future: Optional[bool] = None) -> None:
+    def __init__(
+        self,
+        root: str,
+        split: str = "train",
+        spacing: float = 3.0,
+        scene_kwargs: Optional[Dict[str, Any]] = None,
+        processed_dir: Optional[str] = None,
+        num_workers: Optional[int] = None,
+        transform: Optional[Callable] = None,
+        pre_transform: Optional[Callable] = None,
+        pre_filter: Optional[Callable] = None,
+        log: bool = True,
+        require_future: Optional[bool] = None,
+    ) -> None:
         _require_pyarrow()
         self.split = split
         self.spacing = float(spacing)
@@ -354,13 +403,16 @@ class Argoverse2(Dataset):
         self.num_workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
         if self.num_workers < 0:
             raise ValueError(f"Argoverse2: 'num_workers' must be >= 0, got {num_workers}")
-        self.require_future = (not osp.basename(osp.normpath(split)).startswith("test")
-                               if require_future is None else bool(require_future))
+        self.require_future = (
+            not osp.basename(osp.normpath(split)).startswith("test") if require_future is None else bool(require_future)
+        )
         split_dir = osp.join(osp.expanduser(root), split)
         if not osp.isdir(split_dir):
-            raise FileNotFoundError(f"Argoverse2: no folder '{split_dir}'. Download AV2 motion forecasting "
-                                    f"(https://www.argoverse.org/av2.html) and pass the folder holding "
-                                    f"'{split}/<scenario_id>/' as 'root'.")
+            raise FileNotFoundError(
+                f"Argoverse2: no folder '{split_dir}'. Download AV2 motion forecasting "
+                f"(https://www.argoverse.org/av2.html) and pass the folder holding "
+                f"'{split}/<scenario_id>/' as 'root'."
+            )
         self._scenarios = sorted(d for d in os.listdir(split_dir) if osp.isdir(osp.join(split_dir, d)))
         super().__init__(root, transform, pre_transform, pre_filter, log=log)
         skipped = self.skipped
@@ -397,21 +449,40 @@ class Argoverse2(Dataset):
         return [f"{s}.pt" for s in self._scenarios if s not in skipped]
 
     def download(self) -> None:
-        raise RuntimeError(f"Argoverse2 cannot download AV2; place the '{self.split}' split under "
-                           f"'{self.root}' (https://www.argoverse.org/av2.html).")
+        raise RuntimeError(
+            f"Argoverse2 cannot download AV2; place the '{self.split}' split under "
+            f"'{self.root}' (https://www.argoverse.org/av2.html)."
+        )
 
     def process(self) -> None:
         os.makedirs(self.processed_dir, exist_ok=True)
         report = self._report()
-        todo = [s for s in self._scenarios if not self._is_skipped(report, s)
-                and not osp.isfile(osp.join(self.processed_dir, f"{s}.pt"))]
-        jobs = [(s, (osp.join(self.raw_dir, s), osp.join(self.processed_dir, f"{s}.pt"), self.spacing,
-                     self.scene_kwargs, self.require_future, self.pre_filter, self.pre_transform)) for s in todo]
+        todo = [
+            s
+            for s in self._scenarios
+            if not self._is_skipped(report, s) and not osp.isfile(osp.join(self.processed_dir, f"{s}.pt"))
+        ]
+        jobs = [
+            (
+                s,
+                (
+                    osp.join(self.raw_dir, s),
+                    osp.join(self.processed_dir, f"{s}.pt"),
+                    self.spacing,
+                    self.scene_kwargs,
+                    self.require_future,
+                    self.pre_filter,
+                    self.pre_transform,
+                ),
+            )
+            for s in todo
+        ]
         bar = progress(len(jobs), f"Processing AV2 {self.split}", self.log)
         errors: Dict[str, str] = {}
         try:
-            with closing(run_jobs(_process_one, jobs, self.num_workers, what="Argoverse2",
-                                  initializer=_init_worker)) as results:
+            with closing(
+                run_jobs(_process_one, jobs, self.num_workers, what="Argoverse2", initializer=_init_worker)
+            ) as results:
                 for sid, rejected, error in results:
                     reason = f"{type(error).__name__}: {error}" if error is not None else rejected
                     if reason is None:
@@ -424,8 +495,13 @@ class Argoverse2(Dataset):
             bar.close()
             report.save()
         if errors:
-            log.warning("Argoverse2: skipped %d of %d scenarios (see %s): %s", len(errors), len(jobs),
-                        report.path, "; ".join(f"{k}: {v}" for k, v in sorted(errors.items())[:5]))
+            log.warning(
+                "Argoverse2: skipped %d of %d scenarios (see %s): %s",
+                len(errors),
+                len(jobs),
+                report.path,
+                "; ".join(f"{k}: {v}" for k, v in sorted(errors.items())[:5]),
+            )
 
     def len(self) -> int:
         return len(self._ids)

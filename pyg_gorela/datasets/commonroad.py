@@ -6,6 +6,7 @@ the maintained ``commonroad-io`` package (the ``commonroad`` extra: ``pip instal
 How lanelets, markings, obstacles and states map onto :class:`~pyg_gorela.data.MapElements` and
 :class:`~pyg_gorela.data.AgentTracks` is documented in ``docs/data.md`` ("CommonRoad").
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -37,18 +38,39 @@ SUPPORTED_VERSIONS = ("2018b", "2020a")
 #: CommonRoad ``LineMarking`` value -> pattern of :obj:`~pyg_gorela.data.MARK_TYPES` (colour added by
 #: :func:`commonroad_map`). Curbs carry no painted line.
 LINE_MARKING_PATTERNS: Dict[str, str] = {
-    "dashed": "DASHED", "broad_dashed": "DASHED", "solid": "SOLID", "broad_solid": "SOLID",
-    "solid_solid": "DOUBLE_SOLID", "dashed_dashed": "DOUBLE_DASH", "solid_dashed": "SOLID_DASH",
-    "dashed_solid": "DASH_SOLID", "curb": "NONE", "lowered_curb": "NONE", "no_marking": "NONE",
-    "unknown": "UNKNOWN"}
+    "dashed": "DASHED",
+    "broad_dashed": "DASHED",
+    "solid": "SOLID",
+    "broad_solid": "SOLID",
+    "solid_solid": "DOUBLE_SOLID",
+    "dashed_dashed": "DOUBLE_DASH",
+    "solid_dashed": "SOLID_DASH",
+    "dashed_solid": "DASH_SOLID",
+    "curb": "NONE",
+    "lowered_curb": "NONE",
+    "no_marking": "NONE",
+    "unknown": "UNKNOWN",
+}
 
 #: CommonRoad ``ObstacleType`` value -> :obj:`~pyg_gorela.data.OBJECT_TYPES` name (others: ``"unknown"``).
 OBSTACLE_TYPES: Dict[str, str] = {
-    "car": "vehicle", "truck": "vehicle", "taxi": "vehicle", "priorityVehicle": "vehicle",
-    "parkedVehicle": "vehicle", "bus": "bus", "motorcycle": "motorcyclist", "bicycle": "cyclist",
-    "pedestrian": "pedestrian", "constructionZone": "construction", "roadBoundary": "static",
-    "building": "static", "pillar": "static", "median_strip": "static", "train": "unknown",
-    "unknown": "unknown"}
+    "car": "vehicle",
+    "truck": "vehicle",
+    "taxi": "vehicle",
+    "priorityVehicle": "vehicle",
+    "parkedVehicle": "vehicle",
+    "bus": "bus",
+    "motorcycle": "motorcyclist",
+    "bicycle": "cyclist",
+    "pedestrian": "pedestrian",
+    "constructionZone": "construction",
+    "roadBoundary": "static",
+    "building": "static",
+    "pillar": "static",
+    "median_strip": "static",
+    "train": "unknown",
+    "unknown": "unknown",
+}
 
 
 # --- errors --------------------------------------------------------------------------------------
@@ -80,9 +102,11 @@ def _require_commonroad():
     try:
         from commonroad.common.reader.file_reader_xml import XMLFileReader
     except ImportError as e:
-        raise ImportError(f"Reading CommonRoad scenarios needs commonroad-io, which is not installed ({e}). "
-                          "Install the extra with `pip install pyg-gorela[commonroad]` (or `pip install "
-                          "commonroad-io`).") from e
+        raise ImportError(
+            f"Reading CommonRoad scenarios needs commonroad-io, which is not installed ({e}). "
+            "Install the extra with `pip install pyg-gorela[commonroad]` (or `pip install "
+            "commonroad-io`)."
+        ) from e
     return XMLFileReader
 
 
@@ -101,6 +125,7 @@ class TrackRecording:
         observed (np.ndarray): ``[A, T]`` bool; values elsewhere are zero and ignored.
         dt (float): Seconds between time steps.
     """
+
     track_ids: List[str]
     object_type: np.ndarray
     size: np.ndarray
@@ -130,6 +155,7 @@ class CommonRoadScenario:
     """A read CommonRoad file: its id, map, recording and the repairs made while reading (``repairs``:
     ``dropped_obstacles`` (ids without states), ``dropped_references`` (successor / predecessor /
     neighbour ids naming no lanelet))."""
+
     scenario_id: str
     map: MapElements
     recording: TrackRecording
@@ -149,12 +175,14 @@ def _parse_xml(path: str) -> Tuple[ElementTree.Element, List[str]]:
     except ElementTree.ParseError as e:
         raise TruncatedXMLError(f"'{path}' is not well-formed XML ({e}); the file is truncated or corrupt") from e
     if root.tag != "commonRoad":
-        raise NotCommonRoadError(f"'{path}' is not a CommonRoad scenario: its root element is <{root.tag}>, "
-                                 f"not <commonRoad>")
+        raise NotCommonRoadError(
+            f"'{path}' is not a CommonRoad scenario: its root element is <{root.tag}>, not <commonRoad>"
+        )
     version = root.get("commonRoadVersion")
     if version not in SUPPORTED_VERSIONS:
-        raise NotCommonRoadError(f"'{path}': CommonRoad version {version!r} is not supported (supported: "
-                                 f"{', '.join(SUPPORTED_VERSIONS)})")
+        raise NotCommonRoadError(
+            f"'{path}': CommonRoad version {version!r} is not supported (supported: {', '.join(SUPPORTED_VERSIONS)})"
+        )
     if root.find("lanelet") is None:
         raise NoLaneletsError(f"'{path}' has no lanelet: a scene needs a map")
     dropped = []
@@ -244,20 +272,30 @@ def commonroad_map(network, yellow_left_edge: bool = True) -> Tuple[MapElements,
         if "sidewalk" in types:
             continue
         center = ll.center_vertices
-        center = (left + right) / 2.0 if center is None or len(center) == 0 else \
-            np.asarray(center, dtype=np.float64)[:, :2]
+        center = (
+            (left + right) / 2.0 if center is None or len(center) == 0 else np.asarray(center, dtype=np.float64)[:, :2]
+        )
         width = float(np.linalg.norm(left - right, axis=1).mean()) if len(left) == len(right) else None
         ln = ll.adj_left if ll.adj_left is not None and ll.adj_left_same_direction else None
         rn = ll.adj_right if ll.adj_right is not None and ll.adj_right_same_direction else None
-        lanes.append(Lane(
-            id=ll.lanelet_id, centerline=center, left_boundary=left, right_boundary=right,
-            successors=list(ll.successor or []), predecessors=list(ll.predecessor or []),
-            left_neighbor=ln, right_neighbor=rn,
-            lane_type="BIKE" if "bicycleLane" in types else "BUS" if types & {"busLane", "busStop"} else "VEHICLE",
-            left_mark=_mark(ll.line_marking_left_vertices, yellow_left_edge and ln is None),
-            right_mark=_mark(ll.line_marking_right_vertices, False),
-            is_intersection="intersection" in types or ll.lanelet_id in in_intersection,
-            speed_limit=limits.get(ll.lanelet_id), width=width if width and math.isfinite(width) else None))
+        lanes.append(
+            Lane(
+                id=ll.lanelet_id,
+                centerline=center,
+                left_boundary=left,
+                right_boundary=right,
+                successors=list(ll.successor or []),
+                predecessors=list(ll.predecessor or []),
+                left_neighbor=ln,
+                right_neighbor=rn,
+                lane_type="BIKE" if "bicycleLane" in types else "BUS" if types & {"busLane", "busStop"} else "VEHICLE",
+                left_mark=_mark(ll.line_marking_left_vertices, yellow_left_edge and ln is None),
+                right_mark=_mark(ll.line_marking_right_vertices, False),
+                is_intersection="intersection" in types or ll.lanelet_id in in_intersection,
+                speed_limit=limits.get(ll.lanelet_id),
+                width=width if width and math.isfinite(width) else None,
+            )
+        )
     if not lanes:
         raise NoLaneletsError("the scenario has no drivable lanelet (only crosswalks or sidewalks)")
     return MapElements(lanes=lanes, crosswalks=crosswalks).drop_dangling_references()
@@ -295,8 +333,7 @@ def commonroad_recording(scenario) -> TrackRecording:
     pos, yaw, speed = np.zeros((a, t, 2)), np.zeros((a, t)), np.zeros((a, t))
     seen = np.zeros((a, t), dtype=bool)
     lookup = {name: i for i, name in enumerate(OBJECT_TYPES)}
-    otype = np.array([lookup[OBSTACLE_TYPES.get(o.obstacle_type.value, "unknown")] for o in obstacles],
-                     dtype=np.int64)
+    otype = np.array([lookup[OBSTACLE_TYPES.get(o.obstacle_type.value, "unknown")] for o in obstacles], dtype=np.int64)
     size = default_box_size(otype) if a else np.zeros((0, 2))
     for i, (o, states) in enumerate(zip(obstacles, states_of)):
         box = _box(o.obstacle_shape)
@@ -320,8 +357,16 @@ def commonroad_recording(scenario) -> TrackRecording:
             yaw[i, ks] = np.where(np.isnan(yaw[i, ks]), heading, yaw[i, ks])
             along = (d * np.stack([np.cos(yaw[i, ks]), np.sin(yaw[i, ks])], -1)).sum(-1)
             speed[i, ks] = np.where(np.isnan(speed[i, ks]), along, speed[i, ks])
-    return TrackRecording(track_ids=[str(o.obstacle_id) for o in obstacles], object_type=otype, size=size,
-                          position=pos, yaw=yaw, speed=speed, observed=seen, dt=float(scenario.dt))
+    return TrackRecording(
+        track_ids=[str(o.obstacle_id) for o in obstacles],
+        object_type=otype,
+        size=size,
+        position=pos,
+        yaw=yaw,
+        speed=speed,
+        observed=seen,
+        dt=float(scenario.dt),
+    )
 
 
 def read_commonroad(path: str, yellow_left_edge: bool = True) -> CommonRoadScenario:
@@ -344,8 +389,12 @@ def read_commonroad(path: str, yellow_left_edge: bool = True) -> CommonRoadScena
         raise ResampleError(f"'{path}': time step size (timeStepSize) must be a finite number > 0, got {dt}")
     m, dropped_refs = commonroad_map(scenario.lanelet_network, yellow_left_edge=yellow_left_edge)
     sid = str(scenario.scenario_id) or osp.splitext(osp.basename(path))[0]
-    return CommonRoadScenario(scenario_id=sid, map=m, recording=commonroad_recording(scenario),
-                              repairs=dict(dropped_obstacles=dropped_obstacles, dropped_references=dropped_refs))
+    return CommonRoadScenario(
+        scenario_id=sid,
+        map=m,
+        recording=commonroad_recording(scenario),
+        repairs=dict(dropped_obstacles=dropped_obstacles, dropped_references=dropped_refs),
+    )
 
 
 # --- windows -------------------------------------------------------------------------------------
@@ -353,8 +402,10 @@ def _check_rates(dt: float, protocol: ForecastProtocol, source: str) -> None:
     for name in ("history_dt", "future_dt"):
         step = getattr(protocol, name)
         if step < dt * (1 - 1e-6):
-            raise ResampleError(f"{source}: the scenario's time step {dt:g} s is coarser than the protocol's "
-                                f"{name} {step:g} s; resampling would invent motion between recorded states")
+            raise ResampleError(
+                f"{source}: the scenario's time step {dt:g} s is coarser than the protocol's "
+                f"{name} {step:g} s; resampling would invent motion between recorded states"
+            )
 
 
 def _sample(rec: TrackRecording, times: np.ndarray) -> Tuple[np.ndarray, ...]:
@@ -378,8 +429,9 @@ def _sample(rec: TrackRecording, times: np.ndarray) -> Tuple[np.ndarray, ...]:
     return pos, yaw, speed, obs
 
 
-def cut_windows(rec: TrackRecording, protocol: ForecastProtocol, source: str = "recording"
-                ) -> Tuple[List[Tuple[float, AgentTracks]], int]:
+def cut_windows(
+    rec: TrackRecording, protocol: ForecastProtocol, source: str = "recording"
+) -> Tuple[List[Tuple[float, AgentTracks]], int]:
     r"""Cut a recording into the windows of ``protocol`` (see :class:`~pyg_gorela.datasets.ForecastProtocol`).
 
     The first window's t = 0 is ``protocol.history_seconds`` after step 0, the next ones ``stride`` later,
@@ -397,14 +449,14 @@ def cut_windows(rec: TrackRecording, protocol: ForecastProtocol, source: str = "
     """
     _check_rates(rec.dt, protocol, source)
     if not rec.observed.any():
-        raise RecordingTooShortError(f"{source}: the scenario has no dynamic obstacle with states: nothing to "
-                                     f"forecast")
+        raise RecordingTooShortError(f"{source}: the scenario has no dynamic obstacle with states: nothing to forecast")
     h, f = protocol.num_history, protocol.num_future
     if rec.duration + 1e-9 < protocol.window_seconds:
         raise RecordingTooShortError(
             f"{source}: the recording spans {rec.duration:.2f} s, shorter than one window of the protocol "
             f"({protocol.history_seconds:g} s of history + {protocol.future_seconds:g} s of future = "
-            f"{protocol.window_seconds:g} s)")
+            f"{protocol.window_seconds:g} s)"
+        )
     hist_off = -(h - 1 - np.arange(h)) * protocol.history_dt
     fut_off = (np.arange(f) + 1) * protocol.future_dt
     out, empty = [], 0
@@ -419,25 +471,46 @@ def cut_windows(rec: TrackRecording, protocol: ForecastProtocol, source: str = "
         else:
             idx = np.flatnonzero(agents)
             hv = hs[..., None] * np.stack([np.cos(hy), np.sin(hy)], -1)
-            travel = np.where(scored, np.linalg.norm(np.where(fo[..., None], fp, hp[:, -1:]) - hp[:, -1:],
-                                                     axis=-1).max(1), -1.0)
+            travel = np.where(
+                scored, np.linalg.norm(np.where(fo[..., None], fp, hp[:, -1:]) - hp[:, -1:], axis=-1).max(1), -1.0
+            )
             focal = np.zeros(rec.observed.shape[0], bool)
             focal[int(np.argmax(travel))] = True
-            out.append((float(t0), AgentTracks(
-                track_ids=[rec.track_ids[i] for i in idx], object_type=rec.object_type[idx],
-                history_position=hp[idx], history_yaw=hy[idx], history_velocity=hv[idx],
-                history_observed=ho[idx], size=rec.size[idx], predict=scored[idx],
-                history_dt=protocol.history_dt, future_position=fp[idx], future_valid=fo[idx],
-                future_dt=protocol.future_dt, focal=focal[idx])))
+            out.append(
+                (
+                    float(t0),
+                    AgentTracks(
+                        track_ids=[rec.track_ids[i] for i in idx],
+                        object_type=rec.object_type[idx],
+                        history_position=hp[idx],
+                        history_yaw=hy[idx],
+                        history_velocity=hv[idx],
+                        history_observed=ho[idx],
+                        size=rec.size[idx],
+                        predict=scored[idx],
+                        history_dt=protocol.history_dt,
+                        future_position=fp[idx],
+                        future_valid=fo[idx],
+                        future_dt=protocol.future_dt,
+                        focal=focal[idx],
+                    ),
+                )
+            )
         t0 += protocol.stride
     if not out:
-        raise RecordingTooShortError(f"{source}: none of the {empty} window(s) of the protocol has a scored agent "
-                                     f"(rule {protocol.scored!r})")
+        raise RecordingTooShortError(
+            f"{source}: none of the {empty} window(s) of the protocol has a scored agent (rule {protocol.scored!r})"
+        )
     return out, empty
 
 
-def build_commonroad_scenes(path: str, protocol: ForecastProtocol = HIGHWAY_SIM_PROTOCOL, spacing: float = 3.0,
-                            yellow_left_edge: bool = True, **scene_kwargs: Any) -> Tuple[List[HeteroData], Dict]:
+def build_commonroad_scenes(
+    path: str,
+    protocol: ForecastProtocol = HIGHWAY_SIM_PROTOCOL,
+    spacing: float = 3.0,
+    yellow_left_edge: bool = True,
+    **scene_kwargs: Any,
+) -> Tuple[List[HeteroData], Dict]:
     r"""Read a CommonRoad file and build the scene graph of each of its windows (a pure function of the
     file: nothing is written). ``data.scenario_id`` is ``"<scenario id>@<t0>s"``; ``data.source_file`` and
     ``data.window_start`` (seconds since the recording's first step) say where a scene comes from.
@@ -451,6 +524,7 @@ def build_commonroad_scenes(path: str, protocol: ForecastProtocol = HIGHWAY_SIM_
     """
     from pyg_gorela.data.lane_graph import build_lane_graph
     from pyg_gorela.data.scene_graph import build_scene_graph
+
     sc = read_commonroad(path, yellow_left_edge=yellow_left_edge)
     windows, empty = cut_windows(sc.recording, protocol, source=f"'{path}'")
     lane_graph = build_lane_graph(sc.map, spacing=spacing)
@@ -460,14 +534,20 @@ def build_commonroad_scenes(path: str, protocol: ForecastProtocol = HIGHWAY_SIM_
         data.source_file = osp.basename(path)
         data.window_start = t0
         scenes.append(data)
-    info = dict(scenario_id=sc.scenario_id, dt=sc.recording.dt, duration=sc.recording.duration,
-                windows_without_scored_agent=empty, repairs=sc.repairs)
+    info = dict(
+        scenario_id=sc.scenario_id,
+        dt=sc.recording.dt,
+        duration=sc.recording.duration,
+        windows_without_scored_agent=empty,
+        repairs=sc.repairs,
+    )
     return scenes, info
 
 
 # --- dataset -------------------------------------------------------------------------------------
-def _process_file(args: Tuple[str, str, ForecastProtocol, float, bool, Dict[str, Any], Optional[Callable],
-                              Optional[Callable]]) -> Dict[str, Any]:
+def _process_file(
+    args: Tuple[str, str, ForecastProtocol, float, bool, Dict[str, Any], Optional[Callable], Optional[Callable]],
+) -> Dict[str, Any]:
     """Worker: build one file's scenes, save one file per scene, then the file's record (all atomically).
     Returns the record (``{"scenes": [names], ...info}``); a bad file raises (reported by
     :func:`~pyg_gorela.datasets.processing.run_jobs` as the item's error)."""
@@ -533,11 +613,21 @@ class CommonRoad(Dataset):
         log (bool, optional): Show the progress bar and the skip summary. (default: :obj:`True`)
     """
 
-    def __init__(self, root: str, split: str = "train", protocol: Optional[ForecastProtocol] = None,
-                 spacing: float = 3.0, yellow_left_edge: bool = True, scene_kwargs: Optional[Dict[str, Any]] = None,
-                 processed_root: Optional[str] = None, num_workers: Optional[int] = None,
-                 transform: Optional[Callable] = None, pre_transform: Optional[Callable] = None,
-                 pre_filter: Optional[Callable] = None, log: bool = True) -> None:
+    def __init__(
+        self,
+        root: str,
+        split: str = "train",
+        protocol: Optional[ForecastProtocol] = None,
+        spacing: float = 3.0,
+        yellow_left_edge: bool = True,
+        scene_kwargs: Optional[Dict[str, Any]] = None,
+        processed_root: Optional[str] = None,
+        num_workers: Optional[int] = None,
+        transform: Optional[Callable] = None,
+        pre_transform: Optional[Callable] = None,
+        pre_filter: Optional[Callable] = None,
+        log: bool = True,
+    ) -> None:
         _require_commonroad()
         self.protocol = protocol if protocol is not None else HIGHWAY_SIM_PROTOCOL
         if not isinstance(self.protocol, ForecastProtocol):
@@ -548,14 +638,17 @@ class CommonRoad(Dataset):
         self.spacing = float(spacing)
         self.yellow_left_edge = bool(yellow_left_edge)
         self.scene_kwargs = dict(scene_kwargs or {})
-        self.processed_root = osp.join(osp.expanduser(root), "processed") if processed_root is None \
-            else osp.expanduser(processed_root)
+        self.processed_root = (
+            osp.join(osp.expanduser(root), "processed") if processed_root is None else osp.expanduser(processed_root)
+        )
         self.num_workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
         split_dir = osp.join(osp.expanduser(root), split)
         if not osp.isdir(split_dir):
-            raise FileNotFoundError(f"CommonRoad: no folder '{split_dir}'. Download CommonRoad scenarios "
-                                    f"(https://commonroad.in.tum.de/scenarios) and pass the folder holding "
-                                    f"'{split}/*.xml' as 'root'.")
+            raise FileNotFoundError(
+                f"CommonRoad: no folder '{split_dir}'. Download CommonRoad scenarios "
+                f"(https://commonroad.in.tum.de/scenarios) and pass the folder holding "
+                f"'{split}/*.xml' as 'root'."
+            )
         self._files = sorted(f for f in os.listdir(split_dir) if f.endswith(".xml"))
         if not self._files:
             raise FileNotFoundError(f"CommonRoad: no .xml file in '{split_dir}'")
@@ -565,8 +658,13 @@ class CommonRoad(Dataset):
 
     def settings(self) -> Dict[str, Any]:
         """Everything the processed scenes depend on (its hash names the processed folder)."""
-        return dict(version=1, protocol=self.protocol.to_dict(), spacing=self.spacing,
-                    yellow_left_edge=self.yellow_left_edge, scene_kwargs=self.scene_kwargs)
+        return dict(
+            version=1,
+            protocol=self.protocol.to_dict(),
+            spacing=self.spacing,
+            yellow_left_edge=self.yellow_left_edge,
+            scene_kwargs=self.scene_kwargs,
+        )
 
     @property
     def raw_dir(self) -> str:
@@ -588,8 +686,10 @@ class CommonRoad(Dataset):
         return [f"{osp.splitext(f)[0]}.json" for f in self._files if f not in skipped]
 
     def download(self) -> None:
-        raise RuntimeError(f"CommonRoad cannot download scenarios; place the '{self.split}' files under "
-                           f"'{self.root}' (https://commonroad.in.tum.de/scenarios).")
+        raise RuntimeError(
+            f"CommonRoad cannot download scenarios; place the '{self.split}' files under "
+            f"'{self.root}' (https://commonroad.in.tum.de/scenarios)."
+        )
 
     @property
     def records(self) -> Dict[str, Dict[str, Any]]:
@@ -619,15 +719,34 @@ class CommonRoad(Dataset):
     def process(self) -> None:
         os.makedirs(self.processed_dir, exist_ok=True)
         report = self._report()
-        todo = [f for f in self._files if not self._is_skipped(report, f)
-                and not osp.isfile(osp.join(self.processed_dir, f"{osp.splitext(f)[0]}.json"))]
-        jobs = [(f, (osp.join(self.raw_dir, f), self.processed_dir, self.protocol, self.spacing,
-                     self.yellow_left_edge, self.scene_kwargs, self.pre_filter, self.pre_transform)) for f in todo]
+        todo = [
+            f
+            for f in self._files
+            if not self._is_skipped(report, f)
+            and not osp.isfile(osp.join(self.processed_dir, f"{osp.splitext(f)[0]}.json"))
+        ]
+        jobs = [
+            (
+                f,
+                (
+                    osp.join(self.raw_dir, f),
+                    self.processed_dir,
+                    self.protocol,
+                    self.spacing,
+                    self.yellow_left_edge,
+                    self.scene_kwargs,
+                    self.pre_filter,
+                    self.pre_transform,
+                ),
+            )
+            for f in todo
+        ]
         bar = progress(len(jobs), f"Processing CommonRoad {self.split}", self.log)
         errors: Dict[str, str] = {}
         try:
-            with closing(run_jobs(_process_file, jobs, self.num_workers, what="CommonRoad",
-                                  initializer=_init_worker)) as results:
+            with closing(
+                run_jobs(_process_file, jobs, self.num_workers, what="CommonRoad", initializer=_init_worker)
+            ) as results:
                 for name, _, error in results:
                     if error is None:
                         report.discard(name)
@@ -639,8 +758,13 @@ class CommonRoad(Dataset):
             bar.close()
             report.save()
         if errors:
-            log.warning("CommonRoad: skipped %d of %d files (see %s): %s", len(errors), len(jobs), report.path,
-                        "; ".join(f"{k}: {v}" for k, v in sorted(errors.items())[:5]))
+            log.warning(
+                "CommonRoad: skipped %d of %d files (see %s): %s",
+                len(errors),
+                len(jobs),
+                report.path,
+                "; ".join(f"{k}: {v}" for k, v in sorted(errors.items())[:5]),
+            )
 
     def len(self) -> int:
         return len(self._scenes)

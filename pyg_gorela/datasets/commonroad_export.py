@@ -4,6 +4,7 @@ The writer is ``commonroad-io``'s own (the ``commonroad`` extra), so the files a
 and planners and by :class:`~pyg_gorela.datasets.CommonRoad`; reading an exported HighwaySim run with
 :obj:`~pyg_gorela.datasets.HIGHWAY_SIM_PROTOCOL` gives back HighwaySim's scenes (``docs/data.md``).
 """
+
 from __future__ import annotations
 
 import os
@@ -18,14 +19,29 @@ from pyg_gorela.datasets.commonroad import TrackRecording
 
 #: Mark pattern of :obj:`~pyg_gorela.data.MARK_TYPES` (colour removed) -> CommonRoad ``LineMarking`` value.
 MARK_PATTERN_TO_LINE_MARKING: Dict[str, str] = {
-    "SOLID": "solid", "DASHED": "dashed", "DOUBLE_SOLID": "solid_solid", "DOUBLE_DASH": "dashed_dashed",
-    "SOLID_DASH": "solid_dashed", "DASH_SOLID": "dashed_solid", "NONE": "no_marking", "UNKNOWN": "unknown"}
+    "SOLID": "solid",
+    "DASHED": "dashed",
+    "DOUBLE_SOLID": "solid_solid",
+    "DOUBLE_DASH": "dashed_dashed",
+    "SOLID_DASH": "solid_dashed",
+    "DASH_SOLID": "dashed_solid",
+    "NONE": "no_marking",
+    "UNKNOWN": "unknown",
+}
 
 #: :obj:`~pyg_gorela.data.OBJECT_TYPES` name -> CommonRoad ``ObstacleType`` value.
 OBJECT_TYPE_TO_OBSTACLE: Dict[str, str] = {
-    "vehicle": "car", "pedestrian": "pedestrian", "motorcyclist": "motorcycle", "cyclist": "bicycle",
-    "bus": "bus", "static": "unknown", "background": "unknown", "construction": "constructionZone",
-    "riderless_bicycle": "bicycle", "unknown": "unknown"}
+    "vehicle": "car",
+    "pedestrian": "pedestrian",
+    "motorcyclist": "motorcycle",
+    "cyclist": "bicycle",
+    "bus": "bus",
+    "static": "unknown",
+    "background": "unknown",
+    "construction": "constructionZone",
+    "riderless_bicycle": "bicycle",
+    "unknown": "unknown",
+}
 
 #: Decimals written for every float: positions survive the round trip to 1e-9 m (commonroad-io's default, 4,
 #: truncates to 0.1 mm).
@@ -56,9 +72,16 @@ def _boundaries(lane) -> Tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
-def to_commonroad(map_elements: MapElements, recording: Optional[TrackRecording] = None, dt: float = 0.1,
-                  map_name: str = "HighwaySim", map_id: int = 1, lanelet_type: str = "highway",
-                  source: str = "pyg-gorela HighwaySim", tags: Sequence[str] = ("highway", "multi_lane", "simulated")):
+def to_commonroad(
+    map_elements: MapElements,
+    recording: Optional[TrackRecording] = None,
+    dt: float = 0.1,
+    map_name: str = "HighwaySim",
+    map_id: int = 1,
+    lanelet_type: str = "highway",
+    source: str = "pyg-gorela HighwaySim",
+    tags: Sequence[str] = ("highway", "multi_lane", "simulated"),
+):
     r"""Build a ``commonroad-io`` ``Scenario`` from a map and (optionally) a recording.
 
     Lanes become lanelets of the same id (ids must be >= 0): centre, left and right vertices (see
@@ -78,6 +101,7 @@ def to_commonroad(map_elements: MapElements, recording: Optional[TrackRecording]
     """
     from commonroad.common.common_lanelet import LaneletType, LineMarking
     from commonroad.common.common_scenario import FileInformation, ScenarioID
+
     try:  # commonroad-io >= 2026
         from commonroad.geometry.obstacle_shapes.rect_obstacle_shape import RectObstacleShape as Rectangle
     except ImportError:  # earlier releases
@@ -96,35 +120,58 @@ def to_commonroad(map_elements: MapElements, recording: Optional[TrackRecording]
     if min(ids, default=0) < 0:
         raise ValueError(f"lane and crosswalk ids must be >= 0 to be CommonRoad ids, got {min(ids)}")
     next_id = 10 ** len(str(max(ids, default=0) + 1))  # obstacles and signs after every lanelet id
-    scenario = Scenario(dt=float(dt), scenario_id=ScenarioID(country_id="ZAM", map_name=map_name, map_id=int(map_id)),
-                        file_information=FileInformation(source=source), tags={Tag(t) for t in tags})
+    scenario = Scenario(
+        dt=float(dt),
+        scenario_id=ScenarioID(country_id="ZAM", map_name=map_name, map_id=int(map_id)),
+        file_information=FileInformation(source=source),
+        tags={Tag(t) for t in tags},
+    )
     lane_types = {"VEHICLE": LaneletType(lanelet_type), "BIKE": LaneletType.BICYCLE_LANE, "BUS": LaneletType.BUS_LANE}
     lanelets, by_limit = [], {}
     for lane in map_elements.lanes:
         left, right = _boundaries(lane)
         types = {lane_types[lane.lane_type]} | ({LaneletType.INTERSECTION} if lane.is_intersection else set())
-        lanelets.append(Lanelet(
-            left_vertices=left, center_vertices=lane.centerline.copy(), right_vertices=right, lanelet_id=lane.id,
-            predecessor=list(lane.predecessors), successor=list(lane.successors),
-            adjacent_left=lane.left_neighbor, adjacent_left_same_direction=True if lane.left_neighbor is not None
-            else None, adjacent_right=lane.right_neighbor,
-            adjacent_right_same_direction=True if lane.right_neighbor is not None else None,
-            line_marking_left_vertices=LineMarking(MARK_PATTERN_TO_LINE_MARKING[_pattern(lane.left_mark)]),
-            line_marking_right_vertices=LineMarking(MARK_PATTERN_TO_LINE_MARKING[_pattern(lane.right_mark)]),
-            lanelet_type=types))
+        lanelets.append(
+            Lanelet(
+                left_vertices=left,
+                center_vertices=lane.centerline.copy(),
+                right_vertices=right,
+                lanelet_id=lane.id,
+                predecessor=list(lane.predecessors),
+                successor=list(lane.successors),
+                adjacent_left=lane.left_neighbor,
+                adjacent_left_same_direction=True if lane.left_neighbor is not None else None,
+                adjacent_right=lane.right_neighbor,
+                adjacent_right_same_direction=True if lane.right_neighbor is not None else None,
+                line_marking_left_vertices=LineMarking(MARK_PATTERN_TO_LINE_MARKING[_pattern(lane.left_mark)]),
+                line_marking_right_vertices=LineMarking(MARK_PATTERN_TO_LINE_MARKING[_pattern(lane.right_mark)]),
+                lanelet_type=types,
+            )
+        )
         if lane.speed_limit is not None:
             by_limit.setdefault(float(lane.speed_limit), []).append(lane)
     for cw in map_elements.crosswalks:
         p = cw.polygon if len(cw.polygon) % 2 == 0 else np.concatenate([cw.polygon, cw.polygon[:1]])
         half = len(p) // 2
         left, right = p[:half], p[half:][::-1]
-        lanelets.append(Lanelet(left_vertices=left, center_vertices=(left + right) / 2, right_vertices=right,
-                                lanelet_id=cw.id, lanelet_type={LaneletType.CROSSWALK}))
+        lanelets.append(
+            Lanelet(
+                left_vertices=left,
+                center_vertices=(left + right) / 2,
+                right_vertices=right,
+                lanelet_id=cw.id,
+                lanelet_type={LaneletType.CROSSWALK},
+            )
+        )
     scenario.add_objects(lanelets)
     for limit, lanes in sorted(by_limit.items()):
-        sign = TrafficSign(next_id, [TrafficSignElement(TrafficSignIDZamunda.MAX_SPEED, [repr(limit)])],
-                           first_occurrence={lane.id for lane in lanes}, position=lanes[0].centerline[0].copy(),
-                           virtual=True)
+        sign = TrafficSign(
+            next_id,
+            [TrafficSignElement(TrafficSignIDZamunda.MAX_SPEED, [repr(limit)])],
+            first_occurrence={lane.id for lane in lanes},
+            position=lanes[0].centerline[0].copy(),
+            virtual=True,
+        )
         scenario.add_objects(sign, lanelet_ids={lane.id for lane in lanes})
         next_id += 1
     if recording is None:
@@ -135,33 +182,51 @@ def to_commonroad(map_elements: MapElements, recording: Optional[TrackRecording]
         if len(steps) == 0:
             continue
         if (np.diff(steps) != 1).any():
-            raise ValueError(f"track {tid!r}: observed steps have a gap; a CommonRoad trajectory needs one state "
-                             f"per time step")
-        states = [dict(position=recording.position[i, k].copy(), orientation=float(recording.yaw[i, k]),
-                       velocity=float(recording.speed[i, k]), time_step=int(k)) for k in steps]
+            raise ValueError(
+                f"track {tid!r}: observed steps have a gap; a CommonRoad trajectory needs one state per time step"
+            )
+        states = [
+            dict(
+                position=recording.position[i, k].copy(),
+                orientation=float(recording.yaw[i, k]),
+                velocity=float(recording.speed[i, k]),
+                time_step=int(k),
+            )
+            for k in steps
+        ]
         shape = Rectangle(length=float(recording.size[i, 0]), width=float(recording.size[i, 1]))
         init = InitialState(acceleration=0.0, yaw_rate=0.0, slip_angle=0.0, **states[0])
         prediction = None
         if len(states) > 1:
-            prediction = TrajectoryPrediction(Trajectory(int(steps[1]), [ExtendedPMState(**s) for s in states[1:]]),
-                                              shape)
+            prediction = TrajectoryPrediction(
+                Trajectory(int(steps[1]), [ExtendedPMState(**s) for s in states[1:]]), shape
+            )
         otype = lookup[OBJECT_TYPE_TO_OBSTACLE[OBJECT_TYPES[int(recording.object_type[i])]]]
         scenario.add_objects(DynamicObstacle(next_id, otype, shape, init, prediction))
         next_id += 1
     return scenario
 
 
-def write_commonroad(scenario, path: str, author: str = "pyg-gorela", affiliation: str = "",
-                     source: str = "pyg-gorela HighwaySim") -> str:
+def write_commonroad(
+    scenario, path: str, author: str = "pyg-gorela", affiliation: str = "", source: str = "pyg-gorela HighwaySim"
+) -> str:
     """Write a ``commonroad-io`` ``Scenario`` as CommonRoad XML (2020a) at ``path`` (overwritten), with
     :obj:`DECIMALS` decimals. Returns ``path``."""
     from commonroad.common.file_writer import CommonRoadFileWriter, FileFormat, OverwriteExistingFile
     from commonroad.planning.planning_problem import PlanningProblemSet
     from commonroad.scenario.scenario import Tag
+
     os.makedirs(osp.dirname(osp.abspath(path)), exist_ok=True)
-    writer = CommonRoadFileWriter(scenario, PlanningProblemSet(), author=author, affiliation=affiliation,
-                                  source=source, tags=set(scenario.tags or ()) or {Tag.SIMULATED},
-                                  decimal_precision=DECIMALS, file_format=FileFormat.XML)
+    writer = CommonRoadFileWriter(
+        scenario,
+        PlanningProblemSet(),
+        author=author,
+        affiliation=affiliation,
+        source=source,
+        tags=set(scenario.tags or ()) or {Tag.SIMULATED},
+        decimal_precision=DECIMALS,
+        file_format=FileFormat.XML,
+    )
     tmp = f"{path}.tmp{os.getpid()}"
     writer.write_to_file(tmp, OverwriteExistingFile.ALWAYS, check_validity=False)
     _restore_adjacency_to_lanelet_zero(scenario, tmp)
@@ -174,9 +239,16 @@ def _restore_adjacency_to_lanelet_zero(scenario, path: str) -> None:
     those ``adjacentLeft`` / ``adjacentRight`` elements where the schema puts them (after the bounds,
     predecessors and successors)."""
     from xml.etree import ElementTree
-    missing = [(ll.lanelet_id, tag, same) for ll in scenario.lanelet_network.lanelets
-               for tag, adj, same in (("adjacentLeft", ll.adj_left, ll.adj_left_same_direction),
-                                      ("adjacentRight", ll.adj_right, ll.adj_right_same_direction)) if adj == 0]
+
+    missing = [
+        (ll.lanelet_id, tag, same)
+        for ll in scenario.lanelet_network.lanelets
+        for tag, adj, same in (
+            ("adjacentLeft", ll.adj_left, ll.adj_left_same_direction),
+            ("adjacentRight", ll.adj_right, ll.adj_right_same_direction),
+        )
+        if adj == 0
+    ]
     if not missing:
         return
     tree = ElementTree.parse(path)
@@ -209,14 +281,27 @@ def recording_from_simulation(rec, map_index: int = 0, dt: float = 0.1) -> Track
     seen[a, step] = True
     first = np.zeros(n, np.int64)
     first[a[::-1]] = rows[::-1]  # each vehicle's first row
-    return TrackRecording(track_ids=[str(int(u)) for u in uids], object_type=tab["type"][first].astype(np.int64),
-                          size=np.stack([tab["length"][first], tab["width"][first]], -1), position=pos, yaw=yaw,
-                          speed=speed, observed=seen, dt=float(dt))
+    return TrackRecording(
+        track_ids=[str(int(u)) for u in uids],
+        object_type=tab["type"][first].astype(np.int64),
+        size=np.stack([tab["length"][first], tab["width"][first]], -1),
+        position=pos,
+        yaw=yaw,
+        speed=speed,
+        observed=seen,
+        dt=float(dt),
+    )
 
 
-def export_highway_sim(path: str, seed: int = 0, split: str = "test", map_index: int = 0,
-                       protocol: Optional[Any] = None, map_config: Optional[Any] = None,
-                       traffic_config: Optional[Any] = None) -> Dict[str, Any]:
+def export_highway_sim(
+    path: str,
+    seed: int = 0,
+    split: str = "test",
+    map_index: int = 0,
+    protocol: Optional[Any] = None,
+    map_config: Optional[Any] = None,
+    traffic_config: Optional[Any] = None,
+) -> Dict[str, Any]:
     r"""Simulate map ``map_index`` of a :class:`~pyg_gorela.datasets.HighwaySim` split (same seeds as the
     dataset with ``seed``) and write the map and every vehicle's states at every simulation step, from the
     first history step of its first scene to the last future step of its last scene, as CommonRoad XML.
@@ -231,6 +316,7 @@ def export_highway_sim(path: str, seed: int = 0, split: str = "test", map_index:
     from pyg_gorela.sim.highway_map import HighwayMapConfig, generate_highway_map
     from pyg_gorela.sim.scenes import SceneProtocol
     from pyg_gorela.sim.traffic import TrafficConfig, TrafficSimulator
+
     protocol = protocol or SceneProtocol()
     traffic_config = traffic_config or TrafficConfig()
     traffic_config.validate()
@@ -246,5 +332,4 @@ def export_highway_sim(path: str, seed: int = 0, split: str = "test", map_index:
     m = hmap.to_map_elements()
     scenario = to_commonroad(m, recording, map_name=f"HighwaySim{split.capitalize()}", map_id=map_index + 1)
     write_commonroad(scenario, path)
-    return dict(path=path, duration=recording.duration, num_vehicles=len(recording.track_ids),
-                num_lanes=len(m.lanes))
+    return dict(path=path, duration=recording.duration, num_vehicles=len(recording.track_ids), num_lanes=len(m.lanes))

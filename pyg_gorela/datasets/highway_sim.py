@@ -1,4 +1,5 @@
 """HighwaySim: the built-in dataset of simulated reactive highway traffic (see ``docs/highway_sim.md``)."""
+
 from __future__ import annotations
 
 import copy
@@ -38,8 +39,16 @@ def map_seeds(seed: int, split: str, num_maps: int) -> np.ndarray:
     """``[num_maps, 2]`` uint64: (map seed, traffic key) of each map of ``split``, from
     ``numpy.random.SeedSequence(seed, spawn_key=(split, map))``."""
     code = SPLITS[split]
-    return np.stack([np.random.SeedSequence(int(seed), spawn_key=(code, i)).generate_state(2, np.uint64)
-                     for i in range(num_maps)]) if num_maps else np.zeros((0, 2), np.uint64)
+    return (
+        np.stack(
+            [
+                np.random.SeedSequence(int(seed), spawn_key=(code, i)).generate_state(2, np.uint64)
+                for i in range(num_maps)
+            ]
+        )
+        if num_maps
+        else np.zeros((0, 2), np.uint64)
+    )
 
 
 def _check_int(name: str, value: Any, low: int) -> int:
@@ -93,24 +102,44 @@ class HighwaySim(Dataset):
         log (bool): Show a progress bar while generating. (default: :obj:`True`)
     """
 
-    def __init__(self, root: str, split: str = "train", num_scenes: int = 1000, seed: int = 0,
-                 history_seconds: float = 0.5, history_dt: float = 0.1, future_seconds: float = 6.0,
-                 future_dt: float = 0.5, warmup_seconds: float = 20.0, scenes_per_map: int = 4,
-                 scene_interval: float = 6.5, lane_spacing: float = 10.0,
-                 map_config: Optional[HighwayMapConfig] = None, traffic_config: Optional[TrafficConfig] = None,
-                 scene_kwargs: Optional[Dict[str, Any]] = None, maps_per_batch: Optional[int] = None,
-                 num_workers: Optional[int] = None, cache_size: int = 16, transform: Optional[Callable] = None,
-                 pre_transform: Optional[Callable] = None, log: bool = True) -> None:
+    def __init__(
+        self,
+        root: str,
+        split: str = "train",
+        num_scenes: int = 1000,
+        seed: int = 0,
+        history_seconds: float = 0.5,
+        history_dt: float = 0.1,
+        future_seconds: float = 6.0,
+        future_dt: float = 0.5,
+        warmup_seconds: float = 20.0,
+        scenes_per_map: int = 4,
+        scene_interval: float = 6.5,
+        lane_spacing: float = 10.0,
+        map_config: Optional[HighwayMapConfig] = None,
+        traffic_config: Optional[TrafficConfig] = None,
+        scene_kwargs: Optional[Dict[str, Any]] = None,
+        maps_per_batch: Optional[int] = None,
+        num_workers: Optional[int] = None,
+        cache_size: int = 16,
+        transform: Optional[Callable] = None,
+        pre_transform: Optional[Callable] = None,
+        log: bool = True,
+    ) -> None:
         if split not in SPLITS:
             raise ValueError(f"'split' must be one of {sorted(SPLITS)}, got {split!r}")
         self.split = split
         self.num_scenes = _check_int("num_scenes", num_scenes, 1)
         self.seed = _check_int("seed", seed, 0)
-        self.protocol = SceneProtocol(history_seconds=history_seconds, history_dt=history_dt,
-                                      future_seconds=future_seconds, future_dt=future_dt,
-                                      warmup_seconds=warmup_seconds,
-                                      scenes_per_map=_check_int("scenes_per_map", scenes_per_map, 1),
-                                      scene_interval=scene_interval)
+        self.protocol = SceneProtocol(
+            history_seconds=history_seconds,
+            history_dt=history_dt,
+            future_seconds=future_seconds,
+            future_dt=future_dt,
+            warmup_seconds=warmup_seconds,
+            scenes_per_map=_check_int("scenes_per_map", scenes_per_map, 1),
+            scene_interval=scene_interval,
+        )
         self.map_config = map_config or HighwayMapConfig()
         self.traffic_config = traffic_config or TrafficConfig()
         if not isinstance(self.map_config, HighwayMapConfig):
@@ -139,10 +168,17 @@ class HighwaySim(Dataset):
     # -------------------------------------------------------------------------------- configuration
     def config(self) -> Dict[str, Any]:
         """Everything the generated scenes depend on (its hash names the processed folder)."""
-        return dict(version=1, split=self.split, num_scenes=self.num_scenes, seed=self.seed,
-                    protocol=asdict(self.protocol), lane_spacing=self.lane_spacing,
-                    map_config=asdict(self.map_config), traffic_config=asdict(self.traffic_config),
-                    scene_kwargs=self.scene_kwargs)
+        return dict(
+            version=1,
+            split=self.split,
+            num_scenes=self.num_scenes,
+            seed=self.seed,
+            protocol=asdict(self.protocol),
+            lane_spacing=self.lane_spacing,
+            map_config=asdict(self.map_config),
+            traffic_config=asdict(self.traffic_config),
+            scene_kwargs=self.scene_kwargs,
+        )
 
     @property
     def processed_dir(self) -> str:
@@ -171,12 +207,21 @@ class HighwaySim(Dataset):
     def process(self) -> None:
         os.makedirs(self.processed_dir, exist_ok=True)
         seeds = map_seeds(self.seed, self.split, self.num_maps)
-        batches = [list(range(a, min(a + self.maps_per_batch, self.num_maps)))
-                   for a in range(0, self.num_maps, self.maps_per_batch)]
+        batches = [
+            list(range(a, min(a + self.maps_per_batch, self.num_maps)))
+            for a in range(0, self.num_maps, self.maps_per_batch)
+        ]
         meta_stats: Dict[int, List[Dict[str, float]]] = {}
-        jobs = [(b, [tuple(int(x) for x in seeds[i]) for i in b], [self._scenes_on(i) for i in b],
-                 [osp.join(self.processed_dir, self._map_file(i)) for i in b], self._job_config())
-                for b in batches]
+        jobs = [
+            (
+                b,
+                [tuple(int(x) for x in seeds[i]) for i in b],
+                [self._scenes_on(i) for i in b],
+                [osp.join(self.processed_dir, self._map_file(i)) for i in b],
+                self._job_config(),
+            )
+            for b in batches
+        ]
         bar = _progress(self.num_scenes, f"Generating HighwaySim {self.split}", self.log)
         # Batches finished by an earlier, interrupted run are kept (resume).
         todo = []
@@ -190,25 +235,35 @@ class HighwaySim(Dataset):
                 todo.append(job)
         jobs = todo
         # A crashed or interrupted run keeps the batches it finished (each writes its files atomically).
-        with closing(run_jobs(_generate_batch, [(str(job[0][0]), job) for job in jobs], self.num_workers,
-                              what="HighwaySim")) as results:
+        with closing(
+            run_jobs(_generate_batch, [(str(job[0][0]), job) for job in jobs], self.num_workers, what="HighwaySim")
+        ) as results:
             for _, stats, error in results:
                 if error is not None:
                     raise error
                 meta_stats.update(stats)
                 bar.update(sum(len(v) for v in stats.values()))
         bar.close()
-        meta = dict(config=self.config(), map_seeds=seeds.tolist(),
-                    stats=[s for i in range(self.num_maps) for s in meta_stats[i]])
+        meta = dict(
+            config=self.config(),
+            map_seeds=seeds.tolist(),
+            stats=[s for i in range(self.num_maps) for s in meta_stats[i]],
+        )
         tmp = osp.join(self.processed_dir, f"meta.json.tmp{os.getpid()}")
         with open(tmp, "w") as f:
             json.dump(meta, f, default=str)
         os.replace(tmp, osp.join(self.processed_dir, "meta.json"))
 
     def _job_config(self) -> Dict[str, Any]:
-        return dict(protocol=self.protocol, map_config=self.map_config, traffic_config=self.traffic_config,
-                    lane_spacing=self.lane_spacing, scene_kwargs=self.scene_kwargs, split=self.split,
-                    pre_transform=self.pre_transform)
+        return dict(
+            protocol=self.protocol,
+            map_config=self.map_config,
+            traffic_config=self.traffic_config,
+            lane_spacing=self.lane_spacing,
+            scene_kwargs=self.scene_kwargs,
+            split=self.split,
+            pre_transform=self.pre_transform,
+        )
 
     # -------------------------------------------------------------------------------- access
     def len(self) -> int:
@@ -242,8 +297,9 @@ class HighwaySim(Dataset):
         return map_seeds(self.seed, self.split, self.num_maps)
 
     @classmethod
-    def splits(cls, root: str, train: int = 1000, val: int = 200, test: int = 0, **kwargs: Any
-               ) -> Tuple["HighwaySim", ...]:
+    def splits(
+        cls, root: str, train: int = 1000, val: int = 200, test: int = 0, **kwargs: Any
+    ) -> Tuple["HighwaySim", ...]:
         """Create the train / val (/ test) splits in one call: returns a tuple of the splits with a
         positive size, in that order. ``kwargs`` go to every split (same ``seed``: the splits still never
         share a map)."""
@@ -258,8 +314,9 @@ class HighwaySim(Dataset):
         return f"{self.__class__.__name__}({len(self)}, split={self.split!r}, seed={self.seed})"
 
 
-def _generate_batch(job: Tuple[List[int], List[Tuple[int, int]], List[int], List[str], Dict[str, Any]]
-                    ) -> Dict[int, List[Dict[str, float]]]:
+def _generate_batch(
+    job: Tuple[List[int], List[Tuple[int, int]], List[int], List[str], Dict[str, Any]],
+) -> Dict[int, List[Dict[str, float]]]:
     """Worker: simulate one batch of maps together and write one file per map (atomically)."""
     # small tensors: intra-op threads only add overhead (restored for the caller when run in-process)
     threads = torch.get_num_threads()
@@ -270,8 +327,9 @@ def _generate_batch(job: Tuple[List[int], List[Tuple[int, int]], List[int], List
         torch.set_num_threads(threads)
 
 
-def _generate(job: Tuple[List[int], List[Tuple[int, int]], List[int], List[str], Dict[str, Any]]
-              ) -> Dict[int, List[Dict[str, float]]]:
+def _generate(
+    job: Tuple[List[int], List[Tuple[int, int]], List[int], List[str], Dict[str, Any]],
+) -> Dict[int, List[Dict[str, float]]]:
     index, seeds, counts, paths, cfg = job
     maps = [generate_highway_map(s, cfg["map_config"]) for s, _ in seeds]
     scenes = simulate_scenes(maps, [k for _, k in seeds], cfg["protocol"], cfg["traffic_config"], counts)
@@ -281,14 +339,17 @@ def _generate(job: Tuple[List[int], List[Tuple[int, int]], List[int], List[str],
     stats: Dict[int, List[Dict[str, float]]] = {}
     for m, (i, path) in enumerate(zip(index, paths)):
         if len(by_map[m]) != counts[m]:
-            raise RuntimeError(f"HighwaySim: map {i} (seed {seeds[m][0]}) produced {len(by_map[m])} of "
-                               f"{counts[m]} scenes (a scene without vehicles); use a larger 'warmup_seconds' "
-                               f"or 'flow'")
+            raise RuntimeError(
+                f"HighwaySim: map {i} (seed {seeds[m][0]}) produced {len(by_map[m])} of "
+                f"{counts[m]} scenes (a scene without vehicles); use a larger 'warmup_seconds' "
+                f"or 'flow'"
+            )
         lane_graph = build_lane_graph(maps[m].to_map_elements(), spacing=cfg["lane_spacing"])
         datas = []
         for sc in by_map[m]:
-            data = build_scene_graph(lane_graph, sc.tracks, scenario_id=f"{cfg['split']}_{i:06d}_{sc.scene_index}",
-                                     **cfg["scene_kwargs"])
+            data = build_scene_graph(
+                lane_graph, sc.tracks, scenario_id=f"{cfg['split']}_{i:06d}_{sc.scene_index}", **cfg["scene_kwargs"]
+            )
             data.map_index = i
             if cfg["pre_transform"] is not None:
                 data = cfg["pre_transform"](data)

@@ -31,6 +31,7 @@ Example::
     finally:
         report.save()  # what finished before an interrupt or a crash is kept
 """
+
 from __future__ import annotations
 
 import ast
@@ -50,8 +51,10 @@ log = logging.getLogger(__name__)
 #: A fingerprint: ``[[name, size in bytes, modification time in ns], ...]``, sorted by name (JSON-friendly).
 Fingerprint = List[List[Union[str, int]]]
 
-_REMEDY = ("run it again to resume (finished items are kept); if it recurs, use fewer workers or "
-           "num_workers=0, and create the dataset under `if __name__ == \"__main__\":` in scripts")
+_REMEDY = (
+    "run it again to resume (finished items are kept); if it recurs, use fewer workers or "
+    "num_workers=0, and create the dataset under `if __name__ == \"__main__\":` in scripts"
+)
 
 
 class ProcessingError(RuntimeError):
@@ -159,8 +162,7 @@ class SkipReport:
         os.makedirs(osp.dirname(osp.abspath(self.path)), exist_ok=True)
         tmp = f"{self.path}.tmp{os.getpid()}"
         with open(tmp, "w") as f:
-            json.dump({"skipped": self._reasons, "fingerprints": self._fingerprints}, f, indent=1,
-                      sort_keys=True)
+            json.dump({"skipped": self._reasons, "fingerprints": self._fingerprints}, f, indent=1, sort_keys=True)
         os.replace(tmp, self.path)
 
 
@@ -187,8 +189,9 @@ def unguarded_main_line() -> Optional[str]:
     if getattr(main, "__file__", None) is None:
         return None
     frame = sys._getframe(1)
-    while frame is not None and not (frame.f_code.co_name == "<module>"
-                                     and frame.f_globals.get("__name__") == "__main__"):
+    while frame is not None and not (
+        frame.f_code.co_name == "<module>" and frame.f_globals.get("__name__") == "__main__"
+    ):
         frame = frame.f_back
     if frame is None:
         return None
@@ -235,9 +238,13 @@ def _terminate(pool: ProcessPoolExecutor) -> None:
         p.join(timeout=5)
 
 
-def run_jobs(function: Callable[[Any], Any], jobs: Sequence[Tuple[str, Any]], num_workers: int,
-             what: str = "processing", initializer: Optional[Callable[[], None]] = None
-             ) -> Iterator[Tuple[str, Any, Optional[BaseException]]]:
+def run_jobs(
+    function: Callable[[Any], Any],
+    jobs: Sequence[Tuple[str, Any]],
+    num_workers: int,
+    what: str = "processing",
+    initializer: Optional[Callable[[], None]] = None,
+) -> Iterator[Tuple[str, Any, Optional[BaseException]]]:
     r"""Run ``function(args)`` for every ``(key, args)`` of ``jobs`` and yield ``(key, result, error)`` as
     each finishes (in completion order).
 
@@ -270,13 +277,19 @@ def run_jobs(function: Callable[[Any], Any], jobs: Sequence[Tuple[str, Any]], nu
     if _in_spawn_bootstrap():
         raise ProcessingError(
             f"{what}: processing started inside a worker process that is importing the main script; create "
-            f"the dataset under `if __name__ == \"__main__\":` in that script, or pass num_workers=0")
+            f"the dataset under `if __name__ == \"__main__\":` in that script, or pass num_workers=0"
+        )
     if num_workers > 0 and len(jobs) > 1:
         where = unguarded_main_line()
         if where is not None:
-            log.warning("%s: processing %d items in this process, not in %d workers: the dataset is created "
-                        "at %s, outside `if __name__ == \"__main__\":`, which worker processes would re-run",
-                        what, len(jobs), num_workers, where)
+            log.warning(
+                "%s: processing %d items in this process, not in %d workers: the dataset is created "
+                "at %s, outside `if __name__ == \"__main__\":`, which worker processes would re-run",
+                what,
+                len(jobs),
+                num_workers,
+                where,
+            )
             num_workers = 0
     if num_workers == 0 or len(jobs) <= 1:
         for key, args in jobs:
@@ -297,12 +310,14 @@ def run_jobs(function: Callable[[Any], Any], jobs: Sequence[Tuple[str, Any]], nu
                 raise ProcessingError(
                     f"{what}: a worker process died after {finished} of {len(jobs)} items ({e}): it was killed "
                     f"(for example by the out-of-memory killer) or could not start; no item was recorded as "
-                    f"bad: {_REMEDY}") from e
+                    f"bad: {_REMEDY}"
+                ) from e
             except Exception as e:  # noqa: BLE001 - e.g. an unpicklable job or result
                 raise ProcessingError(
                     f"{what}: item {futures[fut]!r} could not be passed to or from a worker process "
                     f"({type(e).__name__}: {e}); functions and arguments given to the dataset (pre_transform, "
-                    f"pre_filter) must be picklable, or pass num_workers=0") from e
+                    f"pre_filter) must be picklable, or pass num_workers=0"
+                ) from e
             finished += 1
             yield futures[fut], result, error
         done = True

@@ -1,4 +1,5 @@
 """Forecasting protocols: how a recording of any length is cut into scenes (history, future, rates, stride)."""
+
 from __future__ import annotations
 
 import math
@@ -30,6 +31,7 @@ class ForecastProtocol:
             length, so that windows do not overlap)
         scored (str): The scored-agent rule, one of :obj:`SCORED_RULES`. (default: ``"full_window"``)
     """
+
     num_history: int
     num_future: int
     history_dt: float
@@ -73,12 +75,14 @@ class ForecastProtocol:
 
 
 #: Argoverse 2: 5 s of history (50 steps) and 6 s of future (60 steps) at 10 Hz; scored: the whole window.
-AV2_PROTOCOL = ForecastProtocol(num_history=50, num_future=60, history_dt=0.1, future_dt=0.1, stride=1.0,
-                                scored="full_window")
+AV2_PROTOCOL = ForecastProtocol(
+    num_history=50, num_future=60, history_dt=0.1, future_dt=0.1, stride=1.0, scored="full_window"
+)
 #: HighwaySim: 0.5 s of history at 10 Hz (5 steps), 6 s of future at 2 Hz (12 steps); every agent present
 #: at t = 0 is scored; windows 6.5 s apart (its ``scene_interval``).
-HIGHWAY_SIM_PROTOCOL = ForecastProtocol(num_history=5, num_future=12, history_dt=0.1, future_dt=0.5, stride=6.5,
-                                        scored="present")
+HIGHWAY_SIM_PROTOCOL = ForecastProtocol(
+    num_history=5, num_future=12, history_dt=0.1, future_dt=0.5, stride=6.5, scored="present"
+)
 
 
 def protocol_from_checkpoint(path: str) -> ForecastProtocol:
@@ -90,6 +94,7 @@ def protocol_from_checkpoint(path: str) -> ForecastProtocol:
         ValueError: the file holds no datamodule hyper-parameters (not a ``gorela train`` checkpoint).
     """
     import torch
+
     ckpt = torch.load(path, map_location="cpu", weights_only=False)
     hp = ckpt.get("datamodule_hyper_parameters") if isinstance(ckpt, dict) else None
     if hp is None:
@@ -108,4 +113,8 @@ def protocol_from_datamodule_config(hp: Dict[str, Any]) -> ForecastProtocol:
     return ForecastProtocol(
         num_history=int(round(float(kw.get("history_seconds", 0.5)) / history_dt)),
         num_future=int(round(float(kw.get("future_seconds", 6.0)) / future_dt)),
-        history_dt=history_dt, future_dt=future_dt, stride=float(kw.get("scene_interval", 6.5)), scored="present")
+        history_dt=history_dt,
+        future_dt=future_dt,
+        stride=float(kw.get("scene_interval", 6.5)),
+        scored="present",
+    )

@@ -1,4 +1,5 @@
 r"""Forecasters, their output contract and the goal samplers."""
+
 from pyg_gorela.models.forecast import Forecast
 from pyg_gorela.models.goal_sampler import greedy_goal_sample, topk_goal_sample
 from pyg_gorela.models.constant_velocity import ConstantVelocity

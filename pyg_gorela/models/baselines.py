@@ -18,6 +18,7 @@ attention layers; the heads and FFN widths are chosen so that a stack has
 about as many parameters as the HMP stack over the same relations
 (``tests/models/test_baselines.py`` holds it within 25 %).
 """
+
 from typing import Callable, Dict, List, Optional
 
 import torch
@@ -26,9 +27,16 @@ from torch.nn import Embedding, LayerNorm, Module, ModuleDict, ModuleList
 from torch_geometric.nn import MLP, GATv2Conv, HEATConv
 from torch_geometric.typing import EdgeType, NodeType
 
-__all__ = ["HomogeneousGraph", "to_homogeneous", "AttentionStack",
-           "GATv2Stack", "HEATStack", "GRAPH_LAYERS", "register_graph_layer",
-           "parameter_count"]
+__all__ = [
+    "HomogeneousGraph",
+    "to_homogeneous",
+    "AttentionStack",
+    "GATv2Stack",
+    "HEATStack",
+    "GRAPH_LAYERS",
+    "register_graph_layer",
+    "parameter_count",
+]
 
 
 class HomogeneousGraph:
@@ -39,9 +47,16 @@ class HomogeneousGraph:
     ``edge_types``, ``len(edge_types)`` for the self edges) and
     ``edge_attr [E, D]`` (zeros on the self edges) or :obj:`None`."""
 
-    def __init__(self, x: Tensor, node_type: Tensor, sizes: List[int],
-                 node_types: List[NodeType], edge_index: Tensor,
-                 edge_type: Tensor, edge_attr: Optional[Tensor]):
+    def __init__(
+        self,
+        x: Tensor,
+        node_type: Tensor,
+        sizes: List[int],
+        node_types: List[NodeType],
+        edge_index: Tensor,
+        edge_type: Tensor,
+        edge_attr: Optional[Tensor],
+    ):
         self.x, self.node_type, self.sizes = x, node_type, sizes
         self.node_types = node_types
         self.edge_index, self.edge_type = edge_index, edge_type
@@ -51,11 +66,13 @@ class HomogeneousGraph:
         return dict(zip(self.node_types, x.split(self.sizes)))
 
 
-def to_homogeneous(x_dict: Dict[NodeType, Tensor],
-                   edge_index_dict: Dict[EdgeType, Tensor],
-                   edge_attr_dict: Optional[Dict[EdgeType, Tensor]],
-                   node_types: List[NodeType],
-                   edge_types: List[EdgeType]) -> HomogeneousGraph:
+def to_homogeneous(
+    x_dict: Dict[NodeType, Tensor],
+    edge_index_dict: Dict[EdgeType, Tensor],
+    edge_attr_dict: Optional[Dict[EdgeType, Tensor]],
+    node_types: List[NodeType],
+    edge_types: List[EdgeType],
+) -> HomogeneousGraph:
     r"""Flattens ``x_dict`` / ``edge_index_dict`` / ``edge_attr_dict`` (the
     node types of ``node_types`` present in ``x_dict``, the relations of
     ``edge_types`` present in ``edge_index_dict``) and adds a self edge per
@@ -65,31 +82,31 @@ def to_homogeneous(x_dict: Dict[NodeType, Tensor],
     x = torch.cat([x_dict[t] for t in types])
     device = x.device
     start = dict(zip(types, [0] + torch.tensor(sizes).cumsum(0).tolist()))
-    node_type = torch.cat([
-        torch.full((n, ), node_types.index(t), dtype=torch.long, device=device)
-        for t, n in zip(types, sizes)
-    ])
+    node_type = torch.cat(
+        [torch.full((n,), node_types.index(t), dtype=torch.long, device=device) for t, n in zip(types, sizes)]
+    )
     present = [e for e in edge_types if e in edge_index_dict]
     loops = torch.arange(x.size(0), device=device)
-    edge_index = torch.cat([
-        edge_index_dict[e] + torch.tensor([[start[e[0]]], [start[e[-1]]]],
-                                          device=device) for e in present
-    ] + [loops.unsqueeze(0).expand(2, -1)], dim=1)
-    edge_type = torch.cat([
-        torch.full((edge_index_dict[e].size(1), ), edge_types.index(e),
-                   dtype=torch.long, device=device) for e in present
-    ] + [torch.full_like(loops, len(edge_types))])
+    edge_index = torch.cat(
+        [edge_index_dict[e] + torch.tensor([[start[e[0]]], [start[e[-1]]]], device=device) for e in present]
+        + [loops.unsqueeze(0).expand(2, -1)],
+        dim=1,
+    )
+    edge_type = torch.cat(
+        [
+            torch.full((edge_index_dict[e].size(1),), edge_types.index(e), dtype=torch.long, device=device)
+            for e in present
+        ]
+        + [torch.full_like(loops, len(edge_types))]
+    )
     edge_attr = None
     if edge_attr_dict:
         missing = [e for e in present if e not in edge_attr_dict]
         if missing:
-            raise ValueError(f"edge_attr_dict has no attributes of the "
-                             f"relations {missing}")
+            raise ValueError(f"edge_attr_dict has no attributes of the relations {missing}")
         dim = edge_attr_dict[present[0]].size(-1) if present else 0
-        edge_attr = torch.cat([edge_attr_dict[e] for e in present] +
-                              [x.new_zeros(x.size(0), dim)])
-    return HomogeneousGraph(x, node_type, sizes, types, edge_index, edge_type,
-                            edge_attr)
+        edge_attr = torch.cat([edge_attr_dict[e] for e in present] + [x.new_zeros(x.size(0), dim)])
+    return HomogeneousGraph(x, node_type, sizes, types, edge_index, edge_type, edge_attr)
 
 
 class AttentionStack(Module):
@@ -118,28 +135,29 @@ class AttentionStack(Module):
         ffn_ratio (int): Hidden width of the feed-forward networks in units
             of ``channels``. (default: ``4``)
     """
-    def __init__(self, channels: int, edge_types: List[EdgeType],
-                 num_layers: int, edge_dim: Optional[int] = None,
-                 node_types: Optional[List[NodeType]] = None, heads: int = 8,
-                 ffn_ratio: int = 4):
+
+    def __init__(
+        self,
+        channels: int,
+        edge_types: List[EdgeType],
+        num_layers: int,
+        edge_dim: Optional[int] = None,
+        node_types: Optional[List[NodeType]] = None,
+        heads: int = 8,
+        ffn_ratio: int = 4,
+    ):
         super().__init__()
         self.channels, self.heads, self.ffn_ratio = channels, heads, ffn_ratio
         self.edge_types = [tuple(e) for e in edge_types]
-        self.node_types = node_types or sorted(
-            {t for e in self.edge_types for t in (e[0], e[-1])})
+        self.node_types = node_types or sorted({t for e in self.edge_types for t in (e[0], e[-1])})
         self.edge_dim = edge_dim
-        self.convs = ModuleList(
-            [self.make_conv() for _ in range(num_layers)])
+        self.convs = ModuleList([self.make_conv() for _ in range(num_layers)])
 
         def per_type(make):
-            return ModuleList(
-                [ModuleDict({t: make()
-                             for t in self.node_types})
-                 for _ in range(num_layers)])
+            return ModuleList([ModuleDict({t: make() for t in self.node_types}) for _ in range(num_layers)])
 
         self.norms = per_type(lambda: LayerNorm(channels))
-        self.ffns = per_type(lambda: MLP(
-            [channels, ffn_ratio * channels, channels], norm=None))
+        self.ffns = per_type(lambda: MLP([channels, ffn_ratio * channels, channels], norm=None))
         self.ffn_norms = per_type(lambda: LayerNorm(channels))
 
     @property
@@ -155,8 +173,9 @@ class AttentionStack(Module):
         every layer)."""
         return graph.edge_attr
 
-    def conv(self, conv: Module, x: Tensor, graph: HomogeneousGraph,
-             edge: Optional[Tensor]) -> Tensor:  # pragma: no cover
+    def conv(
+        self, conv: Module, x: Tensor, graph: HomogeneousGraph, edge: Optional[Tensor]
+    ) -> Tensor:  # pragma: no cover
         raise NotImplementedError
 
     def reset_parameters(self):
@@ -172,26 +191,24 @@ class AttentionStack(Module):
     ) -> Dict[NodeType, Tensor]:
         r"""Node features of every node type of ``node_types`` present in
         ``x_dict`` after the stack (other types are returned unchanged)."""
-        graph = to_homogeneous(x_dict, edge_index_dict, edge_attr_dict,
-                               self.node_types, self.edge_types)
+        graph = to_homogeneous(x_dict, edge_index_dict, edge_attr_dict, self.node_types, self.edge_types)
         x, edge = graph.x, self.edge_features(graph)
-        for conv, norms, ffns, ffn_norms in zip(self.convs, self.norms,
-                                                self.ffns, self.ffn_norms):
+        for conv, norms, ffns, ffn_norms in zip(self.convs, self.norms, self.ffns, self.ffn_norms):
             x = self._norm(norms, x + self.conv(conv, x, graph, edge), graph)
-            h = torch.cat([ffns[t](p) for t, p in zip(graph.node_types,
-                                                       x.split(graph.sizes))])
+            h = torch.cat([ffns[t](p) for t, p in zip(graph.node_types, x.split(graph.sizes))])
             x = self._norm(ffn_norms, x + h, graph)
         return {**x_dict, **graph.split(x)}
 
     @staticmethod
     def _norm(norms: ModuleDict, x: Tensor, graph: HomogeneousGraph):
-        return torch.cat([norms[t](p) for t, p in zip(graph.node_types,
-                                                       x.split(graph.sizes))])
+        return torch.cat([norms[t](p) for t, p in zip(graph.node_types, x.split(graph.sizes))])
 
     def __repr__(self) -> str:
-        return (f"{self.__class__.__name__}({self.channels}, "
-                f"num_layers={len(self.convs)}, "
-                f"num_relations={len(self.edge_types)}, heads={self.heads})")
+        return (
+            f"{self.__class__.__name__}({self.channels}, "
+            f"num_layers={len(self.convs)}, "
+            f"num_relations={len(self.edge_types)}, heads={self.heads})"
+        )
 
 
 class GATv2Stack(AttentionStack):
@@ -204,20 +221,24 @@ class GATv2Stack(AttentionStack):
     geometry reaches the output through the attention over a node's
     incoming edges and its self edge. (default: 8 heads, FFN ratio 4)"""
 
-    def __init__(self, channels: int, edge_types: List[EdgeType],
-                 num_layers: int, edge_dim: Optional[int] = None,
-                 node_types: Optional[List[NodeType]] = None, heads: int = 8,
-                 ffn_ratio: int = 4):
-        super().__init__(channels, edge_types, num_layers, edge_dim,
-                         node_types, heads, ffn_ratio)
+    def __init__(
+        self,
+        channels: int,
+        edge_types: List[EdgeType],
+        num_layers: int,
+        edge_dim: Optional[int] = None,
+        node_types: Optional[List[NodeType]] = None,
+        heads: int = 8,
+        ffn_ratio: int = 4,
+    ):
+        super().__init__(channels, edge_types, num_layers, edge_dim, node_types, heads, ffn_ratio)
         self.relation_emb = Embedding(self.num_relations, channels)
-        self.edge_input = (torch.nn.Linear(edge_dim, channels)
-                           if edge_dim is not None else None)
+        self.edge_input = torch.nn.Linear(edge_dim, channels) if edge_dim is not None else None
 
     def make_conv(self) -> Module:
-        return GATv2Conv(self.channels, self.channels, heads=self.heads,
-                         concat=False, edge_dim=self.channels,
-                         add_self_loops=False)
+        return GATv2Conv(
+            self.channels, self.channels, heads=self.heads, concat=False, edge_dim=self.channels, add_self_loops=False
+        )
 
     def edge_features(self, graph: HomogeneousGraph) -> Tensor:
         edge = self.relation_emb(graph.edge_type)
@@ -225,8 +246,7 @@ class GATv2Stack(AttentionStack):
             edge = edge + self.edge_input(graph.edge_attr)
         return edge
 
-    def conv(self, conv: Module, x: Tensor, graph: HomogeneousGraph,
-             edge: Optional[Tensor]) -> Tensor:
+    def conv(self, conv: Module, x: Tensor, graph: HomogeneousGraph, edge: Optional[Tensor]) -> Tensor:
         return conv(x, graph.edge_index, edge)
 
 
@@ -240,26 +260,35 @@ class HEATStack(AttentionStack):
     attribute enters both the attention and the messages).
     (default: 8 heads, FFN ratio 10)"""
 
-    def __init__(self, channels: int, edge_types: List[EdgeType],
-                 num_layers: int, edge_dim: Optional[int] = None,
-                 node_types: Optional[List[NodeType]] = None, heads: int = 8,
-                 ffn_ratio: int = 10):
+    def __init__(
+        self,
+        channels: int,
+        edge_types: List[EdgeType],
+        num_layers: int,
+        edge_dim: Optional[int] = None,
+        node_types: Optional[List[NodeType]] = None,
+        heads: int = 8,
+        ffn_ratio: int = 10,
+    ):
         if edge_dim is None:
             raise ValueError("HEATStack needs edge attributes (edge_dim)")
-        super().__init__(channels, edge_types, num_layers, edge_dim,
-                         node_types, heads, ffn_ratio)
+        super().__init__(channels, edge_types, num_layers, edge_dim, node_types, heads, ffn_ratio)
 
     def make_conv(self) -> Module:
-        return HEATConv(self.channels, self.channels, len(self.node_types),
-                        self.num_relations, edge_type_emb_dim=self.channels,
-                        edge_dim=self.edge_dim,
-                        edge_attr_emb_dim=self.channels, heads=self.heads,
-                        concat=False)
+        return HEATConv(
+            self.channels,
+            self.channels,
+            len(self.node_types),
+            self.num_relations,
+            edge_type_emb_dim=self.channels,
+            edge_dim=self.edge_dim,
+            edge_attr_emb_dim=self.channels,
+            heads=self.heads,
+            concat=False,
+        )
 
-    def conv(self, conv: Module, x: Tensor, graph: HomogeneousGraph,
-             edge: Optional[Tensor]) -> Tensor:
-        return conv(x, graph.edge_index, graph.node_type, graph.edge_type,
-                    edge)
+    def conv(self, conv: Module, x: Tensor, graph: HomogeneousGraph, edge: Optional[Tensor]) -> Tensor:
+        return conv(x, graph.edge_index, graph.node_type, graph.edge_type, edge)
 
 
 #: Graph-layer stacks by name (besides ``"hmp"``): a factory
@@ -280,15 +309,12 @@ def register_graph_layer(name: str, factory: Callable[..., Module]) -> None:
     is :obj:`None` in the M4 ablation) that returns the updated ``x_dict``.
     The lane-graph encoder stays HMP, as in the paper's ablation."""
     if not isinstance(name, str) or not name or name == "hmp":
-        raise ValueError(f"a graph layer needs a new name other than 'hmp', "
-                         f"got {name!r}")
+        raise ValueError(f"a graph layer needs a new name other than 'hmp', got {name!r}")
     if not callable(factory):
-        raise TypeError(f"factory must be callable, got "
-                        f"{type(factory).__name__}")
+        raise TypeError(f"factory must be callable, got {type(factory).__name__}")
     GRAPH_LAYERS[name] = factory
 
 
 def parameter_count(module: Module) -> int:
     """Trainable parameters of ``module``."""
     return sum(p.numel() for p in module.parameters() if p.requires_grad)
-

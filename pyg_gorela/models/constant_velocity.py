@@ -1,4 +1,5 @@
 r"""Constant-velocity (and constant-yaw-rate) kinematic baselines."""
+
 from __future__ import annotations
 
 import torch
@@ -68,15 +69,15 @@ class ConstantVelocity(torch.nn.Module):
         yaw_rate (bool, optional): Constant yaw rate instead of a straight
             line. (default: :obj:`False`)
     """
-    def __init__(self, num_future_steps: int = 60, future_dt: float = 0.1,
-                 history_dt: float = 0.1, yaw_rate: bool = False) -> None:
+
+    def __init__(
+        self, num_future_steps: int = 60, future_dt: float = 0.1, history_dt: float = 0.1, yaw_rate: bool = False
+    ) -> None:
         super().__init__()
         if num_future_steps < 1:
-            raise ValueError(f"'num_future_steps' must be >= 1 "
-                             f"(got {num_future_steps})")
+            raise ValueError(f"'num_future_steps' must be >= 1 (got {num_future_steps})")
         if not future_dt > 0 or not history_dt > 0:
-            raise ValueError(f"'future_dt' and 'history_dt' must be > 0 "
-                             f"(got {future_dt}, {history_dt})")
+            raise ValueError(f"'future_dt' and 'history_dt' must be > 0 (got {future_dt}, {history_dt})")
         self.num_future_steps = int(num_future_steps)
         self.future_dt = float(future_dt)
         self.history_dt = float(history_dt)
@@ -97,13 +98,14 @@ class ConstantVelocity(torch.nn.Module):
         agent = data['agent']
         for key in ('history_pose', 'history_observed', 'pose', 'predict'):
             if key not in agent:
-                raise ValueError(f"data['agent'] has no '{key}' (needed by "
-                                 f"{self.__class__.__name__})")
+                raise ValueError(f"data['agent'] has no '{key}' (needed by {self.__class__.__name__})")
         hist, observed = agent.history_pose, agent.history_observed
         if hist.dim() != 3 or hist.size(-1) != 3 or observed.shape != hist.shape[:2]:
-            raise ValueError(f"'history_pose' must be [A, T_h, 3] and "
-                             f"'history_observed' [A, T_h] (got "
-                             f"{list(hist.shape)}, {list(observed.shape)})")
+            raise ValueError(
+                f"'history_pose' must be [A, T_h, 3] and "
+                f"'history_observed' [A, T_h] (got "
+                f"{list(hist.shape)}, {list(observed.shape)})"
+            )
         agent_index = agent.predict.nonzero().view(-1)
         hist = hist[agent_index]
         observed = observed[agent_index].bool()
@@ -117,8 +119,7 @@ class ConstantVelocity(torch.nn.Module):
         vel = (p1[:, :2] - p0[:, :2]) / gap[:, None]
         vel = torch.where(has_two[:, None], vel, torch.zeros_like(vel))
 
-        t = torch.arange(1, self.num_future_steps + 1, device=hist.device,
-                         dtype=hist.dtype) * self.future_dt  # [T_f]
+        t = torch.arange(1, self.num_future_steps + 1, device=hist.device, dtype=hist.dtype) * self.future_dt  # [T_f]
         if not self.yaw_rate:
             traj = pose[:, None, :2] + vel[:, None] * t[None, :, None]
         else:
@@ -128,27 +129,31 @@ class ConstantVelocity(torch.nn.Module):
             # the current heading by half the turned angle and it is shorter
             # than the arc by sin(h) / h. Undo both (exact on a CTRV history).
             half = 0.5 * omega * gap
-            chord = torch.where(half.abs() >= 1e-6, half / half.sin(),
-                                torch.ones_like(half))
+            chord = torch.where(half.abs() >= 1e-6, half / half.sin(), torch.ones_like(half))
             speed = vel.norm(dim=-1) * chord
             theta = torch.atan2(vel[:, 1], vel[:, 0]) + half
             turning = omega.abs() >= 1e-6
             safe = torch.where(turning, omega, torch.ones_like(omega))
             angle = theta[:, None] + omega[:, None] * t[None]
-            arc = torch.stack([
-                (angle.sin() - theta.sin()[:, None]) / safe[:, None],
-                (theta.cos()[:, None] - angle.cos()) / safe[:, None]], dim=-1)
-            line = torch.stack([theta.cos(), theta.sin()], dim=-1)[:, None] * \
-                t[None, :, None]
+            arc = torch.stack(
+                [
+                    (angle.sin() - theta.sin()[:, None]) / safe[:, None],
+                    (theta.cos()[:, None] - angle.cos()) / safe[:, None],
+                ],
+                dim=-1,
+            )
+            line = torch.stack([theta.cos(), theta.sin()], dim=-1)[:, None] * t[None, :, None]
             unit = torch.where(turning[:, None, None], arc, line)
             traj = pose[:, None, :2] + speed[:, None, None] * unit
 
         batch = agent.batch[agent_index] if 'batch' in agent else None
-        return Forecast(trajectories=traj[:, None],
-                        probabilities=traj.new_ones(P, 1),
-                        agent_index=agent_index, batch=batch)
+        return Forecast(
+            trajectories=traj[:, None], probabilities=traj.new_ones(P, 1), agent_index=agent_index, batch=batch
+        )
 
     def __repr__(self) -> str:
-        return (f'{self.__class__.__name__}(num_future_steps='
-                f'{self.num_future_steps}, future_dt={self.future_dt}, '
-                f'yaw_rate={self.yaw_rate})')
+        return (
+            f'{self.__class__.__name__}(num_future_steps='
+            f'{self.num_future_steps}, future_dt={self.future_dt}, '
+            f'yaw_rate={self.yaw_rate})'
+        )

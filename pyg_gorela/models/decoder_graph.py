@@ -1,4 +1,5 @@
 """GoRela's decoder graph: one connected component per predicted agent."""
+
 from dataclasses import dataclass
 from typing import Dict, Optional, Tuple
 
@@ -29,6 +30,7 @@ class DecoderGraph:
         full_copies (bool): Every copy holds all lane nodes of its scene and
             so every edge into each of them (no ``keep`` mask).
     """
+
     lane: Tensor
     owner: Tensor
     edge_index_dict: Dict[EdgeType, Tensor]
@@ -40,24 +42,20 @@ class DecoderGraph:
         return self.lane.numel()
 
 
-def _segments(starts: Tensor, counts: Tensor,
-              total: Optional[int] = None) -> Tuple[Tensor, Tensor]:
+def _segments(starts: Tensor, counts: Tensor, total: Optional[int] = None) -> Tuple[Tensor, Tensor]:
     """Concatenation of ``arange(starts[i], starts[i] + counts[i])``, and
     the segment ``i`` of each entry (``total``: ``counts.sum()`` if known,
     else read back)."""
     total = int(counts.sum()) if total is None else total
     offsets = torch.cumsum(counts, 0) - counts
-    group = torch.repeat_interleave(torch.arange(counts.numel(),
-                                                 device=counts.device), counts,
-                                    output_size=total)
+    group = torch.repeat_interleave(torch.arange(counts.numel(), device=counts.device), counts, output_size=total)
     # index_select, not advanced indexing: several times faster on CPU
-    return (starts - offsets).index_select(0, group) + \
-        torch.arange(total, device=counts.device), group
+    return (starts - offsets).index_select(0, group) + torch.arange(total, device=counts.device), group
 
 
-def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
-                        lane_edge_index_dict: Dict[EdgeType, Tensor],
-                        keep: Optional[Tensor] = None) -> DecoderGraph:
+def build_decoder_graph(
+    lane_ptr: Tensor, agent_scene: Tensor, lane_edge_index_dict: Dict[EdgeType, Tensor], keep: Optional[Tensor] = None
+) -> DecoderGraph:
     r"""Builds :class:`DecoderGraph` for a batch of scenes.
 
     Args:
@@ -85,8 +83,7 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
     copy_start = torch.cumsum(counts, 0) - counts
     if keep is not None:
         if keep.shape != lane.shape:
-            raise ValueError(f"keep must have shape [{lane.numel()}], got "
-                             f"{list(keep.shape)}")
+            raise ValueError(f"keep must have shape [{lane.numel()}], got {list(keep.shape)}")
         new_id = torch.cumsum(keep.long(), 0) - 1
         new_id[~keep] = -1
         kept = keep.nonzero().view(-1)
@@ -96,37 +93,31 @@ def build_decoder_graph(lane_ptr: Tensor, agent_scene: Tensor,
     shift = copy_start - lane_ptr.index_select(0, agent_scene)
     edge_index_dict, edge_id_dict = {}, {}
     if keep is None:
-        scene_of_lane = torch.repeat_interleave(
-            torch.arange(num_lanes.numel(), device=device), num_lanes)
+        scene_of_lane = torch.repeat_interleave(torch.arange(num_lanes.numel(), device=device), num_lanes)
         # every relation's edges per scene, and their copies' totals read
         # back together
-        edge_counts = [torch.bincount(
-            scene_of_lane.index_select(0, edge_index[0]),
-            minlength=num_lanes.numel())
-            for edge_index in lane_edge_index_dict.values()]
-        totals = (torch.stack(edge_counts).index_select(1, agent_scene)
-                  .sum(1).tolist() if edge_counts else [])
-        for (edge_type, edge_index), count, total in zip(
-                lane_edge_index_dict.items(), edge_counts, totals):
-            edge_index_dict[edge_type], edge_id_dict[edge_type] = \
-                _full_copy_edges(edge_index, count, total, agent_scene,
-                                 shift)
+        edge_counts = [
+            torch.bincount(scene_of_lane.index_select(0, edge_index[0]), minlength=num_lanes.numel())
+            for edge_index in lane_edge_index_dict.values()
+        ]
+        totals = torch.stack(edge_counts).index_select(1, agent_scene).sum(1).tolist() if edge_counts else []
+        for (edge_type, edge_index), count, total in zip(lane_edge_index_dict.items(), edge_counts, totals):
+            edge_index_dict[edge_type], edge_id_dict[edge_type] = _full_copy_edges(
+                edge_index, count, total, agent_scene, shift
+            )
     elif lane_edge_index_dict:
         edge_index_dict, edge_id_dict = _kept_copy_edges(
-            lane_edge_index_dict, int(lane_ptr[-1]), lane, owner, shift,
-            new_id)
+            lane_edge_index_dict, int(lane_ptr[-1]), lane, owner, shift, new_id
+        )
     nodes = torch.arange(lane.numel(), device=device)
     edge_index_dict[("agent", "to_lane", "lane")] = torch.stack([owner, nodes])
     edge_index_dict[("lane", "to_agent", "agent")] = torch.stack([nodes, owner])
-    return DecoderGraph(lane, owner, edge_index_dict, edge_id_dict,
-                        keep is None)
+    return DecoderGraph(lane, owner, edge_index_dict, edge_id_dict, keep is None)
 
 
-def _kept_copy_edges(edge_index_dict: Dict[EdgeType, Tensor],
-                     num_lanes: int, lane: Tensor, owner: Tensor,
-                     shift: Tensor, new_id: Tensor
-                     ) -> Tuple[Dict[EdgeType, Tensor],
-                                Dict[EdgeType, Tensor]]:
+def _kept_copy_edges(
+    edge_index_dict: Dict[EdgeType, Tensor], num_lanes: int, lane: Tensor, owner: Tensor, shift: Tensor, new_id: Tensor
+) -> Tuple[Dict[EdgeType, Tensor], Dict[EdgeType, Tensor]]:
     r"""Every relation's edges between kept copies, ``[2, E']`` copy indices
     and ``[E']`` scene edge ids per relation, each ordered by agent, then
     destination lane node, then scene edge. ``shift[p]`` maps a lane node of
@@ -136,47 +127,38 @@ def _kept_copy_edges(edge_index_dict: Dict[EdgeType, Tensor],
     and the sorts were most of the decoder graph's cost."""
     types = list(edge_index_dict)
     num_rel, device = len(types), lane.device
-    sizes = torch.tensor([edge_index_dict[e].size(1) for e in types],
-                         device=device)
+    sizes = torch.tensor([edge_index_dict[e].size(1) for e in types], device=device)
     first = torch.cumsum(sizes, 0) - sizes  # global id of each relation's 0
     src, dst = torch.cat([edge_index_dict[e] for e in types], dim=1)
-    relation = torch.repeat_interleave(torch.arange(num_rel, device=device),
-                                       sizes, output_size=src.numel())
+    relation = torch.repeat_interleave(torch.arange(num_rel, device=device), sizes, output_size=src.numel())
     # CSC by (relation, destination node), scene edge order within each
     slot = relation * num_lanes + dst
     by_slot = torch.sort(slot, stable=True).indices
     degree = torch.bincount(slot, minlength=num_rel * num_lanes)
     start = torch.cumsum(degree, 0) - degree
     # (relation, copy) pairs, relation-major: copies stay in agent order
-    pair_slot = (torch.arange(num_rel, device=device).view(-1, 1) * num_lanes
-                 + lane.view(1, -1)).view(-1)
+    pair_slot = (torch.arange(num_rel, device=device).view(-1, 1) * num_lanes + lane.view(1, -1)).view(-1)
     count = degree.index_select(0, pair_slot)
     in_slot, pair = _segments(start.index_select(0, pair_slot), count)
     copy = pair.remainder(lane.numel())
     edge_id = by_slot.index_select(0, in_slot)
-    origin = new_id.index_select(0, src.index_select(0, edge_id) +
-                                 shift.index_select(0, owner.index_select(
-                                     0, copy)))
+    origin = new_id.index_select(0, src.index_select(0, edge_id) + shift.index_select(0, owner.index_select(0, copy)))
     valid = (origin >= 0).nonzero().view(-1)
-    copied = torch.stack([origin.index_select(0, valid),
-                          copy.index_select(0, valid)])
+    copied = torch.stack([origin.index_select(0, valid), copy.index_select(0, valid)])
     edge_id = edge_id.index_select(0, valid)
     edge_rel = relation.index_select(0, edge_id)
     split = torch.bincount(edge_rel, minlength=num_rel).tolist()
     local_id = edge_id - first.index_select(0, edge_rel)
-    return (dict(zip(types, copied.split(split, dim=1))),
-            dict(zip(types, local_id.split(split))))
+    return (dict(zip(types, copied.split(split, dim=1))), dict(zip(types, local_id.split(split))))
 
 
-def _full_copy_edges(edge_index: Tensor, edge_counts: Tensor, total: int,
-                     agent_scene: Tensor,
-                     shift: Tensor) -> Tuple[Tensor, Tensor]:
+def _full_copy_edges(
+    edge_index: Tensor, edge_counts: Tensor, total: int, agent_scene: Tensor, shift: Tensor
+) -> Tuple[Tensor, Tensor]:
     r"""One relation's edges in every agent's full copy of its scene,
     ``([2, E'], [E'])``, ordered by agent then scene edge; ``edge_counts``
     ``[B]`` are the relation's edges per scene, ``total`` is ``E'``."""
     edge_ptr = torch.cumsum(edge_counts, 0) - edge_counts
     per_agent = edge_counts.index_select(0, agent_scene)
-    edge_id, edge_owner = _segments(edge_ptr.index_select(0, agent_scene),
-                                    per_agent, total)
-    return (edge_index.index_select(1, edge_id) +
-            shift.index_select(0, edge_owner)), edge_id
+    edge_id, edge_owner = _segments(edge_ptr.index_select(0, agent_scene), per_agent, total)
+    return (edge_index.index_select(1, edge_id) + shift.index_select(0, edge_owner)), edge_id

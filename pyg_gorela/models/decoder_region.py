@@ -1,5 +1,6 @@
 """Which lane nodes each predicted agent's decoder copy holds: all of them (the
 paper), those within a radius, or those it can reach within the horizon."""
+
 from typing import Dict, Optional
 
 import torch
@@ -10,8 +11,7 @@ from pyg_gorela.models.decoder_graph import build_decoder_graph
 
 #: Relations a vehicle can travel along: downstream (the dilated successors
 #: make the search take few rounds) and lane changes.
-REACH_RELATIONS = tuple([f"successor_{k}" for k in range(1, 6)] +
-                        ["left", "right"])
+REACH_RELATIONS = tuple([f"successor_{k}" for k in range(1, 6)] + ["left", "right"])
 
 
 def current_speed(agent_x: Tensor, num_freqs: int = 16) -> Tensor:
@@ -20,18 +20,24 @@ def current_speed(agent_x: Tensor, num_freqs: int = 16) -> Tensor:
     ``[A, T, F]`` (its velocity in the agent's own frame)."""
     start = 2 * (4 + 2 * num_freqs)
     if agent_x.dim() != 3 or agent_x.size(-1) < start + 2:
-        raise ValueError(f"agent features must be [A, T, F] history inputs "
-                         f"with F >= {start + 2} (num_freqs={num_freqs}) to "
-                         f"read the speed, got {list(agent_x.shape)}")
-    return agent_x[:, -1, start:start + 2].norm(dim=-1)
+        raise ValueError(
+            f"agent features must be [A, T, F] history inputs "
+            f"with F >= {start + 2} (num_freqs={num_freqs}) to "
+            f"read the speed, got {list(agent_x.shape)}"
+        )
+    return agent_x[:, -1, start : start + 2].norm(dim=-1)
 
 
-def decoder_copy_mask(lane_xy: Tensor, lane_ptr: Tensor, agent_xy: Tensor,
-                      agent_scene: Tensor,
-                      lane_edge_index_dict: Dict[EdgeType, Tensor],
-                      radius: Optional[float] = None,
-                      reach: Optional[Tensor] = None,
-                      margin: float = 10.0) -> Tensor:
+def decoder_copy_mask(
+    lane_xy: Tensor,
+    lane_ptr: Tensor,
+    agent_xy: Tensor,
+    agent_scene: Tensor,
+    lane_edge_index_dict: Dict[EdgeType, Tensor],
+    radius: Optional[float] = None,
+    reach: Optional[Tensor] = None,
+    margin: float = 10.0,
+) -> Tensor:
     r"""``[M]`` bool mask over the full decoder copies (ordered by agent,
     then lane node, as :func:`build_decoder_graph` lays them out) keeping:
 
@@ -59,11 +65,10 @@ def decoder_copy_mask(lane_xy: Tensor, lane_ptr: Tensor, agent_xy: Tensor,
         margin (float, optional): Start region for ``reach``. (default: 10 m)
     """
     full = build_decoder_graph(lane_ptr, agent_scene, {})
-    dist = (lane_xy.index_select(0, full.lane) -
-            agent_xy.index_select(0, full.owner)).norm(dim=-1)
-    nearest = dist == dist.new_full((agent_xy.size(0), ), float("inf")) \
-        .scatter_reduce(0, full.owner, dist, reduce="amin") \
-        .index_select(0, full.owner)
+    dist = (lane_xy.index_select(0, full.lane) - agent_xy.index_select(0, full.owner)).norm(dim=-1)
+    nearest = dist == dist.new_full((agent_xy.size(0),), float("inf")).scatter_reduce(
+        0, full.owner, dist, reduce="amin"
+    ).index_select(0, full.owner)
     keep = torch.ones_like(nearest)
     if radius is not None:
         keep &= dist <= radius
@@ -74,18 +79,17 @@ def decoder_copy_mask(lane_xy: Tensor, lane_ptr: Tensor, agent_xy: Tensor,
     limit = reach.index_select(0, full.owner)
     keep &= dist <= limit
     keep |= nearest
-    relations = {e: v for e, v in lane_edge_index_dict.items()
-                 if e[1] in REACH_RELATIONS}
+    relations = {e: v for e, v in lane_edge_index_dict.items() if e[1] in REACH_RELATIONS}
     kept = keep.nonzero().view(-1)
     near_kept, limit_kept = nearest[kept], limit[kept]
-    travel = _travel_distance(lane_ptr, agent_scene, lane_xy, relations,
-                              keep, dist[kept], near_kept, limit_kept, margin)
+    travel = _travel_distance(
+        lane_ptr, agent_scene, lane_xy, relations, keep, dist[kept], near_kept, limit_kept, margin
+    )
     keep[kept] = (travel <= limit_kept) | near_kept
     return keep
 
 
-def _travel_distance(lane_ptr, agent_scene, lane_xy, relations, keep, dist,
-                     nearest, limit, margin) -> Tensor:
+def _travel_distance(lane_ptr, agent_scene, lane_xy, relations, keep, dist, nearest, limit, margin) -> Tensor:
     """Shortest travel distance of the copies in ``keep``, cut off at the
     agent's reach (Bellman-Ford rounds over all agents at once; inf beyond
     the reach)."""
@@ -97,14 +101,17 @@ def _travel_distance(lane_ptr, agent_scene, lane_xy, relations, keep, dist,
     graph = build_decoder_graph(lane_ptr, agent_scene, relations, keep)
     src = torch.cat([graph.edge_index_dict[e][0] for e in relations])
     dst = torch.cat([graph.edge_index_dict[e][1] for e in relations])
-    cost = torch.cat([
-        (lane_xy.index_select(0, ei[0]) - lane_xy.index_select(0, ei[1]))
-        .norm(dim=-1).index_select(0, graph.edge_id_dict[e])
-        for e, ei in relations.items()])
+    cost = torch.cat(
+        [
+            (lane_xy.index_select(0, ei[0]) - lane_xy.index_select(0, ei[1]))
+            .norm(dim=-1)
+            .index_select(0, graph.edge_id_dict[e])
+            for e, ei in relations.items()
+        ]
+    )
     # travel to a node is at least its straight-line distance: an edge that
     # exceeds its target's reach even from there never helps
-    useful = (dist.index_select(0, src) + cost <=
-              limit.index_select(0, dst)).nonzero().view(-1)
+    useful = (dist.index_select(0, src) + cost <= limit.index_select(0, dst)).nonzero().view(-1)
     src, dst = src.index_select(0, useful), dst.index_select(0, useful)
     cost = cost.index_select(0, useful)
     limit_dst = limit.index_select(0, dst)

@@ -26,6 +26,7 @@ scatter-add instead of ``[E, C]`` ones. With distinct messages this is the
 layer's gradient; tests/models/test_fast_hmp.py checks values and gradients
 against :meth:`HeteroHMP.forward <pyg_gorela.nn.HeteroHMP.forward>`.
 """
+
 from typing import Dict, List, NamedTuple, Optional, Tuple
 
 import torch
@@ -36,8 +37,7 @@ from torch_geometric.typing import EdgeType, NodeType
 
 from pyg_gorela.nn import HeteroHMP, HMPUpdate
 from pyg_gorela.nn.scatter_max import max_with_argmax, scatter_max
-from pyg_gorela.nn.validation import (check_edge_attr, check_edge_indices,
-                                      check_index)
+from pyg_gorela.nn.validation import check_edge_attr, check_edge_indices, check_index
 
 
 class RelationMessages(NamedTuple):
@@ -60,6 +60,7 @@ class RelationMessages(NamedTuple):
             rows. Without autograd the product is accumulated straight into
             the message buffer (no ``[E, C]`` intermediate).
     """
+
     source: Tensor
     src: Tensor
     dst: Tensor
@@ -68,8 +69,7 @@ class RelationMessages(NamedTuple):
     source_weight: Optional[Tensor] = None
 
 
-def _grad_of_gathered(grad_out: Tensor, argmax: Tensor, rows: Tensor,
-                      num_rows: int) -> Tensor:
+def _grad_of_gathered(grad_out: Tensor, argmax: Tensor, rows: Tensor, num_rows: int) -> Tensor:
     """Gradient of a table gathered by ``rows`` (global edge -> table row,
     ``-1`` = not used; index 0 is the 'no message' sentinel)."""
     row = rows.index_select(0, argmax.view(-1)).view_as(argmax)
@@ -78,8 +78,7 @@ def _grad_of_gathered(grad_out: Tensor, argmax: Tensor, rows: Tensor,
     return grad.scatter_add_(0, row, grad_out)[:-1]
 
 
-def _messages(plan: list, tables, channels: int,
-              weights=None) -> Tuple[Tensor, Tensor]:
+def _messages(plan: list, tables, channels: int, weights=None) -> Tuple[Tensor, Tensor]:
     """All messages written once into one ``[E, channels]`` buffer, and
     their destinations. ``weights[r]`` (inference only) is relation ``r``'s
     ``source_weight``."""
@@ -89,7 +88,7 @@ def _messages(plan: list, tables, channels: int,
     dst = torch.cat([p[5] for p in plan])
     offset = 0
     for r, (num, src, source_id, edge_id, edge_index, _) in enumerate(plan):
-        view = msgs[offset:offset + num]
+        view = msgs[offset : offset + num]
         offset += num
         edge = tables[edge_id] if edge_id is not None else None
         weight = weights[r]
@@ -107,8 +106,7 @@ def _messages(plan: list, tables, channels: int,
             continue
         torch.index_select(tables[source_id], 0, src, out=view)
         if edge is not None:
-            view.add_(edge if edge_index is None else edge.index_select(
-                0, edge_index))
+            view.add_(edge if edge_index is None else edge.index_select(0, edge_index))
     return msgs, dst
 
 
@@ -127,35 +125,32 @@ class _FusedMax(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
-        (argmax, ) = ctx.saved_tensors
+        (argmax,) = ctx.saved_tensors
         plan, rows = ctx.plan, ctx.table_rows
         grads: List[Optional[Tensor]] = [None] * ctx.num_tables
         device = grad_out.device
         # Gathered tables (source projections and shared edge terms): one
         # [N, C] scatter-add over a virtual concatenation of each kind.
         for slot in ("source", "shared"):
-            ids, starts, global_rows = [], [], []
+            ids, starts = [], []
             base, offset = 0, 0
-            lookup = torch.full((ctx.total + 1, ), -1, dtype=torch.long,
-                                device=device)
+            lookup = torch.full((ctx.total + 1,), -1, dtype=torch.long, device=device)
             for num, src, source_id, edge_id, edge_index, _ in plan:
-                table, index = ((source_id, src) if slot == "source" else
-                                (edge_id, edge_index))
+                table, index = (source_id, src) if slot == "source" else (edge_id, edge_index)
                 if table is not None and index is not None:
                     if table not in ids:
                         ids.append(table)
                         starts.append(base)
                         base += rows[table]
                     start = starts[ids.index(table)]
-                    lookup[1 + offset:1 + offset + num] = index + start
+                    lookup[1 + offset : 1 + offset + num] = index + start
                 offset += num
             if not ids:
                 continue
             grad = _grad_of_gathered(grad_out, argmax, lookup, base)
             for table, start in zip(ids, starts):
-                part = grad[start:start + rows[table]]
-                grads[table] = part if grads[table] is None else \
-                    grads[table] + part
+                part = grad[start : start + rows[table]]
+                grads[table] = part if grads[table] is None else grads[table] + part
         # Edge terms given per edge: the dense message gradient, sliced.
         if any(p[3] is not None and p[4] is None for p in plan):
             dense = grad_out.new_zeros(ctx.total + 1, grad_out.size(1))
@@ -163,15 +158,13 @@ class _FusedMax(torch.autograd.Function):
             offset = 1
             for num, _, _, edge_id, edge_index, _ in plan:
                 if edge_id is not None and edge_index is None:
-                    part = dense[offset:offset + num]
-                    grads[edge_id] = part if grads[edge_id] is None else \
-                        grads[edge_id] + part
+                    part = dense[offset : offset + num]
+                    grads[edge_id] = part if grads[edge_id] is None else grads[edge_id] + part
                 offset += num
         return (None, None, *grads)
 
 
-def fused_message_max(relations: List[RelationMessages],
-                      dim_size: int) -> Tensor:
+def fused_message_max(relations: List[RelationMessages], dim_size: int) -> Tensor:
     r"""``[dim_size, C]`` maximum over all messages of all ``relations``
     arriving at each destination node (0 where none arrive), where the
     messages of a relation are described by :class:`RelationMessages`.
@@ -197,25 +190,28 @@ def fused_message_max(relations: List[RelationMessages],
 
     weights = [rel.source_weight for rel in relations]
     grad = torch.is_grad_enabled() and any(
-        t is not None and t.requires_grad for rel in relations
-        for t in (rel.source, rel.edge, rel.source_weight))
+        t is not None and t.requires_grad for rel in relations for t in (rel.source, rel.edge, rel.source_weight)
+    )
     autocast = torch.is_autocast_enabled(relations[0].source.device.type)
     if (grad or autocast) and any(w is not None for w in weights):
         # Under autograd the on-the-fly projections become ordinary tables;
         # under autocast too, so that F.linear picks their precision.
-        relations = [rel if rel.source_weight is None else rel._replace(
-            source=F.linear(rel.source.index_select(0, rel.src),
-                            rel.source_weight),
-            src=torch.arange(rel.src.numel(), device=rel.src.device),
-            source_weight=None) for rel in relations]
+        relations = [
+            rel
+            if rel.source_weight is None
+            else rel._replace(
+                source=F.linear(rel.source.index_select(0, rel.src), rel.source_weight),
+                src=torch.arange(rel.src.numel(), device=rel.src.device),
+                source_weight=None,
+            )
+            for rel in relations
+        ]
         weights = [None] * len(relations)
     plan = []
     for rel in relations:
         edge_id = table_id(rel.edge) if rel.edge is not None else None
-        plan.append((rel.src.numel(), rel.src, table_id(rel.source), edge_id,
-                     rel.edge_index, rel.dst))
-    channels = next((w.size(0) for w in weights if w is not None),
-                    tables[0].size(1))
+        plan.append((rel.src.numel(), rel.src, table_id(rel.source), edge_id, rel.edge_index, rel.dst))
+    channels = next((w.size(0) for w in weights if w is not None), tables[0].size(1))
     if sum(p[0] for p in plan) == 0:  # no message at all: the max is 0
         return tables[0].new_zeros(dim_size, channels)
     if not grad:
@@ -225,8 +221,7 @@ def fused_message_max(relations: List[RelationMessages],
     return _FusedMax.apply(dim_size, plan, *tables)
 
 
-def _update(update: HMPUpdate, aggr: Tensor, x: Tensor,
-            index: Optional[Tensor] = None) -> Tensor:
+def _update(update: HMPUpdate, aggr: Tensor, x: Tensor, index: Optional[Tensor] = None) -> Tensor:
     r""":meth:`HMPUpdate.forward <pyg_gorela.nn.HMPUpdate.forward>`
     ``(aggr, x)``, or with ``index`` ``[M]`` of the nodes ``x[index]``
     (copies of few distinct rows): everything that depends on ``x`` alone is
@@ -237,9 +232,7 @@ def _update(update: HMPUpdate, aggr: Tensor, x: Tensor,
     # destination projection folds into the fuse layer (one GEMM of the
     # nodes less) wherever the nodes outnumber the input width.
     if x.size(0) > x.size(1):
-        x_term = F.linear(
-            x, w_x @ update.lin_dst.weight,
-            torch.addmv(update.lin_fuse.bias, w_x, update.lin_dst.bias))
+        x_term = F.linear(x, w_x @ update.lin_dst.weight, torch.addmv(update.lin_fuse.bias, w_x, update.lin_dst.bias))
     else:
         x_term = F.linear(update.lin_dst(x), w_x, update.lin_fuse.bias)
     state = update.lin_state(x)
@@ -247,13 +240,10 @@ def _update(update: HMPUpdate, aggr: Tensor, x: Tensor,
         fused = torch.addmm(x_term, aggr, w_aggr.t())
         return update.gru(torch.relu(update.norm(fused)), state)
     fused = torch.addmm(x_term.index_select(0, index), aggr, w_aggr.t())
-    return _gru_cell_gathered_state(update.gru,
-                                    torch.relu(update.norm(fused)), state,
-                                    index)
+    return _gru_cell_gathered_state(update.gru, torch.relu(update.norm(fused)), state, index)
 
 
-def _gru_cell_gathered_state(cell: GRUCell, input: Tensor, state: Tensor,
-                             index: Tensor) -> Tensor:
+def _gru_cell_gathered_state(cell: GRUCell, input: Tensor, state: Tensor, index: Tensor) -> Tensor:
     r"""``cell(input, state[index])`` with the hidden-side projection
     computed once per row of ``state`` (PyTorch's GRUCell gate order r, z,
     n)."""
@@ -268,8 +258,7 @@ def _gru_cell_gathered_state(cell: GRUCell, input: Tensor, state: Tensor,
     return n + z * (h - n)  # (1 - z) * n + z * h
 
 
-def _received(relations: List[RelationMessages], num_nodes: int,
-              device: torch.device) -> Tensor:
+def _received(relations: List[RelationMessages], num_nodes: int, device: torch.device) -> Tensor:
     """``[num_nodes]`` bool: the nodes that receive a message."""
     out = torch.zeros(num_nodes, dtype=torch.bool, device=device)
     for rel in relations:
@@ -277,9 +266,9 @@ def _received(relations: List[RelationMessages], num_nodes: int,
     return out
 
 
-def _max_with_row_messages(aggr: Tensor, relations: List[RelationMessages],
-                           row_relations: List[RelationMessages],
-                           num_rows: int, index: Tensor) -> Tensor:
+def _max_with_row_messages(
+    aggr: Tensor, relations: List[RelationMessages], row_relations: List[RelationMessages], num_rows: int, index: Tensor
+) -> Tensor:
     r"""The maximum over the copies' own messages (``aggr``, 0 where none)
     and the messages of their rows (computed once per row, gathered by
     ``index``): where only one side has messages the other side's 0 adds
@@ -287,10 +276,10 @@ def _max_with_row_messages(aggr: Tensor, relations: List[RelationMessages],
     rows = fused_message_max(row_relations, num_rows).index_select(0, index)
     if not relations:
         return rows
-    both = _received(row_relations, num_rows, aggr.device).index_select(
-        0, index) & _received(relations, aggr.size(0), aggr.device)
-    return torch.where(both.unsqueeze(1), torch.maximum(rows, aggr),
-                       rows + aggr)
+    both = _received(row_relations, num_rows, aggr.device).index_select(0, index) & _received(
+        relations, aggr.size(0), aggr.device
+    )
+    return torch.where(both.unsqueeze(1), torch.maximum(rows, aggr), rows + aggr)
 
 
 def fast_hmp(
@@ -351,61 +340,57 @@ def fast_hmp(
     edge_attr_index_dict = edge_attr_index_dict or {}
     x_index_dict = x_index_dict or {}
     edge_term_dict = edge_term_dict or {}
-    for name, given in (("edge_index_dict", edge_index_dict),
-                        ("edge_attr_dict", edge_attr_dict),
-                        ("edge_term_dict", edge_term_dict)):
+    for name, given in (
+        ("edge_index_dict", edge_index_dict),
+        ("edge_attr_dict", edge_attr_dict),
+        ("edge_term_dict", edge_term_dict),
+    ):
         layer.check_relations(given, name)
     missing = [t for t in layer.update_fn if t not in x_dict]
     if missing:
-        raise ValueError(f"x_dict has no features for node types "
-                         f"{missing}")
+        raise ValueError(f"x_dict has no features for node types {missing}")
     num_nodes = {t: x.size(0) for t, x in x_dict.items()}
     for node_type, index in x_index_dict.items():
         if node_type not in x_dict:
-            raise ValueError(f"x_index_dict has node type {node_type!r} "
-                             f"that x_dict lacks")
+            raise ValueError(f"x_index_dict has node type {node_type!r} that x_dict lacks")
         if validate:
-            check_index(index, num_nodes[node_type],
-                        f"x_index_dict[{node_type!r}]")
+            check_index(index, num_nodes[node_type], f"x_index_dict[{node_type!r}]")
         num_nodes[node_type] = index.numel()
     row_edge_index_dict = row_edge_index_dict or {}
     for edge_type in row_edge_index_dict:
-        if tuple(edge_type) not in layer.edge_types or any(
-                t not in x_index_dict for t in (edge_type[0],
-                                                edge_type[2])):
-            raise ValueError(f"row_edge_index_dict has relation "
-                             f"{edge_type}, which is not a relation of "
-                             f"this layer between node types of "
-                             f"x_index_dict")
+        if tuple(edge_type) not in layer.edge_types or any(t not in x_index_dict for t in (edge_type[0], edge_type[2])):
+            raise ValueError(
+                f"row_edge_index_dict has relation "
+                f"{edge_type}, which is not a relation of "
+                f"this layer between node types of "
+                f"x_index_dict"
+            )
     shared = [e for e in layer.edge_types if e in row_edge_index_dict]
     # relations absent from this graph send nothing
-    present = [e for e in layer.edge_types
-               if e in edge_index_dict and e not in row_edge_index_dict]
+    present = [e for e in layer.edge_types if e in edge_index_dict and e not in row_edge_index_dict]
     if validate:
         check_edge_indices(
-            [(edge_index_dict[e], num_nodes[e[0]], num_nodes[e[2]],
-              f"edge_index_dict[{e}]") for e in present] +
-            [(row_edge_index_dict[e], x_dict[e[0]].size(0),
-              x_dict[e[2]].size(0), f"row_edge_index_dict[{e}]")
-             for e in shared])
+            [(edge_index_dict[e], num_nodes[e[0]], num_nodes[e[2]], f"edge_index_dict[{e}]") for e in present]
+            + [
+                (row_edge_index_dict[e], x_dict[e[0]].size(0), x_dict[e[2]].size(0), f"row_edge_index_dict[{e}]")
+                for e in shared
+            ]
+        )
     row_relations: Dict[NodeType, List[RelationMessages]] = {}
     relations: Dict[NodeType, List[RelationMessages]] = {}
     for edge_type in shared + present:
         src_type, _, dst_type = edge_type
         row = edge_type in row_edge_index_dict
-        edge_index = (row_edge_index_dict if row else
-                      edge_index_dict)[edge_type]
+        edge_index = (row_edge_index_dict if row else edge_index_dict)[edge_type]
         edge_attr = edge_attr_dict.get(edge_type)
         edge_term = edge_term_dict.get(edge_type)
         # row edges join rows directly: no attribute rows, no copies
         attr_index = None if row else edge_attr_index_dict.get(edge_type)
         src_index = None if row else x_index_dict.get(src_type)
-        _check_edges(layer, edge_type, edge_index.size(1), edge_attr,
-                     edge_term, attr_index)
-        (row_relations if row else relations).setdefault(
-            dst_type, []).append(_relation(
-                layer, edge_type, x_dict[src_type], edge_index, edge_attr,
-                attr_index, src_index, edge_term))
+        _check_edges(layer, edge_type, edge_index.size(1), edge_attr, edge_term, attr_index)
+        (row_relations if row else relations).setdefault(dst_type, []).append(
+            _relation(layer, edge_type, x_dict[src_type], edge_index, edge_attr, attr_index, src_index, edge_term)
+        )
 
     out_dict: Dict[NodeType, Tensor] = {}
     for node_type, update in layer.update_fn.items():
@@ -418,14 +403,13 @@ def fast_hmp(
             aggr = x.new_zeros(n, layer.out_channels)
         if node_type in row_relations:
             aggr = _max_with_row_messages(
-                aggr, relations.get(node_type, []),
-                row_relations[node_type], x.size(0), index)
+                aggr, relations.get(node_type, []), row_relations[node_type], x.size(0), index
+            )
         out_dict[node_type] = _update(update, aggr, x, index)
     return out_dict
 
 
-def edge_terms(layer: HeteroHMP, edge_attr_dict: Dict[EdgeType, Tensor]
-               ) -> Dict[EdgeType, Tensor]:
+def edge_terms(layer: HeteroHMP, edge_attr_dict: Dict[EdgeType, Tensor]) -> Dict[EdgeType, Tensor]:
     r"""The edge part of the messages, :math:`\mathbf W^r_e
     \mathbf e_{i \to j} + \mathbf b^r` ``[E_r, out_channels]``, of
     every relation in ``edge_attr_dict`` that has edge attributes. For a
@@ -438,8 +422,7 @@ def edge_terms(layer: HeteroHMP, edge_attr_dict: Dict[EdgeType, Tensor]
         edge_type = tuple(edge_type)
         if layer.edge_dim[edge_type] is None:
             continue  # a relation without edge attributes
-        check_edge_attr(edge_attr, -1, layer.edge_dim[edge_type],
-                        f"edge_attr_dict[{edge_type}]")
+        check_edge_attr(edge_attr, -1, layer.edge_dim[edge_type], f"edge_attr_dict[{edge_type}]")
         out[edge_type] = _edge_term(layer, edge_type, edge_attr)
     return out
 
@@ -448,68 +431,73 @@ def _key(edge_type: EdgeType) -> str:
     return "__".join(edge_type)
 
 
-def _edge_term(layer: HeteroHMP, edge_type: EdgeType,
-               edge_attr: Tensor) -> Tensor:
+def _edge_term(layer: HeteroHMP, edge_type: EdgeType, edge_attr: Tensor) -> Tensor:
     """``W_e e + b`` of one relation (unchecked)."""
     lin_edge = layer.lin_edge[_key(edge_type)]
     return F.linear(edge_attr, lin_edge.weight, lin_edge.bias)
 
 
-def _check_edges(layer: HeteroHMP, edge_type: EdgeType, num_edges: int,
-                 edge_attr: Optional[Tensor], edge_term: Optional[Tensor],
-                 attr_index: Optional[Tensor]) -> None:
+def _check_edges(
+    layer: HeteroHMP,
+    edge_type: EdgeType,
+    num_edges: int,
+    edge_attr: Optional[Tensor],
+    edge_term: Optional[Tensor],
+    attr_index: Optional[Tensor],
+) -> None:
     """Raises unless one relation's edge inputs fit its edges."""
     rows = num_edges
     if attr_index is not None:
-        if attr_index.shape != (num_edges, ):
+        if attr_index.shape != (num_edges,):
             raise ValueError(
-                f"edge_attr_index_dict[{edge_type}] must have shape "
-                f"[{num_edges}], got {list(attr_index.shape)}")
+                f"edge_attr_index_dict[{edge_type}] must have shape [{num_edges}], got {list(attr_index.shape)}"
+            )
         rows = -1  # any number of shared rows
     if edge_term is None:
-        check_edge_attr(edge_attr, rows, layer.edge_dim[edge_type],
-                        f"edge_attr_dict[{edge_type}]")
+        check_edge_attr(edge_attr, rows, layer.edge_dim[edge_type], f"edge_attr_dict[{edge_type}]")
         return
     if layer.edge_dim[edge_type] is None:
-        raise ValueError(f"edge_term_dict[{edge_type}] was given but the "
-                         f"relation has no edge attributes (edge_dim="
-                         f"None)")
+        raise ValueError(
+            f"edge_term_dict[{edge_type}] was given but the relation has no edge attributes (edge_dim=None)"
+        )
     if edge_attr is not None:
-        raise ValueError(f"relation {edge_type} has both an "
-                         f"edge_attr_dict and an edge_term_dict entry; "
-                         f"give one")
-    check_edge_attr(edge_term, rows, layer.out_channels,
-                    f"edge_term_dict[{edge_type}]")
+        raise ValueError(f"relation {edge_type} has both an edge_attr_dict and an edge_term_dict entry; give one")
+    check_edge_attr(edge_term, rows, layer.out_channels, f"edge_term_dict[{edge_type}]")
 
 
-def _relation(layer: HeteroHMP, edge_type: EdgeType, x_src: Tensor,
-              edge_index: Tensor, edge_attr: Optional[Tensor],
-              edge_attr_index: Optional[Tensor],
-              src_index: Optional[Tensor] = None,
-              edge_term: Optional[Tensor] = None) -> RelationMessages:
+def _relation(
+    layer: HeteroHMP,
+    edge_type: EdgeType,
+    x_src: Tensor,
+    edge_index: Tensor,
+    edge_attr: Optional[Tensor],
+    edge_attr_index: Optional[Tensor],
+    src_index: Optional[Tensor] = None,
+    edge_term: Optional[Tensor] = None,
+) -> RelationMessages:
     src = edge_index[0]
     if src_index is not None:
         src = src_index.index_select(0, src)
     key = _key(edge_type)
-    if (not torch.is_grad_enabled() and src.numel() < x_src.size(0)
-            and layer.edge_dim[edge_type] is not None):
+    if not torch.is_grad_enabled() and src.numel() < x_src.size(0) and layer.edge_dim[edge_type] is not None:
         # Inference on a relation with fewer edges than source rows: the
         # bias rides in the edge term and fused_message_max multiplies
         # the sending rows straight into the message buffer.
         if edge_term is None:
             edge_term = _edge_term(layer, edge_type, edge_attr)
-        return RelationMessages(x_src, src, edge_index[1], edge_term,
-                                edge_attr_index, layer.lin_src[key].weight)
-    source, src, edge = _projections(layer, edge_type, x_src, src,
-                                     edge_attr, edge_term)
-    return RelationMessages(source, src, edge_index[1], edge,
-                            edge_attr_index if edge is not None else None)
+        return RelationMessages(x_src, src, edge_index[1], edge_term, edge_attr_index, layer.lin_src[key].weight)
+    source, src, edge = _projections(layer, edge_type, x_src, src, edge_attr, edge_term)
+    return RelationMessages(source, src, edge_index[1], edge, edge_attr_index if edge is not None else None)
 
 
-def _projections(layer: HeteroHMP, edge_type: EdgeType, x_src: Tensor,
-                 src: Tensor, edge_attr: Optional[Tensor],
-                 edge_term: Optional[Tensor] = None
-                 ) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
+def _projections(
+    layer: HeteroHMP,
+    edge_type: EdgeType,
+    x_src: Tensor,
+    src: Tensor,
+    edge_attr: Optional[Tensor],
+    edge_term: Optional[Tensor] = None,
+) -> Tuple[Tensor, Tensor, Optional[Tensor]]:
     r"""The message's linear layer on :math:`[\mathbf x_i \oplus
     \mathbf e_{ij}]` split in two: ``(source, src, edge)`` with the
     messages ``source[src] + edge`` (``edge`` per attribute row, or
@@ -519,13 +507,17 @@ def _projections(layer: HeteroHMP, edge_type: EdgeType, x_src: Tensor,
     :math:`[\mathbf x_i \oplus \mathbf e_{ij}]` nor a per-edge product
     is built here."""
     key = _key(edge_type)
-    bias = (layer.bias[key] if layer.edge_dim[edge_type] is None else
-            layer.lin_edge[key].bias if edge_term is None else None)
+    bias = (
+        layer.bias[key]
+        if layer.edge_dim[edge_type] is None
+        else layer.lin_edge[key].bias
+        if edge_term is None
+        else None
+    )
     if src.numel() < x_src.size(0):
         # Fewer edges than source rows (lateral, cross-type relations):
         # project only the rows that send.
-        source = F.linear(x_src.index_select(0, src),
-                          layer.lin_src[key].weight, bias)
+        source = F.linear(x_src.index_select(0, src), layer.lin_src[key].weight, bias)
         src = torch.arange(src.numel(), device=src.device)
     else:
         source = F.linear(x_src, layer.lin_src[key].weight, bias)
@@ -534,4 +526,3 @@ def _projections(layer: HeteroHMP, edge_type: EdgeType, x_src: Tensor,
     if edge_term is not None:
         return source, src, edge_term
     return source, src, F.linear(edge_attr, layer.lin_edge[key].weight)
-

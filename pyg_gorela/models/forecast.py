@@ -1,4 +1,5 @@
 r"""The output contract of every forecaster in :mod:`pyg_gorela.models`."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ class Forecast:
             agent within a batch (``data['agent'].batch[agent_index]``);
             ``None`` for a single scene. (default: :obj:`None`)
     """
+
     trajectories: Tensor
     probabilities: Tensor
     agent_index: Tensor
@@ -34,20 +36,20 @@ class Forecast:
     def __post_init__(self) -> None:
         traj, prob = self.trajectories, self.probabilities
         if traj.dim() != 4 or traj.size(-1) != 2:
-            raise ValueError(f"'trajectories' must have shape [P, K, T_f, 2] "
-                             f"(got {list(traj.shape)})")
+            raise ValueError(f"'trajectories' must have shape [P, K, T_f, 2] (got {list(traj.shape)})")
         P, K = traj.shape[:2]
         if prob.shape != (P, K):
-            raise ValueError(f"'probabilities' must have shape [P, K] = "
-                             f"{[P, K]} (got {list(prob.shape)})")
+            raise ValueError(f"'probabilities' must have shape [P, K] = {[P, K]} (got {list(prob.shape)})")
         if self.agent_index.shape != (P,) or self.agent_index.dtype != torch.long:
-            raise ValueError(f"'agent_index' must be an int64 tensor [P] = "
-                             f"{[P]} (got {self.agent_index.dtype} "
-                             f"{list(self.agent_index.shape)})")
-        if self.batch is not None and (self.batch.shape != (P,) or
-                                       self.batch.dtype != torch.long):
-            raise ValueError(f"'batch' must be an int64 tensor [P] = {[P]} "
-                             f"(got {self.batch.dtype} {list(self.batch.shape)})")
+            raise ValueError(
+                f"'agent_index' must be an int64 tensor [P] = "
+                f"{[P]} (got {self.agent_index.dtype} "
+                f"{list(self.agent_index.shape)})"
+            )
+        if self.batch is not None and (self.batch.shape != (P,) or self.batch.dtype != torch.long):
+            raise ValueError(
+                f"'batch' must be an int64 tensor [P] = {[P]} (got {self.batch.dtype} {list(self.batch.shape)})"
+            )
 
     @property
     def num_agents(self) -> int:
@@ -73,29 +75,28 @@ class Forecast:
                 :attr:`batch` is ``None``).
         """
         if origin.dim() != 2 or origin.size(-1) != 2:
-            raise ValueError(f"'origin' must have shape [B, 2] "
-                             f"(got {list(origin.shape)})")
+            raise ValueError(f"'origin' must have shape [B, 2] (got {list(origin.shape)})")
         batch = self.batch
         if batch is None:
             if origin.size(0) != 1:
-                raise ValueError(f"'origin' has {origin.size(0)} rows but the "
-                                 f"forecast has no 'batch' vector (one scene)")
-            batch = torch.zeros(self.num_agents, dtype=torch.long,
-                                device=origin.device)
+                raise ValueError(
+                    f"'origin' has {origin.size(0)} rows but the forecast has no 'batch' vector (one scene)"
+                )
+            batch = torch.zeros(self.num_agents, dtype=torch.long, device=origin.device)
         elif self.num_agents and int(batch.max()) >= origin.size(0):
-            raise ValueError(f"'origin' has {origin.size(0)} rows but 'batch' "
-                             f"refers to scene {int(batch.max())}")
+            raise ValueError(f"'origin' has {origin.size(0)} rows but 'batch' refers to scene {int(batch.max())}")
         shift = origin.to(torch.float64)[batch.to(origin.device)]
         traj = self.trajectories.to(origin.device, torch.float64)
         return traj + shift[:, None, None, :]
 
     def to(self, device: torch.device | str) -> 'Forecast':
         r"""A copy with every tensor on ``device``."""
-        return Forecast(self.trajectories.to(device),
-                        self.probabilities.to(device),
-                        self.agent_index.to(device),
-                        None if self.batch is None else self.batch.to(device))
+        return Forecast(
+            self.trajectories.to(device),
+            self.probabilities.to(device),
+            self.agent_index.to(device),
+            None if self.batch is None else self.batch.to(device),
+        )
 
     def __repr__(self) -> str:
-        return (f'{self.__class__.__name__}(agents={self.num_agents}, '
-                f'modes={self.num_modes}, steps={self.num_steps})')
+        return f'{self.__class__.__name__}(agents={self.num_agents}, modes={self.num_modes}, steps={self.num_steps})'

@@ -12,6 +12,7 @@ all of them removed) repeats its last goal in the remaining slots with
 probability exactly 0. If the selected goals' original probabilities sum to 0
 the real (non-repeated) goals share the mass uniformly.
 """
+
 from __future__ import annotations
 
 from typing import Optional, Tuple
@@ -23,18 +24,17 @@ from torch_geometric.utils import to_dense_batch
 __all__ = ['greedy_goal_sample', 'topk_goal_sample']
 
 
-def _dense(prob: Tensor, pos: Tensor, agent_index: Tensor,
-           num_agents: Optional[int], num_goals: int):
+def _dense(prob: Tensor, pos: Tensor, agent_index: Tensor, num_agents: Optional[int], num_goals: int):
     """Validates and pads the candidates to ``[P, N_max]``."""
     if prob.dim() != 1:
         raise ValueError(f"'prob' must have shape [M] (got {list(prob.shape)})")
     M = prob.numel()
     if pos.shape != (M, 2):
-        raise ValueError(f"'pos' must have shape [M, 2] = {[M, 2]} "
-                         f"(got {list(pos.shape)})")
+        raise ValueError(f"'pos' must have shape [M, 2] = {[M, 2]} (got {list(pos.shape)})")
     if agent_index.shape != (M,) or agent_index.dtype != torch.long:
-        raise ValueError(f"'agent_index' must be an int64 tensor [M] = {[M]} "
-                         f"(got {agent_index.dtype} {list(agent_index.shape)})")
+        raise ValueError(
+            f"'agent_index' must be an int64 tensor [M] = {[M]} (got {agent_index.dtype} {list(agent_index.shape)})"
+        )
     if num_goals < 1:
         raise ValueError(f"'num_goals' must be >= 1 (got {num_goals})")
     if not torch.isfinite(prob).all() or (prob < 0).any():
@@ -50,26 +50,27 @@ def _dense(prob: Tensor, pos: Tensor, agent_index: Tensor,
     counts = torch.bincount(agent_index, minlength=num_agents)
     if (counts == 0).any():
         bad = (counts == 0).nonzero()[0].item()
-        raise ValueError(f"agent {bad} has no goal candidates (every agent in "
-                         f"[0, num_agents) needs at least one)")
+        raise ValueError(f"agent {bad} has no goal candidates (every agent in [0, num_agents) needs at least one)")
     if num_agents == 0:  # nothing to sample (e.g. no agent to predict)
-        return (prob.new_zeros(0, 1), pos.new_zeros(0, 1, 2),
-                agent_index.new_zeros(0, 1),
-                torch.zeros(0, 1, dtype=torch.bool, device=prob.device))
+        return (
+            prob.new_zeros(0, 1),
+            pos.new_zeros(0, 1, 2),
+            agent_index.new_zeros(0, 1),
+            torch.zeros(0, 1, dtype=torch.bool, device=prob.device),
+        )
     # Stable sort: within an agent, candidates keep their input order, so
     # ties are broken towards the lower input index.
     order = torch.sort(agent_index, stable=True).indices
     batch = agent_index[order]
-    dense_prob, mask = to_dense_batch(prob[order], batch, fill_value=0.0,
-                                      batch_size=num_agents)
+    dense_prob, mask = to_dense_batch(prob[order], batch, fill_value=0.0, batch_size=num_agents)
     dense_pos, _ = to_dense_batch(pos[order], batch, batch_size=num_agents)
-    dense_idx, _ = to_dense_batch(order, batch, fill_value=-1,
-                                  batch_size=num_agents)
+    dense_idx, _ = to_dense_batch(order, batch, fill_value=-1, batch_size=num_agents)
     return dense_prob, dense_pos, dense_idx, mask
 
 
-def _finish(dense_prob: Tensor, dense_pos: Tensor, dense_idx: Tensor,
-            picks: Tensor, real: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+def _finish(
+    dense_prob: Tensor, dense_pos: Tensor, dense_idx: Tensor, picks: Tensor, real: Tensor
+) -> Tuple[Tensor, Tensor, Tensor]:
     """Gathers the picks ``[P, K]`` and forms the renormalised probabilities.
 
     ``real [P, K]`` marks goals actually selected; the others are filled with
@@ -85,17 +86,20 @@ def _finish(dense_prob: Tensor, dense_pos: Tensor, dense_idx: Tensor,
     raw = dense_prob.gather(1, picks) * real
     total = raw.sum(dim=1, keepdim=True)
     uniform = real / real.sum(dim=1, keepdim=True)
-    prob = torch.where(total > 0, raw / total.clamp_min(1e-30),
-                       uniform.to(raw.dtype))
+    prob = torch.where(total > 0, raw / total.clamp_min(1e-30), uniform.to(raw.dtype))
     return index, goal, prob
 
 
-def greedy_goal_sample(prob: Tensor, pos: Tensor, agent_index: Tensor,
-                       num_goals: int = 6, remove_radius: float = 2.0,
-                       downweight_radius: float = 4.0,
-                       downweight_factor: float = 10.0,
-                       num_agents: Optional[int] = None
-                       ) -> Tuple[Tensor, Tensor, Tensor]:
+def greedy_goal_sample(
+    prob: Tensor,
+    pos: Tensor,
+    agent_index: Tensor,
+    num_goals: int = 6,
+    remove_radius: float = 2.0,
+    downweight_radius: float = 4.0,
+    downweight_factor: float = 10.0,
+    num_agents: Optional[int] = None,
+) -> Tuple[Tensor, Tensor, Tensor]:
     r"""GoRela's greedy goal sampler (Section IV).
 
     For each agent, :math:`K` times: (1) take the remaining candidate with the
@@ -137,10 +141,8 @@ def greedy_goal_sample(prob: Tensor, pos: Tensor, agent_index: Tensor,
     if remove_radius < 0 or downweight_radius < 0:
         raise ValueError("'remove_radius' and 'downweight_radius' must be >= 0")
     if downweight_factor < 1:
-        raise ValueError(f"'downweight_factor' must be >= 1 "
-                         f"(got {downweight_factor})")
-    dense_prob, dense_pos, dense_idx, mask = _dense(prob, pos, agent_index,
-                                                    num_agents, num_goals)
+        raise ValueError(f"'downweight_factor' must be >= 1 (got {downweight_factor})")
+    dense_prob, dense_pos, dense_idx, mask = _dense(prob, pos, agent_index, num_agents, num_goals)
     P = dense_prob.size(0)
     weight = dense_prob.detach().clone()
     alive = mask.clone()
@@ -159,16 +161,19 @@ def greedy_goal_sample(prob: Tensor, pos: Tensor, agent_index: Tensor,
         alive[arange, pick] = False  # the pick itself, even when gamma = 0
         near = (dist < downweight_radius) & alive & any_alive[:, None]
         weight = torch.where(near, weight / downweight_factor, weight)
-    return _finish(dense_prob, dense_pos, dense_idx, torch.stack(picks, 1),
-                   torch.stack(real, 1))
+    return _finish(dense_prob, dense_pos, dense_idx, torch.stack(picks, 1), torch.stack(real, 1))
 
 
-def topk_goal_sample(prob: Tensor, pos: Tensor, agent_index: Tensor,
-                     num_goals: int = 6, remove_radius: float = 2.0,
-                     downweight_radius: float = 4.0,
-                     downweight_factor: float = 10.0,
-                     num_agents: Optional[int] = None
-                     ) -> Tuple[Tensor, Tensor, Tensor]:
+def topk_goal_sample(
+    prob: Tensor,
+    pos: Tensor,
+    agent_index: Tensor,
+    num_goals: int = 6,
+    remove_radius: float = 2.0,
+    downweight_radius: float = 4.0,
+    downweight_factor: float = 10.0,
+    num_agents: Optional[int] = None,
+) -> Tuple[Tensor, Tensor, Tensor]:
     r"""Top-:math:`K` goal sampling (the paper's :math:`M_3` ablation, as in
     LaneRCNN): each agent's :math:`K` most probable candidates, ties to the
     candidate that comes first in the input.
@@ -178,8 +183,7 @@ def topk_goal_sample(prob: Tensor, pos: Tensor, agent_index: Tensor,
     accepted for interchangeability and ignored. An agent with fewer than
     :math:`K` candidates repeats its last goal with probability 0.
     """
-    dense_prob, dense_pos, dense_idx, mask = _dense(prob, pos, agent_index,
-                                                    num_agents, num_goals)
+    dense_prob, dense_pos, dense_idx, mask = _dense(prob, pos, agent_index, num_agents, num_goals)
     P, N = dense_prob.shape
     score = torch.where(mask, dense_prob.detach(), -1.0)
     K = min(num_goals, N)

@@ -1,4 +1,5 @@
 """A stack of heterogeneous graph layers: GoRela's HMP or a PyG baseline."""
+
 from typing import Dict, List, Optional
 
 from torch import Tensor
@@ -42,31 +43,30 @@ class GraphStack(Module):
         node_types (list, optional): Node types to update; defaults to every
             type of ``edge_types``.
     """
-    def __init__(self, kind: LayerKind, channels: int,
-                 edge_types: List[EdgeType], num_layers: int,
-                 edge_dim: Optional[int] = None,
-                 node_types: Optional[List[NodeType]] = None):
+
+    def __init__(
+        self,
+        kind: LayerKind,
+        channels: int,
+        edge_types: List[EdgeType],
+        num_layers: int,
+        edge_dim: Optional[int] = None,
+        node_types: Optional[List[NodeType]] = None,
+    ):
         super().__init__()
         if kind != "hmp" and kind not in GRAPH_LAYERS:
-            raise ValueError(f"kind must be one of "
-                             f"{['hmp', *GRAPH_LAYERS]}, got {kind!r}")
+            raise ValueError(f"kind must be one of {['hmp', *GRAPH_LAYERS]}, got {kind!r}")
         self.kind = kind
         self.num_layers = num_layers
         self.edge_types = [tuple(e) for e in edge_types]
-        self.node_types = node_types or sorted(
-            {t for e in self.edge_types for t in (e[0], e[-1])})
+        self.node_types = node_types or sorted({t for e in self.edge_types for t in (e[0], e[-1])})
         self.layers = ModuleList()
         self.baseline = None
         if kind != "hmp":
-            self.baseline = GRAPH_LAYERS[kind](channels, self.edge_types,
-                                               num_layers, edge_dim,
-                                               self.node_types)
+            self.baseline = GRAPH_LAYERS[kind](channels, self.edge_types, num_layers, edge_dim, self.node_types)
             return
         for _ in range(num_layers):
-            self.layers.append(
-                HeteroHMP({t: channels
-                           for t in self.node_types}, channels,
-                          self.edge_types, edge_dim))
+            self.layers.append(HeteroHMP({t: channels for t in self.node_types}, channels, self.edge_types, edge_dim))
 
     def reset_parameters(self):
         for module in [*self.layers, self.baseline]:
@@ -94,35 +94,33 @@ class GraphStack(Module):
         edge_attr_dict = edge_attr_dict or {}
         edge_attr_index_dict = edge_attr_index_dict or {}
         x_index_dict = x_index_dict or {}
-        edge_index_dict = {e: v for e, v in edge_index_dict.items()
-                           if e in self.edge_types}
+        edge_index_dict = {e: v for e, v in edge_index_dict.items() if e in self.edge_types}
         if edge_term_dicts is not None:
             self._check_kind("edge_term_dicts")
             if len(edge_term_dicts) != len(self.layers):
-                raise ValueError(f"edge_term_dicts has {len(edge_term_dicts)} "
-                                 f"entries for {len(self.layers)} layers")
+                raise ValueError(f"edge_term_dicts has {len(edge_term_dicts)} entries for {len(self.layers)} layers")
         if self.kind == "hmp":
             for i, layer in enumerate(self.layers):
                 # The graph does not change between layers: check it once.
-                x_dict = fast_hmp(layer, x_dict, edge_index_dict,
-                                  edge_attr_dict, edge_attr_index_dict,
-                                  validate=i == 0,
-                                  x_index_dict=x_index_dict if i == 0
-                                  else None,
-                                  edge_term_dict=edge_term_dicts[i]
-                                  if edge_term_dicts is not None else None,
-                                  row_edge_index_dict=row_edge_index_dict
-                                  if i == 0 else None)
+                x_dict = fast_hmp(
+                    layer,
+                    x_dict,
+                    edge_index_dict,
+                    edge_attr_dict,
+                    edge_attr_index_dict,
+                    validate=i == 0,
+                    x_index_dict=x_index_dict if i == 0 else None,
+                    edge_term_dict=edge_term_dicts[i] if edge_term_dicts is not None else None,
+                    row_edge_index_dict=row_edge_index_dict if i == 0 else None,
+                )
             return x_dict
         # The baselines have no shared-row path: gather the copies up front
         # and give every edge its attributes.
-        x_dict = {t: x.index_select(0, x_index_dict[t]) if t in x_index_dict
-                  else x for t, x in x_dict.items()}
+        x_dict = {t: x.index_select(0, x_index_dict[t]) if t in x_index_dict else x for t, x in x_dict.items()}
         edge_attr_dict = _expand(edge_attr_dict, edge_attr_index_dict)
         return self.baseline(x_dict, edge_index_dict, edge_attr_dict or None)
 
-    def edge_terms(self, edge_attr_dict: Dict[EdgeType, Tensor]
-                   ) -> List[Dict[EdgeType, Tensor]]:
+    def edge_terms(self, edge_attr_dict: Dict[EdgeType, Tensor]) -> List[Dict[EdgeType, Tensor]]:
         r"""Per layer, :func:`~pyg_gorela.models.fast_hmp.edge_terms` of
         ``edge_attr_dict`` (HMP only): for relations whose geometry is fixed,
         computed once and passed as ``edge_term_dicts``."""
@@ -131,10 +129,11 @@ class GraphStack(Module):
 
     def _check_kind(self, what: str) -> None:
         if self.kind != "hmp":
-            raise ValueError(f"{what} are HMP's message terms; this stack is "
-                             f"kind={self.kind!r}")
+            raise ValueError(f"{what} are HMP's message terms; this stack is kind={self.kind!r}")
 
     def __repr__(self) -> str:
-        return (f"{self.__class__.__name__}(kind='{self.kind}', "
-                f"num_layers={self.num_layers}, "
-                f"num_relations={len(self.edge_types)})")
+        return (
+            f"{self.__class__.__name__}(kind='{self.kind}', "
+            f"num_layers={self.num_layers}, "
+            f"num_relations={len(self.edge_types)})"
+        )

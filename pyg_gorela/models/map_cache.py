@@ -1,4 +1,5 @@
 """Everything GoRela computes from the map alone, kept for reuse."""
+
 import pickle
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Union
@@ -41,18 +42,20 @@ class MapCache:
             computed with (:meth:`~pyg_gorela.models.GoRela.map_weights_digest`);
             :obj:`None` skips that check.
     """
+
     embedding: Tensor
     edge_index_dict: Dict[EdgeType, Tensor]
-    edge_terms: Dict[str, List[Dict[EdgeType, Tensor]]] = field(
-        default_factory=dict)
+    edge_terms: Dict[str, List[Dict[EdgeType, Tensor]]] = field(default_factory=dict)
     weights: Optional[str] = None
 
     def __repr__(self) -> str:
         layers = {stack: len(v) for stack, v in self.edge_terms.items()}
-        return (f"{self.__class__.__name__}(lane_nodes="
-                f"{self.embedding.size(0)}, relations="
-                f"{len(self.edge_index_dict)}, layers={layers}, "
-                f"dtype={self.embedding.dtype})")
+        return (
+            f"{self.__class__.__name__}(lane_nodes="
+            f"{self.embedding.size(0)}, relations="
+            f"{len(self.edge_index_dict)}, layers={layers}, "
+            f"dtype={self.embedding.dtype})"
+        )
 
     def check(self, data: HeteroData) -> None:
         r"""Raises a :class:`ValueError` unless ``data`` has the lane graph
@@ -60,36 +63,37 @@ class MapCache:
         with the same edges) on the same device."""
         device = data["lane"].pose.device
         if self.embedding.device != device:
-            raise ValueError(f"the map cache is on {self.embedding.device} "
-                             f"but the scene on {device}: use "
-                             f"cache.to({str(device)!r})")
+            raise ValueError(
+                f"the map cache is on {self.embedding.device} but the scene on {device}: use cache.to({str(device)!r})"
+            )
         num_lanes = data["lane"].num_nodes
         if self.embedding.size(0) != num_lanes:
-            raise ValueError(f"the map cache holds {self.embedding.size(0)} "
-                             f"lane nodes but the scene has {num_lanes}")
-        relations = {e for e in data.edge_types
-                     if e[0] == "lane" and e[2] == "lane"}
+            raise ValueError(f"the map cache holds {self.embedding.size(0)} lane nodes but the scene has {num_lanes}")
+        relations = {e for e in data.edge_types if e[0] == "lane" and e[2] == "lane"}
         if relations != set(self.edge_index_dict):
             raise ValueError(
                 f"the map cache was computed for the lane relations "
                 f"{sorted(self.edge_index_dict)} but the scene has "
-                f"{sorted(relations)}")
+                f"{sorted(relations)}"
+            )
         for edge_type, edge_index in self.edge_index_dict.items():
             if not torch.equal(data[edge_type].edge_index, edge_index):
                 raise ValueError(
-                    f"the map cache was computed for another lane graph: "
-                    f"the edges of relation {edge_type} differ")
+                    f"the map cache was computed for another lane graph: the edges of relation {edge_type} differ"
+                )
 
-    def to(self, device: Optional[Union[str, torch.device]] = None,
-           dtype: Optional[torch.dtype] = None) -> "MapCache":
+    def to(self, device: Optional[Union[str, torch.device]] = None, dtype: Optional[torch.dtype] = None) -> "MapCache":
         r"""A copy on ``device`` with the embeddings cast to ``dtype``
         (edge indices keep theirs)."""
         return MapCache(
             self.embedding.to(device, dtype),
             {e: v.to(device) for e, v in self.edge_index_dict.items()},
-            {stack: [{e: t.to(device, dtype) for e, t in layer.items()}
-                     for layer in layers]
-             for stack, layers in self.edge_terms.items()}, self.weights)
+            {
+                stack: [{e: t.to(device, dtype) for e, t in layer.items()} for layer in layers]
+                for stack, layers in self.edge_terms.items()
+            },
+            self.weights,
+        )
 
     @staticmethod
     def cat(caches: Sequence["MapCache"]) -> "MapCache":
@@ -100,59 +104,55 @@ class MapCache:
             raise ValueError("MapCache.cat needs at least one cache")
         first = caches[0]
         for cache in caches[1:]:
-            if (set(cache.edge_index_dict) != set(first.edge_index_dict)
-                    or {s: len(v) for s, v in cache.edge_terms.items()} !=
-                    {s: len(v) for s, v in first.edge_terms.items()}):
-                raise ValueError("MapCache.cat needs caches of the same "
-                                 "model: their relations or layers differ")
+            if set(cache.edge_index_dict) != set(first.edge_index_dict) or {
+                s: len(v) for s, v in cache.edge_terms.items()
+            } != {s: len(v) for s, v in first.edge_terms.items()}:
+                raise ValueError("MapCache.cat needs caches of the same model: their relations or layers differ")
             if cache.weights != first.weights:
-                raise ValueError("MapCache.cat needs caches computed with the "
-                                 "same weights")
-        offsets = torch.tensor([0] + [c.embedding.size(0) for c in caches
-                                      ]).cumsum(0).tolist()
+                raise ValueError("MapCache.cat needs caches computed with the same weights")
+        offsets = torch.tensor([0] + [c.embedding.size(0) for c in caches]).cumsum(0).tolist()
         edge_index = {
-            e: torch.cat([c.edge_index_dict[e] + o
-                          for c, o in zip(caches, offsets)], dim=1)
+            e: torch.cat([c.edge_index_dict[e] + o for c, o in zip(caches, offsets)], dim=1)
             for e in first.edge_index_dict
         }
         terms = {
-            stack: [{e: torch.cat([c.edge_terms[stack][i][e] for c in caches])
-                     for e in layer} for i, layer in enumerate(layers)]
+            stack: [
+                {e: torch.cat([c.edge_terms[stack][i][e] for c in caches]) for e in layer}
+                for i, layer in enumerate(layers)
+            ]
             for stack, layers in first.edge_terms.items()
         }
-        return MapCache(torch.cat([c.embedding for c in caches]), edge_index,
-                        terms, first.weights)
+        return MapCache(torch.cat([c.embedding for c in caches]), edge_index, terms, first.weights)
 
     def save(self, path) -> None:
         r"""Saves the cache with :func:`torch.save` as plain tensors and
         dicts, which :meth:`load` reads back with ``weights_only=True``."""
-        torch.save({
-            "embedding": self.embedding,
-            "edge_index_dict": {_KEY_SEP.join(e): v
-                                for e, v in self.edge_index_dict.items()},
-            "edge_terms": {
-                stack: [{_KEY_SEP.join(e): t for e, t in layer.items()}
-                        for layer in layers]
-                for stack, layers in self.edge_terms.items()
+        torch.save(
+            {
+                "embedding": self.embedding,
+                "edge_index_dict": {_KEY_SEP.join(e): v for e, v in self.edge_index_dict.items()},
+                "edge_terms": {
+                    stack: [{_KEY_SEP.join(e): t for e, t in layer.items()} for layer in layers]
+                    for stack, layers in self.edge_terms.items()
+                },
+                "weights": self.weights,
             },
-            "weights": self.weights,
-        }, path)
+            path,
+        )
 
     @classmethod
     def load(cls, path, map_location=None) -> "MapCache":
         r"""Loads a cache written by :meth:`save`; any other file raises a
         :class:`ValueError` that names it."""
         try:
-            state = torch.load(path, map_location=map_location,
-                               weights_only=True)
+            state = torch.load(path, map_location=map_location, weights_only=True)
         except (pickle.UnpicklingError, RuntimeError, EOFError) as e:
-            raise ValueError(f"{path} is not a MapCache file (torch.load "
-                             f"failed: {str(e).splitlines()[0]})") from e
-        missing = [k for k in ("embedding", "edge_index_dict", "edge_terms")
-                   if not isinstance(state, dict) or k not in state]
+            raise ValueError(f"{path} is not a MapCache file (torch.load failed: {str(e).splitlines()[0]})") from e
+        missing = [
+            k for k in ("embedding", "edge_index_dict", "edge_terms") if not isinstance(state, dict) or k not in state
+        ]
         if missing:
-            raise ValueError(f"{path} is not a MapCache file written by "
-                             f"MapCache.save: it lacks {missing}")
+            raise ValueError(f"{path} is not a MapCache file written by MapCache.save: it lacks {missing}")
 
         def relation(key: str) -> EdgeType:
             return tuple(key.split(_KEY_SEP))
@@ -160,7 +160,9 @@ class MapCache:
         return cls(
             state["embedding"],
             {relation(k): v for k, v in state["edge_index_dict"].items()},
-            {stack: [{relation(k): t for k, t in layer.items()}
-                     for layer in layers]
-             for stack, layers in state["edge_terms"].items()},
-            state.get("weights"))
+            {
+                stack: [{relation(k): t for k, t in layer.items()} for layer in layers]
+                for stack, layers in state["edge_terms"].items()
+            },
+            state.get("weights"),
+        )

@@ -1,4 +1,5 @@
 r"""The reusable layers: :class:`PairPose` and the HMP layers."""
+
 from pyg_gorela.nn.hetero_pair_pose import HeteroPairPose
 from pyg_gorela.nn.hmp import HeteroHMP, HMPConv, HMPUpdate
 from pyg_gorela.nn.pair_pose import (

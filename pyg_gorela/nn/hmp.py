@@ -1,4 +1,5 @@
 """Heterogeneous message passing (HMP), Sec. III of GoRela."""
+
 from typing import Dict, List, Optional, Tuple, Union
 
 import torch
@@ -9,8 +10,7 @@ from torch_geometric.nn.dense.linear import Linear
 from torch_geometric.typing import EdgeType, NodeType
 
 from pyg_gorela.nn.scatter_max import scatter_max
-from pyg_gorela.nn.validation import (check_edge_attr, check_edge_index,
-                                      check_edge_indices)
+from pyg_gorela.nn.validation import check_edge_attr, check_edge_index, check_edge_indices
 
 
 class HMPUpdate(Module):
@@ -34,13 +34,13 @@ class HMPUpdate(Module):
         norm (bool, optional): Apply LayerNorm to the fused features.
             (default: :obj:`True`)
     """
+
     def __init__(self, in_channels: int, out_channels: int, norm: bool = True):
         super().__init__()
         self.lin_dst = Linear(in_channels, out_channels)
         self.lin_fuse = Linear(2 * out_channels, out_channels)
         self.norm = LayerNorm(out_channels) if norm else Identity()
-        self.lin_state = (Identity() if in_channels == out_channels else
-                          Linear(in_channels, out_channels, bias=False))
+        self.lin_state = Identity() if in_channels == out_channels else Linear(in_channels, out_channels, bias=False)
         self.gru = GRUCell(out_channels, out_channels)
 
     def reset_parameters(self):
@@ -106,14 +106,18 @@ class HMPConv(MessagePassing):
         - **output:** node features :math:`(|\mathcal{V}|, F_{out})` or
           :math:`(|\mathcal{V}_t|, F_{out})` if bipartite
     """
-    def __init__(self, in_channels: Union[int, Tuple[int, int]],
-                 out_channels: int, edge_dim: Optional[int] = None,
-                 norm: bool = True, **kwargs):
+
+    def __init__(
+        self,
+        in_channels: Union[int, Tuple[int, int]],
+        out_channels: int,
+        edge_dim: Optional[int] = None,
+        norm: bool = True,
+        **kwargs,
+    ):
         aggr = kwargs.setdefault("aggr", "max")
         if aggr != "max":
-            raise ValueError(f"HMPConv aggregates its messages with the "
-                             f"maximum (the paper's layer); got "
-                             f"aggr={aggr!r}")
+            raise ValueError(f"HMPConv aggregates its messages with the maximum (the paper's layer); got aggr={aggr!r}")
         super().__init__(**kwargs)
         if isinstance(in_channels, int):
             in_channels = (in_channels, in_channels)
@@ -139,18 +143,18 @@ class HMPConv(MessagePassing):
             torch.nn.init.zeros_(self.bias)
         self.update_fn.reset_parameters()
 
-    def forward(self, x: Union[Tensor, Tuple[Tensor, Tensor]],
-                edge_index: Tensor,
-                edge_attr: Optional[Tensor] = None) -> Tensor:
+    def forward(
+        self, x: Union[Tensor, Tuple[Tensor, Tensor]], edge_index: Tensor, edge_attr: Optional[Tensor] = None
+    ) -> Tensor:
         if isinstance(x, Tensor):
             x = (x, x)
         x_src, x_dst = x
         check_edge_index(edge_index, x_src.size(0), x_dst.size(0))
         check_edge_attr(edge_attr, edge_index.size(1), self.edge_dim)
         # propagate_type: (x: Tensor, edge_attr: OptTensor)
-        aggr = self.propagate(edge_index, x=self.lin_src(x_src),
-                              edge_attr=edge_attr,
-                              size=(x_src.size(0), x_dst.size(0)))
+        aggr = self.propagate(
+            edge_index, x=self.lin_src(x_src), edge_attr=edge_attr, size=(x_src.size(0), x_dst.size(0))
+        )
         return self.update_fn(aggr, x_dst)
 
     def message(self, x_j: Tensor, edge_attr: Optional[Tensor]) -> Tensor:
@@ -159,8 +163,7 @@ class HMPConv(MessagePassing):
         return x_j + self.lin_edge(edge_attr)
 
     def __repr__(self) -> str:
-        return (f"{self.__class__.__name__}({self.in_channels}, "
-                f"{self.out_channels}, edge_dim={self.edge_dim})")
+        return f"{self.__class__.__name__}({self.in_channels}, {self.out_channels}, edge_dim={self.edge_dim})"
 
 
 def _key(edge_type: EdgeType) -> str:
@@ -217,11 +220,15 @@ class HeteroHMP(Module):
           *(optional)*
         - **output:** ``{type: (|V_t|, F_out)}`` for every node type
     """
-    def __init__(self, in_channels: Union[int, Dict[NodeType, int]],
-                 out_channels: int, edge_types: List[EdgeType],
-                 edge_dim: Union[None, int, Dict[EdgeType,
-                                                 Optional[int]]] = None,
-                 norm: bool = True):
+
+    def __init__(
+        self,
+        in_channels: Union[int, Dict[NodeType, int]],
+        out_channels: int,
+        edge_types: List[EdgeType],
+        edge_dim: Union[None, int, Dict[EdgeType, Optional[int]]] = None,
+        norm: bool = True,
+    ):
         super().__init__()
         edge_types = [tuple(edge_type) for edge_type in edge_types]
         node_types = sorted({t for e in edge_types for t in (e[0], e[-1])})
@@ -229,41 +236,30 @@ class HeteroHMP(Module):
             in_channels = {t: in_channels for t in node_types}
         missing = [t for t in node_types if t not in in_channels]
         if missing:
-            raise ValueError(f"in_channels has no width for node types "
-                             f"{missing}")
+            raise ValueError(f"in_channels has no width for node types {missing}")
         if not isinstance(edge_dim, dict):
             edge_dim = {e: edge_dim for e in edge_types}
         self.in_channels = dict(in_channels)
         self.out_channels = out_channels
         self.edge_types = edge_types
         self.edge_dim = {e: edge_dim.get(e) for e in edge_types}
-        self.lin_src = ModuleDict({
-            _key(e): Linear(in_channels[e[0]], out_channels, bias=False)
-            for e in edge_types
-        })
-        self.lin_edge = ModuleDict({
-            _key(e): Linear(self.edge_dim[e], out_channels)
-            for e in edge_types if self.edge_dim[e] is not None
-        })
-        self.bias = torch.nn.ParameterDict({
-            _key(e): torch.nn.Parameter(torch.zeros(out_channels))
-            for e in edge_types if self.edge_dim[e] is None
-        })
-        self.update_fn = ModuleDict({
-            t: HMPUpdate(c, out_channels, norm)
-            for t, c in in_channels.items()
-        })
+        self.lin_src = ModuleDict({_key(e): Linear(in_channels[e[0]], out_channels, bias=False) for e in edge_types})
+        self.lin_edge = ModuleDict(
+            {_key(e): Linear(self.edge_dim[e], out_channels) for e in edge_types if self.edge_dim[e] is not None}
+        )
+        self.bias = torch.nn.ParameterDict(
+            {_key(e): torch.nn.Parameter(torch.zeros(out_channels)) for e in edge_types if self.edge_dim[e] is None}
+        )
+        self.update_fn = ModuleDict({t: HMPUpdate(c, out_channels, norm) for t, c in in_channels.items()})
         self.reset_parameters()
 
     def reset_parameters(self):
-        for module in [*self.lin_src.values(), *self.lin_edge.values(),
-                       *self.update_fn.values()]:
+        for module in [*self.lin_src.values(), *self.lin_edge.values(), *self.update_fn.values()]:
             module.reset_parameters()
         for bias in self.bias.values():
             torch.nn.init.zeros_(bias)
 
-    def message(self, edge_type: EdgeType, x_src: Tensor, src: Tensor,
-                edge_attr: Optional[Tensor]) -> Tensor:
+    def message(self, edge_type: EdgeType, x_src: Tensor, src: Tensor, edge_attr: Optional[Tensor]) -> Tensor:
         r"""The messages ``[E_r, out_channels]`` of one relation with source
         nodes ``src`` ``[E_r]``: :math:`\mathbf{W}^{r}_x \mathbf{x}_i +
         \mathbf{W}^{r}_e \mathbf{e}_{i \to j} + \mathbf{b}^r`, the sources
@@ -295,9 +291,9 @@ class HeteroHMP(Module):
         targets: Dict[NodeType, List[Tensor]] = {}
         for edge_type in present:
             src, dst = edge_index_dict[edge_type]
-            messages.setdefault(edge_type[-1], []).append(self.message(
-                edge_type, x_dict[edge_type[0]], src,
-                edge_attr_dict.get(edge_type)))
+            messages.setdefault(edge_type[-1], []).append(
+                self.message(edge_type, x_dict[edge_type[0]], src, edge_attr_dict.get(edge_type))
+            )
             targets.setdefault(edge_type[-1], []).append(dst)
 
         out_dict: Dict[NodeType, Tensor] = {}
@@ -306,17 +302,18 @@ class HeteroHMP(Module):
             if node_type in messages:
                 # The one max over the messages of all incoming relations
                 # (0 where none arrives).
-                aggr = scatter_max(torch.cat(messages[node_type]),
-                                   torch.cat(targets[node_type]), x.size(0))
+                aggr = scatter_max(torch.cat(messages[node_type]), torch.cat(targets[node_type]), x.size(0))
             else:
                 aggr = x.new_zeros(x.size(0), self.out_channels)
             out_dict[node_type] = update(aggr, x)
         return out_dict
 
-    def check_inputs(self, x_dict: Dict[NodeType, Tensor],
-                     edge_index_dict: Dict[EdgeType, Tensor],
-                     edge_attr_dict: Dict[EdgeType, Tensor]
-                     ) -> List[EdgeType]:
+    def check_inputs(
+        self,
+        x_dict: Dict[NodeType, Tensor],
+        edge_index_dict: Dict[EdgeType, Tensor],
+        edge_attr_dict: Dict[EdgeType, Tensor],
+    ) -> List[EdgeType]:
         r"""Raises unless the inputs fit the layer (node types with
         features, known relations, edge indices in range, edge attributes
         of the right shape); returns the layer's relations present in
@@ -325,29 +322,26 @@ class HeteroHMP(Module):
         self.check_relations(edge_attr_dict, "edge_attr_dict")
         missing = [t for t in self.update_fn if t not in x_dict]
         if missing:
-            raise ValueError(f"x_dict has no features for node types "
-                             f"{missing}")
+            raise ValueError(f"x_dict has no features for node types {missing}")
         num_nodes = {t: x.size(0) for t, x in x_dict.items()}
         present = [e for e in self.edge_types if e in edge_index_dict]
-        check_edge_indices([(edge_index_dict[e], num_nodes[e[0]],
-                             num_nodes[e[2]], f"edge_index_dict[{e}]")
-                            for e in present])
+        check_edge_indices(
+            [(edge_index_dict[e], num_nodes[e[0]], num_nodes[e[2]], f"edge_index_dict[{e}]") for e in present]
+        )
         for e in present:
-            check_edge_attr(edge_attr_dict.get(e), edge_index_dict[e].size(1),
-                            self.edge_dim[e], f"edge_attr_dict[{e}]")
+            check_edge_attr(edge_attr_dict.get(e), edge_index_dict[e].size(1), self.edge_dim[e], f"edge_attr_dict[{e}]")
         return present
 
-    def check_relations(self, dict_of_relations: Dict[EdgeType, object],
-                        name: str) -> None:
+    def check_relations(self, dict_of_relations: Dict[EdgeType, object], name: str) -> None:
         r"""Raises a :class:`ValueError` naming the keys of
         ``dict_of_relations`` that are not relations of this layer."""
-        unknown = [e for e in dict_of_relations
-                   if tuple(e) not in self.edge_dim]
+        unknown = [e for e in dict_of_relations if tuple(e) not in self.edge_dim]
         if unknown:
-            raise ValueError(f"{name} has relations {unknown} that this layer "
-                             f"has no weights for; its relations are "
-                             f"{self.edge_types}")
+            raise ValueError(
+                f"{name} has relations {unknown} that this layer "
+                f"has no weights for; its relations are "
+                f"{self.edge_types}"
+            )
 
     def __repr__(self) -> str:
-        return (f"{self.__class__.__name__}({self.out_channels}, "
-                f"num_relations={len(self.edge_types)})")
+        return f"{self.__class__.__name__}({self.out_channels}, num_relations={len(self.edge_types)})"

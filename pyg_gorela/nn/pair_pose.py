@@ -1,5 +1,5 @@
 """Pair-wise relative positional encoding (PairPose), Sec. III of GoRela."""
-import math
+
 from typing import Literal, Optional, Tuple, Union
 
 import torch
@@ -17,9 +17,12 @@ def pair_pose_dim(num_freqs: int = 16) -> int:
     return 4 + 2 * num_freqs
 
 
-def pair_pose_frequencies(num_freqs: int = 16, freq_mode: FreqMode = "inverse",
-                          dtype: torch.dtype = torch.float32,
-                          device: Optional[torch.device] = None) -> Tensor:
+def pair_pose_frequencies(
+    num_freqs: int = 16,
+    freq_mode: FreqMode = "inverse",
+    dtype: torch.dtype = torch.float32,
+    device: Optional[torch.device] = None,
+) -> Tensor:
     r"""Angular frequencies :math:`\omega_n`, :math:`n = 1, \dots, N`, of the
     distance encoding.
 
@@ -38,12 +41,12 @@ def pair_pose_frequencies(num_freqs: int = 16, freq_mode: FreqMode = "inverse",
         return torch.exp(-4.0 * n / num_freqs)
     if freq_mode == "paper":
         return torch.exp(4.0 * n / num_freqs)
-    raise ValueError(
-        f"freq_mode must be 'inverse' or 'paper', got {freq_mode!r}")
+    raise ValueError(f"freq_mode must be 'inverse' or 'paper', got {freq_mode!r}")
 
 
-def pair_pose_features(pose_src: Tensor, pose_dst: Tensor, num_freqs: int = 16,
-                       freq_mode: FreqMode = "inverse") -> Tensor:
+def pair_pose_features(
+    pose_src: Tensor, pose_dst: Tensor, num_freqs: int = 16, freq_mode: FreqMode = "inverse"
+) -> Tensor:
     r"""The viewpoint-invariant geometry :math:`\mathbf{g}_{i \to j}` of
     edges :math:`i \to j` from `"GoRela: Go Relative for Viewpoint-Invariant
     Motion Forecasting" <https://arxiv.org/abs/2211.02545>`_:
@@ -79,13 +82,12 @@ def pair_pose_features(pose_src: Tensor, pose_dst: Tensor, num_freqs: int = 16,
     check_poses(pose_dst, "pose_dst")
     if pose_src.shape[0] != pose_dst.shape[0]:
         raise ValueError(
-            f"pose_src and pose_dst must hold one pose per edge, got "
-            f"{pose_src.shape[0]} and {pose_dst.shape[0]} rows")
+            f"pose_src and pose_dst must hold one pose per edge, got {pose_src.shape[0]} and {pose_dst.shape[0]} rows"
+        )
     return _features_of_checked(pose_src, pose_dst, num_freqs, freq_mode)
 
 
-def _features_of_checked(pose_src: Tensor, pose_dst: Tensor, num_freqs: int,
-                         freq_mode: FreqMode) -> Tensor:
+def _features_of_checked(pose_src: Tensor, pose_dst: Tensor, num_freqs: int, freq_mode: FreqMode) -> Tensor:
     """:func:`pair_pose_features` of poses gathered from checked node poses
     (the layers check those once, not the per-edge copies)."""
     # Differences first: heading terms stay exact for yaws far outside
@@ -98,19 +100,20 @@ def _features_of_checked(pose_src: Tensor, pose_dst: Tensor, num_freqs: int,
     sq = v.pow(2).sum(dim=-1)
     nonzero = sq > 0
     # sqrt has an infinite derivative at 0: only take it where d > 0.
-    dist = torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, 1.0)), 0.)
+    dist = torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, 1.0)), 0.0)
     safe = torch.where(nonzero, dist, 1.0)
     sin_beta = torch.where(nonzero, cross / safe, 0.0)
     cos_beta = torch.where(nonzero, dot / safe, 1.0)
-    freqs = pair_pose_frequencies(num_freqs, freq_mode, pose_src.dtype,
-                                  pose_src.device)
+    freqs = pair_pose_frequencies(num_freqs, freq_mode, pose_src.dtype, pose_src.device)
     phase = dist.unsqueeze(-1) * freqs
-    return torch.cat([
-        torch.stack([torch.sin(alpha), torch.cos(alpha), sin_beta, cos_beta],
-                    dim=-1),
-        torch.sin(phase),
-        torch.cos(phase),
-    ], dim=-1)
+    return torch.cat(
+        [
+            torch.stack([torch.sin(alpha), torch.cos(alpha), sin_beta, cos_beta], dim=-1),
+            torch.sin(phase),
+            torch.cos(phase),
+        ],
+        dim=-1,
+    )
 
 
 class PairPose(MessagePassing):
@@ -148,10 +151,17 @@ class PairPose(MessagePassing):
           edge indices :math:`(2, |\mathcal{E}|)`
         - **output:** edge embeddings :math:`(|\mathcal{E}|, F_{out})`
     """
-    def __init__(self, out_channels: int, num_freqs: int = 16,
-                 hidden_channels: Optional[int] = None, num_layers: int = 2,
-                 freq_mode: FreqMode = "inverse", act: str = "relu",
-                 **kwargs):
+
+    def __init__(
+        self,
+        out_channels: int,
+        num_freqs: int = 16,
+        hidden_channels: Optional[int] = None,
+        num_layers: int = 2,
+        freq_mode: FreqMode = "inverse",
+        act: str = "relu",
+        **kwargs,
+    ):
         super().__init__(**kwargs)
         pair_pose_frequencies(num_freqs, freq_mode)  # validates both
         if num_layers < 1:
@@ -172,22 +182,20 @@ class PairPose(MessagePassing):
         super().reset_parameters()
         self.mlp.reset_parameters()
 
-    def forward(self, pose: Union[Tensor, Tuple[Tensor, Tensor]],
-                edge_index: Tensor) -> Tensor:
+    def forward(self, pose: Union[Tensor, Tuple[Tensor, Tensor]], edge_index: Tensor) -> Tensor:
         if isinstance(pose, Tensor):
             pose = (pose, pose)
         check_poses(pose[0], "pose_src")
         check_poses(pose[1], "pose_dst")
         check_edge_index(edge_index, pose[0].size(0), pose[1].size(0))
         # edge_updater_type: (pose: PairTensor)
-        return self.edge_updater(edge_index, pose=pose,
-                                 size=(pose[0].size(0), pose[1].size(0)))
+        return self.edge_updater(edge_index, pose=pose, size=(pose[0].size(0), pose[1].size(0)))
 
     def edge_update(self, pose_j: Tensor, pose_i: Tensor) -> Tensor:
         # PyG's x_j is the source node i of the paper, x_i the target j.
-        return self.mlp(_features_of_checked(pose_j, pose_i, self.num_freqs,
-                                             self.freq_mode))
+        return self.mlp(_features_of_checked(pose_j, pose_i, self.num_freqs, self.freq_mode))
 
     def __repr__(self) -> str:
-        return (f"{self.__class__.__name__}({self.out_channels}, "
-                f"num_freqs={self.num_freqs}, freq_mode='{self.freq_mode}')")
+        return (
+            f"{self.__class__.__name__}({self.out_channels}, num_freqs={self.num_freqs}, freq_mode='{self.freq_mode}')"
+        )

@@ -1,31 +1,27 @@
 """Max aggregation with a backward that costs O(nodes), not O(edges)."""
+
 from typing import Tuple
 
 import torch
 from torch import Tensor
 
 
-def max_with_argmax(src: Tensor, index: Tensor,
-                    dim_size: int) -> Tuple[Tensor, Tensor]:
+def max_with_argmax(src: Tensor, index: Tensor, dim_size: int) -> Tuple[Tensor, Tensor]:
     r"""Row-wise maximum ``[dim_size, C]`` of ``src`` ``[E, C]`` grouped by
     ``index``, and the 1-based id of one maximising edge per (node, channel)
     (``0`` where no message arrives; ties: the highest edge id)."""
     num_edges, channels = src.shape
     expanded = index.view(-1, 1).expand(num_edges, channels)
     # include_self=False leaves rows without any message at 0.
-    out = src.new_zeros(dim_size, channels).scatter_reduce_(
-        0, expanded, src, "amax", include_self=False)
+    out = src.new_zeros(dim_size, channels).scatter_reduce_(0, expanded, src, "amax", include_self=False)
     # Ids travel as floats (the float amax scatter is much faster than the
     # integer ones on CPU); float32 holds ids exactly up to 2**24 edges.
-    id_dtype = (torch.float32 if num_edges < 2**24
-                and src.dtype != torch.float64 else torch.float64)
-    edge_id = torch.arange(1, num_edges + 1, dtype=id_dtype,
-                           device=src.device).view(-1, 1)
+    id_dtype = torch.float32 if num_edges < 2**24 and src.dtype != torch.float64 else torch.float64
+    edge_id = torch.arange(1, num_edges + 1, dtype=id_dtype, device=src.device).view(-1, 1)
     # the comparison written as 0/1 into the gathered maxima themselves
     winner = out.index_select(0, index)
     winner = torch.eq(src, winner, out=winner).to(id_dtype).mul_(edge_id)
-    argmax = torch.zeros(dim_size, channels, dtype=id_dtype,
-                         device=src.device)
+    argmax = torch.zeros(dim_size, channels, dtype=id_dtype, device=src.device)
     argmax = argmax.scatter_reduce_(0, expanded, winner, "amax").long()
     return out, argmax
 
@@ -40,7 +36,7 @@ class _ScatterMax(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
-        (argmax, ) = ctx.saved_tensors
+        (argmax,) = ctx.saved_tensors
         grad_src = grad_out.new_zeros(ctx.num_edges + 1, grad_out.size(1))
         grad_src.scatter_(0, argmax, grad_out)
         return grad_src[1:], None, None
@@ -59,10 +55,8 @@ def scatter_max(src: Tensor, index: Tensor, dim_size: int) -> Tensor:
     if src.dim() != 2:
         raise ValueError(f"src must have shape [E, C], got {list(src.shape)}")
     if index.dim() != 1 or index.numel() != src.size(0):
-        raise ValueError(f"index must have shape [{src.size(0)}], got "
-                         f"{list(index.shape)}")
+        raise ValueError(f"index must have shape [{src.size(0)}], got {list(index.shape)}")
     if src.requires_grad and torch.is_grad_enabled():
         return _ScatterMax.apply(src, index, dim_size)
     expanded = index.view(-1, 1).expand_as(src)
-    return src.new_zeros(dim_size, src.size(1)).scatter_reduce_(
-        0, expanded, src, "amax", include_self=False)
+    return src.new_zeros(dim_size, src.size(1)).scatter_reduce_(0, expanded, src, "amax", include_self=False)

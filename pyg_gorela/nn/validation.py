@@ -1,4 +1,5 @@
 """Input checks shared by the layers: clear errors instead of silent NaNs."""
+
 from typing import Optional, Sequence, Tuple
 
 import torch
@@ -10,8 +11,7 @@ def check_poses(pose: Tensor, name: str = "pose") -> None:
     if not isinstance(pose, Tensor):
         raise TypeError(f"{name} must be a tensor, got {type(pose).__name__}")
     if pose.dim() != 2 or pose.size(-1) != 3:
-        raise ValueError(f"{name} must have shape [N, 3] (x, y, yaw), got "
-                         f"{list(pose.shape)}")
+        raise ValueError(f"{name} must have shape [N, 3] (x, y, yaw), got {list(pose.shape)}")
     if not pose.is_floating_point():
         raise TypeError(f"{name} must be a floating tensor, got {pose.dtype}")
     if not bool(torch.isfinite(pose).all()):
@@ -25,21 +25,18 @@ def check_index(index: Tensor, size: int, name: str) -> None:
     if not isinstance(index, Tensor):
         raise TypeError(f"{name} must be a tensor, got {type(index).__name__}")
     if index.dim() != 1 or index.dtype not in (torch.long, torch.int32):
-        raise ValueError(f"{name} must be a 1-D int64 or int32 tensor, got "
-                         f"shape {list(index.shape)} and {index.dtype}")
+        raise ValueError(f"{name} must be a 1-D int64 or int32 tensor, got shape {list(index.shape)} and {index.dtype}")
     if index.numel() and (int(index.min()) < 0 or int(index.max()) >= size):
         raise IndexError(f"{name} holds indices outside [0, {size})")
 
 
-def check_edge_index(edge_index: Tensor, num_src: int, num_dst: int,
-                     name: str = "edge_index") -> None:
+def check_edge_index(edge_index: Tensor, num_src: int, num_dst: int, name: str = "edge_index") -> None:
     r"""Raises if ``edge_index`` is not a ``[2, E]`` integer tensor whose
     sources lie in ``[0, num_src)`` and targets in ``[0, num_dst)``."""
     check_edge_indices([(edge_index, num_src, num_dst, name)])
 
 
-def check_edge_indices(checks: Sequence[Tuple[Tensor, int, int, str]]
-                       ) -> None:
+def check_edge_indices(checks: Sequence[Tuple[Tensor, int, int, str]]) -> None:
     r""":func:`check_edge_index` of several ``(edge_index, num_src, num_dst,
     name)``, with one host synchronisation in all (the range reductions of
     every relation are read back together), not three per relation: on a GPU
@@ -47,18 +44,14 @@ def check_edge_indices(checks: Sequence[Tuple[Tensor, int, int, str]]
     ranges = []
     for edge_index, _, _, name in checks:
         if not isinstance(edge_index, Tensor):
-            raise TypeError(f"{name} must be a tensor, got "
-                            f"{type(edge_index).__name__}")
+            raise TypeError(f"{name} must be a tensor, got {type(edge_index).__name__}")
         if edge_index.dim() != 2 or edge_index.size(0) != 2:
-            raise ValueError(f"{name} must have shape [2, E], got "
-                             f"{list(edge_index.shape)}")
+            raise ValueError(f"{name} must have shape [2, E], got {list(edge_index.shape)}")
         if edge_index.dtype not in (torch.long, torch.int32):
-            raise TypeError(f"{name} must be int64 or int32, got "
-                            f"{edge_index.dtype}")
+            raise TypeError(f"{name} must be int64 or int32, got {edge_index.dtype}")
         if edge_index.numel():
             # [smallest index, largest source, largest target]
-            ranges.append(torch.cat([edge_index.min().view(1),
-                                     edge_index.amax(dim=1)]).long())
+            ranges.append(torch.cat([edge_index.min().view(1), edge_index.amax(dim=1)]).long())
     if not ranges:
         return
     found = iter(torch.stack(ranges).tolist())
@@ -69,31 +62,25 @@ def check_edge_indices(checks: Sequence[Tuple[Tensor, int, int, str]]
         if lo < 0:
             raise IndexError(f"{name} holds negative node indices")
         if hi_src >= num_src:
-            raise IndexError(f"{name} source index {hi_src} is out of range "
-                             f"for {num_src} source nodes")
+            raise IndexError(f"{name} source index {hi_src} is out of range for {num_src} source nodes")
         if hi_dst >= num_dst:
-            raise IndexError(f"{name} target index {hi_dst} is out of range "
-                             f"for {num_dst} target nodes")
+            raise IndexError(f"{name} target index {hi_dst} is out of range for {num_dst} target nodes")
 
 
-def check_edge_attr(edge_attr: Optional[Tensor], num_edges: int,
-                    edge_dim: Optional[int], name: str = "edge_attr") -> None:
+def check_edge_attr(
+    edge_attr: Optional[Tensor], num_edges: int, edge_dim: Optional[int], name: str = "edge_attr"
+) -> None:
     r"""Raises if ``edge_attr`` does not match ``[num_edges, edge_dim]``
     (``num_edges=-1`` checks the width only, ``edge_dim=-1``, a width to be
     inferred, the number of rows only)."""
     if edge_dim is None:
         if edge_attr is not None:
-            raise ValueError(f"{name} was given but the layer was built with "
-                             f"edge_dim=None")
+            raise ValueError(f"{name} was given but the layer was built with edge_dim=None")
         return
     if edge_attr is None:
-        raise ValueError(f"{name} is required (the layer was built with "
-                         f"edge_dim={edge_dim})")
-    if edge_attr.dim() != 2 or edge_dim >= 0 and edge_attr.size(1) != \
-            edge_dim:
+        raise ValueError(f"{name} is required (the layer was built with edge_dim={edge_dim})")
+    if edge_attr.dim() != 2 or edge_dim >= 0 and edge_attr.size(1) != edge_dim:
         width = edge_dim if edge_dim >= 0 else "D"
-        raise ValueError(f"{name} must have shape [E, {width}], got "
-                         f"{list(edge_attr.shape)}")
+        raise ValueError(f"{name} must have shape [E, {width}], got {list(edge_attr.shape)}")
     if num_edges >= 0 and edge_attr.size(0) != num_edges:
-        raise ValueError(f"{name} has {edge_attr.size(0)} rows but there are "
-                         f"{num_edges} edges")
+        raise ValueError(f"{name} has {edge_attr.size(0)} rows but there are {num_edges} edges")

@@ -1,5 +1,6 @@
 """Sanity checks of simulated traffic: box overlaps, physical bounds, lane changes (used by the tests and the
 statistics script)."""
+
 from __future__ import annotations
 
 from typing import Dict
@@ -7,8 +8,14 @@ from typing import Dict
 import numpy as np
 
 
-def boxes_overlap(center_a: np.ndarray, yaw_a: np.ndarray, size_a: np.ndarray,
-                  center_b: np.ndarray, yaw_b: np.ndarray, size_b: np.ndarray) -> np.ndarray:
+def boxes_overlap(
+    center_a: np.ndarray,
+    yaw_a: np.ndarray,
+    size_a: np.ndarray,
+    center_b: np.ndarray,
+    yaw_b: np.ndarray,
+    size_b: np.ndarray,
+) -> np.ndarray:
     r"""Whether oriented boxes overlap (separating axis theorem), elementwise.
 
     Args:

@@ -11,6 +11,7 @@ The curvilinear frame ``(s, d)`` of a road (arc length along the reference, late
 where the traffic simulator lives; :meth:`HighwayMap.to_map_elements` exports the lanes, split into lane
 segments wherever a slot begins or ends, as a :class:`pyg_gorela.data.MapElements`.
 """
+
 from __future__ import annotations
 
 import math
@@ -35,6 +36,7 @@ class ReferenceLine:
         curvature (np.ndarray): Signed curvature ``[M]`` (1/m, positive turns left).
         length (float): Arc length in metres.
     """
+
     xy: np.ndarray
     heading: np.ndarray
     curvature: np.ndarray
@@ -45,8 +47,9 @@ class ReferenceLine:
         return self.length / (len(self.xy) - 1)
 
     @classmethod
-    def from_segments(cls, start: Sequence[float], segments: Sequence[Tuple[float, float]],
-                      step: float = 1.0) -> "ReferenceLine":
+    def from_segments(
+        cls, start: Sequence[float], segments: Sequence[Tuple[float, float]], step: float = 1.0
+    ) -> "ReferenceLine":
         """Integrate ``segments`` = ``[(length, curvature), ...]`` from the pose ``start`` = ``(x, y, yaw)``
         exactly (clothoid-free: curvature is piecewise constant) and sample every ~``step`` metres."""
         lengths = np.array([seg[0] for seg in segments], dtype=np.float64)
@@ -78,13 +81,21 @@ class ReferenceLine:
 
     def reversed(self) -> "ReferenceLine":
         """The same curve traversed the other way."""
-        return ReferenceLine(xy=self.xy[::-1].copy(), heading=self.heading[::-1] + math.pi,
-                             curvature=-self.curvature[::-1], length=self.length)
+        return ReferenceLine(
+            xy=self.xy[::-1].copy(),
+            heading=self.heading[::-1] + math.pi,
+            curvature=-self.curvature[::-1],
+            length=self.length,
+        )
 
     def transformed(self, yaw: float, translation: np.ndarray) -> "ReferenceLine":
         rot = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
-        return ReferenceLine(xy=self.xy @ rot.T + translation, heading=self.heading + yaw,
-                             curvature=self.curvature.copy(), length=self.length)
+        return ReferenceLine(
+            xy=self.xy @ rot.T + translation,
+            heading=self.heading + yaw,
+            curvature=self.curvature.copy(),
+            length=self.length,
+        )
 
     def end_pose(self) -> Tuple[float, float, float]:
         return float(self.xy[-1, 0]), float(self.xy[-1, 1]), float(self.heading[-1])
@@ -124,6 +135,7 @@ class Road:
         succ_slot (np.ndarray): ``[K]`` int64 slot on ``succ_road``.
         kind (str): ``"main"``, ``"on_ramp"``, ``"off_ramp"`` or ``"branch"`` (a fork's branch).
     """
+
     id: int
     ref: ReferenceLine
     width: float
@@ -157,6 +169,7 @@ class HighwayMap:
         junctions (list[dict]): One record per junction: ``type`` (``"on"``, ``"off"``, ``"fork"``),
             ``road`` (the road ending at the junction) and the roads it connects.
     """
+
     roads: List[Road]
     seed: int
     junctions: List[Dict] = field(default_factory=list)
@@ -208,14 +221,21 @@ class HighwayMap:
             right = index.get((r, k + 1, round(s0, 6)))
             if right is not None and segs[right][3] != s1:
                 right = None
-            lanes.append(Lane(
-                id=i, centerline=road.ref.frenet_to_xy(s, c),
-                left_boundary=road.ref.frenet_to_xy(s, c + 0.5 * road.width),
-                right_boundary=road.ref.frenet_to_xy(s, c - 0.5 * road.width),
-                successors=succ, left_neighbor=left, right_neighbor=right,
-                left_mark="DASHED_WHITE" if left is not None else "SOLID_YELLOW",
-                right_mark="DASHED_WHITE" if right is not None else "SOLID_WHITE",
-                speed_limit=road.speed_limit, width=road.width))
+            lanes.append(
+                Lane(
+                    id=i,
+                    centerline=road.ref.frenet_to_xy(s, c),
+                    left_boundary=road.ref.frenet_to_xy(s, c + 0.5 * road.width),
+                    right_boundary=road.ref.frenet_to_xy(s, c - 0.5 * road.width),
+                    successors=succ,
+                    left_neighbor=left,
+                    right_neighbor=right,
+                    left_mark="DASHED_WHITE" if left is not None else "SOLID_YELLOW",
+                    right_mark="DASHED_WHITE" if right is not None else "SOLID_WHITE",
+                    speed_limit=road.speed_limit,
+                    width=road.width,
+                )
+            )
         for lane in lanes:
             for j in lane.successors:
                 lanes[j].predecessors.append(lane.id)
@@ -248,6 +268,7 @@ class HighwayMapConfig:
         max_offset (float): The map is translated uniformly within ``[-max_offset, max_offset]^2`` metres
             and rotated uniformly, so that models cannot rely on the frame. (default: ``3000.0``)
     """
+
     num_lanes: Tuple[int, int] = (2, 5)
     lane_width: Range = (3.5, 3.8)
     speed_limit: Range = (25.0, 33.3)
@@ -285,8 +306,13 @@ class HighwayMapConfig:
             raise ValueError(f"'max_offset' must be finite and >= 0, got {self.max_offset}")
 
 
-def _random_segments(rng: np.random.Generator, length: float, cfg: HighwayMapConfig,
-                     heading: List[float], first_kappa: Optional[float] = None) -> List[Tuple[float, float]]:
+def _random_segments(
+    rng: np.random.Generator,
+    length: float,
+    cfg: HighwayMapConfig,
+    heading: List[float],
+    first_kappa: Optional[float] = None,
+) -> List[Tuple[float, float]]:
     """Straights and arcs (both directions) covering ``length``; ``heading[0]`` is the running total heading
     change, kept within ``cfg.max_heading_change``."""
     segs: List[Tuple[float, float]] = []
@@ -315,8 +341,7 @@ def _shifted(pose: Tuple[float, float, float], d: float) -> Tuple[float, float, 
     return x - d * math.sin(th), y + d * math.cos(th), th
 
 
-def generate_highway_map(seed: int, config: Optional[HighwayMapConfig] = None,
-                         max_tries: int = 50) -> HighwayMap:
+def generate_highway_map(seed: int, config: Optional[HighwayMapConfig] = None, max_tries: int = 50) -> HighwayMap:
     r"""Generate a highway map from ``seed``.
 
     The main carriageway is a chain of roads, one per junction. An on-ramp (1 lane) joins through an
@@ -341,8 +366,10 @@ def generate_highway_map(seed: int, config: Optional[HighwayMapConfig] = None,
             for road in hmap.roads:
                 road.ref = road.ref.transformed(yaw, t)
             return hmap
-    raise RuntimeError(f"could not draw a valid highway layout for seed {seed} in {max_tries} tries; "
-                       "relax 'min_radius' or 'num_junctions'")
+    raise RuntimeError(
+        f"could not draw a valid highway layout for seed {seed} in {max_tries} tries; "
+        "relax 'min_radius' or 'num_junctions'"
+    )
 
 
 def _draw_map(rng: np.random.Generator, cfg: HighwayMapConfig, seed: int) -> HighwayMap:
@@ -396,9 +423,19 @@ def _draw_map(rng: np.random.Generator, cfg: HighwayMapConfig, seed: int) -> Hig
         if k > n:
             start[n] = 0.0 if has_aux_start else ref.length - aux_len[i]
             end[n] = ref.length if has_aux_end else aux_len[i - 1]
-        roads.append(Road(id=len(roads), ref=ref, width=width, speed_limit=vmax, slot_start=start, slot_end=end,
-                          succ_road=np.full(k, -1, dtype=np.int64), succ_slot=np.full(k, -1, dtype=np.int64),
-                          kind="main"))
+        roads.append(
+            Road(
+                id=len(roads),
+                ref=ref,
+                width=width,
+                speed_limit=vmax,
+                slot_start=start,
+                slot_end=end,
+                succ_road=np.full(k, -1, dtype=np.int64),
+                succ_slot=np.full(k, -1, dtype=np.int64),
+                kind="main",
+            )
+        )
         main_ids.append(roads[-1].id)
         pose = ref.end_pose()
 
@@ -418,12 +455,20 @@ def _draw_map(rng: np.random.Generator, cfg: HighwayMapConfig, seed: int) -> Hig
                 # Leaves from slot n of road a; curves to the right of the main road.
                 ramp_ref = ReferenceLine.from_segments(
                     _shifted(end_pose, -n * width),
-                    [(l1, kappa_end - delta)] + ([(ramp_len - l1, -delta * float(rng.uniform(0.0, 0.7)))]
-                                                 if ramp_len - l1 > 1 else []))
-                ramp = Road(id=len(roads), ref=ramp_ref, width=width, speed_limit=ramp_v,
-                            slot_start=np.zeros(1), slot_end=np.full(1, ramp_ref.length),
-                            succ_road=np.full(1, -1, dtype=np.int64), succ_slot=np.full(1, -1, dtype=np.int64),
-                            kind="off_ramp")
+                    [(l1, kappa_end - delta)]
+                    + ([(ramp_len - l1, -delta * float(rng.uniform(0.0, 0.7)))] if ramp_len - l1 > 1 else []),
+                )
+                ramp = Road(
+                    id=len(roads),
+                    ref=ramp_ref,
+                    width=width,
+                    speed_limit=ramp_v,
+                    slot_start=np.zeros(1),
+                    slot_end=np.full(1, ramp_ref.length),
+                    succ_road=np.full(1, -1, dtype=np.int64),
+                    succ_slot=np.full(1, -1, dtype=np.int64),
+                    kind="off_ramp",
+                )
                 roads.append(ramp)
                 a.succ_road[n], a.succ_slot[n] = ramp.id, 0
                 junctions.append(dict(type="off", road=a.id, main=b.id, ramp=ramp.id))
@@ -433,12 +478,22 @@ def _draw_map(rng: np.random.Generator, cfg: HighwayMapConfig, seed: int) -> Hig
                 back = _shifted(back, n * width)  # the right side of the main road is the left going back
                 kappa_b = _first_kappa(b)
                 rev = ReferenceLine.from_segments(
-                    back, [(l1, -kappa_b + delta)] + ([(ramp_len - l1, delta * float(rng.uniform(0.0, 0.7)))]
-                                                      if ramp_len - l1 > 1 else []))
+                    back,
+                    [(l1, -kappa_b + delta)]
+                    + ([(ramp_len - l1, delta * float(rng.uniform(0.0, 0.7)))] if ramp_len - l1 > 1 else []),
+                )
                 ramp_ref = rev.reversed()
-                ramp = Road(id=len(roads), ref=ramp_ref, width=width, speed_limit=ramp_v,
-                            slot_start=np.zeros(1), slot_end=np.full(1, ramp_ref.length),
-                            succ_road=np.array([b.id]), succ_slot=np.array([n]), kind="on_ramp")
+                ramp = Road(
+                    id=len(roads),
+                    ref=ramp_ref,
+                    width=width,
+                    speed_limit=ramp_v,
+                    slot_start=np.zeros(1),
+                    slot_end=np.full(1, ramp_ref.length),
+                    succ_road=np.array([b.id]),
+                    succ_slot=np.array([n]),
+                    kind="on_ramp",
+                )
                 roads.append(ramp)
                 junctions.append(dict(type="on", road=a.id, main=b.id, ramp=ramp.id))
         else:
@@ -454,10 +509,17 @@ def _draw_map(rng: np.random.Generator, cfg: HighwayMapConfig, seed: int) -> Hig
                 if rest > 200.0:
                     segs += _random_segments(rng, rest - 200.0, cfg, h)
                 ref = ReferenceLine.from_segments(_shifted(end_pose, d), segs)
-                br = Road(id=len(roads), ref=ref, width=width, speed_limit=vmax,
-                          slot_start=np.zeros(count), slot_end=np.full(count, ref.length),
-                          succ_road=np.full(count, -1, dtype=np.int64), succ_slot=np.full(count, -1, dtype=np.int64),
-                          kind="branch")
+                br = Road(
+                    id=len(roads),
+                    ref=ref,
+                    width=width,
+                    speed_limit=vmax,
+                    slot_start=np.zeros(count),
+                    slot_end=np.full(count, ref.length),
+                    succ_road=np.full(count, -1, dtype=np.int64),
+                    succ_slot=np.full(count, -1, dtype=np.int64),
+                    kind="branch",
+                )
                 roads.append(br)
                 branch_ids.append(br.id)
                 for k in range(count):
@@ -482,13 +544,14 @@ def _layout_ok(hmap: HighwayMap, near: float = 150.0) -> bool:
         for k in sorted({0, road.num_slots - 1}):
             p = road.ref.frenet_to_xy(s, road.slot_center(k))
             for j in range(0, len(p) - 1, 10):
-                pts.append(p[j:j + 11])
+                pts.append(p[j : j + 11])
                 owner.append(road.id)
     owner_arr = np.array(owner)
     lo = np.stack([c.min(0) for c in pts]) - thr
     hi = np.stack([c.max(0) for c in pts]) + thr
-    cand = ((lo[:, None] <= hi[None]).all(-1) & (lo[None] <= hi[:, None]).all(-1)
-            & (owner_arr[:, None] < owner_arr[None]))
+    cand = (
+        (lo[:, None] <= hi[None]).all(-1) & (lo[None] <= hi[:, None]).all(-1) & (owner_arr[:, None] < owner_arr[None])
+    )
     ends = {r.id: (r.ref.xy[0], r.ref.xy[-1]) for r in hmap.roads}
     for a, b in np.argwhere(cand):
         d = np.linalg.norm(pts[a][:, None] - pts[b][None], axis=-1)

@@ -4,6 +4,7 @@ The simulator draws every random number this way (keyed by the map's seed, a veh
 time step and a stream number) instead of from a stateful generator. Scenes therefore come out
 byte-identical however the maps are batched together or split across worker processes.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -31,8 +32,7 @@ _S30, _S27, _S31 = np.uint64(30), np.uint64(27), np.uint64(31)
 
 def hash64(*parts) -> np.ndarray:
     """Hash integer arrays (broadcast together) into one uint64 array."""
-    arrays = [np.asarray(p, dtype=np.int64).view(np.uint64) if np.ndim(p) else np.uint64(int(p) % 2 ** 64)
-              for p in parts]
+    arrays = [np.asarray(p, dtype=np.int64).view(np.uint64) if np.ndim(p) else np.uint64(int(p) % 2**64) for p in parts]
     shape = np.broadcast_shapes(*[np.shape(a) for a in arrays])
     out_shape = shape if shape else (1,)
     # the first round on h = 0 is mix(p + G): skip the multiplication by zero (same bits)

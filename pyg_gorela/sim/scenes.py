@@ -1,4 +1,5 @@
 """From simulated traffic to forecasting scenes: the recording protocol and :class:`AgentTracks` extraction."""
+
 from __future__ import annotations
 
 import math
@@ -34,6 +35,7 @@ class SceneProtocol:
         scene_interval (float): Seconds between the t = 0 of consecutive scenes of one map.
             (default: ``6.5``)
     """
+
     history_seconds: float = 0.5
     history_dt: float = 0.1
     future_seconds: float = 6.0
@@ -44,6 +46,7 @@ class SceneProtocol:
 
     def steps(self, sim_dt: float) -> Dict[str, int]:
         """Integer step counts at simulation step ``sim_dt``; raises :class:`ValueError` naming the parameter."""
+
         def ratio(name: str, value: float, of: float, what: str) -> int:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"'{name}' must be a finite number > 0, got {value!r}")
@@ -51,6 +54,7 @@ class SceneProtocol:
             if abs(r - round(r)) > 1e-6 or round(r) < 1:
                 raise ValueError(f"'{name}' ({value}) must be a positive multiple of {what} ({of})")
             return int(round(r))
+
         hs = ratio("history_dt", self.history_dt, sim_dt, "the simulation step 'dt'")
         fs = ratio("future_dt", self.future_dt, sim_dt, "the simulation step 'dt'")
         th = ratio("history_seconds", self.history_seconds, self.history_dt, "'history_dt'")
@@ -58,27 +62,40 @@ class SceneProtocol:
         if not (math.isfinite(self.warmup_seconds) and self.warmup_seconds >= 0):
             raise ValueError(f"'warmup_seconds' must be finite and >= 0, got {self.warmup_seconds}")
         if self.history_seconds > self.warmup_seconds + 1e-9:
-            raise ValueError(f"'history_seconds' ({self.history_seconds}) must not exceed the simulated warm-up "
-                             f"'warmup_seconds' ({self.warmup_seconds})")
+            raise ValueError(
+                f"'history_seconds' ({self.history_seconds}) must not exceed the simulated warm-up "
+                f"'warmup_seconds' ({self.warmup_seconds})"
+            )
         if not (isinstance(self.scenes_per_map, (int, np.integer)) and self.scenes_per_map >= 1):
             raise ValueError(f"'scenes_per_map' must be an integer >= 1, got {self.scenes_per_map!r}")
         iv = ratio("scene_interval", self.scene_interval, sim_dt, "the simulation step 'dt'")
-        return dict(history_stride=hs, future_stride=fs, num_history=th, num_future=tf,
-                    warmup=int(round(self.warmup_seconds / sim_dt)), interval=iv)
+        return dict(
+            history_stride=hs,
+            future_stride=fs,
+            num_history=th,
+            num_future=tf,
+            warmup=int(round(self.warmup_seconds / sim_dt)),
+            interval=iv,
+        )
 
 
 @dataclass
 class SimScene:
     """One scene: the map index in the batch, the scene's index on that map, its tracks and statistics."""
+
     map_index: int
     scene_index: int
     tracks: AgentTracks
     stats: Dict[str, float]
 
 
-def simulate_scenes(maps: Sequence[HighwayMap], keys: Sequence[int], protocol: Optional[SceneProtocol] = None,
-                    traffic: Optional[TrafficConfig] = None, num_scenes: Optional[Sequence[int]] = None
-                    ) -> List[SimScene]:
+def simulate_scenes(
+    maps: Sequence[HighwayMap],
+    keys: Sequence[int],
+    protocol: Optional[SceneProtocol] = None,
+    traffic: Optional[TrafficConfig] = None,
+    num_scenes: Optional[Sequence[int]] = None,
+) -> List[SimScene]:
     r"""Simulate traffic on ``maps`` (all at once) and cut ``protocol.scenes_per_map`` scenes from each.
 
     Every vehicle on the map at a scene's t = 0 is an agent and is predicted. The focal agent (one per scene,
@@ -97,7 +114,6 @@ def simulate_scenes(maps: Sequence[HighwayMap], keys: Sequence[int], protocol: O
     st = protocol.steps(traffic.dt)
     spm = protocol.scenes_per_map
     current = st["warmup"] + st["interval"] * np.arange(spm)
-    first = int(current[0]) - (st["num_history"] - 1) * st["history_stride"]
     last = int(current[-1]) + st["num_future"] * st["future_stride"]
     # only the steps scenes read: their history and future samples
     hist_off = -(st["num_history"] - 1 - np.arange(st["num_history"])) * st["history_stride"]
@@ -108,8 +124,13 @@ def simulate_scenes(maps: Sequence[HighwayMap], keys: Sequence[int], protocol: O
     return extract_scenes(rec, sim, current, st, num_scenes)
 
 
-def extract_scenes(rec: Recording, sim: TrafficSimulator, current: np.ndarray, st: Dict[str, int],
-                   num_scenes: Optional[Sequence[int]] = None) -> List[SimScene]:
+def extract_scenes(
+    rec: Recording,
+    sim: TrafficSimulator,
+    current: np.ndarray,
+    st: Dict[str, int],
+    num_scenes: Optional[Sequence[int]] = None,
+) -> List[SimScene]:
     """Cut scenes at steps ``current`` of every map out of a recording (see :func:`simulate_scenes`)."""
     tab = rec.table()
     step0 = int(tab["step"].min())
@@ -134,10 +155,10 @@ def extract_scenes(rec: Recording, sim: TrafficSimulator, current: np.ndarray, s
     ev_bounds = np.searchsorted(ev[:, 1], np.arange(len(sim.maps) + 1))
     for m in range(len(sim.maps)):
         keep = len(current) if num_scenes is None else int(num_scenes[m])
-        ev_m = ev[ev_bounds[m]:ev_bounds[m + 1]]
+        ev_m = ev[ev_bounds[m] : ev_bounds[m + 1]]
         for j, c in enumerate(current[:keep]):
             rows, row_map = at_step[int(c)], at_step_map[int(c)]
-            rows = rows[np.searchsorted(row_map, m):np.searchsorted(row_map, m, side="right")]
+            rows = rows[np.searchsorted(row_map, m) : np.searchsorted(row_map, m, side="right")]
             if len(rows) == 0:
                 continue
             v = vid[rows]
@@ -156,11 +177,20 @@ def extract_scenes(rec: Recording, sim: TrafficSimulator, current: np.ndarray, s
             pick = np.flatnonzero(full) if full.any() else np.arange(len(rows))
             focal[pick[int(uniform(sim.keys[m], j, 99) * len(pick))]] = True
             tracks = AgentTracks(
-                track_ids=[str(u) for u in uids], object_type=tab["type"][rows].astype(np.int64),
-                history_position=hp, history_yaw=hyaw, history_velocity=hvel, history_observed=hv,
-                size=np.stack([tab["length"][rows], tab["width"][rows]], -1), predict=np.ones(len(rows), bool),
-                history_dt=st["history_stride"] * sim.cfg.dt, future_position=fp, future_valid=fv,
-                future_dt=st["future_stride"] * sim.cfg.dt, focal=focal)
+                track_ids=[str(u) for u in uids],
+                object_type=tab["type"][rows].astype(np.int64),
+                history_position=hp,
+                history_yaw=hyaw,
+                history_velocity=hvel,
+                history_observed=hv,
+                size=np.stack([tab["length"][rows], tab["width"][rows]], -1),
+                predict=np.ones(len(rows), bool),
+                history_dt=st["history_stride"] * sim.cfg.dt,
+                future_position=fp,
+                future_valid=fv,
+                future_dt=st["future_stride"] * sim.cfg.dt,
+                focal=focal,
+            )
             # window statistics: events of this scene's agents between its first and last step
             sel = (ev_m[:, 0] >= c - h_span) & (ev_m[:, 0] < c + f_span) & np.isin(ev_m[:, 2], uids)
             e = ev_m[sel]
@@ -172,10 +202,10 @@ def extract_scenes(rec: Recording, sim: TrafficSimulator, current: np.ndarray, s
                 merges=int((e[:, 3] == MERGE).sum()),
                 exits=int((e[:, 3] == EXIT).sum()),
                 branch_choices=int((e[:, 3] == BRANCH).sum()),
-                agents_changing_lane_in_future=int(len(np.unique(
-                    e[fut & np.isin(e[:, 3], (LANE_CHANGE, MANDATORY_CHANGE, MERGE)), 2]))),
+                agents_changing_lane_in_future=int(
+                    len(np.unique(e[fut & np.isin(e[:, 3], (LANE_CHANGE, MANDATORY_CHANGE, MERGE)), 2]))
+                ),
                 agents_leaving_in_future=int((~fv[:, -1]).sum()),
             )
             out.append(SimScene(map_index=m, scene_index=j, tracks=tracks, stats=stats))
     return out
-

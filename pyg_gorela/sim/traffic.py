@@ -21,6 +21,7 @@ lateral offset ``d``, speed ``v`` along its path. One step (``dt = 0.1`` s) for 
 All random numbers are counter-based (:mod:`pyg_gorela.sim.random`), keyed by the map's key, the vehicle
 and the step, so a map's traffic does not depend on which other maps it is simulated with.
 """
+
 from __future__ import annotations
 
 import math
@@ -33,9 +34,9 @@ from pyg_gorela.data.tracks import OBJECT_TYPES
 from pyg_gorela.sim.highway_map import HighwayMap
 from pyg_gorela.sim.random import uniform
 
-_KEY = 1.0e5          # lane stride of the sort key; |s| of any entry stays far below it
-_KOFF = 2.0e4         # s offset so that copies with negative s keep their lane's key range
-_FREE = 1.0e4         # gap used when nobody is ahead
+_KEY = 1.0e5  # lane stride of the sort key; |s| of any entry stays far below it
+_KOFF = 2.0e4  # s offset so that copies with negative s keep their lane's key range
+_FREE = 1.0e4  # gap used when nobody is ahead
 
 VEHICLE = OBJECT_TYPES.index("vehicle")
 BUS = OBJECT_TYPES.index("bus")
@@ -65,6 +66,7 @@ class TrafficConfig:
         max_speed (float): Physical speed cap in m/s. (default: ``45.0``)
         max_decel (float): Physical braking cap in m/s^2. (default: ``8.0``)
     """
+
     dt: float = 0.1
     flow: Tuple[float, float] = (0.12, 0.35)
     ramp_flow: Tuple[float, float] = (0.08, 0.25)
@@ -82,8 +84,10 @@ class TrafficConfig:
         for name in ("flow", "ramp_flow", "exit_probability", "fork_probability"):
             lo, hi = getattr(self, name)
             if not (0 <= lo <= hi) or (name.endswith("probability") and hi > 1):
-                raise ValueError(f"'{name}' must be a range 0 <= low <= high"
-                                 f"{' <= 1' if name.endswith('probability') else ''}, got {getattr(self, name)}")
+                raise ValueError(
+                    f"'{name}' must be a range 0 <= low <= high"
+                    f"{' <= 1' if name.endswith('probability') else ''}, got {getattr(self, name)}"
+                )
         if len(self.type_mix) != 3 or min(self.type_mix) < 0 or sum(self.type_mix) > 1:
             raise ValueError(f"'type_mix' must be 3 fractions >= 0 summing to <= 1, got {self.type_mix}")
         if not 0 < self.lane_change_rate <= 1:
@@ -122,8 +126,19 @@ class Network:
             kind_code = {"main": 0, "on_ramp": 1, "off_ramp": 2, "branch": 3}
             for road in hmap.roads:
                 g = road_base + road.id
-                road_rows.append((m, road.length, road.width, road.speed_limit, kind_code[road.kind],
-                                  sample_off, len(road.ref.xy), road.ref.ds, road.id))
+                road_rows.append(
+                    (
+                        m,
+                        road.length,
+                        road.width,
+                        road.speed_limit,
+                        kind_code[road.kind],
+                        sample_off,
+                        len(road.ref.xy),
+                        road.ref.ds,
+                        road.id,
+                    )
+                )
                 xy.append(road.ref.xy)
                 heading.append(road.ref.heading)
                 kappa.append(road.ref.curvature)
@@ -132,9 +147,18 @@ class Network:
                     succ = -1
                     if road.succ_road[k] >= 0:
                         succ = slot_base[int(road.succ_road[k])] + int(road.succ_slot[k])
-                    ls_rows.append((g, k, float(road.slot_center(k)), road.slot_start[k], road.slot_end[k], succ,
-                                    slot_base[road.id] + k - 1 if k > 0 else -1,
-                                    slot_base[road.id] + k + 1 if k + 1 < road.num_slots else -1))
+                    ls_rows.append(
+                        (
+                            g,
+                            k,
+                            float(road.slot_center(k)),
+                            road.slot_start[k],
+                            road.slot_end[k],
+                            succ,
+                            slot_base[road.id] + k - 1 if k > 0 else -1,
+                            slot_base[road.id] + k + 1 if k + 1 < road.num_slots else -1,
+                        )
+                    )
         r = np.array(road_rows, dtype=np.float64)
         self.road_map = r[:, 0].astype(np.int64)
         self.road_len = r[:, 1]
@@ -203,9 +227,12 @@ class Network:
             same_next = self.ls_succ_road == self.ls_succ_road[other]
             end = np.where(both_through & same_next, np.inf, end)
             self.ls_lc_end[:, side] = np.where(ok, end, -np.inf)
-        self.entries = np.nonzero((self.ls_pred < 0) & (self.ls_start <= 0)
-                                  & np.isin(self.road_kind[self.ls_road], (0, 1))
-                                  & (self.road_local[self.ls_road] == self._first_main_or_ramp()))[0]
+        self.entries = np.nonzero(
+            (self.ls_pred < 0)
+            & (self.ls_start <= 0)
+            & np.isin(self.road_kind[self.ls_road], (0, 1))
+            & (self.road_local[self.ls_road] == self._first_main_or_ramp())
+        )[0]
 
     def _first_main_or_ramp(self) -> np.ndarray:
         """Local road id per lane slot of roads vehicles may enter on: the first main road (local id 0)
@@ -234,9 +261,37 @@ class Network:
 
 
 _REORDER_EVERY = 10  # steps between re-sorts of the vehicle storage (see TrafficSimulator._sort_vehicles)
-_STATE = ("map", "uid", "type", "length", "width", "road", "ls", "s", "d", "v", "a", "v0", "T", "s0", "amax",
-          "b", "p", "dath", "bias", "lc_T", "coop", "changing", "lc_to", "lc_tau", "d0", "d1", "cool",
-          "mand_lc", "spawn_step")
+_STATE = (
+    "map",
+    "uid",
+    "type",
+    "length",
+    "width",
+    "road",
+    "ls",
+    "s",
+    "d",
+    "v",
+    "a",
+    "v0",
+    "T",
+    "s0",
+    "amax",
+    "b",
+    "p",
+    "dath",
+    "bias",
+    "lc_T",
+    "coop",
+    "changing",
+    "lc_to",
+    "lc_tau",
+    "d0",
+    "d1",
+    "cool",
+    "mand_lc",
+    "spawn_step",
+)
 
 
 class TrafficSimulator:
@@ -255,18 +310,18 @@ class TrafficSimulator:
         self.cfg.validate()
         self.maps = list(maps)
         self.net = Network(self.maps)
-        self.keys = np.array([int(k) % (2 ** 63) for k in keys], dtype=np.int64)
+        self.keys = np.array([int(k) % (2**63) for k in keys], dtype=np.int64)
         self.step_index = 0
         net, cfg = self.net, self.cfg
-        M = len(maps)
         lo, hi = cfg.flow
         u = uniform(self.keys, 0, _S_SPAWN)
         map_flow = lo + (hi - lo) * u
         lo, hi = cfg.ramp_flow
         map_ramp_flow = lo + (hi - lo) * uniform(self.keys, 1, _S_SPAWN)
         ent_map = net.road_map[net.ls_road[net.entries]]
-        self.entry_rate = np.where(net.road_kind[net.ls_road[net.entries]] == 1,
-                                   map_ramp_flow[ent_map], map_flow[ent_map])
+        self.entry_rate = np.where(
+            net.road_kind[net.ls_road[net.entries]] == 1, map_ramp_flow[ent_map], map_flow[ent_map]
+        )
         self.entry_local = net.entries - np.asarray(net.map_ls_base)[ent_map]
         self.pending = np.zeros(len(net.entries), np.int64)
         # Route probabilities per diverging road.
@@ -294,14 +349,23 @@ class TrafficSimulator:
         moto = (ut >= f_truck) & (ut < f_truck + f_moto)
         van = (ut >= f_truck + f_moto) & (ut < f_truck + f_moto + f_van)
         typ = np.where(truck, BUS, np.where(moto, MOTORCYCLIST, VEHICLE))
-        length = np.where(truck, 10.0 + 6.0 * u(1), np.where(moto, 2.0 + 0.3 * u(1),
-                          np.where(van, 5.0 + 0.6 * u(1), 4.2 + 0.7 * u(1))))
-        width = np.where(truck, 2.5 + 0.1 * u(2), np.where(moto, 0.8 + 0.1 * u(2),
-                         np.where(van, 2.0 + 0.1 * u(2), 1.75 + 0.25 * u(2))))
+        length = np.where(
+            truck,
+            10.0 + 6.0 * u(1),
+            np.where(moto, 2.0 + 0.3 * u(1), np.where(van, 5.0 + 0.6 * u(1), 4.2 + 0.7 * u(1))),
+        )
+        width = np.where(
+            truck,
+            2.5 + 0.1 * u(2),
+            np.where(moto, 0.8 + 0.1 * u(2), np.where(van, 2.0 + 0.1 * u(2), 1.75 + 0.25 * u(2))),
+        )
         vfac = 0.85 + 0.35 * u(3)
         v0 = np.where(truck, np.minimum(vlim * vfac, 23.0 + 3.0 * u(4)), vlim * np.where(moto, vfac + 0.1, vfac))
         return dict(
-            type=typ, length=length, width=width, v0=v0,
+            type=typ,
+            length=length,
+            width=width,
+            v0=v0,
             T=np.where(truck, 1.5 + 0.6 * u(5), np.where(moto, 0.8 + 0.6 * u(5), 1.0 + 0.8 * u(5))),
             s0=np.where(truck, 2.5 + 1.0 * u(6), 1.5 + 1.5 * u(6)),
             amax=np.where(truck, 0.7 + 0.5 * u(7), np.where(moto, 2.0 + 1.0 * u(7), 1.0 + 1.0 * u(7))),
@@ -315,9 +379,17 @@ class TrafficSimulator:
 
     def _add(self, cols: Dict[str, np.ndarray]) -> None:
         n = len(cols["uid"])
-        full = dict(a=np.zeros(n), changing=np.zeros(n, bool), lc_to=np.full(n, -1, np.int64),
-                    lc_tau=np.zeros(n), d0=cols["d"].copy(), d1=cols["d"].copy(), cool=np.zeros(n),
-                    mand_lc=np.zeros(n, bool), spawn_step=np.full(n, self.step_index, np.int64))
+        full = dict(
+            a=np.zeros(n),
+            changing=np.zeros(n, bool),
+            lc_to=np.full(n, -1, np.int64),
+            lc_tau=np.zeros(n),
+            d0=cols["d"].copy(),
+            d1=cols["d"].copy(),
+            cool=np.zeros(n),
+            mand_lc=np.zeros(n, bool),
+            spawn_step=np.full(n, self.step_index, np.int64),
+        )
         full.update(cols)
         if not hasattr(self, "uid"):
             for k in _STATE:
@@ -353,11 +425,18 @@ class TrafficSimulator:
         local = l - np.asarray(net.map_ls_base)[m]  # per-map slot index: draws must not depend on the batch
         min_gap = 15.0 + 1.2 * v
         j = np.arange(int(count.max()) if len(l) else 0)
-        gaps = (min_gap[:, None] - np.log1p(-uniform(self.keys[m][:, None], local[:, None], j[None, :], _S_INIT))
-                * np.maximum(mean_gap - min_gap, 10.0)[:, None])
+        gaps = (
+            min_gap[:, None]
+            - np.log1p(-uniform(self.keys[m][:, None], local[:, None], j[None, :], _S_INIT))
+            * np.maximum(mean_gap - min_gap, 10.0)[:, None]
+        )
         # row-wise cumsum: the same sequential sums per slot as one slot at a time (padding comes after)
-        s = (net.ls_start[l][:, None] + 10.0 + np.cumsum(gaps, axis=1)
-             - (gaps[:, 0] * uniform(self.keys[m], local, -1, _S_INIT))[:, None])
+        s = (
+            net.ls_start[l][:, None]
+            + 10.0
+            + np.cumsum(gaps, axis=1)
+            - (gaps[:, 0] * uniform(self.keys[m], local, -1, _S_INIT))[:, None]
+        )
         ok = (j[None, :] < count[:, None]) & (s < (net.ls_end[l] - 20.0)[:, None])
         slot, _ = np.nonzero(ok)
         m, l, s, v = m[slot].astype(np.int64), l[slot].astype(np.int64), s[ok], v[slot]
@@ -462,15 +541,20 @@ class TrafficSimulator:
             eq = eq[self.e_key[np.minimum(hi[eq], n - 1)] == key[eq]]
         return hi
 
-    def _neighbours(self, lane: np.ndarray, lo: np.ndarray, hi: np.ndarray
-                    ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _neighbours(
+        self, lane: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> Tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         n = len(self.e_key)
         hi_c, lo_c = np.minimum(hi, n - 1), np.maximum(lo, 0)
         e_l = self.e_l
         ok_hi = (hi < n) & (e_l[hi_c] == lane)
         ok_lo = (lo >= 0) & (e_l[lo_c] == lane)
-        return (np.where(ok_hi, self.e_v[hi_c], -1), self.e_s[hi_c],
-                np.where(ok_lo, self.e_v[lo_c], -1), self.e_s[lo_c])
+        return (
+            np.where(ok_hi, self.e_v[hi_c], -1),
+            self.e_s[hi_c],
+            np.where(ok_lo, self.e_v[lo_c], -1),
+            self.e_s[lo_c],
+        )
 
     def _gap_ahead(self, i: np.ndarray, j: np.ndarray, sj: np.ndarray, s_i: Optional[np.ndarray] = None):
         s_i = self.s[i] if s_i is None else s_i
@@ -479,8 +563,9 @@ class TrafficSimulator:
         gap = np.where(has, sj - s_i - 0.5 * (self.length[jj] + self.length[i]), _FREE)
         return gap, np.where(has, self.v[jj], 0.0)
 
-    def _accel_in(self, i: np.ndarray, lane: np.ndarray, query: Tuple[np.ndarray, ...]
-                  ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _accel_in(
+        self, i: np.ndarray, lane: np.ndarray, query: Tuple[np.ndarray, ...]
+    ) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
         """IDM acceleration of ``i`` if it were in ``lane`` (leader there and the slot's end, if it ends),
         given ``query`` = :meth:`_query` at ``(lane, s[i])``; also returns the leader index and its gap."""
         net = self.net
@@ -497,7 +582,6 @@ class TrafficSimulator:
     def step(self) -> None:
         """Advance every vehicle by ``dt``."""
         net, cfg = self.net, self.cfg
-        dt = cfg.dt
         V = len(self.uid)
         if V:
             if self.step_index % _REORDER_EVERY == 0:
@@ -576,7 +660,9 @@ class TrafficSimulator:
         lg = lead_gap[cand]
         # its new gap: my leader minus its position, less the two half lengths
         gap_of_new = np.where(my_lead >= 0, lg + (s - s_of) + 0.5 * (self.length[cand] - self.length[off]), _FREE)
-        a_of_new = np.where(has_of, self._idm(off, gap_of_new, np.where(my_lead >= 0, self.v[np.maximum(my_lead, 0)], 0.0)), 0.0)
+        a_of_new = np.where(
+            has_of, self._idm(off, gap_of_new, np.where(my_lead >= 0, self.v[np.maximum(my_lead, 0)], 0.0)), 0.0
+        )
         a_of_cur = np.where(has_of, acc[off], 0.0)
         # Safety: more daring the closer a mandatory change gets to the end of its chance.
         left = np.minimum(net.ls_lc_end[cur, side], net.road_len[self.road[cand]] + 400.0) - s
@@ -585,8 +671,9 @@ class TrafficSimulator:
         min_gap = np.where(mand, 1.5, 2.5)
         safe = (gap_nl > min_gap) & (gap_nf > min_gap) & (a_nf_new >= -b_safe) & (a_new >= -b_safe)
         bias = np.where(direction < 0, -self.bias[cand], self.bias[cand])
-        incentive = (a_new - acc[cand] + self.p[cand] * (a_nf_new - a_nf_cur + a_of_new - a_of_cur)
-                     - self.dath[cand] + bias)
+        incentive = (
+            a_new - acc[cand] + self.p[cand] * (a_nf_new - a_nf_cur + a_of_new - a_of_cur) - self.dath[cand] + bias
+        )
         u = uniform(self.keys[self.map[cand]], self.uid[cand], self.step_index, _S_LC)
         rate = np.where(mand, 0.7, cfg.lane_change_rate)
         start = safe & (mand | (incentive > 0)) & (u < rate)
@@ -608,7 +695,7 @@ class TrafficSimulator:
         dt = cfg.dt
         v_new = np.clip(self.v + acc * dt, 0.0, cfg.max_speed)
         stopped = (self.v + acc * dt) < 0
-        ds = np.where(stopped, 0.5 * self.v ** 2 / np.maximum(-acc, 1e-6), 0.5 * (self.v + v_new) * dt)
+        ds = np.where(stopped, 0.5 * self.v**2 / np.maximum(-acc, 1e-6), 0.5 * (self.v + v_new) * dt)
         # Arc length of the lane at offset d is s - d * heading(s): solve s_new - d * heading(s_new) =
         # s - d * heading(s) + ds by fixed point (d * curvature << 1), exact across curvature changes.
         th0 = net.heading(self.road, self.s)
@@ -630,8 +717,9 @@ class TrafficSimulator:
                 self.d[done] = self.d1[done]
                 self.changing[done] = False
                 self.lc_to[done] = -1
-                self.cool[done] = 2.0 + 3.0 * uniform(self.keys[self.map[done]], self.uid[done], self.step_index,
-                                                      _S_COOL)
+                self.cool[done] = 2.0 + 3.0 * uniform(
+                    self.keys[self.map[done]], self.uid[done], self.step_index, _S_COOL
+                )
         # Road transitions.
         over = np.nonzero(self.s >= net.road_len[self.road])[0]
         if len(over):
@@ -717,8 +805,15 @@ class TrafficSimulator:
         sel = np.nonzero(room)[0]
         self.pending[want[sel]] -= 1
         cols = {k: val[sel] for k, val in drv.items()}
-        cols.update(map=m[sel], uid=uid[sel].astype(np.int64), road=g[sel], ls=lanes[sel], s=s_new[sel],
-                    d=net.ls_center[lanes[sel]], v=v[sel])
+        cols.update(
+            map=m[sel],
+            uid=uid[sel].astype(np.int64),
+            road=g[sel],
+            ls=lanes[sel],
+            s=s_new[sel],
+            d=net.ls_center[lanes[sel]],
+            v=v[sel],
+        )
         self._add(cols)
 
     # ------------------------------------------------------------------------------------ output
@@ -738,8 +833,7 @@ class TrafficSimulator:
         yaw = th + np.arctan2(d_dot, np.maximum(self.v, 0.5))
         return dict(xy=xy, yaw=np.arctan2(np.sin(yaw), np.cos(yaw)), velocity=vel)
 
-    def run(self, num_steps: int, record_from: int = 0, record_steps: Optional[Sequence[int]] = None
-            ) -> "Recording":
+    def run(self, num_steps: int, record_from: int = 0, record_steps: Optional[Sequence[int]] = None) -> "Recording":
         """Step ``num_steps`` times; record every step ``>= record_from`` (counted from now), or only the
         steps in ``record_steps`` (counted from now, ``0..num_steps``) when given: scene cutting needs a
         few dozen of the steps, and recording is a good part of the cost of a step."""
@@ -765,8 +859,27 @@ class TrafficSimulator:
 class Recording:
     r"""Per-step vehicle states, concatenated: one row per (step, vehicle)."""
 
-    _FIELDS = ("step", "map", "uid", "type", "length", "width", "road", "ls", "s", "d", "v", "a", "changing",
-               "lc_to", "x", "y", "yaw", "vx", "vy")
+    _FIELDS = (
+        "step",
+        "map",
+        "uid",
+        "type",
+        "length",
+        "width",
+        "road",
+        "ls",
+        "s",
+        "d",
+        "v",
+        "a",
+        "changing",
+        "lc_to",
+        "x",
+        "y",
+        "yaw",
+        "vx",
+        "vy",
+    )
 
     def __init__(self):
         self._rows: Dict[str, List[np.ndarray]] = {k: [] for k in self._FIELDS}
@@ -775,8 +888,14 @@ class Recording:
     def add(self, sim: TrafficSimulator) -> None:
         pose = sim.poses()
         n = len(sim.uid)
-        vals = dict(step=np.full(n, sim.step_index), x=pose["xy"][:, 0], y=pose["xy"][:, 1], yaw=pose["yaw"],
-                    vx=pose["velocity"][:, 0], vy=pose["velocity"][:, 1])
+        vals = dict(
+            step=np.full(n, sim.step_index),
+            x=pose["xy"][:, 0],
+            y=pose["xy"][:, 1],
+            yaw=pose["yaw"],
+            vx=pose["velocity"][:, 0],
+            vy=pose["velocity"][:, 1],
+        )
         for k in self._FIELDS:
             self._rows[k].append(vals[k] if k in vals else getattr(sim, k).copy())
 

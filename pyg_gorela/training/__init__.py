@@ -7,8 +7,17 @@ r"""Training and evaluation with PyTorch Lightning (the ``train`` extra: ``pip i
   forecasts move under a rigid motion of the map frame.
 - :func:`train`, :class:`TrainConfig`: the main job (``gorela train``).
 """
-from pyg_gorela.training.evaluation import (HIGHWAY_TABLE_COLUMNS, INVARIANCE_TRANSFORM, TABLE_COLUMNS, evaluate,
-                                            invariance_summary, invariance_table, metrics_table, update_metrics)
+
+from pyg_gorela.training.evaluation import (
+    HIGHWAY_TABLE_COLUMNS,
+    INVARIANCE_TRANSFORM,
+    TABLE_COLUMNS,
+    evaluate,
+    invariance_summary,
+    invariance_table,
+    metrics_table,
+    update_metrics,
+)
 
 try:
     import lightning  # noqa: F401
@@ -16,14 +25,33 @@ except ImportError as e:  # pragma: no cover - exercised only without the extra
     _missing = e
 
     def __getattr__(name):
-        raise ImportError(f"pyg_gorela.training.{name} needs PyTorch Lightning: pip install "
-                          f"'pyg-gorela[train]' (or pip install lightning)") from _missing
+        raise ImportError(
+            f"pyg_gorela.training.{name} needs PyTorch Lightning: pip install "
+            f"'pyg-gorela[train]' (or pip install lightning)"
+        ) from _missing
 else:
     from pyg_gorela.training.datamodule import ForecastingDataModule
     from pyg_gorela.training.module import MODEL_NAMES, ForecastingModule, build_model
     from pyg_gorela.training.run import FULL, SMALL, SMOKE, TrainConfig, TrainResult, make_trainer, train
 
-__all__ = ["ForecastingModule", "ForecastingDataModule", "build_model", "MODEL_NAMES", "evaluate",
-           "update_metrics", "metrics_table", "invariance_summary", "invariance_table", "INVARIANCE_TRANSFORM",
-           "TABLE_COLUMNS", "HIGHWAY_TABLE_COLUMNS", "TrainConfig",
-           "TrainResult", "SMALL", "FULL", "SMOKE", "train", "make_trainer"]
+__all__ = [
+    "ForecastingModule",
+    "ForecastingDataModule",
+    "build_model",
+    "MODEL_NAMES",
+    "evaluate",
+    "update_metrics",
+    "metrics_table",
+    "invariance_summary",
+    "invariance_table",
+    "INVARIANCE_TRANSFORM",
+    "TABLE_COLUMNS",
+    "HIGHWAY_TABLE_COLUMNS",
+    "TrainConfig",
+    "TrainResult",
+    "SMALL",
+    "FULL",
+    "SMOKE",
+    "train",
+    "make_trainer",
+]

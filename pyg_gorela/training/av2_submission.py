@@ -9,6 +9,7 @@ whose mode probabilities are that vector. With ``tracks="scored"`` the scored tr
 modes sorted by its own probability and paired with the focal track's modes by rank (GoRela predicts
 per-agent marginals, not joint worlds; this pairing is a convention, not a joint prediction).
 """
+
 from __future__ import annotations
 
 import os
@@ -23,8 +24,15 @@ from torch_geometric.loader import DataLoader
 from pyg_gorela.datasets.argoverse2 import Argoverse2
 from pyg_gorela.models.forecast import Forecast
 
-__all__ = ["SUBMISSION_COLUMNS", "AV2_PRED_STEPS", "forecast_rows", "write_submission", "read_submission",
-           "predict_submission", "submission_from_checkpoint"]
+__all__ = [
+    "SUBMISSION_COLUMNS",
+    "AV2_PRED_STEPS",
+    "forecast_rows",
+    "write_submission",
+    "read_submission",
+    "predict_submission",
+    "submission_from_checkpoint",
+]
 
 #: av2's ``SUBMISSION_COL_NAMES``.
 SUBMISSION_COLUMNS = ["scenario_id", "track_id", "probability", "predicted_trajectory_x", "predicted_trajectory_y"]
@@ -62,16 +70,17 @@ def forecast_rows(forecast: Forecast, batch: HeteroData, tracks: str = "focal") 
     if tracks not in ("focal", "scored"):
         raise ValueError(f"'tracks' must be 'focal' or 'scored', got {tracks!r}")
     if forecast.num_steps != AV2_PRED_STEPS:
-        raise ValueError(f"an AV2 submission needs {AV2_PRED_STEPS} future steps, the forecast has "
-                         f"{forecast.num_steps}")
+        raise ValueError(
+            f"an AV2 submission needs {AV2_PRED_STEPS} future steps, the forecast has {forecast.num_steps}"
+        )
     agent = batch["agent"]
     for key in ("focal",):
         if key not in agent:
             raise ValueError(f"data['agent'] has no '{key}': is this an Argoverse 2 scene?")
-    city = forecast.to_city(batch.origin).cpu().numpy()        # [P, K, T, 2] float64
+    city = forecast.to_city(batch.origin).cpu().numpy()  # [P, K, T, 2] float64
     prob = forecast.probabilities.detach().double().cpu().numpy()
     idx = forecast.agent_index.cpu()
-    scene = (forecast.batch.cpu() if forecast.batch is not None else torch.zeros_like(idx))
+    scene = forecast.batch.cpu() if forecast.batch is not None else torch.zeros_like(idx)
     ptr = agent.ptr.cpu() if "ptr" in agent else torch.tensor([0, agent.num_nodes])
     focal = agent.focal.cpu()
     rows: List[Row] = []
@@ -104,13 +113,15 @@ def write_submission(rows: Iterable[Row], path: str) -> str:
     for r in rows:
         if len(r[3]) != AV2_PRED_STEPS or len(r[4]) != AV2_PRED_STEPS:
             raise ValueError(f"scenario {r[0]} track {r[1]}: trajectories must have {AV2_PRED_STEPS} steps")
-    table = pa.table({
-        "scenario_id": pa.array([r[0] for r in rows], pa.string()),
-        "track_id": pa.array([r[1] for r in rows], pa.string()),
-        "probability": pa.array([r[2] for r in rows], pa.float64()),
-        "predicted_trajectory_x": pa.array([np.asarray(r[3], np.float64) for r in rows], pa.list_(pa.float64())),
-        "predicted_trajectory_y": pa.array([np.asarray(r[4], np.float64) for r in rows], pa.list_(pa.float64())),
-    })
+    table = pa.table(
+        {
+            "scenario_id": pa.array([r[0] for r in rows], pa.string()),
+            "track_id": pa.array([r[1] for r in rows], pa.string()),
+            "probability": pa.array([r[2] for r in rows], pa.float64()),
+            "predicted_trajectory_x": pa.array([np.asarray(r[3], np.float64) for r in rows], pa.list_(pa.float64())),
+            "predicted_trajectory_y": pa.array([np.asarray(r[4], np.float64) for r in rows], pa.list_(pa.float64())),
+        }
+    )
     os.makedirs(osp.dirname(osp.abspath(path)), exist_ok=True)
     pq.write_table(table, path)
     return path
@@ -140,8 +151,13 @@ def read_submission(path: str) -> Dict[str, Tuple[np.ndarray, Dict[str, np.ndarr
 
 
 @torch.no_grad()
-def predict_submission(model: Callable[[HeteroData], Forecast], loader: Iterable[HeteroData], path: str,
-                       tracks: str = "focal", device: Optional[str] = None) -> str:
+def predict_submission(
+    model: Callable[[HeteroData], Forecast],
+    loader: Iterable[HeteroData],
+    path: str,
+    tracks: str = "focal",
+    device: Optional[str] = None,
+) -> str:
     r"""Runs ``model`` over ``loader`` (AV2 scenes; the test split has no ground truth, none is needed) and
     writes the submission parquet to ``path``."""
     if isinstance(model, torch.nn.Module):
@@ -154,13 +170,20 @@ def predict_submission(model: Callable[[HeteroData], Forecast], loader: Iterable
     return write_submission(rows, path)
 
 
-def submission_from_checkpoint(checkpoint: str, root: str, split: str = "test", output: str = "submission.parquet",
-                               tracks: str = "focal", processed_root: Optional[str] = None,
-                               batch_size: int = 8) -> str:
+def submission_from_checkpoint(
+    checkpoint: str,
+    root: str,
+    split: str = "test",
+    output: str = "submission.parquet",
+    tracks: str = "focal",
+    processed_root: Optional[str] = None,
+    batch_size: int = 8,
+) -> str:
     r"""``gorela submit``: the submission of a :class:`~pyg_gorela.training.ForecastingModule` checkpoint on
     the AV2 split folder ``root/<split>``."""
     # Lazy: the checkpoint loader needs Lightning, the rest of this module does not.
     from pyg_gorela.training.evaluate_checkpoint import load_checkpoint
+
     module = load_checkpoint(checkpoint)
     processed = None if processed_root is None else osp.join(processed_root, split)
     ds = Argoverse2(root, split=split, processed_dir=processed)

@@ -1,4 +1,5 @@
 r"""The LightningDataModule over HighwaySim (generated on first use) or a processed Argoverse 2 folder."""
+
 from __future__ import annotations
 
 import os.path as osp
@@ -60,13 +61,27 @@ class ForecastingDataModule(L.LightningDataModule):
             (progress bars on stderr). (default: :obj:`True`)
     """
 
-    def __init__(self, dataset: str = "highway", root: Optional[str] = None, batch_size: int = 8,
-                 eval_batch_size: Optional[int] = None, num_train: Optional[int] = 512,
-                 num_val: Optional[int] = 64, num_test: Optional[int] = 0, train_fraction: float = 1.0,
-                 num_workers: int = 0, seed: int = 0, val_seed: Optional[int] = None, train_split: str = "train", val_split: str = "val",
-                 test_split: str = "test", processed_root: Optional[str] = None,
-                 highway_kwargs: Optional[Dict[str, Any]] = None,
-                 eval_transform: Optional[Callable] = None, progress: bool = True) -> None:
+    def __init__(
+        self,
+        dataset: str = "highway",
+        root: Optional[str] = None,
+        batch_size: int = 8,
+        eval_batch_size: Optional[int] = None,
+        num_train: Optional[int] = 512,
+        num_val: Optional[int] = 64,
+        num_test: Optional[int] = 0,
+        train_fraction: float = 1.0,
+        num_workers: int = 0,
+        seed: int = 0,
+        val_seed: Optional[int] = None,
+        train_split: str = "train",
+        val_split: str = "val",
+        test_split: str = "test",
+        processed_root: Optional[str] = None,
+        highway_kwargs: Optional[Dict[str, Any]] = None,
+        eval_transform: Optional[Callable] = None,
+        progress: bool = True,
+    ) -> None:
         super().__init__()
         if dataset not in DATASETS:
             raise ValueError(f"'dataset' must be one of {DATASETS}, got {dataset!r}")
@@ -111,13 +126,19 @@ class ForecastingDataModule(L.LightningDataModule):
 
     @property
     def future_dt(self) -> float:
-        return 0.1 if self.dataset_name == "av2" else float(
-            self.highway_kwargs.get("future_dt", _HIGHWAY_PROTOCOL["future_dt"]))
+        return (
+            0.1
+            if self.dataset_name == "av2"
+            else float(self.highway_kwargs.get("future_dt", _HIGHWAY_PROTOCOL["future_dt"]))
+        )
 
     @property
     def history_dt(self) -> float:
-        return 0.1 if self.dataset_name == "av2" else float(
-            self.highway_kwargs.get("history_dt", _HIGHWAY_PROTOCOL["history_dt"]))
+        return (
+            0.1
+            if self.dataset_name == "av2"
+            else float(self.highway_kwargs.get("history_dt", _HIGHWAY_PROTOCOL["history_dt"]))
+        )
 
     @property
     def along_cross_track(self) -> bool:
@@ -133,9 +154,11 @@ class ForecastingDataModule(L.LightningDataModule):
         n = self._sizes()[split]
         if self.dataset_name == "highway":
             from pyg_gorela.datasets import HighwaySim
+
             kwargs = {"seed": self.seed if split == "train" else self.val_seed, **self.highway_kwargs}
             return HighwaySim(self.root, split=split, num_scenes=int(n), log=log, transform=transform, **kwargs)
         from pyg_gorela.datasets import Argoverse2
+
         folder = self.splits[split]
         processed = None if self.processed_root is None else osp.join(self.processed_root, folder)
         ds = Argoverse2(self.root, split=folder, processed_dir=processed, log=log, transform=transform)
@@ -172,16 +195,23 @@ class ForecastingDataModule(L.LightningDataModule):
         if self.train_set is None:
             raise RuntimeError("no training split: call setup('fit') with num_train > 0")
         world, rank = self._world()
-        sampler = DistributedSampler(self.train_set, num_replicas=world, rank=rank, shuffle=True,
-                                     seed=self.seed, drop_last=False)
-        return SceneLoader(self.train_set, batch_size=self.batch_size, sampler=sampler,
-                           num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+        sampler = DistributedSampler(
+            self.train_set, num_replicas=world, rank=rank, shuffle=True, seed=self.seed, drop_last=False
+        )
+        return SceneLoader(
+            self.train_set,
+            batch_size=self.batch_size,
+            sampler=sampler,
+            num_workers=self.num_workers,
+            persistent_workers=self.num_workers > 0,
+        )
 
     def _eval_loader(self, ds: Optional[Dataset], name: str) -> DataLoader:
         if ds is None:
             raise RuntimeError(f"no {name} split: set num_{name} > 0")
         world, rank = self._world()
         from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
+
         sampler = UnrepeatedDistributedSampler(ds, num_replicas=world, rank=rank, shuffle=False)
         return SceneLoader(ds, batch_size=self.eval_batch_size, sampler=sampler, num_workers=self.num_workers)
 

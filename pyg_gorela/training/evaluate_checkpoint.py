@@ -1,4 +1,5 @@
 r"""Load a training checkpoint (model and data settings) and evaluate it on a split."""
+
 from __future__ import annotations
 
 import os.path as osp
@@ -9,12 +10,18 @@ from typing import Any, Dict, Optional, Tuple
 import torch
 
 from pyg_gorela.training.datamodule import ForecastingDataModule
-from pyg_gorela.training.evaluation import (HIGHWAY_TABLE_COLUMNS, INVARIANCE_TRANSFORM, TABLE_COLUMNS, evaluate,
-                                           invariance_summary, invariance_table, metrics_table)
+from pyg_gorela.training.evaluation import (
+    HIGHWAY_TABLE_COLUMNS,
+    INVARIANCE_TRANSFORM,
+    TABLE_COLUMNS,
+    evaluate,
+    invariance_summary,
+    invariance_table,
+    metrics_table,
+)
 from pyg_gorela.training.module import ForecastingModule, build_model
 
-__all__ = ["CheckpointError", "read_checkpoint", "load_checkpoint", "datamodule_from_checkpoint",
-           "evaluate_checkpoint"]
+__all__ = ["CheckpointError", "read_checkpoint", "load_checkpoint", "datamodule_from_checkpoint", "evaluate_checkpoint"]
 
 _WRITTEN_BY = "pass a .ckpt file written by `gorela train` (for example runs/gorela/checkpoints/last.ckpt)"
 
@@ -44,13 +51,28 @@ def read_checkpoint(path: str) -> Dict[str, Any]:
         raise CheckpointError(f"cannot read checkpoint '{path}' ({e.strerror or e}): check its permissions")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except (pickle.UnpicklingError, zipfile.BadZipFile, EOFError, RuntimeError, KeyError, ValueError,
-            AttributeError, ImportError, IndexError, TypeError, UnicodeDecodeError, OSError) as e:
-        raise CheckpointError(f"'{path}' is not a checkpoint (torch.load failed: {type(e).__name__}: {e}): "
-                              f"{_WRITTEN_BY}") from e
+    except (
+        pickle.UnpicklingError,
+        zipfile.BadZipFile,
+        EOFError,
+        RuntimeError,
+        KeyError,
+        ValueError,
+        AttributeError,
+        ImportError,
+        IndexError,
+        TypeError,
+        UnicodeDecodeError,
+        OSError,
+    ) as e:
+        raise CheckpointError(
+            f"'{path}' is not a checkpoint (torch.load failed: {type(e).__name__}: {e}): {_WRITTEN_BY}"
+        ) from e
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "model" not in ckpt.get("hyper_parameters", {}):
-        raise CheckpointError(f"'{path}' is a PyTorch file but not a gorela checkpoint (no ForecastingModule "
-                              f"state_dict and hyper_parameters): {_WRITTEN_BY}")
+        raise CheckpointError(
+            f"'{path}' is a PyTorch file but not a gorela checkpoint (no ForecastingModule "
+            f"state_dict and hyper_parameters): {_WRITTEN_BY}"
+        )
     return ckpt
 
 
@@ -74,11 +96,20 @@ def datamodule_from_checkpoint(path: str, **overrides: Any) -> ForecastingDataMo
     return ForecastingDataModule(**hp)
 
 
-def evaluate_checkpoint(path: str, split: str = "val", dataset: Optional[str] = None, root: Optional[str] = None,
-                        processed_root: Optional[str] = None, split_folder: Optional[str] = None,
-                        num_scenes: Optional[int] = None, batch_size: int = 8, baseline: bool = True,
-                        transform=None, dtype: Optional[torch.dtype] = None, invariance: bool = False
-                        ) -> Tuple[Dict[str, Dict[str, float]], str]:
+def evaluate_checkpoint(
+    path: str,
+    split: str = "val",
+    dataset: Optional[str] = None,
+    root: Optional[str] = None,
+    processed_root: Optional[str] = None,
+    split_folder: Optional[str] = None,
+    num_scenes: Optional[int] = None,
+    batch_size: int = 8,
+    baseline: bool = True,
+    transform=None,
+    dtype: Optional[torch.dtype] = None,
+    invariance: bool = False,
+) -> Tuple[Dict[str, Dict[str, float]], str]:
     r"""Metrics of a checkpoint (and of constant velocity) on ``split``.
 
     ``dtype`` (e.g. :obj:`torch.bfloat16`) casts the model's weights; the scenes, the geometry and the
@@ -90,19 +121,27 @@ def evaluate_checkpoint(path: str, split: str = "val", dataset: Optional[str] = 
     module = load_checkpoint(path)
     if dtype is not None:
         module.model.to(dtype)
-    over: Dict[str, Any] = {"dataset": dataset, "root": root, "processed_root": processed_root,
-                            "eval_batch_size": batch_size}
+    over: Dict[str, Any] = {
+        "dataset": dataset,
+        "root": root,
+        "processed_root": processed_root,
+        "eval_batch_size": batch_size,
+    }
     if split_folder is not None:
         over[f"{split}_split"] = split_folder
     if num_scenes is not None:
         over[f"num_{split}"] = num_scenes
     dm = datamodule_from_checkpoint(path, **over)
     if dm.num_future_steps != module.hparams.num_future_steps:
-        raise CheckpointError(f"the checkpoint '{path}' predicts {module.hparams.num_future_steps} steps but the "
-                              f"data has {dm.num_future_steps}: evaluate it on the dataset it was trained on")
+        raise CheckpointError(
+            f"the checkpoint '{path}' predicts {module.hparams.num_future_steps} steps but the "
+            f"data has {dm.num_future_steps}: evaluate it on the dataset it was trained on"
+        )
     if dm._sizes()[split] == 0:
-        raise CheckpointError(f"the '{split}' split has no scenes in the checkpoint's data settings: pass "
-                              f"num_scenes (gorela evaluate --num-scenes N)")
+        raise CheckpointError(
+            f"the '{split}' split has no scenes in the checkpoint's data settings: pass "
+            f"num_scenes (gorela evaluate --num-scenes N)"
+        )
     loader = dm.eval_loader(split, transform=transform)
     act = dm.along_cross_track
     rows = {module.hparams.model: evaluate(module.model, loader, along_cross_track=act)}
@@ -118,7 +157,9 @@ def evaluate_checkpoint(path: str, split: str = "val", dataset: Optional[str] = 
         found = {name: invariance_summary(m, loader) for name, m in models.items()}
         for name, summary in found.items():
             rows[name].update(summary)
-        table += (f"\n\nViewpoint invariance: how far each agent's forecast moves (modes matched as a set) when "
-                  f"every scene is rotated by {angle:g} rad and shifted by ({shift[0] / 1000:g}, "
-                  f"{shift[1] / 1000:g}) km\n\n" + invariance_table(found))
+        table += (
+            f"\n\nViewpoint invariance: how far each agent's forecast moves (modes matched as a set) when "
+            f"every scene is rotated by {angle:g} rad and shifted by ({shift[0] / 1000:g}, "
+            f"{shift[1] / 1000:g}) km\n\n" + invariance_table(found)
+        )
     return rows, table

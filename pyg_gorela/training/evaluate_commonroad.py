@@ -1,4 +1,5 @@
 r"""Evaluate a training checkpoint on CommonRoad scenes under the checkpoint's own protocol (sim to real)."""
+
 from __future__ import annotations
 
 from typing import Any, Dict, Optional, Tuple
@@ -24,10 +25,17 @@ def scene_settings_from_checkpoint(path: str) -> Tuple[ForecastProtocol, float, 
     return protocol_from_datamodule_config(hp), float(kw.get("lane_spacing", 10.0)), dict(kw.get("scene_kwargs") or {})
 
 
-def evaluate_commonroad(path: str, root: str, split: str = "test", protocol: Optional[ForecastProtocol] = None,
-                        batch_size: int = 8, baseline: bool = True, processed_root: Optional[str] = None,
-                        num_workers: Optional[int] = None, log: bool = False
-                        ) -> Tuple[Dict[str, Dict[str, float]], str, Dict[str, str]]:
+def evaluate_commonroad(
+    path: str,
+    root: str,
+    split: str = "test",
+    protocol: Optional[ForecastProtocol] = None,
+    batch_size: int = 8,
+    baseline: bool = True,
+    processed_root: Optional[str] = None,
+    num_workers: Optional[int] = None,
+    log: bool = False,
+) -> Tuple[Dict[str, Dict[str, float]], str, Dict[str, str]]:
     r"""Metrics of a checkpoint (and of constant velocity) on the CommonRoad files ``root/<split>/*.xml``.
 
     The files are cut into windows of the checkpoint's protocol (:func:`scene_settings_from_checkpoint`; or
@@ -54,10 +62,20 @@ def evaluate_commonroad(path: str, root: str, split: str = "test", protocol: Opt
     protocol = protocol or own
     module = load_checkpoint(path)
     if protocol.num_future != module.hparams.num_future_steps:
-        raise ValueError(f"the checkpoint predicts {module.hparams.num_future_steps} future steps but the "
-                         f"protocol has {protocol.num_future}")
-    ds = CommonRoad(root, split=split, protocol=protocol, spacing=spacing, scene_kwargs=scene_kwargs,
-                    processed_root=processed_root, num_workers=num_workers, log=log)
+        raise ValueError(
+            f"the checkpoint predicts {module.hparams.num_future_steps} future steps but the "
+            f"protocol has {protocol.num_future}"
+        )
+    ds = CommonRoad(
+        root,
+        split=split,
+        protocol=protocol,
+        spacing=spacing,
+        scene_kwargs=scene_kwargs,
+        processed_root=processed_root,
+        num_workers=num_workers,
+        log=log,
+    )
     skipped = ds.skipped
     if len(ds) == 0:
         reasons = "; ".join(f"{k}: {v}" for k, v in sorted(skipped.items()))
@@ -69,10 +87,13 @@ def evaluate_commonroad(path: str, root: str, split: str = "test", protocol: Opt
         rows["constant_velocity"] = evaluate(cv, loader, along_cross_track=True)
     table = metrics_table(rows, HIGHWAY_TABLE_COLUMNS)
     num_files = len(ds.raw_file_names)
-    table += (f"\n\n{len(ds)} scenes from {num_files - len(skipped)} of {num_files} files "
-              f"({protocol.num_history} history steps at {protocol.history_dt:g} s, {protocol.num_future} future "
-              f"steps at {protocol.future_dt:g} s, windows {protocol.stride:g} s apart)")
+    table += (
+        f"\n\n{len(ds)} scenes from {num_files - len(skipped)} of {num_files} files "
+        f"({protocol.num_history} history steps at {protocol.history_dt:g} s, {protocol.num_future} future "
+        f"steps at {protocol.future_dt:g} s, windows {protocol.stride:g} s apart)"
+    )
     if skipped:
         table += f"\n\nSkipped {len(skipped)} of {num_files} files:\n" + "\n".join(
-            f"- {name}: {reason}" for name, reason in sorted(skipped.items()))
+            f"- {name}: {reason}" for name, reason in sorted(skipped.items())
+        )
     return rows, table, skipped

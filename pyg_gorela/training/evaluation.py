@@ -1,5 +1,6 @@
 r"""Evaluation without Lightning: run a forecaster over a loader and accumulate the AV2 metrics, measure how far
 its forecasts move under a rigid motion of the map frame, and format the tables."""
+
 from __future__ import annotations
 
 from contextlib import contextmanager
@@ -12,8 +13,16 @@ from pyg_gorela.metrics import ForecastMetrics
 from pyg_gorela.models.forecast import Forecast
 from pyg_gorela.testing import se2_invariance_distances
 
-__all__ = ["update_metrics", "evaluate", "invariance_summary", "invariance_table", "metrics_table", "TABLE_COLUMNS",
-           "HIGHWAY_TABLE_COLUMNS", "INVARIANCE_TRANSFORM"]
+__all__ = [
+    "update_metrics",
+    "evaluate",
+    "invariance_summary",
+    "invariance_table",
+    "metrics_table",
+    "TABLE_COLUMNS",
+    "HIGHWAY_TABLE_COLUMNS",
+    "INVARIANCE_TRANSFORM",
+]
 
 #: Columns of the metrics table (AV2's leaderboard metrics at K = 1 and 6).
 TABLE_COLUMNS: List[str] = ["minADE_1", "minFDE_1", "MR_1", "minADE_6", "minFDE_6", "MR_6", "brier_minFDE_6"]
@@ -34,15 +43,23 @@ def update_metrics(metrics: ForecastMetrics, forecast: Forecast, batch: HeteroDa
     idx = forecast.agent_index
     target = agent.y[idx]
     if target.size(1) != forecast.num_steps:
-        raise ValueError(f"the forecast has {forecast.num_steps} future steps but the targets have "
-                         f"{target.size(1)}: build the model with num_future_steps={target.size(1)}")
+        raise ValueError(
+            f"the forecast has {forecast.num_steps} future steps but the targets have "
+            f"{target.size(1)}: build the model with num_future_steps={target.size(1)}"
+        )
     metrics.update(forecast.trajectories, forecast.probabilities, target, agent.y_valid[idx].bool())
 
 
 @torch.no_grad()
-def evaluate(model: Callable[[HeteroData], Forecast], loader: Iterable[HeteroData], ks: Sequence[int] = (1, 6),
-             along_cross_track: bool = False, transform: Optional[Callable[[HeteroData], HeteroData]] = None,
-             device: Optional[torch.device | str] = None, dist_sync: bool = False) -> Dict[str, float]:
+def evaluate(
+    model: Callable[[HeteroData], Forecast],
+    loader: Iterable[HeteroData],
+    ks: Sequence[int] = (1, 6),
+    along_cross_track: bool = False,
+    transform: Optional[Callable[[HeteroData], HeteroData]] = None,
+    device: Optional[torch.device | str] = None,
+    dist_sync: bool = False,
+) -> Dict[str, float]:
     r"""Dataset-level metrics of ``model`` over ``loader`` (see :class:`~pyg_gorela.metrics.ForecastMetrics`).
 
     Args:
@@ -84,10 +101,13 @@ def _evaluating(model: Callable[[HeteroData], Forecast], device: Optional[torch.
             model.train()
 
 
-def invariance_summary(model: Callable[[HeteroData], Forecast], loader: Iterable[HeteroData],
-                       angle: float = INVARIANCE_TRANSFORM[0],
-                       translation: Sequence[float] = INVARIANCE_TRANSFORM[1],
-                       device: Optional[torch.device | str] = None) -> Dict[str, float]:
+def invariance_summary(
+    model: Callable[[HeteroData], Forecast],
+    loader: Iterable[HeteroData],
+    angle: float = INVARIANCE_TRANSFORM[0],
+    translation: Sequence[float] = INVARIANCE_TRANSFORM[1],
+    device: Optional[torch.device | str] = None,
+) -> Dict[str, float]:
     r"""How far each predicted agent's forecast moves when every scene of ``loader`` is seen after the rigid
     motion ``(angle, translation)`` of the map frame: :func:`~pyg_gorela.testing.se2_invariance_distances`
     (modes compared as a set), summarised as ``se2_agents``, ``se2_median_m``, ``se2_over_1m`` (the share of
@@ -95,21 +115,26 @@ def invariance_summary(model: Callable[[HeteroData], Forecast], loader: Iterable
     rounding; a model in reduced precision or a non-invariant one shows here what its frame costs.
     """
     with _evaluating(model, device) as device:
-        parts = [se2_invariance_distances(model, batch.to(device), angle, translation).cpu()
-                 for batch in loader]
+        parts = [se2_invariance_distances(model, batch.to(device), angle, translation).cpu() for batch in loader]
     dist = torch.cat(parts) if parts else torch.zeros(0, dtype=torch.float64)
     if dist.numel() == 0:
         raise ValueError("invariance_summary: the loader has no predicted agents")
-    return {"se2_agents": int(dist.numel()), "se2_median_m": float(dist.median()),
-            "se2_over_1m": float((dist > 1.0).double().mean()), "se2_max_m": float(dist.max())}
+    return {
+        "se2_agents": int(dist.numel()),
+        "se2_median_m": float(dist.median()),
+        "se2_over_1m": float((dist > 1.0).double().mean()),
+        "se2_max_m": float(dist.max()),
+    }
 
 
 def invariance_table(rows: Mapping[str, Mapping[str, float]]) -> str:
     r"""The Markdown table of :func:`invariance_summary` results, one row per model."""
     lines = ["| model | agents | median (m) | over 1 m | max (m) |", "|---|---:|---:|---:|---:|"]
     for name, vals in rows.items():
-        lines.append(f"| {name} | {vals['se2_agents']} | {vals['se2_median_m']:.2e} | "
-                     f"{100 * vals['se2_over_1m']:.1f} % | {vals['se2_max_m']:.3g} |")
+        lines.append(
+            f"| {name} | {vals['se2_agents']} | {vals['se2_median_m']:.2e} | "
+            f"{100 * vals['se2_over_1m']:.1f} % | {vals['se2_max_m']:.3g} |"
+        )
     return "\n".join(lines)
 
 
@@ -117,8 +142,11 @@ def _fmt(v: float, key: str) -> str:
     return f"{v:.3f}" if key.startswith("MR") else f"{v:.2f}"
 
 
-def metrics_table(rows: Mapping[str, Mapping[str, float]], columns: Optional[Sequence[str]] = None,
-                  spread: Optional[Mapping[str, Mapping[str, float]]] = None) -> str:
+def metrics_table(
+    rows: Mapping[str, Mapping[str, float]],
+    columns: Optional[Sequence[str]] = None,
+    spread: Optional[Mapping[str, Mapping[str, float]]] = None,
+) -> str:
     r"""A Markdown table, one row per model: ``rows[name][metric]``; with ``spread``, cells read
     ``mean ± spread``. Columns default to :obj:`TABLE_COLUMNS` (those present)."""
     if not rows:
@@ -135,4 +163,3 @@ def metrics_table(rows: Mapping[str, Mapping[str, float]], columns: Optional[Seq
             cells.append(cell)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
-

@@ -1,4 +1,5 @@
 r"""The LightningModule that trains any GoRela variant (paper Sec. IV "Training", appendix "Training")."""
+
 from __future__ import annotations
 
 import hashlib
@@ -15,8 +16,16 @@ from pyg_gorela.models.gorela import VARIANTS
 from pyg_gorela.training.evaluation import update_metrics
 from pyg_gorela.transforms import RandomSceneScale, sample_predicted_agents
 
-__all__ = ["ForecastingModule", "build_model", "lr_factor", "MODEL_NAMES", "PAPER_LR", "PAPER_APPENDIX_LR",
-           "PAPER_DECAY_AT", "LR_SCHEDULES"]
+__all__ = [
+    "ForecastingModule",
+    "build_model",
+    "lr_factor",
+    "MODEL_NAMES",
+    "PAPER_LR",
+    "PAPER_APPENDIX_LR",
+    "PAPER_DECAY_AT",
+    "LR_SCHEDULES",
+]
 
 #: Names accepted by :func:`build_model`: the GoRela variants and the constant-velocity baseline.
 MODEL_NAMES: Tuple[str, ...] = tuple(VARIANTS) + ("constant_velocity",)
@@ -31,8 +40,9 @@ PAPER_DECAY_AT = 15 / 17
 LR_SCHEDULES = ("step", "cosine")
 
 
-def build_model(name: str, num_future_steps: int, future_dt: float = 0.1, history_dt: float = 0.1,
-                **kwargs: Any) -> torch.nn.Module:
+def build_model(
+    name: str, num_future_steps: int, future_dt: float = 0.1, history_dt: float = 0.1, **kwargs: Any
+) -> torch.nn.Module:
     r"""A forecaster by name: a :meth:`GoRela.variant <pyg_gorela.models.GoRela.variant>` (``kwargs`` are
     :class:`~pyg_gorela.models.GoRelaConfig` fields) or ``"constant_velocity"``
     (:class:`~pyg_gorela.models.ConstantVelocity`, which needs the time steps)."""
@@ -43,8 +53,9 @@ def build_model(name: str, num_future_steps: int, future_dt: float = 0.1, histor
     return GoRela.variant(name, num_future_steps=num_future_steps, **kwargs)
 
 
-def lr_factor(schedule: str, total_steps: int, gamma: float = 0.25,
-              decay_at: float = PAPER_DECAY_AT) -> Callable[[int], float]:
+def lr_factor(
+    schedule: str, total_steps: int, gamma: float = 0.25, decay_at: float = PAPER_DECAY_AT
+) -> Callable[[int], float]:
     r"""The learning-rate factor of optimisation step ``step`` (0-based) of a run of ``total_steps``:
     ``"step"``: 1, then ``gamma`` from step ``round(decay_at * total_steps)`` on; ``"cosine"``: from 1 down
     to ``gamma`` along a half cosine, reached at the last step."""
@@ -105,16 +116,28 @@ class ForecastingModule(L.LightningModule):
         seed (int): Seed of the augmentation draws. (default: ``0``)
     """
 
-    def __init__(self, model: str = "gorela", num_future_steps: int = 60,
-                 model_kwargs: Optional[Dict[str, Any]] = None, lr: float = PAPER_LR, weight_decay: float = 0.0,
-                 lr_step_size: Optional[int] = None, lr_gamma: float = 0.25, lr_schedule: str = "step",
-                 lr_decay_at: float = PAPER_DECAY_AT,
-                 scale_augment: Optional[Sequence[float]] = (0.8, 1.2), max_train_agents: Optional[int] = None,
-                 ks: Sequence[int] = (1, 6), along_cross_track: bool = False, seed: int = 0) -> None:
+    def __init__(
+        self,
+        model: str = "gorela",
+        num_future_steps: int = 60,
+        model_kwargs: Optional[Dict[str, Any]] = None,
+        lr: float = PAPER_LR,
+        weight_decay: float = 0.0,
+        lr_step_size: Optional[int] = None,
+        lr_gamma: float = 0.25,
+        lr_schedule: str = "step",
+        lr_decay_at: float = PAPER_DECAY_AT,
+        scale_augment: Optional[Sequence[float]] = (0.8, 1.2),
+        max_train_agents: Optional[int] = None,
+        ks: Sequence[int] = (1, 6),
+        along_cross_track: bool = False,
+        seed: int = 0,
+    ) -> None:
         super().__init__()
         if model == "constant_velocity":
-            raise ValueError("'model'='constant_velocity' has no parameters to train; evaluate it with "
-                             "pyg_gorela.training.evaluate")
+            raise ValueError(
+                "'model'='constant_velocity' has no parameters to train; evaluate it with pyg_gorela.training.evaluate"
+            )
         if not lr > 0:
             raise ValueError(f"'lr' must be > 0, got {lr}")
         if lr_step_size is not None and (isinstance(lr_step_size, bool) or int(lr_step_size) < 1):
@@ -132,17 +155,30 @@ class ForecastingModule(L.LightningModule):
         if max_train_agents is not None and (isinstance(max_train_agents, bool) or int(max_train_agents) < 1):
             raise ValueError(f"'max_train_agents' must be an integer >= 1 or None, got {max_train_agents}")
         model_kwargs = dict(model_kwargs or {})
-        self.save_hyperparameters({"model": model, "num_future_steps": int(num_future_steps),
-                                   "model_kwargs": model_kwargs, "lr": float(lr),
-                                   "weight_decay": float(weight_decay),
-                                   "lr_step_size": None if lr_step_size is None else int(lr_step_size),
-                                   "lr_gamma": float(lr_gamma), "lr_schedule": lr_schedule,
-                                   "lr_decay_at": float(lr_decay_at), "scale_augment": scale_augment,
-                                   "max_train_agents": max_train_agents, "ks": tuple(int(k) for k in ks),
-                                   "along_cross_track": bool(along_cross_track), "seed": int(seed)})
+        self.save_hyperparameters(
+            {
+                "model": model,
+                "num_future_steps": int(num_future_steps),
+                "model_kwargs": model_kwargs,
+                "lr": float(lr),
+                "weight_decay": float(weight_decay),
+                "lr_step_size": None if lr_step_size is None else int(lr_step_size),
+                "lr_gamma": float(lr_gamma),
+                "lr_schedule": lr_schedule,
+                "lr_decay_at": float(lr_decay_at),
+                "scale_augment": scale_augment,
+                "max_train_agents": max_train_agents,
+                "ks": tuple(int(k) for k in ks),
+                "along_cross_track": bool(along_cross_track),
+                "seed": int(seed),
+            }
+        )
         self.model = build_model(model, int(num_future_steps), **model_kwargs)
-        self.augment = RandomSceneScale(*scale_augment, freq_mode=self.model.config.freq_mode) \
-            if scale_augment is not None else None
+        self.augment = (
+            RandomSceneScale(*scale_augment, freq_mode=self.model.config.freq_mode)
+            if scale_augment is not None
+            else None
+        )
         self.val_metrics = self._new_metrics()
 
     def _new_metrics(self) -> ForecastMetrics:
@@ -155,8 +191,7 @@ class ForecastingModule(L.LightningModule):
     def prepare_batch(self, batch: HeteroData) -> HeteroData:
         r"""The training-time batch: scale augmentation and agent sub-sampling, drawn from a generator
         seeded by ``(seed, global_step, global_rank)``."""
-        g = torch.Generator().manual_seed(_step_seed(self.hparams.seed, int(self.global_step),
-                                                     int(self.global_rank)))
+        g = torch.Generator().manual_seed(_step_seed(self.hparams.seed, int(self.global_step), int(self.global_rank)))
         if self.augment is not None:
             batch = self.augment.forward(batch, generator=g)
         if self.hparams.max_train_agents is not None:
@@ -189,8 +224,12 @@ class ForecastingModule(L.LightningModule):
         except RuntimeError:  # no agent with a valid final step in the whole split
             return
         for name, value in values.items():
-            self.log(f"{prefix}/{name}", torch.tensor(value, dtype=torch.float64, device=self.device),
-                     prog_bar=name == "brier_minFDE_6", sync_dist=True)
+            self.log(
+                f"{prefix}/{name}",
+                torch.tensor(value, dtype=torch.float64, device=self.device),
+                prog_bar=name == "brier_minFDE_6",
+                sync_dist=True,
+            )
 
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val")
@@ -206,8 +245,7 @@ class ForecastingModule(L.LightningModule):
 
     # optimiser -----------------------------------------------------------------------------------
     def configure_optimizers(self):
-        opt = torch.optim.Adam(self.model.parameters(), lr=self.hparams.lr,
-                               weight_decay=self.hparams.weight_decay)
+        opt = torch.optim.Adam(self.model.parameters(), lr=self.hparams.lr, weight_decay=self.hparams.weight_decay)
         hp = self.hparams
         if hp.lr_step_size is not None:
             sched = torch.optim.lr_scheduler.StepLR(opt, step_size=hp.lr_step_size, gamma=hp.lr_gamma)

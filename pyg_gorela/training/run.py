@@ -1,9 +1,10 @@
 r"""The main job as a function: train a model variant, validate it against constant velocity, print the table.
 
 :func:`train` is what ``gorela train`` and ``examples/train_gorela.py`` run. :class:`TrainConfig` holds every
-option; :data:`SMALL` is the default (a CPU-sized run, about 10 minutes on 2 cores) and :data:`FULL` the
+option; :data:`SMALL` is the default (a CPU-sized run, 8 minutes on 2 cores) and :data:`FULL` the
 paper-sized one (``--full``).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -46,6 +47,7 @@ class TrainConfig:
     once at the end), ``checkpoint_every_steps``, ``threads`` (torch CPU threads), ``progress`` (progress bars of
     training and of the data generation).
     """
+
     model: str = "gorela"
     dataset: str = "highway"
     root: Optional[str] = None
@@ -87,9 +89,15 @@ class TrainConfig:
     model_kwargs: Dict[str, Any] = field(default_factory=dict)
 
     def model_config(self) -> Dict[str, Any]:
-        return {"hidden_channels": self.hidden_channels, "num_lane_layers": self.num_layers,
-                "num_scene_layers": self.num_layers, "num_decoder_layers": self.num_layers,
-                "decoder_radius": self.decoder_radius, "decoder_reach": self.decoder_reach, **self.model_kwargs}
+        return {
+            "hidden_channels": self.hidden_channels,
+            "num_lane_layers": self.num_layers,
+            "num_scene_layers": self.num_layers,
+            "num_decoder_layers": self.num_layers,
+            "decoder_radius": self.decoder_radius,
+            "decoder_reach": self.decoder_reach,
+            **self.model_kwargs,
+        }
 
 
 #: The default: HighwaySim 384 / 64 scenes, hidden 64, 2 layers per stack, every agent decoded, each decoder
@@ -98,14 +106,36 @@ class TrainConfig:
 SMALL = TrainConfig()
 #: The paper's configuration (Sec. IV, appendix): hidden 128, 3 layers, every agent decoded, total batch 64,
 #: 17 epochs, HighwaySim at the paper's size (70,000 frames: 60,000 train / 5,000 val here).
-FULL = dataclasses.replace(SMALL, hidden_channels=128, num_layers=3, max_train_agents=None, decoder_radius=None,
-                           decoder_reach=None, num_train=60000,
-                           num_val=5000, batch_size=64, max_epochs=17, num_workers=4, out=osp.join("runs", "full"))
+FULL = dataclasses.replace(
+    SMALL,
+    hidden_channels=128,
+    num_layers=3,
+    max_train_agents=None,
+    decoder_radius=None,
+    decoder_reach=None,
+    num_train=60000,
+    num_val=5000,
+    batch_size=64,
+    max_epochs=17,
+    num_workers=4,
+    out=osp.join("runs", "full"),
+)
 #: Seconds-sized (tests, CI): 16 / 8 scenes, hidden 16, 1 layer, 2 steps per epoch, 250 m decoder copies (a
 #: 2-step model's goals are near ties: on the few nodes of reach-restricted copies bfloat16 rounding flips them,
 #: and the tests compare a bfloat16 evaluation with the float32 one).
-SMOKE = dataclasses.replace(SMALL, hidden_channels=16, num_layers=1, max_train_agents=2, decoder_reach=None, num_train=16, num_val=8,
-                            batch_size=8, max_epochs=2, out=osp.join("runs", "smoke"), progress=False)
+SMOKE = dataclasses.replace(
+    SMALL,
+    hidden_channels=16,
+    num_layers=1,
+    max_train_agents=2,
+    decoder_reach=None,
+    num_train=16,
+    num_val=8,
+    batch_size=8,
+    max_epochs=2,
+    out=osp.join("runs", "smoke"),
+    progress=False,
+)
 
 
 @dataclass
@@ -113,6 +143,7 @@ class TrainResult:
     """What :func:`train` returns: the best-effort final checkpoint, the validation metrics of the trained
     model (``Trainer.validate`` over all processes, reduced exactly), the constant-velocity baseline's (one
     process), the table and timings."""
+
     checkpoint: Optional[str]
     metrics: Dict[str, float]
     baseline: Optional[Dict[str, float]]
@@ -122,27 +153,49 @@ class TrainResult:
 
 
 def make_datamodule(cfg: TrainConfig) -> ForecastingDataModule:
-    return ForecastingDataModule(dataset=cfg.dataset, root=cfg.root, batch_size=cfg.batch_size,
-                                 num_train=cfg.num_train, num_val=cfg.num_val, num_test=0, val_seed=cfg.val_seed,
-                                 train_fraction=cfg.train_fraction, num_workers=cfg.num_workers, seed=cfg.seed,
-                                 train_split=cfg.train_split, val_split=cfg.val_split,
-                                 processed_root=cfg.processed_root, progress=cfg.progress)
+    return ForecastingDataModule(
+        dataset=cfg.dataset,
+        root=cfg.root,
+        batch_size=cfg.batch_size,
+        num_train=cfg.num_train,
+        num_val=cfg.num_val,
+        num_test=0,
+        val_seed=cfg.val_seed,
+        train_fraction=cfg.train_fraction,
+        num_workers=cfg.num_workers,
+        seed=cfg.seed,
+        train_split=cfg.train_split,
+        val_split=cfg.val_split,
+        processed_root=cfg.processed_root,
+        progress=cfg.progress,
+    )
 
 
 def make_module(cfg: TrainConfig, dm: ForecastingDataModule) -> ForecastingModule:
-    return ForecastingModule(model=cfg.model, num_future_steps=dm.num_future_steps,
-                             model_kwargs=cfg.model_config(), lr=cfg.lr, lr_step_size=cfg.lr_step_size,
-                             lr_gamma=cfg.lr_gamma, lr_schedule=cfg.lr_schedule, lr_decay_at=cfg.lr_decay_at, scale_augment=cfg.scale_augment,
-                             max_train_agents=cfg.max_train_agents, along_cross_track=dm.along_cross_track,
-                             seed=cfg.seed)
+    return ForecastingModule(
+        model=cfg.model,
+        num_future_steps=dm.num_future_steps,
+        model_kwargs=cfg.model_config(),
+        lr=cfg.lr,
+        lr_step_size=cfg.lr_step_size,
+        lr_gamma=cfg.lr_gamma,
+        lr_schedule=cfg.lr_schedule,
+        lr_decay_at=cfg.lr_decay_at,
+        scale_augment=cfg.scale_augment,
+        max_train_agents=cfg.max_train_agents,
+        along_cross_track=dm.along_cross_track,
+        seed=cfg.seed,
+    )
 
 
 def _loggers(out: str):
     from lightning.pytorch.loggers import CSVLogger
+
     loggers = [CSVLogger(out, name="logs")]
     try:  # TensorBoard when it is installed
         import tensorboard  # noqa: F401
         from lightning.pytorch.loggers import TensorBoardLogger
+
         loggers.append(TensorBoardLogger(out, name="tensorboard"))
     except ImportError:
         pass
@@ -156,22 +209,43 @@ def make_trainer(cfg: TrainConfig, **overrides: Any):
     import lightning.pytorch as L
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
     from lightning.pytorch.strategies import DDPStrategy
+
     ckpt_dir = osp.join(cfg.out, "checkpoints")
-    callbacks = [ModelCheckpoint(dirpath=ckpt_dir, filename="epoch{epoch:03d}-step{step}", save_last=True,
-                                 save_top_k=1, monitor=None, auto_insert_metric_name=False,
-                                 every_n_train_steps=cfg.checkpoint_every_steps),
-                 LearningRateMonitor(logging_interval="step")]
+    callbacks = [
+        ModelCheckpoint(
+            dirpath=ckpt_dir,
+            filename="epoch{epoch:03d}-step{step}",
+            save_last=True,
+            save_top_k=1,
+            monitor=None,
+            auto_insert_metric_name=False,
+            every_n_train_steps=cfg.checkpoint_every_steps,
+        ),
+        LearningRateMonitor(logging_interval="step"),
+    ]
     strategy: Any = cfg.strategy
     devices = cfg.devices
     world = (int(devices) if str(devices).isdigit() else 1) * cfg.num_nodes
     if strategy in ("auto", "ddp") and world > 1:
         # Some ablations own parameters outside the loss (M1 bypasses the scene encoder).
         strategy = DDPStrategy(find_unused_parameters=True)
-    kwargs = dict(max_epochs=cfg.max_epochs, max_steps=cfg.max_steps, accelerator=cfg.accelerator,
-                  devices=devices, num_nodes=cfg.num_nodes, strategy=strategy, logger=_loggers(cfg.out),
-                  callbacks=callbacks, check_val_every_n_epoch=cfg.val_every or cfg.max_epochs + 1, default_root_dir=cfg.out,
-                  use_distributed_sampler=False, enable_progress_bar=cfg.progress, num_sanity_val_steps=0,
-                  log_every_n_steps=10, enable_model_summary=cfg.progress)
+    kwargs = dict(
+        max_epochs=cfg.max_epochs,
+        max_steps=cfg.max_steps,
+        accelerator=cfg.accelerator,
+        devices=devices,
+        num_nodes=cfg.num_nodes,
+        strategy=strategy,
+        logger=_loggers(cfg.out),
+        callbacks=callbacks,
+        check_val_every_n_epoch=cfg.val_every or cfg.max_epochs + 1,
+        default_root_dir=cfg.out,
+        use_distributed_sampler=False,
+        enable_progress_bar=cfg.progress,
+        num_sanity_val_steps=0,
+        log_every_n_steps=10,
+        enable_model_summary=cfg.progress,
+    )
     if cfg.precision is not None:
         kwargs["precision"] = cfg.precision
     kwargs.update(overrides)
@@ -194,6 +268,7 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
     Returns the :class:`TrainResult` on the global-zero process (:obj:`None` on the others under DDP).
     """
     import lightning.pytorch as L
+
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     warnings.filterwarnings("ignore", message=".*does not have many workers.*")
@@ -233,8 +308,10 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
         json.dump({"config": dataclasses.asdict(cfg), **dataclasses.asdict(result)}, f, indent=1, default=str)
     if print_table:
         n = int(metrics["num_agents"])
-        print(f"\nValidation ({cfg.dataset}, {n} agents; {trainer.global_step} training steps, "
-              f"{seconds['total'] / 60:.1f} min):\n{table}\n"
-              f"(minADE/minFDE/ATE/CTE in metres; MR: miss rate at 2 m; brier adds (1 - p)^2 of the best mode)\n"
-              f"checkpoint: {ckpt}")
+        print(
+            f"\nValidation ({cfg.dataset}, {n} agents; {trainer.global_step} training steps, "
+            f"{seconds['total'] / 60:.1f} min):\n{table}\n"
+            f"(minADE/minFDE/ATE/CTE in metres; MR: miss rate at 2 m; brier adds (1 - p)^2 of the best mode)\n"
+            f"checkpoint: {ckpt}"
+        )
     return result

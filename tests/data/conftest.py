@@ -1,4 +1,5 @@
 """Fixtures of the data tests (all built at test time; no files)."""
+
 import pytest
 
 from pyg_gorela.data.synthetic import crossing_map, crossing_tracks

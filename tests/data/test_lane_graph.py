@@ -5,8 +5,15 @@ import numpy as np
 import pytest
 import torch
 
-from pyg_gorela.data import (LANE_FEATURE_DIM, LANE_FEATURE_NAMES, LANE_RELATIONS, Crosswalk, Lane, MapElements,
-                             build_lane_graph)
+from pyg_gorela.data import (
+    LANE_FEATURE_DIM,
+    LANE_FEATURE_NAMES,
+    LANE_RELATIONS,
+    Crosswalk,
+    Lane,
+    MapElements,
+    build_lane_graph,
+)
 from pyg_gorela.data.synthetic import straight
 
 COL = {n: i for i, n in enumerate(LANE_FEATURE_NAMES)}
@@ -45,9 +52,9 @@ def test_resampling(cmap, spacing):
         assert len(idx) == max(1, round(lane.length / spacing))
         seg = data["lane"].length[idx].double()
         assert seg.sum().item() == pytest.approx(lane.length, rel=1e-5)
-        assert torch.allclose(seg, seg[0])       # equal arc length within a lane
+        assert torch.allclose(seg, seg[0])  # equal arc length within a lane
         pose = data["lane"].pose[idx]
-        if len(idx) > 1 and e != 4:                # straight lanes: consecutive centroids one segment apart
+        if len(idx) > 1 and e != 4:  # straight lanes: consecutive centroids one segment apart
             d = (pose[1:, :2] - pose[:-1, :2]).norm(dim=1)
             assert torch.allclose(d, seg[0], atol=1e-6)
     # lane 1 runs east at y = -1.75: centroids at the segment midpoints, yaw 0
@@ -107,27 +114,30 @@ def test_conflict_edges(cmap):
     conflict = edges(data, "conflict")
     ent, pose = data["lane"].entity, data["lane"].pose
     other = set().union(*[edges(data, r) for r in LANE_RELATIONS if r != "conflict"])
-    assert conflict == {(b, a) for a, b in conflict}          # symmetric
+    assert conflict == {(b, a) for a, b in conflict}  # symmetric
     for a, b in conflict:
         assert ent[a] != ent[b]
         assert (pose[a, :2] - pose[b, :2]).norm() < 2.5
         assert (a, b) not in other and (b, a) not in other
     # brute force: every close pair of distinct, unlinked entities is there
     d = torch.cdist(pose[:, :2], pose[:, :2])
-    want = {(a, b) for a, b in torch.nonzero(d < 2.5).tolist()
-            if ent[a] != ent[b] and (a, b) not in other and (b, a) not in other}
+    want = {
+        (a, b)
+        for a, b in torch.nonzero(d < 2.5).tolist()
+        if ent[a] != ent[b] and (a, b) not in other and (b, a) not in other
+    }
     assert conflict == want
     ns = set(nodes_of(data, 3))
     ew = set(nodes_of(data, 0)) | set(nodes_of(data, 1)) | set(nodes_of(data, 2))
-    assert any(a in ns and b in ew for a, b in conflict)       # the crossing roads conflict
+    assert any(a in ns and b in ew for a, b in conflict)  # the crossing roads conflict
     cw = set(torch.nonzero(data["lane"].is_crosswalk).flatten().tolist())
-    assert any(a in cw and b in ew for a, b in conflict)       # and the crosswalk with the road
+    assert any(a in cw and b in ew for a, b in conflict)  # and the crosswalk with the road
 
 
 def test_crosswalk_nodes(cmap):
     data = build_lane_graph(cmap)
     cw = data["lane"].is_crosswalk
-    assert cw.sum() == 3                               # 8 m x 3 m at 3 m pitch
+    assert cw.sum() == 3  # 8 m x 3 m at 3 m pitch
     pose = data["lane"].pose[cw]
     assert ((pose[:, 0] > 20) & (pose[:, 0] < 23) & (pose[:, 1] > -4) & (pose[:, 1] < 4)).all()
     assert torch.allclose(torch.sin(pose[:, 2]).abs(), torch.ones(3, dtype=torch.float64))  # along the long edge
@@ -146,9 +156,9 @@ def test_features(cmap):
     l1, l2, l3, l4, l5 = (nodes_of(data, e) for e in range(5))
     assert torch.allclose(x[l1, COL["width"]], torch.tensor(3.5))
     assert torch.allclose(x[l1, COL["left_boundary_distance"]], torch.tensor(1.75))
-    assert torch.allclose(x[l2, COL["width"]], torch.tensor(3.0))                  # explicit width
+    assert torch.allclose(x[l2, COL["width"]], torch.tensor(3.0))  # explicit width
     assert torch.allclose(x[l2, COL["right_boundary_distance"]], torch.tensor(1.5))
-    assert torch.allclose(x[l4, COL["width"]], torch.tensor(3.5))                  # default
+    assert torch.allclose(x[l4, COL["width"]], torch.tensor(3.5))  # default
     assert torch.allclose(x[l1, COL["speed_limit"]], torch.tensor(13.4))
     assert (x[l1, COL["speed_limit_known"]] == 1).all() and (x[l2, COL["speed_limit_known"]] == 0).all()
     on = lambda idx, names: {n for n in LANE_FEATURE_NAMES if n.startswith(names) and (x[idx, COL[n]] == 1).all()}
@@ -167,8 +177,9 @@ def test_features(cmap):
     turning = (np.diff(h) + np.pi) % (2 * np.pi) - np.pi
     integral = (x[l5, COL["curvature"]].double() * data["lane"].length[l5].double()).sum()
     assert integral.item() == pytest.approx(turning.sum(), abs=1e-5)
-    left_turn = MapElements([Lane(1, np.array([[10 * math.cos(a), 10 * math.sin(a)]
-                                               for a in np.linspace(0, math.pi, 60)]))])
+    left_turn = MapElements(
+        [Lane(1, np.array([[10 * math.cos(a), 10 * math.sin(a)] for a in np.linspace(0, math.pi, 60)]))]
+    )
     assert torch.allclose(build_lane_graph(left_turn)["lane"].x[1:-1, COL["curvature"]], torch.tensor(0.1), atol=0.005)
     for r in LANE_RELATIONS:
         deg = torch.bincount(data["lane", r, "lane"].edge_index[1], minlength=x.shape[0]).float()
@@ -192,6 +203,7 @@ def test_se2_invariance(cmap):
 
 def test_networkx_round_trip_gives_same_graph(cmap):
     from pyg_gorela.data import MapElements
+
     a = build_lane_graph(cmap)
     b = build_lane_graph(MapElements.from_networkx(cmap.to_networkx()))
     assert torch.equal(a["lane"].x, b["lane"].x) and torch.equal(a["lane"].pose, b["lane"].pose)

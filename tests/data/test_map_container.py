@@ -32,8 +32,18 @@ def test_networkx_round_trip(cmap):
     back = MapElements.from_networkx(g)
     assert [l.id for l in back.lanes] == [l.id for l in cmap.lanes]
     for a, b in zip(cmap.lanes, back.lanes):
-        for name in ("successors", "predecessors", "left_neighbor", "right_neighbor", "lane_type", "left_mark",
-                     "right_mark", "is_intersection", "speed_limit", "width"):
+        for name in (
+            "successors",
+            "predecessors",
+            "left_neighbor",
+            "right_neighbor",
+            "lane_type",
+            "left_mark",
+            "right_mark",
+            "is_intersection",
+            "speed_limit",
+            "width",
+        ):
             assert getattr(a, name) == getattr(b, name), name
         np.testing.assert_array_equal(a.centerline, b.centerline)
         for name in ("left_boundary", "right_boundary"):
@@ -70,21 +80,26 @@ def test_validate_accepts_good_map(cmap):
     cmap.validate()
 
 
-@pytest.mark.parametrize("bad, match", [
-    (lambda m: m.lanes[2].centerline.__setitem__((1, 0), np.nan), "lane 3: 'centerline' has NaN"),
-    (lambda m: m.lanes[0].left_boundary.__setitem__((0, 1), np.inf), "lane 1: 'left_boundary' has NaN"),
-    (lambda m: setattr(m.lanes[1], "centerline", np.array([[1.0, 2.0], [1.0, 2.0], [1.0, 2.0]])),
-     "lane 2: centerline needs at least two distinct points"),
-    (lambda m: setattr(m.lanes[1], "centerline", np.array([[1.0, 2.0]])), "lane 2: centerline needs"),
-    (lambda m: setattr(m.lanes[3], "id", 1), "duplicate lane id 1"),
-    (lambda m: m.lanes[0].successors.append(99), "lane 1: 'successors' refers to lane id 99"),
-    (lambda m: setattr(m.lanes[2], "left_neighbor", 42), "lane 3: 'left_neighbor' refers to lane id 42"),
-    (lambda m: setattr(m.lanes[2], "left_mark", "PURPLE"), "lane 3: 'left_mark' must be one of"),
-    (lambda m: setattr(m.lanes[2], "lane_type", "TRAM"), "lane 3: 'lane_type'"),
-    (lambda m: setattr(m.lanes[2], "speed_limit", -3.0), "lane 3: 'speed_limit'"),
-    (lambda m: m.lanes.clear(), "no lanes"),
-    (lambda m: m.crosswalks[0].polygon.__setitem__((0, 0), np.nan), "crosswalk 7"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (lambda m: m.lanes[2].centerline.__setitem__((1, 0), np.nan), "lane 3: 'centerline' has NaN"),
+        (lambda m: m.lanes[0].left_boundary.__setitem__((0, 1), np.inf), "lane 1: 'left_boundary' has NaN"),
+        (
+            lambda m: setattr(m.lanes[1], "centerline", np.array([[1.0, 2.0], [1.0, 2.0], [1.0, 2.0]])),
+            "lane 2: centerline needs at least two distinct points",
+        ),
+        (lambda m: setattr(m.lanes[1], "centerline", np.array([[1.0, 2.0]])), "lane 2: centerline needs"),
+        (lambda m: setattr(m.lanes[3], "id", 1), "duplicate lane id 1"),
+        (lambda m: m.lanes[0].successors.append(99), "lane 1: 'successors' refers to lane id 99"),
+        (lambda m: setattr(m.lanes[2], "left_neighbor", 42), "lane 3: 'left_neighbor' refers to lane id 42"),
+        (lambda m: setattr(m.lanes[2], "left_mark", "PURPLE"), "lane 3: 'left_mark' must be one of"),
+        (lambda m: setattr(m.lanes[2], "lane_type", "TRAM"), "lane 3: 'lane_type'"),
+        (lambda m: setattr(m.lanes[2], "speed_limit", -3.0), "lane 3: 'speed_limit'"),
+        (lambda m: m.lanes.clear(), "no lanes"),
+        (lambda m: m.crosswalks[0].polygon.__setitem__((0, 0), np.nan), "crosswalk 7"),
+    ],
+)
 def test_validate_names_the_problem(cmap, bad, match):
     bad(cmap)
     with pytest.raises(ValueError, match=match):

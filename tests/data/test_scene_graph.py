@@ -5,11 +5,16 @@ import pytest
 import torch
 from torch_geometric.loader import DataLoader
 
-from pyg_gorela.data import (agent_history_features, build_lane_graph, build_scene_graph,
-                             global_goal_node, history_feature_dim)
+from pyg_gorela.data import (
+    agent_history_features,
+    build_lane_graph,
+    build_scene_graph,
+    global_goal_node,
+    history_feature_dim,
+)
 from pyg_gorela.nn.pair_pose import pair_pose_features
 
-D = 4 + 2 * 16   # PairPose width
+D = 4 + 2 * 16  # PairPose width
 
 
 def scene(cmap, tracks, **kw):
@@ -22,20 +27,31 @@ def test_schema(cmap, tracks):
     A, T, F = 4, tracks.num_history, tracks.future_position.shape[1]
     assert a.x.shape == (A, T, history_feature_dim()) and a.x.dtype == torch.float32
     assert history_feature_dim() == 2 * D + 5
-    for key, shape, dtype in [("pose", (A, 3), torch.float32), ("history_pose", (A, T, 3), torch.float32),
-                              ("history_observed", (A, T), torch.bool), ("type", (A,), torch.int64),
-                              ("size", (A, 2), torch.float32), ("predict", (A,), torch.bool),
-                              ("y", (A, F, 2), torch.float32), ("y_valid", (A, F), torch.bool),
-                              ("goal_node", (A,), torch.int64), ("goal_offset", (A, 2), torch.float32),
-                              ("supervise", (A,), torch.bool)]:
+    for key, shape, dtype in [
+        ("pose", (A, 3), torch.float32),
+        ("history_pose", (A, T, 3), torch.float32),
+        ("history_observed", (A, T), torch.bool),
+        ("type", (A,), torch.int64),
+        ("size", (A, 2), torch.float32),
+        ("predict", (A,), torch.bool),
+        ("y", (A, F, 2), torch.float32),
+        ("y_valid", (A, F), torch.bool),
+        ("goal_node", (A,), torch.int64),
+        ("goal_offset", (A, 2), torch.float32),
+        ("supervise", (A,), torch.bool),
+    ]:
         assert tuple(a[key].shape) == shape and a[key].dtype == dtype, key
     assert data["lane"].pose.dtype == torch.float32
     assert data.origin.shape == (1, 2) and data.origin.dtype == torch.float64
     assert data.scenario_id == "toy" and data.track_ids == ["a", "b", "c", "ped"]
     for et in [("agent", "to_agent", "agent"), ("agent", "to_lane", "lane"), ("lane", "to_agent", "agent")]:
         assert data[et].edge_index.dtype == torch.int64
-    assert all(torch.isfinite(v).all() for store in data.stores for v in store.values()
-               if torch.is_tensor(v) and v.is_floating_point())
+    assert all(
+        torch.isfinite(v).all()
+        for store in data.stores
+        for v in store.values()
+        if torch.is_tensor(v) and v.is_floating_point()
+    )
 
 
 def test_history_features(cmap, tracks):
@@ -43,30 +59,33 @@ def test_history_features(cmap, tracks):
     x = data["agent"].x.double()
     obs = tracks.history_observed
     assert torch.equal(x[..., -1], torch.from_numpy(obs).double())
-    assert (x[torch.from_numpy(~obs)] == 0).all()                       # unobserved steps are zero
+    assert (x[torch.from_numpy(~obs)] == 0).all()  # unobserved steps are zero
     # current step: PairPose of a pose with itself
     e0 = x[:, -1, :D]
     assert torch.allclose(e0[:, :4], torch.tensor([0.0, 1.0, 0.0, 1.0], dtype=torch.float64))
-    assert torch.allclose(e0[:, 4:4 + 16], torch.zeros(1, dtype=torch.float64))
+    assert torch.allclose(e0[:, 4 : 4 + 16], torch.zeros(1, dtype=torch.float64))
     # e_{t->0} equals pair_pose_features of (pose_t, pose_0)
     pos, yaw = torch.from_numpy(tracks.history_position), torch.from_numpy(tracks.history_yaw)
     i, t = 2, 3
-    want = pair_pose_features(torch.cat([pos[i, t], yaw[i, t:t + 1]])[None], torch.cat([pos[i, -1], yaw[i, -1:]])[None])
+    want = pair_pose_features(
+        torch.cat([pos[i, t], yaw[i, t : t + 1]])[None], torch.cat([pos[i, -1], yaw[i, -1:]])[None]
+    )
     assert torch.allclose(x[i, t, :D], want[0], atol=1e-6)
     # finite difference; zero where the previous step is unobserved (agent b starts at step 5, gap 9-10)
-    assert torch.allclose(x[0, 1:, D:2 * D], x[0, 1:, :D] - x[0, :-1, :D], atol=1e-6)
-    assert (x[1, 5, D:2 * D] == 0).all() and (x[1, 11, D:2 * D] == 0).all() and (x[:, 0, D:2 * D] == 0).all()
-    assert x[1, 6, D:2 * D].abs().sum() > 0
+    assert torch.allclose(x[0, 1:, D : 2 * D], x[0, 1:, :D] - x[0, :-1, :D], atol=1e-6)
+    assert (x[1, 5, D : 2 * D] == 0).all() and (x[1, 11, D : 2 * D] == 0).all() and (x[:, 0, D : 2 * D] == 0).all()
+    assert x[1, 6, D : 2 * D].abs().sum() > 0
     # velocity in the agent's own frame: straight forward motion gives (speed, ~0)
-    v = x[..., 2 * D:2 * D + 2]
+    v = x[..., 2 * D : 2 * D + 2]
     assert torch.allclose(v[2, :, 0], torch.tensor(6.0, dtype=torch.float64), atol=0.01)
-    assert v[2, :, 1].abs().max() < 0.2                                 # yaw noise 0.01 rad
+    assert v[2, :, 1].abs().max() < 0.2  # yaw noise 0.01 rad
     h = yaw[2]
     vel = torch.from_numpy(tracks.history_velocity[2])
-    want = torch.stack([torch.cos(h) * vel[:, 0] + torch.sin(h) * vel[:, 1],
-                        -torch.sin(h) * vel[:, 0] + torch.cos(h) * vel[:, 1]], -1)
+    want = torch.stack(
+        [torch.cos(h) * vel[:, 0] + torch.sin(h) * vel[:, 1], -torch.sin(h) * vel[:, 0] + torch.cos(h) * vel[:, 1]], -1
+    )
     assert torch.allclose(v[2], want, atol=1e-5)
-    assert torch.allclose(x[0, :, 2 * D + 2:2 * D + 4], torch.tensor([4.5, 2.0], dtype=torch.float64))
+    assert torch.allclose(x[0, :, 2 * D + 2 : 2 * D + 4], torch.tensor([4.5, 2.0], dtype=torch.float64))
 
 
 def test_agent_history_features_validates():
@@ -95,7 +114,7 @@ def test_edges_and_targets(cmap, tracks):
     valid = torch.from_numpy(tracks.future_valid)
     assert torch.allclose(a.y.double()[valid], y_want[valid], atol=1e-4)
     assert (a.y[~valid] == 0).all() and torch.equal(a.y_valid, valid)
-    assert a.goal_node[3] == -1 and (a.goal_offset[3] == 0).all()            # pedestrian's last step missing
+    assert a.goal_node[3] == -1 and (a.goal_offset[3] == 0).all()  # pedestrian's last step missing
     for i in range(3):
         g = y_want[i, -1]
         node = int(a.goal_node[i])
@@ -104,7 +123,7 @@ def test_edges_and_targets(cmap, tracks):
         off = a.goal_offset[i].double()
         rebuilt = lane_pose[node, :2] + torch.stack([c * off[0] - s * off[1], s * off[0] + c * off[1]])
         assert torch.allclose(rebuilt, g, atol=1e-4)
-    assert a.supervise.tolist() == [True, True, False, False]   # only predicted agents are supervised
+    assert a.supervise.tolist() == [True, True, False, False]  # only predicted agents are supervised
 
 
 def test_origin(cmap, tracks):
@@ -114,8 +133,9 @@ def test_origin(cmap, tracks):
     np.testing.assert_allclose(data["agent"].pose[:, :2].double().numpy(), cur - data.origin[0].numpy(), atol=1e-5)
     data = scene(cmap, tracks, origin=(10.0, -5.0))
     assert data.origin.tolist() == [[10.0, -5.0]]
-    assert torch.allclose(data["lane"].pose.double()[:, :2] + data.origin,
-                          build_lane_graph(cmap)["lane"].pose[:, :2], atol=1e-5)
+    assert torch.allclose(
+        data["lane"].pose.double()[:, :2] + data.origin, build_lane_graph(cmap)["lane"].pose[:, :2], atol=1e-5
+    )
     with pytest.raises(ValueError, match="'origin'"):
         scene(cmap, tracks, origin=(float("nan"), 0.0))
 
@@ -141,8 +161,10 @@ def test_se2_invariance(cmap, tracks, yaw, t):
     base = scene(cmap, tracks)
     moved = _transform_scene(cmap, tracks, yaw, t)
     # float64 pipeline before the cast
-    args = lambda tr: [torch.from_numpy(v) for v in (tr.history_position, tr.history_yaw, tr.history_velocity,
-                                                      tr.history_observed, tr.size)]
+    args = lambda tr: [
+        torch.from_numpy(v)
+        for v in (tr.history_position, tr.history_yaw, tr.history_velocity, tr.history_observed, tr.size)
+    ]
     h0 = agent_history_features(*args(tracks))
     h1 = agent_history_features(*args(tracks.transform(yaw, t)))
     assert h0.dtype == torch.float64 and (h0 - h1).abs().max() < 1e-9
@@ -174,8 +196,8 @@ def test_recentring_keeps_float32_precision_8km(cmap, tracks):
 
 
 def test_dropped_agents(cmap, tracks):
-    tracks.history_observed[1, -1] = False          # b not observed at t = 0
-    tracks.history_observed[3, :] = False           # ped never observed
+    tracks.history_observed[1, -1] = False  # b not observed at t = 0
+    tracks.history_observed[3, :] = False  # ped never observed
     data = scene(cmap, tracks)
     assert data.num_dropped_agents == 2 and data.track_ids == ["a", "c"]
     assert data["agent"].num_nodes == 2
@@ -198,12 +220,12 @@ def test_no_agents_or_lanes(cmap, tracks):
 
 def test_agent_far_from_lanes(cmap, tracks):
     far = tracks.transform(0.0, (0.0, 0.0))
-    far.history_position[0] += np.array([0.0, 300.0])   # agent a 300 m north of the road, history only
+    far.history_position[0] += np.array([0.0, 300.0])  # agent a 300 m north of the road, history only
     data = scene(cmap, far)
     a = data["agent"]
     lane_pose = data["lane"].pose.double()
     near = torch.cdist(a.pose[:1, :2].double(), lane_pose[:, :2]).argmin()
-    assert data["agent", "to_lane", "lane"].edge_index[1, 0] == near     # still linked to its nearest node
+    assert data["agent", "to_lane", "lane"].edge_index[1, 0] == near  # still linked to its nearest node
     assert a.lane_distance[0] > 200
     # a predicted agent whose future leaves the lane graph is not supervised
     far.future_position[1, -10:] += np.array([0.0, 40.0])
@@ -219,8 +241,11 @@ def test_no_future(cmap, tracks):
 
 def test_batching_round_trip(cmap, tracks):
     s1 = scene(cmap, tracks)
-    s2 = build_scene_graph(build_lane_graph(cmap.transform(0.5, (100.0, 7.0))),
-                           tracks.select(np.array([0, 2, 3])).transform(0.5, (100.0, 7.0)), scenario_id="b")
+    s2 = build_scene_graph(
+        build_lane_graph(cmap.transform(0.5, (100.0, 7.0))),
+        tracks.select(np.array([0, 2, 3])).transform(0.5, (100.0, 7.0)),
+        scenario_id="b",
+    )
     batch = next(iter(DataLoader([s1, s2], batch_size=2)))
     assert batch.num_graphs == 2 and batch.origin.shape == (2, 2)
     assert batch["agent"].num_nodes == 7 and batch["lane"].num_nodes == 2 * s1["lane"].num_nodes

@@ -6,7 +6,6 @@ import pytest
 from pyg_gorela.data import DEFAULT_BOX_SIZE, OBJECT_TYPES, default_box_size
 
 
-
 def test_types_and_shapes(tracks):
     tracks.validate()
     assert tracks.num_agents == 4 and tracks.num_history == 20
@@ -25,16 +24,19 @@ def test_nan_at_unobserved_steps_is_fine(tracks):
     tracks.validate()
 
 
-@pytest.mark.parametrize("bad, match", [
-    (lambda t: t.history_position.__setitem__((2, 3, 0), np.nan), "'history_position' has NaN.*'c'"),
-    (lambda t: t.history_yaw.__setitem__((0, 4), np.inf), "'history_yaw' has NaN.*'a'"),
-    (lambda t: setattr(t, "history_yaw", t.history_yaw[:, :5]), "'history_yaw' must have shape"),
-    (lambda t: setattr(t, "size", -t.size), "'size' must be finite and positive"),
-    (lambda t: setattr(t, "object_type", np.array([0, 1, 2, 99])), "'object_type'"),
-    (lambda t: t.future_position.__setitem__((0, 2, 1), np.nan), "'future_position' has NaN.*'a'"),
-    (lambda t: setattr(t, "track_ids", ["a", "a", "b", "c"]), "duplicate"),
-    (lambda t: setattr(t, "history_dt", 0.0), "'history_dt'"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (lambda t: t.history_position.__setitem__((2, 3, 0), np.nan), "'history_position' has NaN.*'c'"),
+        (lambda t: t.history_yaw.__setitem__((0, 4), np.inf), "'history_yaw' has NaN.*'a'"),
+        (lambda t: setattr(t, "history_yaw", t.history_yaw[:, :5]), "'history_yaw' must have shape"),
+        (lambda t: setattr(t, "size", -t.size), "'size' must be finite and positive"),
+        (lambda t: setattr(t, "object_type", np.array([0, 1, 2, 99])), "'object_type'"),
+        (lambda t: t.future_position.__setitem__((0, 2, 1), np.nan), "'future_position' has NaN.*'a'"),
+        (lambda t: setattr(t, "track_ids", ["a", "a", "b", "c"]), "duplicate"),
+        (lambda t: setattr(t, "history_dt", 0.0), "'history_dt'"),
+    ],
+)
 def test_validate_names_the_problem(tracks, bad, match):
     bad(tracks)
     with pytest.raises(ValueError, match=match):
@@ -53,6 +55,7 @@ def test_select_and_transform(tracks):
     moved = tracks.transform(math.pi / 2, (100.0, 0.0))
     obs = tracks.history_observed
     np.testing.assert_allclose(moved.history_position[0, -1], [100 + 1.75, -40.0], atol=0.1)
-    np.testing.assert_allclose(np.linalg.norm(moved.history_velocity[obs], axis=-1),
-                               np.linalg.norm(tracks.history_velocity[obs], axis=-1))
+    np.testing.assert_allclose(
+        np.linalg.norm(moved.history_velocity[obs], axis=-1), np.linalg.norm(tracks.history_velocity[obs], axis=-1)
+    )
     assert moved.future_position is not None and moved.track_ids == tracks.track_ids

@@ -1,4 +1,5 @@
 """Argoverse 2 reader and dataset on the real scenario (skipped when it is absent)."""
+
 import json
 import os
 import os.path as osp
@@ -11,8 +12,15 @@ from torch_geometric.loader import DataLoader
 
 from pyg_gorela.data import LANE_FEATURE_NAMES, LANE_RELATIONS, build_lane_graph, build_scene_graph
 from pyg_gorela.datasets import Argoverse2
-from pyg_gorela.datasets.argoverse2 import (ScenarioReadError, build_av2_scene, parse_av2_map, read_av2_map,
-                                            read_av2_scenario, read_av2_tracks, scenario_paths)
+from pyg_gorela.datasets.argoverse2 import (
+    ScenarioReadError,
+    build_av2_scene,
+    parse_av2_map,
+    read_av2_map,
+    read_av2_scenario,
+    read_av2_tracks,
+    scenario_paths,
+)
 
 pq = pytest.importorskip("pyarrow.parquet", reason="pyarrow (the av2 extra) is needed to read AV2")
 
@@ -36,7 +44,7 @@ def test_read_tracks(av2_scenario_dir, scenario):
         a, t = ids.index(table["track_id"][r]), table["timestep"][r]
         pos = tracks.history_position[a, t] if t < 50 else tracks.future_position[a, t - 50]
         assert pos.tolist() == [table["position_x"][r], table["position_y"][r]]
-        assert (tracks.history_observed[a, t] if t < 50 else tracks.future_valid[a, t - 50])
+        assert tracks.history_observed[a, t] if t < 50 else tracks.future_valid[a, t - 50]
         if t < 50:
             assert tracks.history_yaw[a, t] == table["heading"][r]
     n_rows = tracks.history_observed.sum() + tracks.future_valid.sum()
@@ -116,8 +124,9 @@ def test_scene_of_real_scenario(scenario):
     # the scene frame is local: all positions within a few hundred metres of the origin
     assert data["lane"].pose[:, :2].abs().max() < 500 and data.origin.abs().max() > 400
     assert data["agent", "to_agent", "agent"].num_edges > 0
-    assert all(torch.isfinite(v).all() for s in data.stores for v in s.values()
-               if torch.is_tensor(v) and v.is_floating_point())
+    assert all(
+        torch.isfinite(v).all() for s in data.stores for v in s.values() if torch.is_tensor(v) and v.is_floating_point()
+    )
 
 
 def test_truncated_parquet(av2_scenario_dir, tmp_path):

@@ -1,5 +1,6 @@
 """The bad-input matrix of docs/data.md ("Bad inputs"): every row is a case here, with the exact error or
 repair, and every case's message is in the table."""
+
 import json
 import os
 import os.path as osp
@@ -39,6 +40,7 @@ def _edit_map(fn):
         text = fn(raw)
         with open(path, "w") as f:
             f.write(text if isinstance(text, str) else json.dumps(raw))
+
     return mutate
 
 
@@ -46,6 +48,7 @@ def _edit_table(fn):
     def mutate(folder):
         path = _files(folder)[0]
         pq.write_table(fn(pq.read_table(path)), path)
+
     return mutate
 
 
@@ -56,6 +59,7 @@ def _write_bytes(which, data):
             content = f.read()
         with open(path, "wb") as f:
             f.write(data(content))
+
     return mutate
 
 
@@ -136,6 +140,7 @@ def _bad_value(column, value, future=False):
         t = table.column("timestep").to_numpy()
         x[np.flatnonzero(t >= 50 if future else t == 49)[0]] = value
         return _set(table, column, x)
+
     return fn
 
 
@@ -148,9 +153,9 @@ def _no_future(table):
 class Case:
     id: str
     mutate: Callable
-    error: Optional[str] = None      # a fragment of the ScenarioReadError message (regex)
+    error: Optional[str] = None  # a fragment of the ScenarioReadError message (regex)
     repaired: Optional[Callable] = None  # check of the scene built anyway
-    doc: str = ""                    # text of the docs table row (defaults to ``error``)
+    doc: str = ""  # text of the docs table row (defaults to ``error``)
     require_future: bool = True
 
 
@@ -158,6 +163,7 @@ def _dangling_dropped(data, folder, original):
     # the scene is built, and exactly the two added references are dropped on top of the crop's own
     def dropped(f):
         return parse_av2_map(json.load(open(_files(f)[1])))[1]
+
     assert dropped(folder) == dropped(original) + 2
     ref = build_av2_scene(original)
     for rel in ("successor", "left", "right"):
@@ -179,8 +185,11 @@ CASES = [
     Case("truncated parquet", _write_bytes(0, lambda b: b[:5000]), r"could not read AV2 scenario parquet"),
     Case("empty parquet", _write_bytes(0, lambda b: b""), r"could not read AV2 scenario parquet"),
     Case("parquet without rows", _edit_table(lambda t: t.slice(0, 0)), r"has no rows"),
-    Case("parquet without AV2 columns", _edit_table(lambda t: t.drop(["heading"])),
-         r"is not an AV2 scenario: missing columns \['heading'\]"),
+    Case(
+        "parquet without AV2 columns",
+        _edit_table(lambda t: t.drop(["heading"])),
+        r"is not an AV2 scenario: missing columns \['heading'\]",
+    ),
     Case("missing parquet", _remove(0), r"has no file 'scenario_"),
     Case("truncated map JSON", _write_bytes(1, lambda b: b[:1000]), r"could not read AV2 map"),
     Case("empty map JSON", _write_bytes(1, lambda b: b""), r"could not read AV2 map .*: Expecting value"),
@@ -191,25 +200,56 @@ CASES = [
     Case("zero-length lane", _edit_map(_zero_length), r"centerline needs at least two distinct points"),
     Case("duplicate lane ids", _edit_map(_duplicate_id), r"duplicate lane id \d+"),
     Case("map without lanes", _edit_map(_no_lanes), r"map has no lanes"),
-    Case("dangling successor / neighbour ids", _edit_map(_dangling), repaired=_dangling_dropped,
-         doc="dropped (`MapElements.drop_dangling_references`"),
+    Case(
+        "dangling successor / neighbour ids",
+        _edit_map(_dangling),
+        repaired=_dangling_dropped,
+        doc="dropped (`MapElements.drop_dangling_references`",
+    ),
     Case("no focal or scored agent", _edit_table(_no_focal_or_scored), r"has no focal or scored track"),
-    Case("focal agent not observed at the current step", _edit_table(_focal_unobserved),
-         r"the focal track '\d+' is not observed at the current step \(timestep 49\)"),
-    Case("other agent not observed at the current step", _edit_table(_other_unobserved),
-         repaired=_one_more_dropped, doc="dropped, counted in `data.num_dropped_agents`"),
-    Case("NaN position", _edit_table(_bad_value("position_x", np.nan)),
-         r"'history_position' has NaN or infinite values at observed steps"),
-    Case("infinite position", _edit_table(_bad_value("position_y", np.inf)),
-         r"'history_position' has NaN or infinite values at observed steps"),
-    Case("NaN future position", _edit_table(_bad_value("position_x", np.nan, future=True)),
-         r"'future_position' has NaN or infinite values at valid steps"),
-    Case("NaN heading", _edit_table(_bad_value("heading", np.nan)),
-         r"'history_yaw' has NaN or infinite values at observed steps"),
-    Case("train / val scenario without future rows", _edit_table(_no_future),
-         r"has no future rows for its focal or scored agents"),
-    Case("test scenario without future rows", _edit_table(_no_future), repaired=_kept_without_y,
-         doc="kept without `y`", require_future=False),
+    Case(
+        "focal agent not observed at the current step",
+        _edit_table(_focal_unobserved),
+        r"the focal track '\d+' is not observed at the current step \(timestep 49\)",
+    ),
+    Case(
+        "other agent not observed at the current step",
+        _edit_table(_other_unobserved),
+        repaired=_one_more_dropped,
+        doc="dropped, counted in `data.num_dropped_agents`",
+    ),
+    Case(
+        "NaN position",
+        _edit_table(_bad_value("position_x", np.nan)),
+        r"'history_position' has NaN or infinite values at observed steps",
+    ),
+    Case(
+        "infinite position",
+        _edit_table(_bad_value("position_y", np.inf)),
+        r"'history_position' has NaN or infinite values at observed steps",
+    ),
+    Case(
+        "NaN future position",
+        _edit_table(_bad_value("position_x", np.nan, future=True)),
+        r"'future_position' has NaN or infinite values at valid steps",
+    ),
+    Case(
+        "NaN heading",
+        _edit_table(_bad_value("heading", np.nan)),
+        r"'history_yaw' has NaN or infinite values at observed steps",
+    ),
+    Case(
+        "train / val scenario without future rows",
+        _edit_table(_no_future),
+        r"has no future rows for its focal or scored agents",
+    ),
+    Case(
+        "test scenario without future rows",
+        _edit_table(_no_future),
+        repaired=_kept_without_y,
+        doc="kept without `y`",
+        require_future=False,
+    ),
 ]
 
 
@@ -223,6 +263,7 @@ def scenario_copy(av2_scenario_dir, tmp_path_factory):
         folder = base / name / sid
         shutil.copytree(av2_scenario_dir, folder)
         return str(folder)
+
     return copy
 
 
@@ -249,8 +290,7 @@ def test_one_bad_scenario_never_costs_the_others(av2_scenario_dir, tmp_path):
         if case is not None:
             case.mutate(str(split / name))
     ds = Argoverse2(str(tmp_path / "av2"), split="val", num_workers=0, log=False)
-    expected_kept = {"good"} | {f"case{i:02d}" for i, c in enumerate(CASES)
-                                if c.error is None and c.require_future}
+    expected_kept = {"good"} | {f"case{i:02d}" for i, c in enumerate(CASES) if c.error is None and c.require_future}
     assert set(ds.scenario_ids) == expected_kept
     for i, case in enumerate(CASES):
         key = f"case{i:02d}"
@@ -269,35 +309,45 @@ def scene():
 @pytest.fixture(scope="module")
 def model():
     torch.manual_seed(0)
-    return GoRela(hidden_channels=16, num_future_steps=30, num_lane_layers=1, num_scene_layers=1,
-                  num_decoder_layers=1)
+    return GoRela(hidden_channels=16, num_future_steps=30, num_lane_layers=1, num_scene_layers=1, num_decoder_layers=1)
 
 
 def test_wrong_agent_feature_width(model):
     scene = build_scene_graph(build_lane_graph(crossing_map()), crossing_tracks(20, 30), num_freqs=8)
-    with pytest.raises(ValueError, match=re.escape("data['agent'].x has shape [4, 20, 45] but this GoRela "
-                                                   "(num_freqs=16) expects [A, T_h, 77]")):
+    with pytest.raises(
+        ValueError,
+        match=re.escape("data['agent'].x has shape [4, 20, 45] but this GoRela (num_freqs=16) expects [A, T_h, 77]"),
+    ):
         model(scene)
 
 
 def test_wrong_lane_feature_width(model, scene):
     bad = scene.clone()
     bad["lane"].x = bad["lane"].x[:, :-1]
-    with pytest.raises(ValueError, match=re.escape(f"data['lane'].x has shape [{bad['lane'].num_nodes}, 44] but "
-                                                   f"this GoRela expects [N, 45]")):
+    with pytest.raises(
+        ValueError,
+        match=re.escape(f"data['lane'].x has shape [{bad['lane'].num_nodes}, 44] but this GoRela expects [N, 45]"),
+    ):
         model(bad)
 
 
 @pytest.mark.parametrize("call", ["forward", "loss"])
 def test_horizon_other_than_the_model(call, scene):
-    model = GoRela(hidden_channels=16, num_future_steps=12, num_lane_layers=1, num_scene_layers=1,
-                   num_decoder_layers=1)
-    with pytest.raises(ValueError, match=re.escape("the scene's targets data['agent'].y have 30 future steps "
-                                                   "but this GoRela forecasts num_future_steps=12")):
+    model = GoRela(hidden_channels=16, num_future_steps=12, num_lane_layers=1, num_scene_layers=1, num_decoder_layers=1)
+    with pytest.raises(
+        ValueError,
+        match=re.escape(
+            "the scene's targets data['agent'].y have 30 future steps but this GoRela forecasts num_future_steps=12"
+        ),
+    ):
         model(scene) if call == "forward" else model.loss(scene)
     model.config.num_future_steps  # unchanged
-    assert GoRela(hidden_channels=16, num_future_steps=30, num_lane_layers=1, num_scene_layers=1,
-                  num_decoder_layers=1)(scene).trajectories.shape[2] == 30
+    assert (
+        GoRela(hidden_channels=16, num_future_steps=30, num_lane_layers=1, num_scene_layers=1, num_decoder_layers=1)(
+            scene
+        ).trajectories.shape[2]
+        == 30
+    )
 
 
 def test_mixed_targets_in_one_batch(scene):
@@ -309,14 +359,19 @@ def test_mixed_targets_in_one_batch(scene):
 
 
 # --- the table itself -----------------------------------------------------------------------------
-DOC_ONLY = ["wrong agent feature width", "wrong lane feature width", "horizon other than the model's",
-            "scenes with and without `y` in one batch", "relation typo"]
+DOC_ONLY = [
+    "wrong agent feature width",
+    "wrong lane feature width",
+    "horizon other than the model's",
+    "scenes with and without `y` in one batch",
+    "relation typo",
+]
 
 
 def test_every_case_is_a_row_of_the_docs_table():
     text = open(osp.join(REPO, "docs", "data.md")).read()
-    table = text[text.index("### Bad inputs"):]
-    table = table[:table.index("\n\n", table.index("|---"))]
+    table = text[text.index("### Bad inputs") :]
+    table = table[: table.index("\n\n", table.index("|---"))]
     rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| Input")]
     inputs = [r.split("|")[1].strip() for r in rows]
     assert inputs == [c.id for c in CASES] + DOC_ONLY

@@ -1,4 +1,5 @@
 """CommonRoad reader, protocol windows and dataset: on the two real NGSIM scenarios and on broken copies."""
+
 import json
 import math
 import os
@@ -15,11 +16,22 @@ pytest.importorskip("commonroad")
 
 from commonroad.common.file_reader import CommonRoadFileReader  # noqa: E402
 
-from pyg_gorela.datasets import (AV2_PROTOCOL, HIGHWAY_SIM_PROTOCOL, CommonRoad,  # noqa: E402
-                                 ForecastProtocol)
-from pyg_gorela.datasets.commonroad import (NoLaneletsError, NotCommonRoadError,  # noqa: E402
-                                            RecordingTooShortError, ResampleError, TrackRecording,
-                                            TruncatedXMLError, cut_windows, read_commonroad)
+from pyg_gorela.datasets import (
+    AV2_PROTOCOL,
+    HIGHWAY_SIM_PROTOCOL,
+    CommonRoad,  # noqa: E402
+    ForecastProtocol,
+)
+from pyg_gorela.datasets.commonroad import (
+    NoLaneletsError,
+    NotCommonRoadError,  # noqa: E402
+    RecordingTooShortError,
+    ResampleError,
+    TrackRecording,
+    TruncatedXMLError,
+    cut_windows,
+    read_commonroad,
+)
 from pyg_gorela.datasets.protocol import protocol_from_datamodule_config  # noqa: E402
 
 REPO = osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__))))
@@ -85,8 +97,12 @@ def test_real_map_lanes_neighbours_marks(peach, peach_cr):
     # oncoming lanelets exist and are not neighbours
     assert any(ll.adj_left is not None and not ll.adj_left_same_direction for ll in net.lanelets)
     # broad_solid -> SOLID; left lines without a same-direction left neighbour are yellow (US convention)
-    assert Counter(lane.left_mark for lane in m.lanes) == {"UNKNOWN": 37, "DASHED_WHITE": 19, "SOLID_YELLOW": 16,
-                                                           "SOLID_WHITE": 7}
+    assert Counter(lane.left_mark for lane in m.lanes) == {
+        "UNKNOWN": 37,
+        "DASHED_WHITE": 19,
+        "SOLID_YELLOW": 16,
+        "SOLID_WHITE": 7,
+    }
     assert all(lane.left_neighbor is None for lane in m.lanes if lane.left_mark == "SOLID_YELLOW")
     assert Counter(lane.speed_limit for lane in m.lanes) == {11.176: 41, 15.6464: 38}  # 25 and 35 mph signs
     assert sum(lane.is_intersection for lane in m.lanes) == 16  # the outgoing lanelets of the intersection
@@ -114,8 +130,10 @@ def test_real_tracks(peach, peach_cr):
             assert rec.yaw[i, s.time_step] == s.orientation and rec.speed[i, s.time_step] == s.velocity
         # CommonRoad's velocity is the speed along the heading
         k = states[-1].time_step
-        np.testing.assert_allclose(rec.velocity[i, k], states[-1].velocity * np.array(
-            [math.cos(states[-1].orientation), math.sin(states[-1].orientation)]))
+        np.testing.assert_allclose(
+            rec.velocity[i, k],
+            states[-1].velocity * np.array([math.cos(states[-1].orientation), math.sin(states[-1].orientation)]),
+        )
         assert tuple(rec.size[i]) == (o.obstacle_shape.length, o.obstacle_shape.width)
     assert set(rec.object_type.tolist()) == {0}  # cars -> "vehicle"
 
@@ -142,10 +160,10 @@ def test_windows_of_a_short_protocol(peach):
 def test_resampling(peach):
     rec = peach.recording
     # every second step: exact
-    (t0, tr), = cut_windows(rec, ForecastProtocol(3, 10, 0.2, 0.2, stride=10.0))[0]
+    ((t0, tr),) = cut_windows(rec, ForecastProtocol(3, 10, 0.2, 0.2, stride=10.0))[0]
     np.testing.assert_array_equal(tr.history_position[:, -1], rec.position[rec.observed[:, 4], 4])
     # 0.15 s: linear between the two neighbouring steps
-    (t0, tr), = cut_windows(rec, ForecastProtocol(3, 10, 0.15, 0.15, stride=10.0))[0]
+    ((t0, tr),) = cut_windows(rec, ForecastProtocol(3, 10, 0.15, 0.15, stride=10.0))[0]
     assert t0 == pytest.approx(0.3)
     agents = np.flatnonzero(rec.observed[:, 3])
     mid = 0.5 * (rec.position[agents, 1] + rec.position[agents, 2])  # t = 0.15 s
@@ -159,9 +177,16 @@ def test_highd_rate_interpolated_to_the_highway_protocol():
     # 25 Hz (dt 0.04 s) is no divisor of 0.1 s or 0.5 s: linear interpolation, exact for uniform motion
     t = np.arange(200) * 0.04
     position = np.stack([3.0 + 20.0 * t, 1.0 + 0.5 * t], -1)[None]
-    rec = TrackRecording(track_ids=["1"], object_type=np.zeros(1, np.int64), size=np.array([[4.5, 2.0]]),
-                         position=position, yaw=np.full((1, 200), 0.3), speed=np.full((1, 200), 20.0),
-                         observed=np.ones((1, 200), bool), dt=0.04)
+    rec = TrackRecording(
+        track_ids=["1"],
+        object_type=np.zeros(1, np.int64),
+        size=np.array([[4.5, 2.0]]),
+        position=position,
+        yaw=np.full((1, 200), 0.3),
+        speed=np.full((1, 200), 20.0),
+        observed=np.ones((1, 200), bool),
+        dt=0.04,
+    )
     windows, _ = cut_windows(rec, HIGHWAY_SIM_PROTOCOL)
     assert [t0 for t0, _ in windows] == pytest.approx([0.4])  # 0.4 + 6 s of the 7.96 s; the next needs 12.9 s
     tr = windows[0][1]
@@ -173,12 +198,22 @@ def test_highd_rate_interpolated_to_the_highway_protocol():
 
 
 def test_too_short_recording_is_a_named_error(peach):
-    with pytest.raises(RecordingTooShortError, match=r"spans 6.00 s, shorter than one window of the protocol "
-                                                     r"\(0.4 s of history \+ 6 s of future = 6.4 s\)"):
+    with pytest.raises(
+        RecordingTooShortError,
+        match=r"spans 6.00 s, shorter than one window of the protocol "
+        r"\(0.4 s of history \+ 6 s of future = 6.4 s\)",
+    ):
         cut_windows(peach.recording, HIGHWAY_SIM_PROTOCOL)
-    empty = TrackRecording(track_ids=["1"], object_type=np.zeros(1, np.int64), size=np.ones((1, 2)),
-                           position=np.zeros((1, 40, 2)), yaw=np.zeros((1, 40)), speed=np.zeros((1, 40)),
-                           observed=np.eye(1, 40, dtype=bool), dt=0.1)
+    empty = TrackRecording(
+        track_ids=["1"],
+        object_type=np.zeros(1, np.int64),
+        size=np.ones((1, 2)),
+        position=np.zeros((1, 40, 2)),
+        yaw=np.zeros((1, 40)),
+        speed=np.zeros((1, 40)),
+        observed=np.eye(1, 40, dtype=bool),
+        dt=0.1,
+    )
     with pytest.raises(RecordingTooShortError, match="none of the 1 window"):
         cut_windows(empty, SHORT)
 
@@ -194,7 +229,8 @@ def test_dataset_on_the_real_files(real, tmp_path):
     assert len(ds) == 6 and ds.skipped == {}
     ids = [ds[i].scenario_id for i in range(len(ds))]
     assert ids == ["USA_Lanker-1_1_T-1@1.00s", "USA_Lanker-1_1_T-1@2.00s"] + [
-        f"USA_Peach-4_8_T-1@{t:.2f}s" for t in (1.0, 2.0, 3.0, 4.0)]
+        f"USA_Peach-4_8_T-1@{t:.2f}s" for t in (1.0, 2.0, 3.0, 4.0)
+    ]
     data = ds[2]
     assert data["agent"].y.shape[1] == 20 and data["agent"].history_pose.shape[1] == 11
     assert data.source_file == PEACH and data.window_start == pytest.approx(1.0)
@@ -220,7 +256,7 @@ def _write_bad_files(folder, source):
     block = re.sub(r"<initialState>.*?</initialState>|<trajectory>.*?</trajectory>", "", src[i:j], flags=re.S)
     files["obstacle_without_states.xml"] = src[:i] + block + src[j:]
     k = src.index('<successor ref="') + len('<successor ref="')
-    files["dangling_successor.xml"] = src[:k] + "999999" + src[src.index('"', k):]
+    files["dangling_successor.xml"] = src[:k] + "999999" + src[src.index('"', k) :]
     files["no_obstacles.xml"] = re.sub(r"<dynamicObstacle id=.*?</dynamicObstacle>\s*", "", src, flags=re.S)
     files["coarse_dt.xml"] = src.replace('timeStepSize="0.1"', 'timeStepSize="0.3"')
     for name, text in files.items():
@@ -234,15 +270,24 @@ def test_bad_input_named_errors_and_repairs(real, tmp_path):
     _write_bad_files(split, real[PEACH])
     ds = CommonRoad(str(tmp_path), split="mixed", protocol=SHORT, num_workers=0, log=False)
     skipped = ds.skipped
-    assert skipped["not_commonroad.xml"].startswith("NotCommonRoadError: ") and \
-        "its root element is <osm>, not <commonRoad>" in skipped["not_commonroad.xml"]
+    assert (
+        skipped["not_commonroad.xml"].startswith("NotCommonRoadError: ")
+        and "its root element is <osm>, not <commonRoad>" in skipped["not_commonroad.xml"]
+    )
     assert skipped["truncated.xml"].startswith("TruncatedXMLError: ") and "truncated" in skipped["truncated.xml"]
     assert skipped["no_lanelets.xml"].startswith("NoLaneletsError: ")
     assert skipped["coarse_dt.xml"].startswith("ResampleError: ") and "0.3 s is coarser" in skipped["coarse_dt.xml"]
-    assert skipped["no_obstacles.xml"].startswith("RecordingTooShortError: ") and \
-        "has no dynamic obstacle with states" in skipped["no_obstacles.xml"]
-    assert set(skipped) == {"not_commonroad.xml", "truncated.xml", "no_lanelets.xml", "coarse_dt.xml",
-                            "no_obstacles.xml"}
+    assert (
+        skipped["no_obstacles.xml"].startswith("RecordingTooShortError: ")
+        and "has no dynamic obstacle with states" in skipped["no_obstacles.xml"]
+    )
+    assert set(skipped) == {
+        "not_commonroad.xml",
+        "truncated.xml",
+        "no_lanelets.xml",
+        "coarse_dt.xml",
+        "no_obstacles.xml",
+    }
     # repairs: the obstacle without states is dropped, the dangling successor removed; both files kept
     records = ds.records
     assert records["obstacle_without_states.xml"]["repairs"]["dropped_obstacles"] == ["507"]

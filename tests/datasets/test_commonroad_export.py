@@ -1,5 +1,6 @@
 """HighwaySim -> CommonRoad XML (commonroad-io's writer) -> CommonRoad dataset round trip, and sim-to-real
 evaluation of a checkpoint on CommonRoad files."""
+
 import os
 import os.path as osp
 
@@ -48,8 +49,17 @@ def test_round_trip_map_and_tracks(exported):
     assert sc.repairs == {"dropped_obstacles": [], "dropped_references": 0}
     assert [lane.id for lane in sc.map.lanes] == [lane.id for lane in ref_map.lanes]
     for a, b in zip(ref_map.lanes, sc.map.lanes):
-        for name in ("successors", "predecessors", "left_neighbor", "right_neighbor", "lane_type", "left_mark",
-                     "right_mark", "is_intersection", "speed_limit"):
+        for name in (
+            "successors",
+            "predecessors",
+            "left_neighbor",
+            "right_neighbor",
+            "lane_type",
+            "left_mark",
+            "right_mark",
+            "is_intersection",
+            "speed_limit",
+        ):
             assert getattr(a, name) == getattr(b, name), (a.id, name)
         for name in ("centerline", "left_boundary", "right_boundary"):
             np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=1e-6)
@@ -75,8 +85,15 @@ def test_round_trip_map_and_tracks(exported):
 def test_round_trip_scene_graphs(exported, tmp_path):
     root, _ = exported
     hs = HighwaySim(str(tmp_path / "hs"), split="test", num_scenes=4, seed=0, log=False)
-    cr = CommonRoad(root, split="test", protocol=HIGHWAY_SIM_PROTOCOL, spacing=hs.lane_spacing, num_workers=0,
-                    processed_root=str(tmp_path / "processed"), log=False)
+    cr = CommonRoad(
+        root,
+        split="test",
+        protocol=HIGHWAY_SIM_PROTOCOL,
+        spacing=hs.lane_spacing,
+        num_workers=0,
+        processed_root=str(tmp_path / "processed"),
+        log=False,
+    )
     assert len(cr) == 4
     for i in range(4):
         a, b = hs[i], cr[i]
@@ -100,9 +117,16 @@ def test_to_commonroad_rejects_what_commonroad_cannot_hold():
     with pytest.raises(ValueError, match="must be >= 0 to be CommonRoad ids, got -1"):
         to_commonroad(MapElements(lanes=[lane]))
     observed = np.array([[True, False, True]])
-    rec = TrackRecording(track_ids=["7"], object_type=np.zeros(1, np.int64), size=np.ones((1, 2)),
-                         position=np.zeros((1, 3, 2)), yaw=np.zeros((1, 3)), speed=np.zeros((1, 3)),
-                         observed=observed, dt=0.1)
+    rec = TrackRecording(
+        track_ids=["7"],
+        object_type=np.zeros(1, np.int64),
+        size=np.ones((1, 2)),
+        position=np.zeros((1, 3, 2)),
+        yaw=np.zeros((1, 3)),
+        speed=np.zeros((1, 3)),
+        observed=observed,
+        dt=0.1,
+    )
     with pytest.raises(ValueError, match="track '7': observed steps have a gap"):
         to_commonroad(MapElements(lanes=[Lane(id=0, centerline=[[0.0, 0.0], [10.0, 0.0]])]), rec)
 
@@ -112,6 +136,7 @@ def test_to_commonroad_rejects_what_commonroad_cannot_hold():
 def checkpoint(tmp_path_factory):
     pytest.importorskip("lightning")
     from pyg_gorela import cli
+
     root = tmp_path_factory.mktemp("train")
     assert cli.main(["train", "--smoke", "--root", str(root / "data"), "--out", str(root / "run")]) == 0
     return str(root / "run" / "checkpoints" / "last.ckpt")
@@ -120,6 +145,7 @@ def checkpoint(tmp_path_factory):
 def test_evaluate_exported_scenes_equals_highway_sim(checkpoint, exported, capsys):
     from pyg_gorela import cli
     from pyg_gorela.training.evaluate_checkpoint import evaluate_checkpoint
+
     root, _ = exported
     rows = cli.evaluate_main([checkpoint, "--dataset", "commonroad", "--root", root, "--split", "test"])
     printed = capsys.readouterr().out
@@ -136,6 +162,7 @@ def test_evaluate_exported_scenes_equals_highway_sim(checkpoint, exported, capsy
 def test_evaluate_real_files(checkpoint, tmp_path, capsys):
     from pyg_gorela import cli
     from pyg_gorela.training.evaluate_commonroad import evaluate_commonroad
+
     files = [osp.join(SHARED, f) for f in ("USA_Peach-4_8_T-1.xml", "USA_Lanker-1_1_T-1.xml")]
     if not all(osp.isfile(p) for p in files):
         pytest.skip(f"real CommonRoad scenarios not found under {SHARED!r}")
@@ -143,24 +170,26 @@ def test_evaluate_real_files(checkpoint, tmp_path, capsys):
     for p in files:
         os.symlink(p, tmp_path / "real" / osp.basename(p))
     # HighwaySim's protocol needs 6.4 s: both urban recordings (4 s, 6 s) are reported as too short
-    code = cli.main(["evaluate", checkpoint, "--dataset", "commonroad", "--root", str(tmp_path), "--split-folder",
-                     "real"])
+    code = cli.main(
+        ["evaluate", checkpoint, "--dataset", "commonroad", "--root", str(tmp_path), "--split-folder", "real"]
+    )
     err = capsys.readouterr().err
     assert code == 2 and "gorela: error: evaluate: no CommonRoad scene under" in err
     assert "USA_Lanker-1_1_T-1.xml: RecordingTooShortError" in err and "spans 4.00 s" in err
     # 12 future steps at 0.3 s fit both: one window each, metrics of every model
     short = ForecastProtocol(num_history=5, num_future=12, history_dt=0.1, future_dt=0.3, stride=10.0)
-    rows, table, skipped = evaluate_commonroad(checkpoint, str(tmp_path), split="real", protocol=short,
-                                               processed_root=str(tmp_path / "p"))
+    rows, table, skipped = evaluate_commonroad(
+        checkpoint, str(tmp_path), split="real", protocol=short, processed_root=str(tmp_path / "p")
+    )
     assert skipped == {} and "2 scenes from 2 of 2 files" in table
     assert rows["constant_velocity"]["num_agents"] > 0 and np.isfinite(rows["gorela"]["minFDE_6"])
     with pytest.raises(ValueError, match="the checkpoint predicts 12 future steps but the protocol has 20"):
-        evaluate_commonroad(checkpoint, str(tmp_path), split="real",
-                            protocol=ForecastProtocol(5, 20, 0.1, 0.1))
+        evaluate_commonroad(checkpoint, str(tmp_path), split="real", protocol=ForecastProtocol(5, 20, 0.1, 0.1))
 
 
 def test_protocol_from_checkpoint(checkpoint, tmp_path):
     from pyg_gorela.datasets import protocol_from_checkpoint
+
     assert protocol_from_checkpoint(checkpoint) == HIGHWAY_SIM_PROTOCOL
     torch.save({"state_dict": {}}, tmp_path / "other.pt")
     with pytest.raises(ValueError, match="has no 'datamodule_hyper_parameters': not a checkpoint of gorela train"):
@@ -169,6 +198,7 @@ def test_protocol_from_checkpoint(checkpoint, tmp_path):
 
 def test_cli_commonroad_argument_errors(checkpoint, exported, tmp_path, capsys):
     from pyg_gorela import cli
+
     assert cli.main(["evaluate", checkpoint, "--dataset", "commonroad"]) == 2
     assert "evaluate: --dataset commonroad needs --root" in capsys.readouterr().err
     assert cli.main(["evaluate", checkpoint, "--dataset", "commonroad", "--root", exported[0], "--bf16"]) == 2
@@ -183,6 +213,7 @@ def test_missing_extra_is_named(monkeypatch, tmp_path, capsys):
     import sys
 
     from pyg_gorela import cli
+
     for name in ("commonroad", "commonroad.common.reader.file_reader_xml"):
         monkeypatch.setitem(sys.modules, name, None)  # import fails as if not installed
     (tmp_path / "test").mkdir()
@@ -194,6 +225,7 @@ def test_missing_extra_is_named(monkeypatch, tmp_path, capsys):
 
 def test_cli_export(tmp_path, capsys):
     from pyg_gorela import cli
+
     assert cli.main(["export", str(tmp_path / "out"), "--maps", "1", "--split", "val"]) == 0
     assert "wrote" in capsys.readouterr().out
     assert os.listdir(tmp_path / "out") == ["highway_sim_val_0000.xml"]
@@ -202,11 +234,22 @@ def test_cli_export(tmp_path, capsys):
 def test_lane_types_crosswalks_and_intersections_round_trip(tmp_path):
     from pyg_gorela.data.map import Crosswalk
     from pyg_gorela.datasets.commonroad_export import write_commonroad
+
     line = np.stack([np.linspace(0.0, 30.0, 7), np.zeros(7)], 1)
-    lanes = [Lane(id=1, centerline=line, successors=[2], lane_type="VEHICLE", left_mark="DOUBLE_SOLID_YELLOW",
-                  right_mark="DASHED_WHITE", right_neighbor=3, speed_limit=13.5),
-             Lane(id=2, centerline=line + [30.0, 0.0], predecessors=[1], lane_type="BUS", is_intersection=True),
-             Lane(id=3, centerline=line - [0.0, 3.5], lane_type="BIKE", left_neighbor=1, left_mark="DASHED_WHITE")]
+    lanes = [
+        Lane(
+            id=1,
+            centerline=line,
+            successors=[2],
+            lane_type="VEHICLE",
+            left_mark="DOUBLE_SOLID_YELLOW",
+            right_mark="DASHED_WHITE",
+            right_neighbor=3,
+            speed_limit=13.5,
+        ),
+        Lane(id=2, centerline=line + [30.0, 0.0], predecessors=[1], lane_type="BUS", is_intersection=True),
+        Lane(id=3, centerline=line - [0.0, 3.5], lane_type="BIKE", left_neighbor=1, left_mark="DASHED_WHITE"),
+    ]
     polygon = np.array([[5.0, 5.0], [5.0, 9.0], [8.0, 9.0], [8.0, 5.0]])
     m = MapElements(lanes=lanes, crosswalks=[Crosswalk(id=9, polygon=polygon)])
     path = write_commonroad(to_commonroad(m, tags=("urban",)), str(tmp_path / "m.xml"))
@@ -217,8 +260,11 @@ def test_lane_types_crosswalks_and_intersections_round_trip(tmp_path):
     assert got[2].is_intersection and not got[1].is_intersection
     assert got[1].successors == [2] and got[2].predecessors == [1]
     assert got[1].right_neighbor == 3 and got[3].left_neighbor == 1
-    assert (got[1].left_mark, got[1].right_mark, got[3].left_mark) == ("DOUBLE_SOLID_YELLOW", "DASHED_WHITE",
-                                                                      "DASHED_WHITE")
+    assert (got[1].left_mark, got[1].right_mark, got[3].left_mark) == (
+        "DOUBLE_SOLID_YELLOW",
+        "DASHED_WHITE",
+        "DASHED_WHITE",
+    )
     assert got[1].speed_limit == 13.5 and got[2].speed_limit is None
     np.testing.assert_allclose(got[1].centerline, line, atol=1e-9)
     cws = read_commonroad(path).map.crosswalks

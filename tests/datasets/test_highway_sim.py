@@ -19,8 +19,11 @@ def splits(tmp_path_factory):
 
 
 def _digest(ds):
-    return [hashlib.sha256(open(os.path.join(ds.processed_dir, f), "rb").read()).hexdigest()
-            for f in ds.processed_file_names if f.endswith(".pt")]
+    return [
+        hashlib.sha256(open(os.path.join(ds.processed_dir, f), "rb").read()).hexdigest()
+        for f in ds.processed_file_names
+        if f.endswith(".pt")
+    ]
 
 
 def test_schema_and_loader(splits):
@@ -85,12 +88,20 @@ def test_transform_does_not_touch_the_cache(splits):
     assert "extra" not in train[1]["agent"] and train[1].scenario_id != "changed"
 
 
-@pytest.mark.parametrize("kwargs, name", [
-    (dict(num_scenes=-1), "num_scenes"), (dict(num_scenes=0), "num_scenes"), (dict(split="dev"), "split"),
-    (dict(history_seconds=3.0, warmup_seconds=2.0), "history_seconds"), (dict(future_dt=0.33), "future_dt"),
-    (dict(map_config=HighwayMapConfig(num_lanes=(0, 0))), "num_lanes"), (dict(lane_spacing=0.0), "lane_spacing"),
-    (dict(scenes_per_map=0), "scenes_per_map"), (dict(seed=-3), "seed"),
-])
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(num_scenes=-1), "num_scenes"),
+        (dict(num_scenes=0), "num_scenes"),
+        (dict(split="dev"), "split"),
+        (dict(history_seconds=3.0, warmup_seconds=2.0), "history_seconds"),
+        (dict(future_dt=0.33), "future_dt"),
+        (dict(map_config=HighwayMapConfig(num_lanes=(0, 0))), "num_lanes"),
+        (dict(lane_spacing=0.0), "lane_spacing"),
+        (dict(scenes_per_map=0), "scenes_per_map"),
+        (dict(seed=-3), "seed"),
+    ],
+)
 def test_bad_input(tmp_path, kwargs, name):
     with pytest.raises(ValueError, match=name):
         HighwaySim(str(tmp_path), **{**dict(num_scenes=2, log=False), **kwargs})

@@ -1,6 +1,7 @@
 """Processing that loses nothing: crashes, kills and interrupts are never recorded as bad scenarios, a
 script without a ``__main__`` guard works, skipped scenarios are retried when their files change, and
 splits know whether they need futures."""
+
 import json
 import os
 import os.path as osp
@@ -15,8 +16,7 @@ import pytest
 from pyg_gorela.data.batching import SceneLoader, check_batchable
 from pyg_gorela.datasets import Argoverse2
 from pyg_gorela.datasets.argoverse2 import scenario_paths
-from pyg_gorela.datasets.processing import (ProcessingError, SkipReport, fingerprint, run_jobs,
-                                            unguarded_main_line)
+from pyg_gorela.datasets.processing import ProcessingError, SkipReport, fingerprint, run_jobs, unguarded_main_line
 
 pq = pytest.importorskip("pyarrow.parquet", reason="pyarrow (the av2 extra) is needed to read AV2")
 
@@ -86,8 +86,9 @@ def _check_clean_second_run(root, pre_transform=None, num_workers=2):
 
 
 def _run_script(tmp_path, root, guarded):
-    body = (f"ds = Argoverse2({root!r}, split='val', num_workers=2, log=False)\n"
-            "print('LEN', len(ds), sorted(ds.skipped))\n")
+    body = (
+        f"ds = Argoverse2({root!r}, split='val', num_workers=2, log=False)\nprint('LEN', len(ds), sorted(ds.skipped))\n"
+    )
     if guarded:
         body = "if __name__ == '__main__':\n" + textwrap.indent(body, "    ")
     script = tmp_path / f"make_dataset_{'guarded' if guarded else 'unguarded'}.py"
@@ -115,8 +116,11 @@ def test_script_without_main_guard_then_with_it(av2_scenario_dir, tmp_path):
 def test_worker_killed_mid_run(av2_scenario_dir, tmp_path):
     root = _make_root(av2_scenario_dir, tmp_path)
     kill = KillWorker(tmp_path / "killed")
-    with pytest.raises(ProcessingError, match=r"Argoverse2: a worker process died .*no item was recorded as "
-                                              r"bad: run it again to resume"):
+    with pytest.raises(
+        ProcessingError,
+        match=r"Argoverse2: a worker process died .*no item was recorded as "
+        r"bad: run it again to resume",
+    ):
         Argoverse2(root, split="val", num_workers=2, log=False, pre_transform=kill)
     assert osp.exists(tmp_path / "killed")
     # nothing recorded about the scenarios that did not finish; what finished is kept
@@ -143,8 +147,10 @@ def test_skipped_scenario_retried_when_its_files_change(av2_scenario_dir, tmp_pa
     ds = Argoverse2(root, split="val", num_workers=0, log=False)
     assert len(ds) == 4 and set(ds.skipped) == {"corrupt"}
     report = _report(root)
-    assert [f[0] for f in report["fingerprints"]["corrupt"]] == ["log_map_archive_corrupt.json",
-                                                               "scenario_corrupt.parquet"]
+    assert [f[0] for f in report["fingerprints"]["corrupt"]] == [
+        "log_map_archive_corrupt.json",
+        "scenario_corrupt.parquet",
+    ]
     # unchanged files: still skipped, not retried
     assert len(Argoverse2(root, split="val", num_workers=0, log=False)) == 4
     # repaired: processed on the next instantiation and gone from the report
@@ -180,8 +186,10 @@ def test_train_and_val_skip_scenarios_without_future(av2_scenario_dir, tmp_path,
     ds = Argoverse2(str(tmp_path / "av2"), split=split, num_workers=0, log=False)
     assert ds.scenario_ids == ["good"]
     reason = _report(str(tmp_path / "av2"), split)["skipped"]["nofuture"]
-    assert reason.startswith("ScenarioReadError: AV2 scenario 'nofuture' has no future rows for its focal or "
-                             "scored agents (the parquet ends at the current step)")
+    assert reason.startswith(
+        "ScenarioReadError: AV2 scenario 'nofuture' has no future rows for its focal or "
+        "scored agents (the parquet ends at the current step)"
+    )
 
 
 def test_test_split_keeps_scenes_without_y_and_batching_them_with_y_fails(av2_scenario_dir, tmp_path):
@@ -194,18 +202,26 @@ def test_test_split_keeps_scenes_without_y_and_batching_them_with_y_fails(av2_sc
     check_batchable([with_y, with_y])
     check_batchable([without_y, without_y])
     for scenes in ([with_y, without_y], [without_y, with_y]):
-        with pytest.raises(ValueError, match=r"cannot batch scenes with targets and scenes without: scene \d "
-                                             r"\('[\w-]+'\) has 'agent.y', scene \d \('[\w-]+'\) has not \(a "
-                                             r"test-split scene"):
+        with pytest.raises(
+            ValueError,
+            match=r"cannot batch scenes with targets and scenes without: scene \d "
+            r"\('[\w-]+'\) has 'agent.y', scene \d \('[\w-]+'\) has not \(a "
+            r"test-split scene",
+        ):
             next(iter(SceneLoader(scenes, batch_size=2)))
-    assert next(iter(SceneLoader([with_y, with_y], batch_size=2)))["agent"].y.shape[0] == \
-        2 * with_y["agent"].num_nodes
+    assert next(iter(SceneLoader([with_y, with_y], batch_size=2)))["agent"].y.shape[0] == 2 * with_y["agent"].num_nodes
 
 
 def test_require_future_option(av2_scenario_dir, tmp_path):
     _truncate_future(av2_scenario_dir, tmp_path / "av2" / "val", "nofuture")
-    ds = Argoverse2(str(tmp_path / "av2"), split="val", num_workers=0, log=False, require_future=False,
-                    processed_dir=str(tmp_path / "kept"))
+    ds = Argoverse2(
+        str(tmp_path / "av2"),
+        split="val",
+        num_workers=0,
+        log=False,
+        require_future=False,
+        processed_dir=str(tmp_path / "kept"),
+    )
     assert ds.scenario_ids == ["nofuture"]
     with pytest.raises(ValueError, match="'num_workers' must be >= 0, got -1"):
         Argoverse2(str(tmp_path / "av2"), split="val", num_workers=-1)
@@ -226,8 +242,11 @@ def test_run_jobs_results_and_item_errors():
 
 
 def test_run_jobs_unpicklable_job_is_a_machinery_error():
-    with pytest.raises(ProcessingError, match=r"item 'a' could not be passed to or from a worker process .*"
-                                              r"must be picklable, or pass num_workers=0"):
+    with pytest.raises(
+        ProcessingError,
+        match=r"item 'a' could not be passed to or from a worker process .*"
+        r"must be picklable, or pass num_workers=0",
+    ):
         list(run_jobs(_square, [("a", lambda: 0), ("b", 1)], 2, what="X"))
 
 
@@ -263,6 +282,7 @@ def test_highway_sim_in_workers_survives_a_killed_worker(tmp_path):
     """HighwaySim generates through the same runner: a killed worker raises ProcessingError, and the next
     run (in worker processes) completes the split with the scenes a single process generates."""
     from pyg_gorela.datasets import HighwaySim
+
     kwargs = dict(warmup_seconds=8.0, scenes_per_map=2, maps_per_batch=1, log=False)
     kill = KillWorker(tmp_path / "killed")
     with pytest.raises(ProcessingError, match="HighwaySim: a worker process died"):

@@ -1,4 +1,5 @@
 """The small synthetic crossing scene the model tests share."""
+
 import pytest
 
 from pyg_gorela.data import build_lane_graph, build_scene_graph
@@ -12,8 +13,7 @@ def lane_graph():
 
 @pytest.fixture(scope="module")
 def scene(lane_graph):
-    return build_scene_graph(lane_graph,
-                             crossing_tracks(num_history=20, num_future=30))
+    return build_scene_graph(lane_graph, crossing_tracks(num_history=20, num_future=30))
 
 
 @pytest.fixture(scope="module")
@@ -26,5 +26,4 @@ def other_scene(lane_graph):
 def small():
     """Keyword arguments of a GoRela small enough for the model tests: two
     layers a stack, hidden 32, 30 future steps (the crossing scene's)."""
-    return dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2,
-                num_scene_layers=2, num_decoder_layers=2)
+    return dict(hidden_channels=32, num_future_steps=30, num_lane_layers=2, num_scene_layers=2, num_decoder_layers=2)

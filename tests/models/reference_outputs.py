@@ -8,6 +8,7 @@ it (only when a change of the numbers is intended) with::
 
     python tests/models/reference_outputs.py
 """
+
 import hashlib
 import os.path as osp
 from typing import Dict
@@ -20,8 +21,7 @@ from pyg_gorela.data.synthetic import crossing_map, crossing_tracks
 from pyg_gorela.models import GoRela
 
 PATH = osp.join(osp.dirname(osp.abspath(__file__)), "reference_outputs.pt")
-SMALL = dict(hidden_channels=16, num_future_steps=30, num_lane_layers=2,
-             num_scene_layers=2, num_decoder_layers=2)
+SMALL = dict(hidden_channels=16, num_future_steps=30, num_lane_layers=2, num_scene_layers=2, num_decoder_layers=2)
 # name -> (GoRela.variant name, config overrides, use a MapCache)
 CASES = {
     "gorela": ("gorela", {}, False),
@@ -41,8 +41,7 @@ PROBE_SEED = 1234
 def reference_batch() -> Batch:
     """Two crossing scenes on one map, every float in float64."""
     lane_graph = build_lane_graph(crossing_map(), spacing=3.0)
-    scenes = [build_scene_graph(lane_graph, crossing_tracks(20, 30, seed=s))
-              for s in (0, 3)]
+    scenes = [build_scene_graph(lane_graph, crossing_tracks(20, 30, seed=s)) for s in (0, 3)]
     batch = Batch.from_data_list(scenes)
     return batch.apply(lambda t: t.double() if t.is_floating_point() else t)
 
@@ -62,10 +61,8 @@ def reference_outputs(name: str, batch: Batch) -> Dict[str, object]:
     generator = torch.Generator().manual_seed(PROBE_SEED)
     names, probes = [], []
     for param_name, param in model.named_parameters():
-        direction = torch.randn(param.shape, generator=generator,
-                                dtype=param.dtype)
-        grad = param.grad if param.grad is not None else torch.zeros_like(
-            param)
+        direction = torch.randn(param.shape, generator=generator, dtype=param.dtype)
+        grad = param.grad if param.grad is not None else torch.zeros_like(param)
         names.append(param_name)
         probes.append((grad * direction).sum().detach())
     return {
@@ -73,8 +70,7 @@ def reference_outputs(name: str, batch: Batch) -> Dict[str, object]:
         "probabilities": forecast.probabilities.detach().clone(),
         "losses": {k: v.detach().clone() for k, v in losses.items()},
         # the parameters' names and order, as a digest (the list is large)
-        "parameter_names": hashlib.sha1("\n".join(names).encode()
-                                        ).hexdigest(),
+        "parameter_names": hashlib.sha1("\n".join(names).encode()).hexdigest(),
         "grad_probes": torch.stack(probes),
     }
 

@@ -1,45 +1,42 @@
 """The graph-layer baselines: they see what HMP sees, with as many
 parameters, and a layer a user registers is used the same way."""
+
 import pytest
 import torch
 from torch.nn import LayerNorm, Module, ModuleDict, ModuleList
 from torch_geometric.nn import GATv2Conv, HeteroConv, TransformerConv
 
 from pyg_gorela.models import GoRela
-from pyg_gorela.models.baselines import (GRAPH_LAYERS, HEATStack,
-                                         parameter_count,
-                                         register_graph_layer, to_homogeneous)
+from pyg_gorela.models.baselines import GRAPH_LAYERS, HEATStack, parameter_count, register_graph_layer, to_homogeneous
 from pyg_gorela.models.gorela import LANE_EDGE_TYPES, SCENE_EDGE_TYPES
-from pyg_gorela.testing import (assert_geometry_reaches_output,
-                                goal_logit_change)
+from pyg_gorela.testing import assert_geometry_reaches_output, goal_logit_change
 
 
 class PerRelationGATv2(Module):
     """The old GATv2 stack: HeteroConv gives each relation its own GATv2Conv,
     whose softmax spans that relation's incoming edges only."""
 
-    def __init__(self, channels, edge_types, num_layers, edge_dim=None,
-                 node_types=None):
+    def __init__(self, channels, edge_types, num_layers, edge_dim=None, node_types=None):
         super().__init__()
-        types = node_types or sorted({t for e in edge_types for t in (e[0],
-                                                                      e[-1])})
-        self.layers = ModuleList([HeteroConv({
-            e: GATv2Conv(channels, channels, edge_dim=edge_dim,
-                         add_self_loops=False) for e in edge_types
-        }, aggr="max") for _ in range(num_layers)])
-        self.norms = ModuleList([ModuleDict({t: LayerNorm(channels)
-                                             for t in types})
-                                 for _ in range(num_layers)])
+        types = node_types or sorted({t for e in edge_types for t in (e[0], e[-1])})
+        self.layers = ModuleList(
+            [
+                HeteroConv(
+                    {e: GATv2Conv(channels, channels, edge_dim=edge_dim, add_self_loops=False) for e in edge_types},
+                    aggr="max",
+                )
+                for _ in range(num_layers)
+            ]
+        )
+        self.norms = ModuleList([ModuleDict({t: LayerNorm(channels) for t in types}) for _ in range(num_layers)])
 
     def forward(self, x_dict, edge_index_dict, edge_attr_dict=None):
         for layer, norms in zip(self.layers, self.norms):
             kwargs = {}
             if edge_attr_dict:
-                kwargs["edge_attr_dict"] = {e: edge_attr_dict[e]
-                                            for e in edge_index_dict}
+                kwargs["edge_attr_dict"] = {e: edge_attr_dict[e] for e in edge_index_dict}
             out = layer(x_dict, edge_index_dict, **kwargs)
-            x_dict = {t: norms[t](x + out[t]) if t in out else x
-                      for t, x in x_dict.items()}
+            x_dict = {t: norms[t](x + out[t]) if t in out else x for t, x in x_dict.items()}
         return x_dict
 
 
@@ -47,21 +44,22 @@ class UserTransformer(Module):
     """A layer a user might plug in: HeteroConv over TransformerConv, whose
     edge features enter the messages."""
 
-    def __init__(self, channels, edge_types, num_layers, edge_dim=None,
-                 node_types=None):
+    def __init__(self, channels, edge_types, num_layers, edge_dim=None, node_types=None):
         super().__init__()
-        self.layers = ModuleList([HeteroConv({
-            e: TransformerConv(channels, channels, edge_dim=edge_dim,
-                               root_weight=True) for e in edge_types
-        }, aggr="sum") for _ in range(num_layers)])
+        self.layers = ModuleList(
+            [
+                HeteroConv(
+                    {e: TransformerConv(channels, channels, edge_dim=edge_dim, root_weight=True) for e in edge_types},
+                    aggr="sum",
+                )
+                for _ in range(num_layers)
+            ]
+        )
 
     def forward(self, x_dict, edge_index_dict, edge_attr_dict=None):
         for layer in self.layers:
-            out = layer(x_dict, edge_index_dict,
-                        edge_attr_dict={e: edge_attr_dict[e]
-                                        for e in edge_index_dict})
-            x_dict = {t: torch.relu(out[t]) if t in out else x
-                      for t, x in x_dict.items()}
+            out = layer(x_dict, edge_index_dict, edge_attr_dict={e: edge_attr_dict[e] for e in edge_index_dict})
+            x_dict = {t: torch.relu(out[t]) if t in out else x for t, x in x_dict.items()}
         return x_dict
 
 
@@ -74,8 +72,7 @@ def registered():
     GRAPH_LAYERS.pop("user_transformer")
 
 
-@pytest.mark.parametrize("layer", ["hmp", "gatv2", "heat",
-                                   "user_transformer"])
+@pytest.mark.parametrize("layer", ["hmp", "gatv2", "heat", "user_transformer"])
 def test_geometry_reaches_the_goal_logits(layer, registered, scene, small):
     torch.manual_seed(0)
     model = GoRela(layer=layer, **small).double()
@@ -83,8 +80,7 @@ def test_geometry_reaches_the_goal_logits(layer, registered, scene, small):
     assert change > 1e-4
 
 
-def test_per_relation_gatv2_is_blind_to_the_agent_map_geometry(registered,
-                                                                scene, small):
+def test_per_relation_gatv2_is_blind_to_the_agent_map_geometry(registered, scene, small):
     # Every copy of the goal decoder has exactly one incoming agent edge: the
     # attention weight is 1 and the copy's relative pose never reaches the
     # output.
@@ -106,26 +102,26 @@ def _double(scene):
 
 @pytest.mark.parametrize("channels,num_layers", [(64, 2), (128, 3)])
 @pytest.mark.parametrize("layer", ["gatv2", "heat"])
-def test_parameter_counts_within_a_quarter_of_hmp(layer, channels,
-                                                  num_layers):
-    kwargs = dict(hidden_channels=channels, num_lane_layers=num_layers,
-                  num_scene_layers=num_layers, num_decoder_layers=num_layers,
-                  num_future_steps=12)
+def test_parameter_counts_within_a_quarter_of_hmp(layer, channels, num_layers):
+    kwargs = dict(
+        hidden_channels=channels,
+        num_lane_layers=num_layers,
+        num_scene_layers=num_layers,
+        num_decoder_layers=num_layers,
+        num_future_steps=12,
+    )
     hmp, other = GoRela(**kwargs), GoRela(layer=layer, **kwargs)
     for stack in ("scene_encoder", "decoder"):
-        ratio = (parameter_count(getattr(other, stack)) /
-                 parameter_count(getattr(hmp, stack)))
+        ratio = parameter_count(getattr(other, stack)) / parameter_count(getattr(hmp, stack))
         assert 0.75 <= ratio <= 1.25, (stack, ratio)
     # The lane-graph encoder stays HMP (the paper swaps the scene encoder
     # and goal decoder only).
     assert other.lane_encoder.kind == "hmp"
-    assert parameter_count(other.lane_encoder) == parameter_count(
-        hmp.lane_encoder)
+    assert parameter_count(other.lane_encoder) == parameter_count(hmp.lane_encoder)
 
 
 def test_attention_spans_every_incoming_edge_and_a_self_edge(scene):
-    x = {"agent": torch.randn(scene["agent"].num_nodes, 4),
-         "lane": torch.randn(scene["lane"].num_nodes, 4)}
+    x = {"agent": torch.randn(scene["agent"].num_nodes, 4), "lane": torch.randn(scene["lane"].num_nodes, 4)}
     ei = {e: scene[e].edge_index for e in SCENE_EDGE_TYPES}
     attr = {e: torch.randn(v.size(1), 3) for e, v in ei.items()}
     graph = to_homogeneous(x, ei, attr, ["agent", "lane"], SCENE_EDGE_TYPES)
@@ -134,24 +130,20 @@ def test_attention_spans_every_incoming_edge_and_a_self_edge(scene):
     assert graph.edge_index.shape == (2, num_edges + num_nodes)
     self_edges = graph.edge_type == len(SCENE_EDGE_TYPES)
     assert self_edges.sum() == num_nodes
-    assert torch.equal(graph.edge_index[0, self_edges],
-                       graph.edge_index[1, self_edges])
-    assert torch.equal(graph.edge_attr[self_edges],
-                       torch.zeros(num_nodes, 3))
+    assert torch.equal(graph.edge_index[0, self_edges], graph.edge_index[1, self_edges])
+    assert torch.equal(graph.edge_attr[self_edges], torch.zeros(num_nodes, 3))
     # A lane node's first incoming relation edge keeps its attributes and
     # lands at the lane offset.
     rel = ("agent", "to_lane", "lane")
     first = (graph.edge_type == SCENE_EDGE_TYPES.index(rel)).nonzero()[0, 0]
     src, dst = scene[rel].edge_index[:, 0]
-    assert graph.edge_index[:, first].tolist() == [
-        int(src), x["agent"].size(0) + int(dst)]
+    assert graph.edge_index[:, first].tolist() == [int(src), x["agent"].size(0) + int(dst)]
     assert torch.equal(graph.edge_attr[first], attr[rel][0])
     # Every node with a neighbour now has at least two incoming edges.
     degree = torch.bincount(graph.edge_index[1], minlength=num_nodes)
     assert degree.min() >= 1 and (degree[degree > 1].numel() > 0)
     with pytest.raises(ValueError, match="has no attributes of the relations"):
-        to_homogeneous(x, ei, {SCENE_EDGE_TYPES[0]: attr[SCENE_EDGE_TYPES[0]]},
-                       ["agent", "lane"], SCENE_EDGE_TYPES)
+        to_homogeneous(x, ei, {SCENE_EDGE_TYPES[0]: attr[SCENE_EDGE_TYPES[0]]}, ["agent", "lane"], SCENE_EDGE_TYPES)
 
 
 @pytest.mark.parametrize("layer", ["gatv2", "heat"])

@@ -36,8 +36,7 @@ def scene(origin=(0.0, 0.0)):
 
 
 def test_last_two_observed():
-    observed = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 1], [0, 0, 0, 1],
-                             [0, 0, 0, 0], [1, 0, 1, 0]], dtype=torch.bool)
+    observed = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 1], [0, 0, 0, 1], [0, 0, 0, 0], [1, 0, 1, 0]], dtype=torch.bool)
     last, prev, has_two = last_two_observed(observed)
     assert last.tolist() == [3, 3, 3, 3, 2]
     assert prev.tolist() == [2, 1, 3, 3, 0]
@@ -97,12 +96,12 @@ def test_batched_scenes_and_to_city():
     city = out.to_city(batch.origin)
     assert city.dtype == torch.float64 and city.shape == (6, 1, 3, 2)
     single = ConstantVelocity(num_future_steps=3)(scene())
-    assert torch.allclose(city[:3] - torch.tensor([1000.0, 2000.0], dtype=torch.float64),
-                          single.trajectories.double())
-    assert torch.allclose(city[3:] - torch.tensor([-5.0, 7.5], dtype=torch.float64),
-                          single.trajectories.double())
-    assert torch.allclose(single.to_city(torch.tensor([[1.0, 2.0]], dtype=torch.float64)),
-                          single.trajectories.double() + torch.tensor([1.0, 2.0]).double())
+    assert torch.allclose(city[:3] - torch.tensor([1000.0, 2000.0], dtype=torch.float64), single.trajectories.double())
+    assert torch.allclose(city[3:] - torch.tensor([-5.0, 7.5], dtype=torch.float64), single.trajectories.double())
+    assert torch.allclose(
+        single.to_city(torch.tensor([[1.0, 2.0]], dtype=torch.float64)),
+        single.trajectories.double() + torch.tensor([1.0, 2.0]).double(),
+    )
     with pytest.raises(ValueError, match="'origin'"):
         single.to_city(batch.origin)  # two rows for a single scene
     with pytest.raises(ValueError, match="'origin'"):

@@ -8,8 +8,7 @@ from pyg_gorela.models.goal_sampler import greedy_goal_sample, topk_goal_sample
 
 def random_candidates(sizes, seed=0, extent=12.0):
     gen = torch.Generator().manual_seed(seed)
-    agent_index = torch.cat([torch.full((n,), a, dtype=torch.long)
-                             for a, n in enumerate(sizes)])
+    agent_index = torch.cat([torch.full((n,), a, dtype=torch.long) for a, n in enumerate(sizes)])
     perm = torch.randperm(agent_index.numel(), generator=gen)
     agent_index = agent_index[perm]  # unsorted on purpose
     pos = extent * torch.rand(agent_index.numel(), 2, generator=gen)
@@ -100,8 +99,7 @@ def test_topk_matches_sort_and_pads():
 
 def test_runs_out_of_candidates():
     # Agent 0: five candidates within 1 m of each other: one goal, then 0s.
-    pos = torch.tensor([[0., 0.], [0.5, 0.], [0., 0.5], [0.3, 0.3], [0.1, 0.]] +
-                       [[10., 0.], [20., 0.]])
+    pos = torch.tensor([[0.0, 0.0], [0.5, 0.0], [0.0, 0.5], [0.3, 0.3], [0.1, 0.0]] + [[10.0, 0.0], [20.0, 0.0]])
     prob = torch.tensor([0.1, 0.4, 0.2, 0.2, 0.1, 0.5, 0.5])
     agent_index = torch.tensor([0, 0, 0, 0, 0, 1, 1])
     index, goal, p = greedy_goal_sample(prob, pos, agent_index, num_goals=3)
@@ -115,9 +113,9 @@ def test_runs_out_of_candidates():
 @pytest.mark.parametrize("sample", [greedy_goal_sample, topk_goal_sample])
 def test_no_agents(sample):
     for num_agents in (0, None):
-        index, goal, prob = sample(torch.zeros(0), torch.zeros(0, 2),
-                                   torch.zeros(0, dtype=torch.long), 6,
-                                   num_agents=num_agents)
+        index, goal, prob = sample(
+            torch.zeros(0), torch.zeros(0, 2), torch.zeros(0, dtype=torch.long), 6, num_agents=num_agents
+        )
         assert index.shape == prob.shape == (0, 6) and goal.shape == (0, 6, 2)
 
 
@@ -143,8 +141,7 @@ def test_probabilities_and_gradients():
     p[:, 0].sum().backward()
     assert torch.isfinite(scale.grad).all() and scale.grad.abs().sum() > 0
     # All-zero probabilities: the picks share the mass uniformly.
-    _, _, p = greedy_goal_sample(torch.zeros(7), pos[:7],
-                                 torch.zeros(7, dtype=torch.long), num_goals=2)
+    _, _, p = greedy_goal_sample(torch.zeros(7), pos[:7], torch.zeros(7, dtype=torch.long), num_goals=2)
     assert torch.allclose(p, torch.full((1, 2), 0.5))
 
 

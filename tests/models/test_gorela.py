@@ -12,6 +12,7 @@ from pyg_gorela.testing import assert_se2_invariant, se2_invariance_error
 @pytest.fixture(scope="module")
 def av2_scene(av2_scenario_dir):
     from pyg_gorela.datasets.argoverse2 import build_av2_scene
+
     return build_av2_scene(av2_scenario_dir)
 
 
@@ -22,16 +23,13 @@ def test_every_variant_forwards_and_trains(name, scene, small):
     out = model(scene)
     num_pred = int(scene["agent"].predict.sum())
     assert out.trajectories.shape == (num_pred, 6, 30, 2)
-    assert torch.allclose(out.probabilities.sum(-1), torch.ones(num_pred),
-                          atol=1e-5)
-    assert torch.equal(out.agent_index,
-                       scene["agent"].predict.nonzero().view(-1))
+    assert torch.allclose(out.probabilities.sum(-1), torch.ones(num_pred), atol=1e-5)
+    assert torch.equal(out.agent_index, scene["agent"].predict.nonzero().view(-1))
     losses = model.loss(scene)
     assert set(losses) == {"goal_cls", "goal_reg", "traj", "total"}
     assert torch.isfinite(losses["total"])
     losses["total"].backward()
-    assert any(p.grad is not None and p.grad.abs().sum() > 0
-               for p in model.history_encoder.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.history_encoder.parameters())
 
 
 @withDevice
@@ -49,8 +47,7 @@ def test_every_variant_on_device(device, scene, small):
     model = GoRela(decoder_reach=6.0, **small).to(device).eval()
     cache = model.cache_map(scene)
     with torch.no_grad():
-        assert torch.allclose(model(scene, map_embedding=cache).trajectories,
-                              model(scene).trajectories, atol=1e-3)
+        assert torch.allclose(model(scene, map_embedding=cache).trajectories, model(scene).trajectories, atol=1e-3)
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"decoder_reach": 6.0}])
@@ -104,12 +101,10 @@ def test_invariant_on_synthetic_scene_and_m4_is_not(scene, small):
 
 def test_invariant_on_real_av2_scenario_in_float32(av2_scene):
     torch.manual_seed(0)
-    model = GoRela(hidden_channels=64, num_lane_layers=2, num_scene_layers=2,
-                   num_decoder_layers=2).eval()
+    model = GoRela(hidden_channels=64, num_lane_layers=2, num_scene_layers=2, num_decoder_layers=2).eval()
     error = assert_se2_invariant(model, av2_scene, atol=1e-3)
     assert error < 1e-3
-    m4 = GoRela.variant("m4", hidden_channels=64, num_lane_layers=2,
-                        num_scene_layers=2, num_decoder_layers=2).eval()
+    m4 = GoRela.variant("m4", hidden_channels=64, num_lane_layers=2, num_scene_layers=2, num_decoder_layers=2).eval()
     assert se2_invariance_error(m4, av2_scene) > 0.05
 
 
@@ -142,8 +137,7 @@ def test_batch_equals_scenes_one_by_one(scene, other_scene, small):
         alone = [model(scene), model(other_scene)]
     expected = torch.cat([f.trajectories for f in alone])
     assert torch.allclose(joint.trajectories, expected, atol=1e-4)
-    assert joint.batch.tolist() == [0] * alone[0].num_agents + \
-        [1] * alone[1].num_agents
+    assert joint.batch.tolist() == [0] * alone[0].num_agents + [1] * alone[1].num_agents
     # Losses also batch: the mean over agents of both scenes.
     assert torch.isfinite(model.loss(batch)["total"])
 
@@ -151,8 +145,7 @@ def test_batch_equals_scenes_one_by_one(scene, other_scene, small):
 def test_decoder_graph_copies_the_map_per_agent(scene):
     lane_ptr = torch.tensor([0, 5, 9])  # scene 0: 5 lanes, scene 1: 4 lanes
     chain = torch.tensor([[0, 1, 2, 3, 5, 6, 7], [1, 2, 3, 4, 6, 7, 8]])
-    graph = build_decoder_graph(lane_ptr, torch.tensor([0, 1, 0]),
-                                {LANE_EDGE_TYPES[0]: chain})
+    graph = build_decoder_graph(lane_ptr, torch.tensor([0, 1, 0]), {LANE_EDGE_TYPES[0]: chain})
     assert graph.lane.tolist() == [0, 1, 2, 3, 4, 5, 6, 7, 8, 0, 1, 2, 3, 4]
     assert graph.owner.tolist() == [0] * 5 + [1] * 4 + [2] * 5
     copied = graph.edge_index_dict[LANE_EDGE_TYPES[0]]
@@ -166,14 +159,12 @@ def test_decoder_graph_copies_the_map_per_agent(scene):
     # Restricted copies keep only the masked nodes and the edges among them.
     keep = torch.ones(14, dtype=torch.bool)
     keep[[2, 11]] = False
-    small = build_decoder_graph(lane_ptr, torch.tensor([0, 1, 0]),
-                                {LANE_EDGE_TYPES[0]: chain}, keep)
+    small = build_decoder_graph(lane_ptr, torch.tensor([0, 1, 0]), {LANE_EDGE_TYPES[0]: chain}, keep)
     assert small.num_copies == 12
     assert small.edge_index_dict[LANE_EDGE_TYPES[0]].size(1) == 11 - 4
 
 
-def test_full_copies_share_the_first_layers_lane_messages(scene, other_scene,
-                                                          small):
+def test_full_copies_share_the_first_layers_lane_messages(scene, other_scene, small):
     # The faithful decoder's first layer takes its lane-lane maxima once per
     # lane node (row_edge_index_dict); a radius keeping every node goes
     # through the copies' own edges. Same forecasts, losses and gradients.
@@ -184,18 +175,15 @@ def test_full_copies_share_the_first_layers_lane_messages(scene, other_scene,
     kept.load_state_dict(full.state_dict())
     with torch.no_grad():
         a, b = full(batch), kept(batch)
-    torch.testing.assert_close(a.trajectories, b.trajectories, atol=1e-9,
-                               rtol=0)
-    torch.testing.assert_close(a.probabilities, b.probabilities, atol=1e-12,
-                               rtol=0)
+    torch.testing.assert_close(a.trajectories, b.trajectories, atol=1e-9, rtol=0)
+    torch.testing.assert_close(a.probabilities, b.probabilities, atol=1e-12, rtol=0)
     la, lb = full.loss(batch)["total"], kept.loss(batch)["total"]
     torch.testing.assert_close(la, lb, atol=1e-12, rtol=0)
     la.backward()
     lb.backward()
     for (name, p), q in zip(full.named_parameters(), kept.parameters()):
         if p.grad is not None or q.grad is not None:
-            torch.testing.assert_close(p.grad, q.grad, atol=1e-10, rtol=0,
-                                       msg=name)
+            torch.testing.assert_close(p.grad, q.grad, atol=1e-10, rtol=0, msg=name)
 
 
 def test_restricted_decoder_runs(scene, small):

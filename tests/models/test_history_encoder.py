@@ -18,15 +18,12 @@ def reference(encoder, history, object_type):
 def output_and_grads(run, encoder):
     """``run()`` and the gradients of its squared sum w.r.t. ``encoder``."""
     out = run()
-    return out, torch.autograd.grad(out.square().sum(),
-                                    list(encoder.parameters()))
+    return out, torch.autograd.grad(out.square().sum(), list(encoder.parameters()))
 
 
-def assert_matches_reference(got, encoder, history, object_type, atol, rtol,
-                             grad_atol, grad_rtol):
+def assert_matches_reference(got, encoder, history, object_type, atol, rtol, grad_atol, grad_rtol):
     out, grads = got
-    want, want_grads = output_and_grads(
-        lambda: reference(encoder, history, object_type), encoder)
+    want, want_grads = output_and_grads(lambda: reference(encoder, history, object_type), encoder)
     torch.testing.assert_close(out, want, atol=atol, rtol=rtol)
     for a, b in zip(grads, want_grads):
         torch.testing.assert_close(a, b, atol=grad_atol, rtol=grad_rtol)
@@ -37,11 +34,10 @@ def test_history_encoder_matches_its_stock_modules(num_agents):
     torch.manual_seed(0)
     encoder = AgentHistoryEncoder(9, 16, num_types=3).double()
     history = torch.randn(num_agents, 50, 9, dtype=torch.double)
-    object_type = torch.randint(0, 3, (num_agents, ))
+    object_type = torch.randint(0, 3, (num_agents,))
     got = output_and_grads(lambda: encoder(history, object_type), encoder)
     assert got[0].shape == (num_agents, 16)
-    assert_matches_reference(got, encoder, history, object_type, 1e-12, 0,
-                             1e-12, 0)
+    assert_matches_reference(got, encoder, history, object_type, 1e-12, 0, 1e-12, 0)
 
 
 @pytest.mark.parametrize("num_agents", [1, 3, 7, 40])
@@ -55,18 +51,19 @@ def test_history_encoder_float32_on_two_threads(num_agents):
         torch.manual_seed(0)
         encoder = AgentHistoryEncoder(9, 16, num_types=3)
         history = torch.randn(num_agents, 50, 9)
-        object_type = torch.randint(0, 3, (num_agents, ))
+        object_type = torch.randint(0, 3, (num_agents,))
         for _ in range(3):
-            got = output_and_grads(lambda: encoder(history, object_type),
-                                   encoder)
+            got = output_and_grads(lambda: encoder(history, object_type), encoder)
     finally:
         torch.set_num_threads(threads)
-    assert_matches_reference(got, encoder, history, object_type, 1e-5, 1e-5,
-                             1e-4, 1e-4)
+    assert_matches_reference(got, encoder, history, object_type, 1e-5, 1e-5, 1e-4, 1e-4)
 
 
 def test_history_encoder_rejects_a_wrong_width():
     encoder = AgentHistoryEncoder(9, 16)
-    with pytest.raises(ValueError, match=r"history must have shape \[A, T_h, "
-                       r"9\], got \[2, 50, 8\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"history must have shape \[A, T_h, "
+        r"9\], got \[2, 50, 8\]",
+    ):
         encoder(torch.zeros(2, 50, 8), torch.zeros(2, dtype=torch.long))

@@ -8,15 +8,12 @@ from pyg_gorela.models import GoRela, MapCache
 
 
 def assert_same_forecast(a, b, atol=1e-4):
-    torch.testing.assert_close(a.trajectories, b.trajectories, atol=atol,
-                               rtol=0)
-    torch.testing.assert_close(a.probabilities, b.probabilities, atol=1e-5,
-                               rtol=0)
+    torch.testing.assert_close(a.trajectories, b.trajectories, atol=atol, rtol=0)
+    torch.testing.assert_close(a.probabilities, b.probabilities, atol=1e-5, rtol=0)
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"decoder_reach": 6.0}])
-def test_map_cache_gives_the_forecast_without_it(lane_graph, scene, kwargs,
-                                                 small):
+def test_map_cache_gives_the_forecast_without_it(lane_graph, scene, kwargs, small):
     torch.manual_seed(0)
     model = GoRela(**small, **kwargs).eval()
     with torch.no_grad():
@@ -27,9 +24,11 @@ def test_map_cache_gives_the_forecast_without_it(lane_graph, scene, kwargs,
         out = model(scene, map_embedding=cache)
     assert_same_forecast(out, expected)
     assert sorted(cache.edge_terms) == ["decoder", "scene"]
-    assert repr(cache) == (f"MapCache(lane_nodes={lane_graph['lane'].num_nodes}"
-                           f", relations=13, layers={{'scene': 2, 'decoder': "
-                           f"2}}, dtype=torch.float32)")
+    assert repr(cache) == (
+        f"MapCache(lane_nodes={lane_graph['lane'].num_nodes}"
+        f", relations=13, layers={{'scene': 2, 'decoder': "
+        f"2}}, dtype=torch.float32)"
+    )
     layers = cache.edge_terms["scene"]
     assert len(layers) == small["num_scene_layers"]
     for edge_type, term in layers[0].items():
@@ -44,8 +43,7 @@ def test_map_cache_terms_are_the_forward_terms(scene, small):
     model = GoRela(**small).double().eval()
     with torch.no_grad():
         cache = model.cache_map(scene)
-        assert_same_forecast(model(scene, map_embedding=cache), model(scene),
-                             atol=1e-9)
+        assert_same_forecast(model(scene, map_embedding=cache), model(scene), atol=1e-9)
 
 
 def test_map_cache_save_load_and_to(lane_graph, scene, small):
@@ -57,34 +55,36 @@ def test_map_cache_save_load_and_to(lane_graph, scene, small):
         cache.save(buffer)
         buffer.seek(0)
         loaded = MapCache.load(buffer)  # weights_only
-        assert_same_forecast(model(scene, map_embedding=loaded),
-                             model(scene, map_embedding=cache), atol=0)
+        assert_same_forecast(model(scene, map_embedding=loaded), model(scene, map_embedding=cache), atol=0)
         double = cache.to(dtype=torch.float64)
         assert double.embedding.dtype == torch.float64
-        assert double.edge_terms["decoder"][1][("lane", "left", "lane")] \
-            .dtype == torch.float64
-        assert double.edge_index_dict[("lane", "left", "lane")].dtype == \
-            torch.long
+        assert double.edge_terms["decoder"][1][("lane", "left", "lane")].dtype == torch.float64
+        assert double.edge_index_dict[("lane", "left", "lane")].dtype == torch.long
 
 
 def test_map_cache_load_names_a_file_that_is_not_a_cache(tmp_path):
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"not a torch file")
-    with pytest.raises(ValueError, match=r"garbage.pt is not a MapCache file "
-                       r"\(torch.load failed"):
+    with pytest.raises(
+        ValueError,
+        match=r"garbage.pt is not a MapCache file "
+        r"\(torch.load failed",
+    ):
         MapCache.load(garbage)
     other = tmp_path / "weights.pt"
     torch.save({"embedding": torch.zeros(2, 3)}, other)
-    with pytest.raises(ValueError, match=r"weights.pt is not a MapCache file "
-                       r"written by MapCache.save: it lacks \['edge_index_dict', "
-                       r"'edge_terms'\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"weights.pt is not a MapCache file "
+        r"written by MapCache.save: it lacks \['edge_index_dict', "
+        r"'edge_terms'\]",
+    ):
         MapCache.load(other)
     with pytest.raises(FileNotFoundError):
         MapCache.load(tmp_path / "missing.pt")
 
 
-def test_map_cache_is_tied_to_the_weights(lane_graph, scene, small,
-                                          tmp_path):
+def test_map_cache_is_tied_to_the_weights(lane_graph, scene, small, tmp_path):
     torch.manual_seed(0)
     model = GoRela(**small).eval()
     cache = model.cache_map(lane_graph)
@@ -95,8 +95,9 @@ def test_map_cache_is_tied_to_the_weights(lane_graph, scene, small,
     twin = GoRela(**small).eval()
     twin.load_state_dict(model.state_dict())
     with torch.no_grad():
-        assert_same_forecast(twin.double()(scene, map_embedding=MapCache.load(
-            path).to(dtype=torch.float64)), model(scene), atol=1e-4)
+        assert_same_forecast(
+            twin.double()(scene, map_embedding=MapCache.load(path).to(dtype=torch.float64)), model(scene), atol=1e-4
+        )
     # other weights (another checkpoint, or training since): refused
     other = GoRela(**small).eval()
     with pytest.raises(ValueError, match=stale):
@@ -112,8 +113,7 @@ def test_map_cache_is_tied_to_the_weights(lane_graph, scene, small,
             p.add_(1.0)
     twin(scene, map_embedding=cache.to(dtype=torch.float64))
     # a cache without a digest (built by hand) is not checked
-    unchecked = MapCache(cache.embedding, cache.edge_index_dict,
-                         cache.edge_terms)
+    unchecked = MapCache(cache.embedding, cache.edge_index_dict, cache.edge_terms)
     model(scene, map_embedding=unchecked)
     with pytest.raises(ValueError, match="computed with the same weights"):
         MapCache.cat([cache, other.cache_map(lane_graph)])
@@ -124,8 +124,7 @@ def test_map_cache_of_a_batch(scene, other_scene, small):
     model = GoRela(**small).eval()
     batch = Batch.from_data_list([scene, other_scene])
     with torch.no_grad():
-        cache = MapCache.cat([model.cache_map(scene),
-                              model.cache_map(other_scene)])
+        cache = MapCache.cat([model.cache_map(scene), model.cache_map(other_scene)])
         assert_same_forecast(model(batch, map_embedding=cache), model(batch))
 
 
@@ -148,24 +147,27 @@ def test_map_cache_rejects_another_lane_graph(lane_graph, scene, small):
     rel = ("lane", "successor_1", "lane")
     moved = scene.clone()
     moved[rel].edge_index = moved[rel].edge_index.flip(1)
-    with pytest.raises(ValueError, match=r"computed for another lane graph: "
-                       r"the edges of relation \('lane', 'successor_1', "
-                       r"'lane'\) differ"):
+    with pytest.raises(
+        ValueError,
+        match=r"computed for another lane graph: "
+        r"the edges of relation \('lane', 'successor_1', "
+        r"'lane'\) differ",
+    ):
         model(moved, map_embedding=cache)
     missing = scene.clone()
     del missing[rel]
     with pytest.raises(ValueError, match="computed for the lane relations"):
         model(missing, map_embedding=cache)
-    fewer = MapCache(cache.embedding[:-1], cache.edge_index_dict,
-                     cache.edge_terms)
-    with pytest.raises(ValueError, match=f"the map cache holds "
-                       f"{scene['lane'].num_nodes - 1} lane nodes but the "
-                       f"scene has {scene['lane'].num_nodes}"):
+    fewer = MapCache(cache.embedding[:-1], cache.edge_index_dict, cache.edge_terms)
+    with pytest.raises(
+        ValueError,
+        match=f"the map cache holds "
+        f"{scene['lane'].num_nodes - 1} lane nodes but the "
+        f"scene has {scene['lane'].num_nodes}",
+    ):
         model(scene, map_embedding=fewer)
-    elsewhere = MapCache(cache.embedding.to("meta"), cache.edge_index_dict,
-                         cache.edge_terms)
-    with pytest.raises(ValueError, match="the map cache is on meta but the "
-                       "scene on cpu: use cache.to\\('cpu'\\)"):
+    elsewhere = MapCache(cache.embedding.to("meta"), cache.edge_index_dict, cache.edge_terms)
+    with pytest.raises(ValueError, match="the map cache is on meta but the scene on cpu: use cache.to\\('cpu'\\)"):
         model(scene, map_embedding=elsewhere)
     with pytest.raises(TypeError, match="pass cache.embedding"):
         model.loss(scene, map_embedding=cache)
@@ -179,17 +181,15 @@ def test_map_cache_rejects_another_lane_graph(lane_graph, scene, small):
 def test_graph_stack_edge_term_errors(scene):
     from pyg_gorela.models.gorela import LANE_EDGE_TYPES
     from pyg_gorela.models.graph_stack import GraphStack
+
     hmp = GraphStack("hmp", 8, LANE_EDGE_TYPES, 2, edge_dim=4)
     attr = {e: torch.randn(scene[e].num_edges, 4) for e in LANE_EDGE_TYPES}
     terms = hmp.edge_terms(attr)
-    assert len(terms) == 2 and terms[1][LANE_EDGE_TYPES[0]].shape == (
-        scene[LANE_EDGE_TYPES[0]].num_edges, 8)
+    assert len(terms) == 2 and terms[1][LANE_EDGE_TYPES[0]].shape == (scene[LANE_EDGE_TYPES[0]].num_edges, 8)
     x = {"lane": torch.randn(scene["lane"].num_nodes, 8)}
     ei = {e: scene[e].edge_index for e in LANE_EDGE_TYPES}
-    torch.testing.assert_close(hmp(x, ei, edge_term_dicts=terms)["lane"],
-                               hmp(x, ei, attr)["lane"], atol=1e-5, rtol=0)
-    with pytest.raises(ValueError, match="edge_term_dicts has 1 entries for "
-                       "2 layers"):
+    torch.testing.assert_close(hmp(x, ei, edge_term_dicts=terms)["lane"], hmp(x, ei, attr)["lane"], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="edge_term_dicts has 1 entries for 2 layers"):
         hmp(x, ei, edge_term_dicts=terms[:1])
     gat = GraphStack("gatv2", 8, LANE_EDGE_TYPES, 2, edge_dim=4)
     with pytest.raises(ValueError, match="this stack is kind='gatv2'"):

@@ -1,5 +1,6 @@
 """GoRela in bfloat16 (weights cast with ``model.to(torch.bfloat16)``, or
 ``torch.autocast``) on float32 scenes: geometry and outputs stay float32."""
+
 import copy
 
 import pytest
@@ -15,8 +16,7 @@ def _check_forecast(out, num_pred):
     assert out.trajectories.shape == (num_pred, 6, 30, 2)
     assert torch.isfinite(out.trajectories).all()
     # probabilities are normalised at float32 precision, not bfloat16's
-    assert torch.allclose(out.probabilities.sum(-1), torch.ones(num_pred),
-                          atol=1e-5)
+    assert torch.allclose(out.probabilities.sum(-1), torch.ones(num_pred), atol=1e-5)
 
 
 @pytest.mark.parametrize("name", sorted(VARIANTS))
@@ -69,5 +69,4 @@ def test_loss_under_autocast(name, scene, small):
     assert losses["total"].dtype == torch.float32
     assert torch.isfinite(losses["total"])
     losses["total"].backward()
-    assert all(p.grad is None or torch.isfinite(p.grad).all()
-               for p in model.parameters())
+    assert all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())

@@ -10,8 +10,7 @@ def test_torch_compile_matches_eager():
     edge_types = [("a", "r", "b"), ("b", "s", "b")]
     x = {"a": torch.randn(6, 8), "b": torch.randn(5, 8)}
     pose = {"a": torch.randn(6, 3), "b": torch.randn(5, 3)}
-    ei = {edge_types[0]: get_random_edge_index(6, 5, 12),
-          edge_types[1]: get_random_edge_index(5, 5, 9)}
+    ei = {edge_types[0]: get_random_edge_index(6, 5, 12), edge_types[1]: get_random_edge_index(5, 5, 9)}
     encoder = PairPose(8)
     layer = HeteroHMP(8, 8, edge_types, edge_dim=8)
 

@@ -36,8 +36,7 @@ def test_features_match_hand_computed_geometry():
 
 
 def test_frequency_modes_cover_documented_wavelengths():
-    inverse = 2 * math.pi / pair_pose_frequencies(16, "inverse",
-                                                  torch.float64)
+    inverse = 2 * math.pi / pair_pose_frequencies(16, "inverse", torch.float64)
     assert inverse[0] == pytest.approx(2 * math.pi * math.exp(0.25))  # 8.1 m
     assert inverse[-1] == pytest.approx(2 * math.pi * math.exp(4.0))  # 343 m
     paper = 2 * math.pi / pair_pose_frequencies(16, "paper", torch.float64)
@@ -53,11 +52,9 @@ def test_frequency_modes_cover_documented_wavelengths():
 def test_features_are_se2_invariant_float64(freq_mode):
     pose = random_poses(40)
     edge_index = get_random_edge_index(40, 40, 200)
-    before = pair_pose_features(pose[edge_index[0]], pose[edge_index[1]],
-                                freq_mode=freq_mode)
+    before = pair_pose_features(pose[edge_index[0]], pose[edge_index[1]], freq_mode=freq_mode)
     moved = transform_poses(pose, 2.1, (734.5, -5120.25))
-    after = pair_pose_features(moved[edge_index[0]], moved[edge_index[1]],
-                               freq_mode=freq_mode)
+    after = pair_pose_features(moved[edge_index[0]], moved[edge_index[1]], freq_mode=freq_mode)
     assert (before - after).abs().max() < 1e-9
 
 
@@ -67,8 +64,7 @@ def test_module_is_se2_invariant_float32_local_coordinates():
     edge_index = get_random_edge_index(40, 40, 200)
     layer = PairPose(32)
     moved = transform_poses(pose, -0.7, (12.5, 30.0))
-    assert (layer(pose, edge_index) - layer(moved, edge_index)).abs().max() \
-        < 1e-4
+    assert (layer(pose, edge_index) - layer(moved, edge_index)).abs().max() < 1e-4
 
 
 def test_translation_changes_nothing_but_distance_changes_features():
@@ -84,8 +80,7 @@ def test_translation_changes_nothing_but_distance_changes_features():
 
 
 def test_coincident_and_duplicate_poses_are_finite_with_finite_grads():
-    pose = torch.tensor([[1.0, 2.0, 0.3], [1.0, 2.0, 0.3], [1.0, 2.0, -2.0]],
-                        requires_grad=True)
+    pose = torch.tensor([[1.0, 2.0, 0.3], [1.0, 2.0, 0.3], [1.0, 2.0, -2.0]], requires_grad=True)
     edge_index = torch.tensor([[0, 1, 0, 2], [0, 0, 1, 0]])
     layer = PairPose(8)
     out = layer(pose, edge_index)
@@ -108,8 +103,7 @@ def test_yaw_outside_pi_and_large_coordinates():
     assert (a - b).abs().max() < 1e-9
     huge = pose.clone()
     huge[:, :2] += 1e7
-    c = pair_pose_features(huge[edge_index[0]].float(),
-                           huge[edge_index[1]].float())
+    c = pair_pose_features(huge[edge_index[0]].float(), huge[edge_index[1]].float())
     assert torch.isfinite(c).all()
 
 
@@ -119,8 +113,7 @@ def test_bipartite_and_repr():
     layer = PairPose(16, num_freqs=8, num_layers=3)
     out = layer((src, dst), edge_index)
     assert out.shape == (12, 16)
-    expected = layer.mlp(pair_pose_features(src[edge_index[0]],
-                                            dst[edge_index[1]], 8))
+    expected = layer.mlp(pair_pose_features(src[edge_index[0]], dst[edge_index[1]], 8))
     assert torch.allclose(out, expected)
     assert str(layer) == "PairPose(16, num_freqs=8, freq_mode='inverse')"
 

@@ -36,7 +36,7 @@ def test_maps_cover_the_issue(maps):
     assert kinds == {"on", "off", "fork"}
     kappa = np.concatenate([r.ref.curvature for m in maps for r in m.roads if r.kind == "main"])
     assert (kappa > 1e-4).any() and (kappa < -1e-4).any()  # curves in both directions
-    assert (np.abs(kappa) < 1e-12).any()                    # and straights
+    assert (np.abs(kappa) < 1e-12).any()  # and straights
     for m in maps:
         for road in m.roads:
             assert 3.5 <= road.width <= 3.8
@@ -98,15 +98,18 @@ def test_deterministic_and_placed_anywhere():
     assert np.ptp(np.mod(yaws, 2 * np.pi)) > 1.0  # random rotations
 
 
-@pytest.mark.parametrize("kwargs, name", [
-    (dict(num_lanes=(0, 2)), "num_lanes"),
-    (dict(num_lanes=(3, 2)), "num_lanes"),
-    (dict(num_junctions=(-1, 2)), "num_junctions"),
-    (dict(lane_width=(-3.5, 3.8)), "lane_width"),
-    (dict(main_length=(100.0, 200.0)), "main_length"),
-    (dict(min_radius=0.0), "min_radius"),
-    (dict(junction_weights=(0.0, 0.0, 0.0)), "junction_weights"),
-])
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(num_lanes=(0, 2)), "num_lanes"),
+        (dict(num_lanes=(3, 2)), "num_lanes"),
+        (dict(num_junctions=(-1, 2)), "num_junctions"),
+        (dict(lane_width=(-3.5, 3.8)), "lane_width"),
+        (dict(main_length=(100.0, 200.0)), "main_length"),
+        (dict(min_radius=0.0), "min_radius"),
+        (dict(junction_weights=(0.0, 0.0, 0.0)), "junction_weights"),
+    ],
+)
 def test_bad_config(kwargs, name):
     with pytest.raises(ValueError, match=name):
         generate_highway_map(0, HighwayMapConfig(**kwargs))

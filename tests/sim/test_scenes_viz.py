@@ -44,9 +44,11 @@ def test_scene_tracks(scenes):
 
 def test_plot_scene(scenes):
     import matplotlib
+
     matplotlib.use("Agg")
     from pyg_gorela.data import build_lane_graph, build_scene_graph
     from pyg_gorela.viz import plot_scene
+
     maps = [generate_highway_map(2)]
     data = build_scene_graph(build_lane_graph(maps[0].to_map_elements(), spacing=10.0), scenes[0].tracks)
     a = data["agent"].num_nodes
@@ -62,6 +64,7 @@ def test_plot_scene(scenes):
 
 def test_viz_without_matplotlib(monkeypatch):
     from pyg_gorela import viz
+
     monkeypatch.setitem(sys.modules, "matplotlib", None)
     monkeypatch.setitem(sys.modules, "matplotlib.pyplot", None)
     with pytest.raises(ImportError, match=r"pip install pyg-gorela\[viz\]"):

@@ -24,8 +24,15 @@ def test_box_overlap_detector():
     # touching boxes 4 m apart overlap, 5 m apart do not; rotated by 90 deg the third one reaches in
     hit = boxes_overlap(c, yaw, size, other, np.array([0.0, 0.0, np.pi / 2]), size)
     assert hit.tolist() == [True, False, True]
-    tab = dict(map=np.zeros(2, np.int64), step=np.zeros(2, np.int64), x=np.array([0.0, 3.0]),
-               y=np.zeros(2), yaw=np.zeros(2), length=np.full(2, 4.5), width=np.full(2, 2.0))
+    tab = dict(
+        map=np.zeros(2, np.int64),
+        step=np.zeros(2, np.int64),
+        x=np.array([0.0, 3.0]),
+        y=np.zeros(2),
+        yaw=np.zeros(2),
+        length=np.full(2, 4.5),
+        width=np.full(2, 2.0),
+    )
     assert len(find_overlaps(tab)) == 1
 
 
@@ -66,8 +73,8 @@ def test_lane_changes_take_seconds(run):
             if a == 0 or b >= len(rows):
                 continue  # cut by the recording window or by the vehicle leaving
             durations.append((b - a) * sim.cfg.dt)
-            d = tab["d"][rows][a - 1:b + 1]
-            same_road = np.diff(tab["road"][rows][a - 1:b + 1]) == 0  # d is relative to the road's reference
+            d = tab["d"][rows][a - 1 : b + 1]
+            same_road = np.diff(tab["road"][rows][a - 1 : b + 1]) == 0  # d is relative to the road's reference
             lat = np.abs(np.diff(d))[same_road] / sim.cfg.dt
             assert lat.max() < 2.5  # a smooth lateral motion, never a jump
         # the lateral offset is always a lane centre or between two
@@ -92,9 +99,9 @@ def test_traffic_is_interactive(run):
     _, _, rec, tab = run
     kinds, counts = np.unique(rec.events[:, 3], return_counts=True)
     ev = dict(zip(kinds.tolist(), counts.tolist()))
-    assert ev.get(10, 0) > 20       # discretionary lane changes
-    assert ev.get(11, 0) > 5        # mandatory ones (routes)
-    assert ev.get(12, 0) > 0        # merges from acceleration lanes
+    assert ev.get(10, 0) > 20  # discretionary lane changes
+    assert ev.get(11, 0) > 5  # mandatory ones (routes)
+    assert ev.get(12, 0) > 0  # merges from acceleration lanes
     assert ev.get(22, 0) + ev.get(23, 0) > 0  # exits / fork branches taken
     assert {0, 2, 4} <= set(np.unique(tab["type"]).tolist())  # cars, motorcycles, trucks
 
@@ -123,9 +130,15 @@ def test_record_steps_is_a_subset_of_the_full_recording():
         TrafficSimulator(maps, [1]).run(10, record_steps=[11])
 
 
-@pytest.mark.parametrize("kwargs, name", [(dict(dt=0.0), "dt"), (dict(flow=(-0.1, 0.2)), "flow"),
-                                          (dict(exit_probability=(0.2, 1.5)), "exit_probability"),
-                                          (dict(type_mix=(0.5, 0.5, 0.5)), "type_mix")])
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(dt=0.0), "dt"),
+        (dict(flow=(-0.1, 0.2)), "flow"),
+        (dict(exit_probability=(0.2, 1.5)), "exit_probability"),
+        (dict(type_mix=(0.5, 0.5, 0.5)), "type_mix"),
+    ],
+)
 def test_bad_config(kwargs, name):
     with pytest.raises(ValueError, match=name):
         TrafficSimulator([generate_highway_map(0)], [0], TrafficConfig(**kwargs))

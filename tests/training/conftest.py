@@ -1,4 +1,5 @@
 """Fixtures of the training tests."""
+
 import torch
 
 # One intra-op thread: these tests run many tiny models, for which more threads only add OpenMP spin-waiting

@@ -1,4 +1,5 @@
 """AV2 leaderboard export on the real scenario."""
+
 import copy
 import os.path as osp
 import subprocess
@@ -11,8 +12,13 @@ from torch_geometric.loader import DataLoader
 pq = pytest.importorskip("pyarrow.parquet")
 
 from pyg_gorela.datasets.argoverse2 import build_av2_scene  # noqa: E402
-from pyg_gorela.training.av2_submission import (SUBMISSION_COLUMNS, forecast_rows, predict_submission,  # noqa: E402
-                                                read_submission, write_submission)
+from pyg_gorela.training.av2_submission import (  # noqa: E402
+    SUBMISSION_COLUMNS,
+    forecast_rows,
+    predict_submission,
+    read_submission,
+    write_submission,
+)
 from pyg_gorela.models import ConstantVelocity, GoRela  # noqa: E402
 
 AV2_PYTHON = "/work/venv-av2/bin/python"
@@ -26,18 +32,20 @@ def scene(request):
 
 def test_submission_of_real_scenario(scene, tmp_path):
     torch.manual_seed(0)
-    model = GoRela.variant("gorela", hidden_channels=16, num_lane_layers=1, num_scene_layers=1,
-                           num_decoder_layers=1, num_future_steps=60).eval()
+    model = GoRela.variant(
+        "gorela", hidden_channels=16, num_lane_layers=1, num_scene_layers=1, num_decoder_layers=1, num_future_steps=60
+    ).eval()
     other = copy.copy(scene)
     other.scenario_id = "second"
     path = predict_submission(model, DataLoader([scene, other], batch_size=2), str(tmp_path / "sub.parquet"))
     table = pq.read_table(path)
     assert table.column_names == SUBMISSION_COLUMNS
     import pyarrow as pa
+
     field = table.schema.field("predicted_trajectory_x").type
     assert pa.types.is_list(field) and field.value_type == pa.float64()
     sub = read_submission(path)
-    assert sorted(sub) == sorted([scene.scenario_id, "second"])   # 6 rows each
+    assert sorted(sub) == sorted([scene.scenario_id, "second"])  # 6 rows each
     probs, trajs = sub[scene.scenario_id]
     focal = int(scene["agent"].focal.nonzero()[0, 0])
     assert list(trajs) == [scene.track_ids[focal]]
@@ -80,10 +88,12 @@ def test_av2_reads_our_submission(scene, tmp_path):
     """Cross-check with av2's own ChallengeSubmission.from_parquet (validates shapes and probabilities)."""
     fc = ConstantVelocity(num_future_steps=60)(scene)
     path = write_submission(forecast_rows(fc, scene, tracks="scored"), str(tmp_path / "cv.parquet"))
-    code = ("import sys; from pathlib import Path; "
-            "from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission as C; "
-            "s = C.from_parquet(Path(sys.argv[1])); "
-            "print(len(s.predictions), sum(len(t) for _, t in s.predictions.values()))")
+    code = (
+        "import sys; from pathlib import Path; "
+        "from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission as C; "
+        "s = C.from_parquet(Path(sys.argv[1])); "
+        "print(len(s.predictions), sum(len(t) for _, t in s.predictions.values()))"
+    )
     out = subprocess.run([AV2_PYTHON, "-c", code, path], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["1", str(int(scene["agent"].predict.sum()))]

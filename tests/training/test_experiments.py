@@ -1,4 +1,5 @@
 """Every experiment script and the CLI run end to end at smoke scale (seconds each)."""
+
 import importlib.util
 import json
 import os.path as osp
@@ -27,8 +28,9 @@ def root(tmp_path_factory):
 @pytest.fixture(scope="module")
 def compare(root, tmp_path_factory):
     out = str(tmp_path_factory.mktemp("compare"))
-    mean = load("examples/experiments/compare_models.py").main(["--smoke", "--root", root, "--out", out,
-                                                                "--seeds", "0", "1"])
+    mean = load("examples/experiments/compare_models.py").main(
+        ["--smoke", "--root", root, "--out", out, "--seeds", "0", "1"]
+    )
     return out, mean
 
 
@@ -60,7 +62,8 @@ def test_compare_models(compare):
 def test_viewpoint_sensitivity(compare, root, tmp_path):
     out, _ = compare
     per_bucket = load("examples/experiments/viewpoint_sensitivity.py").main(
-        ["--smoke", "--root", root, "--out", str(tmp_path), "--checkpoints", out])
+        ["--smoke", "--root", root, "--out", str(tmp_path), "--checkpoints", out]
+    )
     assert set(per_bucket) == {"GoRela", "M4 (no PairPose)", "constant velocity"}
     assert all(len(v) == 8 for v in per_bucket.values())
     # the invariant models do not care about the rotation; M4 does
@@ -74,13 +77,15 @@ def test_viewpoint_sensitivity(compare, root, tmp_path):
 def test_qualitative(compare, root, tmp_path):
     out, _ = compare
     shown = load("examples/experiments/qualitative.py").main(
-        ["--smoke", "--root", root, "--out", str(tmp_path), "--checkpoints", out, "--scenes", "2"])
+        ["--smoke", "--root", root, "--out", str(tmp_path), "--checkpoints", out, "--scenes", "2"]
+    )
     assert len(shown) == 2 and osp.isfile(osp.join(str(tmp_path), "qualitative.png"))
 
 
 def test_sample_efficiency(root, tmp_path):
     curves = load("examples/experiments/sample_efficiency.py").main(
-        ["--smoke", "--root", root, "--out", str(tmp_path), "--fractions", "0.5", "1.0"])
+        ["--smoke", "--root", root, "--out", str(tmp_path), "--fractions", "0.5", "1.0"]
+    )
     assert set(curves) == {"GoRela", "M4 (no PairPose)"} and all(len(v) == 2 for v in curves.values())
     res = json.load(open(osp.join(str(tmp_path), "results.json")))
     assert res["steps"] == 4  # 2 epochs x 16 / 8 of the full split, for every fraction
@@ -91,6 +96,7 @@ def test_sample_efficiency(root, tmp_path):
 
 def test_cli_train_and_evaluate(root, tmp_path, capsys):
     from pyg_gorela import cli
+
     out = str(tmp_path / "run")
     assert cli.main(["train", "--smoke", "--root", root, "--out", out]) == 0
     printed = capsys.readouterr().out
@@ -124,6 +130,7 @@ def test_cli_without_lightning_names_the_extra(monkeypatch, capsys):
     import sys
 
     from pyg_gorela import cli
+
     monkeypatch.setitem(sys.modules, "lightning", None)  # `import lightning` raises ImportError
     for command in (["train", "--help"], ["evaluate", "x.ckpt"], ["submit", "x.ckpt", "--root", "."]):
         assert cli.main(command) == 2
@@ -137,8 +144,7 @@ def test_cli_without_lightning_names_the_extra(monkeypatch, capsys):
 
 
 def test_runtime_scaling_plot(tmp_path):
-    tables = load("examples/experiments/runtime_scaling.py").main(
-        ["--smoke", "--out", str(tmp_path), "--threads", "1"])
+    tables = load("examples/experiments/runtime_scaling.py").main(["--smoke", "--out", str(tmp_path), "--threads", "1"])
     assert [len(rows) for rows in tables.values()] == [2, 2]
     assert all(r[1] > 0 and r[2] > 0 for rows in tables.values() for r in rows)
     assert osp.isfile(osp.join(str(tmp_path), "runtime_scaling.png"))
@@ -147,11 +153,31 @@ def test_runtime_scaling_plot(tmp_path):
 def test_cli_train_on_real_av2_scenario(av2_scenario_dir, tmp_path, capsys):
     """The same command with a path trains on Argoverse 2 (here: the one real scenario as both splits)."""
     from pyg_gorela import cli
+
     root, split = osp.split(osp.dirname(av2_scenario_dir))
     out = str(tmp_path / "av2run")
-    cli.main(["train", "--smoke", "--dataset", "av2", "--root", root, "--train-split", split, "--val-split", split,
-              "--processed-root", str(tmp_path / "processed"), "--num-train", "all", "--num-val", "all",
-              "--out", out])
+    cli.main(
+        [
+            "train",
+            "--smoke",
+            "--dataset",
+            "av2",
+            "--root",
+            root,
+            "--train-split",
+            split,
+            "--val-split",
+            split,
+            "--processed-root",
+            str(tmp_path / "processed"),
+            "--num-train",
+            "all",
+            "--num-val",
+            "all",
+            "--out",
+            out,
+        ]
+    )
     printed = capsys.readouterr().out
     assert "Validation (av2" in printed and "brier_minFDE_6" in printed and "minCTE" not in printed
     saved = json.load(open(osp.join(out, "metrics.json")))

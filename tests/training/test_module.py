@@ -1,4 +1,5 @@
 """ForecastingModule / ForecastingDataModule units: options, the optimiser, the augmented batch."""
+
 import pytest
 import torch
 from torch_geometric.data import Batch
@@ -61,11 +62,20 @@ def test_schedules_by_step_decay_within_any_budget():
 def test_a_short_run_gets_its_decay(tmp_path):
     import lightning.pytorch as L
     from torch_geometric.loader import DataLoader
+
     scene = build_scene_graph(build_lane_graph(crossing_map()), crossing_tracks())
-    module = ForecastingModule(num_future_steps=30, model_kwargs={"hidden_channels": 8, "num_lane_layers": 1,
-                                                                  "num_scene_layers": 1, "num_decoder_layers": 1})
-    trainer = L.Trainer(max_epochs=4, logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False, default_root_dir=str(tmp_path))
+    module = ForecastingModule(
+        num_future_steps=30,
+        model_kwargs={"hidden_channels": 8, "num_lane_layers": 1, "num_scene_layers": 1, "num_decoder_layers": 1},
+    )
+    trainer = L.Trainer(
+        max_epochs=4,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=str(tmp_path),
+    )
     trainer.fit(module, DataLoader([scene] * 2, batch_size=1))  # 8 steps: decay after step 7 (round(7.06))
     assert trainer.global_step == 8
     assert trainer.optimizers[0].param_groups[0]["lr"] == pytest.approx(5e-4 * 0.25)
@@ -76,8 +86,8 @@ def test_prepare_batch_is_reproducible_and_augments():
     module = ForecastingModule(num_future_steps=30, model_kwargs={"hidden_channels": 16}, max_train_agents=1)
     batch = _batch()
     a, b = module.prepare_batch(batch), module.prepare_batch(batch)
-    assert torch.equal(a["agent"].y, b["agent"].y)               # same step, same draw
-    assert not torch.allclose(a["agent"].y, batch["agent"].y)     # scaled
+    assert torch.equal(a["agent"].y, b["agent"].y)  # same step, same draw
+    assert not torch.allclose(a["agent"].y, batch["agent"].y)  # scaled
     per_scene = torch.bincount(batch["agent"].batch[a["agent"].predict], minlength=2)
     assert per_scene.tolist() == [1, 1]
     loss = module.training_step(batch, 0)
@@ -94,9 +104,9 @@ def test_validation_seed_fixes_the_validation_scenes(tmp_path):
         dm.prepare_data()
         dm.setup("fit")
         sets[name] = (dm.train_set[0]["agent"].pose, dm.val_set[0]["agent"].pose)
-    assert torch.equal(sets["a"][1], sets["b"][1])          # same validation scenes
-    assert not torch.equal(sets["a"][0], sets["b"][0])      # other training scenes
-    assert not torch.equal(sets["b"][1], sets["c"][1])      # val_seed=None follows the seed
+    assert torch.equal(sets["a"][1], sets["b"][1])  # same validation scenes
+    assert not torch.equal(sets["a"][0], sets["b"][0])  # other training scenes
+    assert not torch.equal(sets["b"][1], sets["c"][1])  # val_seed=None follows the seed
 
 
 def test_datamodule_protocol():

@@ -1,5 +1,6 @@
 """Resume from a checkpoint continues the run exactly; DDP over 2 CPU processes (gloo) trains and reduces the
 validation metrics exactly (they equal the single-process metrics of the same checkpoint)."""
+
 import dataclasses
 import json
 import os
@@ -29,13 +30,15 @@ def _ckpt(out):
 
 def _logged_steps(out, version):
     import csv
+
     with open(osp.join(out, "logs", f"version_{version}", "metrics.csv")) as f:
         return sorted(int(row["step"]) for row in csv.DictReader(f))
 
 
 def test_resume_continues_exactly(data_root, tmp_path):
-    base = dataclasses.replace(SMOKE, root=data_root, batch_size=4, max_epochs=3, num_train=12,
-                               compare_constant_velocity=False, lr_step_size=2)   # 3 steps/epoch, lr decays
+    base = dataclasses.replace(
+        SMOKE, root=data_root, batch_size=4, max_epochs=3, num_train=12, compare_constant_velocity=False, lr_step_size=2
+    )  # 3 steps/epoch, lr decays
     full = train(dataclasses.replace(base, out=str(tmp_path / "full")), print_table=False)
     # the same run, interrupted after its first epoch and resumed from its last checkpoint
     first = train(dataclasses.replace(base, out=str(tmp_path / "cut"), max_epochs=1), print_table=False)
@@ -66,11 +69,25 @@ def test_resume_missing_checkpoint_raises(tmp_path):
 
 def test_ddp_two_cpu_processes(data_root, tmp_path):
     out = str(tmp_path / "ddp")
-    env = {**os.environ, "PYTHONPATH": REPO + os.pathsep + os.environ.get("PYTHONPATH", ""),
-           "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, osp.join(REPO, "examples", "train_gorela.py"), "--smoke", "--devices", "2",
-           "--accelerator", "cpu", "--strategy", "ddp", "--root", data_root, "--out", out, "--no-baseline",
-           "--threads", "1"]
+    env = {**os.environ, "PYTHONPATH": REPO + os.pathsep + os.environ.get("PYTHONPATH", ""), "OMP_NUM_THREADS": "1"}
+    cmd = [
+        sys.executable,
+        osp.join(REPO, "examples", "train_gorela.py"),
+        "--smoke",
+        "--devices",
+        "2",
+        "--accelerator",
+        "cpu",
+        "--strategy",
+        "ddp",
+        "--root",
+        data_root,
+        "--out",
+        out,
+        "--no-baseline",
+        "--threads",
+        "1",
+    ]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240, cwd=str(tmp_path))
     assert proc.returncode == 0, proc.stderr[-3000:]
     with open(osp.join(out, "metrics.json")) as f:
@@ -79,8 +96,7 @@ def test_ddp_two_cpu_processes(data_root, tmp_path):
     assert result["global_step"] == SMOKE.max_epochs * 1
     ckpt = osp.join(out, "checkpoints", "last.ckpt")
     module = load_checkpoint(ckpt)
-    single = evaluate(module.model, datamodule_from_checkpoint(ckpt).eval_loader("val"),
-                      along_cross_track=True)
+    single = evaluate(module.model, datamodule_from_checkpoint(ckpt).eval_loader("val"), along_cross_track=True)
     ddp = result["metrics"]
     # every validation agent counted exactly once over the two shards, and the same averages
     assert ddp["num_agents"] == single["num_agents"]
@@ -90,8 +106,9 @@ def test_ddp_two_cpu_processes(data_root, tmp_path):
 
 def test_training_with_a_reachable_decoder_region(data_root, tmp_path):
     # decoder_reach flows from the run configuration into the model and its checkpoint
-    cfg = dataclasses.replace(SMOKE, root=data_root, out=str(tmp_path), decoder_reach=6.0, progress=False,
-                              compare_constant_velocity=False)
+    cfg = dataclasses.replace(
+        SMOKE, root=data_root, out=str(tmp_path), decoder_reach=6.0, progress=False, compare_constant_velocity=False
+    )
     result = train(cfg, print_table=False)
     model = load_checkpoint(result.checkpoint).model
     assert model.config.decoder_reach == 6.0

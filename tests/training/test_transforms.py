@@ -1,4 +1,5 @@
 """Scale augmentation and agent sub-sampling (pyg_gorela.transforms)."""
+
 import dataclasses
 
 import pytest
@@ -17,14 +18,27 @@ SPACING, CONFLICT, AGENT_R, SUP_R = 3.0, 2.5, 100.0, 10.0
 def _scaled_map(m: MapElements, s: float) -> MapElements:
     def sc(a):
         return None if a is None else a * s
+
     # A lane with neither width nor boundaries gets the builder's constant default width (3.5 m), which is a
     # prior, not a measurement of the world: give those lanes that width explicitly so that it scales.
-    m = MapElements([l if l.width is not None or l.left_boundary is not None else dataclasses.replace(l, width=3.5)
-                     for l in m.lanes], m.crosswalks)
-    lanes = [dataclasses.replace(l, centerline=l.centerline * s, left_boundary=sc(l.left_boundary),
-                                 right_boundary=sc(l.right_boundary),
-                                 speed_limit=None if l.speed_limit is None else l.speed_limit * s,
-                                 width=None if l.width is None else l.width * s) for l in m.lanes]
+    m = MapElements(
+        [
+            l if l.width is not None or l.left_boundary is not None else dataclasses.replace(l, width=3.5)
+            for l in m.lanes
+        ],
+        m.crosswalks,
+    )
+    lanes = [
+        dataclasses.replace(
+            l,
+            centerline=l.centerline * s,
+            left_boundary=sc(l.left_boundary),
+            right_boundary=sc(l.right_boundary),
+            speed_limit=None if l.speed_limit is None else l.speed_limit * s,
+            width=None if l.width is None else l.width * s,
+        )
+        for l in m.lanes
+    ]
     return MapElements(lanes, [Crosswalk(c.id, c.polygon * s) for c in m.crosswalks])
 
 
@@ -32,10 +46,13 @@ def _scene(s: float = 1.0):
     tracks = crossing_tracks()
     if s != 1.0:
         tracks = dataclasses.replace(
-            tracks, history_position=tracks.history_position * s, history_velocity=tracks.history_velocity * s,
-            size=tracks.size * s, future_position=tracks.future_position * s)
-    lane_graph = build_lane_graph(_scaled_map(crossing_map(), s), spacing=SPACING * s,
-                                  conflict_radius=CONFLICT * s)
+            tracks,
+            history_position=tracks.history_position * s,
+            history_velocity=tracks.history_velocity * s,
+            size=tracks.size * s,
+            future_position=tracks.future_position * s,
+        )
+    lane_graph = build_lane_graph(_scaled_map(crossing_map(), s), spacing=SPACING * s, conflict_radius=CONFLICT * s)
     return build_scene_graph(lane_graph, tracks, agent_radius=AGENT_R * s, supervise_radius=SUP_R * s)
 
 
@@ -50,8 +67,11 @@ def _assert_same(a, b, atol):
                 # agent.x: the bearing features (sin b, cos b) of near-zero displacements (a pedestrian's
                 # last 0.1 s) amplify float32 rounding of the stored positions to ~1e-4
                 tol = max(atol, 2e-4) if (nt, key) == ("agent", "x") else atol
-                assert torch.allclose(va.double(), vb.double(), atol=tol, rtol=1e-5), \
-                    (nt, key, (va.double() - vb.double()).abs().max())
+                assert torch.allclose(va.double(), vb.double(), atol=tol, rtol=1e-5), (
+                    nt,
+                    key,
+                    (va.double() - vb.double()).abs().max(),
+                )
             elif torch.is_tensor(va):
                 assert torch.equal(va, vb), (nt, key)
     for et in a.edge_types:
@@ -90,8 +110,7 @@ def test_batch_gets_one_factor_per_scene():
     _assert_same(second, scale_scene(b, 1.2), atol=1e-5)
     g = torch.Generator().manual_seed(0)
     out = RandomSceneScale(generator=g)(batch)
-    ratio = out["agent"].y[..., 0] / batch["agent"].y[..., 0].where(batch["agent"].y[..., 0].abs() > 1, 
-                                                                       torch.nan)
+    ratio = out["agent"].y[..., 0] / batch["agent"].y[..., 0].where(batch["agent"].y[..., 0].abs() > 1, torch.nan)
     r = [ratio[batch["agent"].batch == i].nan_to_num(0).max().item() for i in range(2)]
     assert all(0.8 <= x <= 1.2 for x in r) and abs(r[0] - r[1]) > 1e-6
 
