@@ -25,9 +25,11 @@ def refill(num_bytes=48 << 20):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     torch.ones(num_bytes // 4).sum()
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before
-default = refill()
+# the fewest faults of three refills each: once in a while glibc still maps a fresh block for the first
+# refills after the setting, while without it every refill faults
+default = min(refill() for _ in range(3))
 applied = retain_freed_memory()
-print(default, refill(), applied, resource.getpagesize())
+print(default, min(refill() for _ in range(3)), applied, resource.getpagesize())
 """
 
 

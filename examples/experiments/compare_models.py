@@ -108,7 +108,7 @@ def main(argv=None):
     p.add_argument(
         "--curve-points",
         type=int,
-        default=6,
+        default=5,
         help="validations during training of the learning-curve models (GoRela, GATv2, HEAT, M4)",
     )
     args = p.parse_args(argv)

@@ -221,7 +221,7 @@ def make_trainer(cfg: TrainConfig, **overrides: Any):
             auto_insert_metric_name=False,
             every_n_train_steps=cfg.checkpoint_every_steps,
         ),
-        LearningRateMonitor(logging_interval="step"),
+        LearningRateMonitor(logging_interval="epoch"),
     ]
     strategy: Any = cfg.strategy
     devices = cfg.devices
