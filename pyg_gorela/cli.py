@@ -141,8 +141,8 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
     p = _Parser(
         prog=prog,
         description="Train a GoRela variant and print its validation "
-        "metrics against constant velocity. Defaults: the small CPU run (HighwaySim); "
-        "--full: the paper's configuration; --smoke: seconds (tests).",
+        "metrics against constant velocity. Defaults: the small CPU run (HighwaySim, 8 min on 2 CPU cores); "
+        "--full: the paper's configuration; --smoke: 7 s (tests).",
     )
     size = p.add_mutually_exclusive_group()
     size.add_argument(
@@ -150,7 +150,7 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
         action="store_true",
         help="the paper's configuration (hidden 128, 3 layers, all agents decoded, batch 64, 17 epochs, 60k/5k scenes)",
     )
-    size.add_argument("--smoke", action="store_true", help="a seconds-long run (CI)")
+    size.add_argument("--smoke", action="store_true", help="a 7-second run on 2 CPU cores, data included (CI)")
     trainable = [m for m in MODEL_NAMES if m != "constant_velocity"]
     p.add_argument("--model", choices=trainable, help=f"variant (default: {d.model})")
     p.add_argument("--dataset", choices=["highway", "av2"], help="default: highway")
