@@ -19,7 +19,7 @@ from torch_geometric.data import HeteroData
 from torch_geometric.transforms import BaseTransform
 
 from pyg_gorela.data.lane_graph import LANE_FEATURE_NAMES
-from pyg_gorela.data.scene_graph import agent_history_features
+from pyg_gorela.data.scene_graph import agent_history_features, history_feature_columns, history_pair_pose_settings
 
 __all__ = [
     "scale_scene",
@@ -41,8 +41,8 @@ LANE_SPEED_FEATURES: Tuple[str, ...] = ("speed_limit",)
 _COL = {name: i for i, name in enumerate(LANE_FEATURE_NAMES)}
 
 
-def _num_freqs(width: int) -> int:
-    # F_hist = 2 * (4 + 2 n) + 5 (see history_feature_dim)
+def _legacy_num_freqs(width: int) -> int:
+    # scenes built before build_scene_graph recorded its settings: invert history_feature_dim
     n = ((width - 5) / 2 - 4) / 2
     if n < 0 or n != int(n):
         raise ValueError(
@@ -50,6 +50,21 @@ def _num_freqs(width: int) -> int:
             f"for any number of PairPose frequencies n"
         )
     return int(n)
+
+
+def _history_settings(data: HeteroData, freq_mode: Optional[str]) -> Tuple[int, str]:
+    """``(num_freqs, freq_mode)`` of the scene's history inputs: the ones it records, else (a scene
+    built before they were recorded) the width of ``agent.x`` and ``freq_mode`` (``"inverse"`` if
+    :obj:`None`)."""
+    recorded = history_pair_pose_settings(data)
+    if recorded is None:
+        return _legacy_num_freqs(data["agent"].x.size(-1)), freq_mode or "inverse"
+    if freq_mode is not None and freq_mode != recorded[1]:
+        raise ValueError(
+            f"freq_mode={freq_mode!r} was given but the scene's history features were built with "
+            f"freq_mode={recorded[1]!r}"
+        )
+    return recorded
 
 
 def _per_node(factor: Tensor, store, num_graphs: int) -> Tensor:
@@ -61,16 +76,18 @@ def _per_node(factor: Tensor, store, num_graphs: int) -> Tensor:
     return factor[store.batch]
 
 
-def scale_scene(data: HeteroData, factor: Union[float, Tensor], freq_mode: str = "inverse") -> HeteroData:
+def scale_scene(data: HeteroData, factor: Union[float, Tensor], freq_mode: Optional[str] = None) -> HeteroData:
     r"""The scene with every metric quantity multiplied by ``factor`` (a uniform scaling of the world about
     the scene origin; time is not scaled, so speeds scale too).
 
     Scaled: ``lane.pose[:, :2]``, ``lane.length``, the metric columns of ``lane.x``
     (:obj:`LANE_LENGTH_FEATURES` and the speed limit; the curvature is divided), ``agent.pose[:, :2]``,
-    ``agent.history_pose[..., :2]``, ``agent.size``, ``agent.y``, ``agent.goal_offset``,
-    ``agent.lane_distance`` and ``data.origin``. The history inputs ``agent.x`` are recomputed with
-    :func:`~pyg_gorela.data.agent_history_features` from the scaled history poses, the scaled velocity
-    (read back from ``agent.x``, where it is stored in each agent's own frame) and the scaled box. Yaws,
+    ``agent.history_pose[..., :2]``, ``agent.size``, ``agent.velocity``, ``agent.y``,
+    ``agent.goal_offset``, ``agent.lane_distance`` and ``data.origin``. The history inputs ``agent.x`` are
+    recomputed with :func:`~pyg_gorela.data.agent_history_features`, with the PairPose settings the scene
+    records (``data.history_num_freqs``, ``data.history_freq_mode``), from the scaled history poses, the
+    scaled velocity (read back from ``agent.x``, where it is stored in each agent's own frame) and the
+    scaled box. Yaws,
     graph topology, ``goal_node`` and the flags are unchanged: the result equals the scene built from the
     scaled map and tracks with every builder radius and spacing scaled alike (tested).
 
@@ -78,8 +95,9 @@ def scale_scene(data: HeteroData, factor: Union[float, Tensor], freq_mode: str =
         data (HeteroData): A scene or a batch of scenes.
         factor (float or torch.Tensor): One factor, or ``[num_graphs]`` factors (one per scene of a batch).
             Must be finite and > 0.
-        freq_mode (str, optional): PairPose frequency mode the history inputs were built with.
-            (default: :obj:`"inverse"`)
+        freq_mode (str, optional): PairPose frequency mode the history inputs were built with, checked
+            against the one the scene records; needed only for a scene that records none (built by an
+            older version), where it defaults to ``"inverse"``. (default: :obj:`None`)
 
     Returns:
         A new :class:`~torch_geometric.data.HeteroData` (``data`` is not modified).
@@ -117,6 +135,8 @@ def scale_scene(data: HeteroData, factor: Union[float, Tensor], freq_mode: str =
                 v = agent[key].double()
                 shape = (-1,) + (1,) * (v.dim() - 1)
                 dst[key] = (v * fa.view(shape)).to(agent[key].dtype)
+        if "velocity" in agent:
+            dst.velocity = (agent.velocity.double() * fa[:, None]).to(agent.velocity.dtype)
         if "lane_distance" in agent:
             dst.lane_distance = (agent.lane_distance.double() * fa).to(agent.lane_distance.dtype)
         pose = agent.pose.clone()
@@ -127,19 +147,19 @@ def scale_scene(data: HeteroData, factor: Union[float, Tensor], freq_mode: str =
         dst.history_pose = hist.to(agent.history_pose.dtype)
         if "x" in agent:
             x = agent.x
-            n = _num_freqs(x.size(-1))
-            p = 4 + 2 * n
+            n, mode = _history_settings(data, freq_mode)
+            columns = history_feature_columns(n)
             observed = agent.history_observed.bool()
-            v_local = x[..., 2 * p : 2 * p + 2].double()
+            v_local = x[..., columns["velocity"]].double()
             yaw = hist[..., 2]
             cos, sin = torch.cos(yaw), torch.sin(yaw)
             # back to the scene frame: v = R(yaw) v_local
             vel = torch.stack(
                 [cos * v_local[..., 0] - sin * v_local[..., 1], sin * v_local[..., 0] + cos * v_local[..., 1]], dim=-1
             )
-            size = dst.size.double() if "size" in agent else x[:, -1, 2 * p + 2 : 2 * p + 4].double()
+            size = dst.size.double() if "size" in agent else x[:, -1, columns["size"]].double()
             dst.x = agent_history_features(
-                hist[..., :2], yaw, vel * fa[:, None, None], observed, size, num_freqs=n, freq_mode=freq_mode
+                hist[..., :2], yaw, vel * fa[:, None, None], observed, size, num_freqs=n, freq_mode=mode
             ).to(x.dtype)
 
     if "origin" in data:
@@ -160,7 +180,8 @@ class RandomSceneScale(BaseTransform):
     Args:
         low (float, optional): Smallest factor. (default: :obj:`0.8`)
         high (float, optional): Largest factor. (default: :obj:`1.2`)
-        freq_mode (str, optional): PairPose frequency mode of the history inputs. (default: ``"inverse"``)
+        freq_mode (str, optional): PairPose frequency mode of the history inputs (see
+            :func:`scale_scene`: the scene's own record wins, a different one raises). (default: :obj:`None`)
         generator (torch.Generator, optional): Random source (CPU). (default: the global one)
     """
 
@@ -168,7 +189,7 @@ class RandomSceneScale(BaseTransform):
         self,
         low: float = 0.8,
         high: float = 1.2,
-        freq_mode: str = "inverse",
+        freq_mode: Optional[str] = None,
         generator: Optional[torch.Generator] = None,
     ) -> None:
         if not (math.isfinite(low) and math.isfinite(high) and 0 < low <= high):

@@ -3,7 +3,14 @@
 from pyg_gorela.data.map import LANE_TYPES, MARK_TYPES, Crosswalk, Lane, MapElements
 from pyg_gorela.data.tracks import DEFAULT_BOX_SIZE, OBJECT_TYPES, AgentTracks, default_box_size
 from pyg_gorela.data.lane_graph import LANE_FEATURE_DIM, LANE_FEATURE_NAMES, LANE_RELATIONS, build_lane_graph
-from pyg_gorela.data.scene_graph import agent_history_features, build_scene_graph, global_goal_node, history_feature_dim
+from pyg_gorela.data.scene_graph import (
+    agent_history_features,
+    build_scene_graph,
+    global_goal_node,
+    history_feature_columns,
+    history_feature_dim,
+    history_pair_pose_settings,
+)
 
 __all__ = [
     "Lane",
@@ -22,5 +29,7 @@ __all__ = [
     "build_scene_graph",
     "agent_history_features",
     "history_feature_dim",
+    "history_feature_columns",
+    "history_pair_pose_settings",
     "global_goal_node",
 ]

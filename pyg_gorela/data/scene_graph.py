@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Optional, Sequence
+from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -22,10 +22,45 @@ from pyg_gorela.data.tracks import AgentTracks
 from pyg_gorela.nn.pair_pose import pair_pose_features
 
 
+def history_feature_columns(num_freqs: int = 16) -> Dict[str, slice]:
+    """Where each part of :func:`agent_history_features` lies along the last dimension of
+    ``data['agent'].x``: ``"pair_pose"``, ``"pair_pose_step"`` (its finite difference), ``"velocity"``
+    (in the agent's own frame), ``"size"`` and ``"observed"``. Modules that take a part apart read it
+    through this map rather than counting columns."""
+    p = 4 + 2 * num_freqs
+    widths = (("pair_pose", p), ("pair_pose_step", p), ("velocity", 2), ("size", 2), ("observed", 1))
+    columns, start = {}, 0
+    for name, width in widths:
+        columns[name] = slice(start, start + width)
+        start += width
+    return columns
+
+
 def history_feature_dim(num_freqs: int = 16) -> int:
     """Width ``F_hist`` of ``data['agent'].x``: PairPose, its finite difference, velocity (2), box (2),
     observed flag (1)."""
-    return 2 * (4 + 2 * num_freqs) + 5
+    return history_feature_columns(num_freqs)["observed"].stop
+
+
+def history_pair_pose_settings(data: HeteroData) -> Optional[Tuple[int, str]]:
+    """``(num_freqs, freq_mode)`` of the PairPose in ``data['agent'].x``, as recorded by
+    :func:`build_scene_graph` in ``data.history_num_freqs`` and ``data.history_freq_mode``; works on a
+    scene and on a batch of scenes. :obj:`None` for a scene built before these were recorded.
+
+    Raises:
+        ValueError: the scenes of a batch were built with different settings.
+    """
+    if "history_num_freqs" not in data or "history_freq_mode" not in data:
+        return None
+    num_freqs, freq_mode = data.history_num_freqs, data.history_freq_mode
+    freqs = sorted({int(n) for n in num_freqs.reshape(-1).tolist()}) if torch.is_tensor(num_freqs) else [num_freqs]
+    modes = sorted(set(freq_mode)) if isinstance(freq_mode, (list, tuple)) else [freq_mode]
+    if len(freqs) != 1 or len(modes) != 1:
+        raise ValueError(
+            f"the scenes of this batch were built with different history PairPose settings "
+            f"(num_freqs {freqs}, freq_mode {modes}): batch scenes built alike"
+        )
+    return int(freqs[0]), str(modes[0])
 
 
 def agent_history_features(
@@ -213,6 +248,7 @@ def build_scene_graph(
     agent = data["agent"]
     agent.num_nodes = tracks.num_agents
     agent.x = hist.float()
+    agent.velocity = hist[:, -1, history_feature_columns(num_freqs)["velocity"]].float()
     agent.pose = torch.from_numpy(hp[:, -1]).float()
     agent.history_pose = torch.from_numpy(hp).float()
     agent.history_observed = torch.from_numpy(obs.copy())
@@ -276,4 +312,6 @@ def build_scene_graph(
     data.scenario_id = str(scenario_id)
     data.track_ids = list(tracks.track_ids)
     data.num_dropped_agents = num_dropped
+    data.history_num_freqs = int(num_freqs)
+    data.history_freq_mode = str(freq_mode)
     return data

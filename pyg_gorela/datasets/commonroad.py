@@ -659,7 +659,7 @@ class CommonRoad(Dataset):
     def settings(self) -> Dict[str, Any]:
         """Everything the processed scenes depend on (its hash names the processed folder)."""
         return dict(
-            version=1,
+            version=2,  # 2: scenes record agent.velocity and the history PairPose settings
             protocol=self.protocol.to_dict(),
             spacing=self.spacing,
             yellow_left_edge=self.yellow_left_edge,

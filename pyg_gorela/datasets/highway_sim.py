@@ -169,7 +169,7 @@ class HighwaySim(Dataset):
     def config(self) -> Dict[str, Any]:
         """Everything the generated scenes depend on (its hash names the processed folder)."""
         return dict(
-            version=1,
+            version=2,  # 2: scenes record agent.velocity and the history PairPose settings
             split=self.split,
             num_scenes=self.num_scenes,
             seed=self.seed,

@@ -14,18 +14,12 @@ from pyg_gorela.models.decoder_graph import build_decoder_graph
 REACH_RELATIONS = tuple([f"successor_{k}" for k in range(1, 6)] + ["left", "right"])
 
 
-def current_speed(agent_x: Tensor, num_freqs: int = 16) -> Tensor:
-    r"""``[A]`` speed (m/s) at the current (last) history step, read from the
-    history inputs of :func:`~pyg_gorela.data.agent_history_features`
-    ``[A, T, F]`` (its velocity in the agent's own frame)."""
-    start = 2 * (4 + 2 * num_freqs)
-    if agent_x.dim() != 3 or agent_x.size(-1) < start + 2:
-        raise ValueError(
-            f"agent features must be [A, T, F] history inputs "
-            f"with F >= {start + 2} (num_freqs={num_freqs}) to "
-            f"read the speed, got {list(agent_x.shape)}"
-        )
-    return agent_x[:, -1, start : start + 2].norm(dim=-1)
+def current_speed(velocity: Tensor) -> Tensor:
+    r"""``[A]`` speed (m/s) from the current velocity ``[A, 2]``
+    (``data['agent'].velocity``)."""
+    if velocity.dim() != 2 or velocity.size(-1) != 2:
+        raise ValueError(f"'velocity' must be [A, 2] (data['agent'].velocity), got {list(velocity.shape)}")
+    return velocity.norm(dim=-1)
 
 
 def decoder_copy_mask(

@@ -12,7 +12,12 @@ from torch_geometric.data import HeteroData
 from torch_geometric.nn import MLP
 
 from pyg_gorela.data.lane_graph import LANE_FEATURE_DIM, LANE_RELATIONS
-from pyg_gorela.data.scene_graph import global_goal_node, history_feature_dim
+from pyg_gorela.data.scene_graph import (
+    global_goal_node,
+    history_feature_columns,
+    history_feature_dim,
+    history_pair_pose_settings,
+)
 from pyg_gorela.geometry import to_global, to_local
 from pyg_gorela.losses import GoRelaLoss, goal_candidate_index, goal_softmax, trajectory_loss
 from pyg_gorela.models.baselines import GRAPH_LAYERS
@@ -319,10 +324,44 @@ class GoRela(Module):
                     edge_terms[name] = stack.edge_terms(pair_pose(pose, ei))
         return MapCache(self.encode_map(lane_graph), ei, edge_terms, self.map_weights_digest())
 
+    def check_history_settings(self, data: HeteroData) -> None:
+        r"""Raises a :class:`ValueError` when the scene records history
+        PairPose settings (``data.history_num_freqs``,
+        ``data.history_freq_mode``) other than this model's ``num_freqs``
+        and ``freq_mode``. A scene that records none passes (only the width
+        of ``data['agent'].x`` is checked then)."""
+        recorded = history_pair_pose_settings(data)
+        own = (self.config.num_freqs, self.config.freq_mode)
+        if recorded is not None and recorded != own:
+            raise ValueError(
+                f"the scene's history features were built with "
+                f"num_freqs={recorded[0]}, freq_mode={recorded[1]!r} but "
+                f"this GoRela has num_freqs={own[0]}, freq_mode={own[1]!r}: "
+                f"build the scenes with the model's settings"
+            )
+
+    def _current_velocity(self, data: HeteroData) -> Tensor:
+        # scenes built before data['agent'].velocity existed: read it back
+        # from the history inputs (the current step's velocity columns)
+        agent = data["agent"]
+        if "velocity" in agent:
+            return agent.velocity
+        width = history_feature_dim(self.config.num_freqs)
+        if agent.x.dim() != 3 or agent.x.size(-1) != width:
+            raise ValueError(
+                f"data['agent'] has no 'velocity' and its x "
+                f"{list(agent.x.shape)} is not [A, T_h, {width}] "
+                f"(num_freqs={self.config.num_freqs}): build the scenes "
+                f"again with build_scene_graph"
+            )
+        columns = history_feature_columns(self.config.num_freqs)
+        return agent.x[:, -1, columns["velocity"]]
+
     def encode_agents(self, data: HeteroData) -> Tensor:
         r"""History encoder output ``[A, hidden]``."""
         agent = data["agent"]
         if self.config.relative:
+            self.check_history_settings(data)
             history = agent.x
             width = history_feature_dim(self.config.num_freqs)
             if history.dim() != 3 or history.size(-1) != width:
@@ -389,7 +428,7 @@ class GoRela(Module):
             reach = None
             if cfg.decoder_reach is not None:
                 t = cfg.decoder_reach
-                speed = current_speed(data["agent"].x[agent_index], cfg.num_freqs)
+                speed = current_speed(self._current_velocity(data)[agent_index])
                 reach = speed * t + 0.5 * cfg.decoder_reach_accel * t * t + cfg.decoder_reach_margin
             keep = decoder_copy_mask(
                 lane.pose[:, :2],

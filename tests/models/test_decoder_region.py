@@ -69,7 +69,7 @@ def test_gorela_with_reach_is_invariant_and_smaller(scene, small):
     out = model(scene)
     assert torch.isfinite(out.trajectories).all()
     assert se2_invariance_error(model, scene, transforms=[(2.0, (3000.0, -700.0))]) < 1e-3
-    speed = current_speed(scene["agent"].x, 16)
+    speed = current_speed(scene["agent"].velocity)
     assert speed.shape == (scene["agent"].num_nodes,) and (speed > 0).any()
 
 
@@ -80,7 +80,9 @@ def test_bad_region_configuration():
         GoRelaConfig(decoder_radius=-1.0)
     with pytest.raises(ValueError, match="decoder_reach_accel must be >= 0"):
         GoRelaConfig(decoder_reach_accel=-1.0)
-    with pytest.raises(ValueError, match=r"F >= 74 \(num_freqs=16\)"):
+    with pytest.raises(
+        ValueError, match=r"'velocity' must be \[A, 2\] \(data\['agent'\]\.velocity\), got \[3, 5, 40\]"
+    ):
         current_speed(torch.zeros(3, 5, 40))
 
 
