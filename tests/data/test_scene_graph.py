@@ -10,6 +10,7 @@ from pyg_gorela.data import (
     build_lane_graph,
     build_scene_graph,
     global_goal_node,
+    history_feature_columns,
     history_feature_dim,
 )
 from pyg_gorela.nn.pair_pose import pair_pose_features
@@ -19,6 +20,24 @@ D = 4 + 2 * 16  # PairPose width
 
 def scene(cmap, tracks, **kw):
     return build_scene_graph(build_lane_graph(cmap), tracks, scenario_id="toy", **kw)
+
+
+def test_named_history_parts(cmap, tracks):
+    data = scene(cmap, tracks, num_freqs=4, freq_mode="paper")
+    a = data["agent"]
+    assert (data.history_num_freqs, data.history_freq_mode) == (4, "paper")
+    columns = history_feature_columns(4)
+    assert [(c.start, c.stop) for c in columns.values()] == [(0, 12), (12, 24), (24, 26), (26, 28), (28, 29)]
+    assert list(columns) == ["pair_pose", "pair_pose_step", "velocity", "size", "observed"]
+    assert a.x.shape[-1] == history_feature_dim(4) == 29
+    # the current velocity in the agent's own frame, the same numbers as in agent.x
+    assert a.velocity.shape == (4, 2) and a.velocity.dtype == torch.float32
+    assert torch.equal(a.velocity, a.x[:, -1, columns["velocity"]])
+    yaw = torch.from_numpy(tracks.history_yaw[:, -1])
+    v = torch.from_numpy(tracks.history_velocity[:, -1])
+    own = torch.stack([yaw.cos() * v[:, 0] + yaw.sin() * v[:, 1], -yaw.sin() * v[:, 0] + yaw.cos() * v[:, 1]], -1)
+    torch.testing.assert_close(a.velocity.double(), own, atol=1e-5, rtol=0)
+    assert torch.equal(a.size, a.x[:, -1, columns["size"]])
 
 
 def test_schema(cmap, tracks):

@@ -1,3 +1,5 @@
+import copy
+
 import pytest
 import torch
 
@@ -118,3 +120,36 @@ def test_decoder_graph_matches_a_loop_reference():
             want.sort(key=lambda w: w[:3])
             assert graph.edge_index_dict[r].t().tolist() == [w[3] for w in want], r
             assert graph.edge_id_dict[r].tolist() == [w[2] for w in want], r
+
+
+def _with_agent(scene, **values):
+    out = copy.copy(scene)
+    for key, value in values.items():
+        out["agent"][key] = value
+    return out
+
+
+def test_reach_region_reads_agent_velocity_not_history_columns(scene, small):
+    model = GoRela(**small, decoder_reach=3.0).eval()
+    agents = model.predicted_agents(scene)
+    copies = model.build_decoder_graph(scene, agents).lane
+    # every column of agent.x garbled: the region does not change
+    garbled = _with_agent(scene, x=torch.full_like(scene["agent"].x, 1e3))
+    assert torch.equal(model.build_decoder_graph(garbled, agents).lane, copies)
+    # agent.velocity zeroed: the region shrinks to what a standing agent reaches
+    standing = _with_agent(scene, velocity=torch.zeros_like(scene["agent"].velocity))
+    assert model.build_decoder_graph(standing, agents).num_copies < copies.numel()
+
+
+def test_reach_region_of_a_scene_without_velocity_reads_the_history(scene, small):
+    model = GoRela(**small, decoder_reach=3.0).eval()
+    agents = model.predicted_agents(scene)
+    legacy = copy.copy(scene)
+    del legacy["agent"].velocity
+    assert torch.equal(model.build_decoder_graph(legacy, agents).lane, model.build_decoder_graph(scene, agents).lane)
+    legacy["agent"].x = scene["agent"].x[..., :40]
+    with pytest.raises(
+        ValueError,
+        match=r"data\['agent'\] has no 'velocity' and its x \[\d+, 20, 40\] is not \[A, T_h, 77\] \(num_freqs=16\)",
+    ):
+        model.build_decoder_graph(legacy, agents)

@@ -1,6 +1,8 @@
 """Scale augmentation and agent sub-sampling (pyg_gorela.transforms)."""
 
+import copy
 import dataclasses
+import re
 
 import pytest
 import torch
@@ -8,7 +10,7 @@ import torch_geometric.transforms
 from torch_geometric.data import Batch
 
 import pyg_gorela.transforms
-from pyg_gorela.data import Crosswalk, MapElements, build_lane_graph, build_scene_graph
+from pyg_gorela.data import Crosswalk, MapElements, build_lane_graph, build_scene_graph, history_feature_dim
 from pyg_gorela.data.synthetic import crossing_map, crossing_tracks
 from pyg_gorela.transforms import RandomSceneScale, sample_predicted_agents, scale_scene
 
@@ -42,7 +44,7 @@ def _scaled_map(m: MapElements, s: float) -> MapElements:
     return MapElements(lanes, [Crosswalk(c.id, c.polygon * s) for c in m.crosswalks])
 
 
-def _scene(s: float = 1.0):
+def _scene(s: float = 1.0, **scene_kwargs):
     tracks = crossing_tracks()
     if s != 1.0:
         tracks = dataclasses.replace(
@@ -53,7 +55,7 @@ def _scene(s: float = 1.0):
             future_position=tracks.future_position * s,
         )
     lane_graph = build_lane_graph(_scaled_map(crossing_map(), s), spacing=SPACING * s, conflict_radius=CONFLICT * s)
-    return build_scene_graph(lane_graph, tracks, agent_radius=AGENT_R * s, supervise_radius=SUP_R * s)
+    return build_scene_graph(lane_graph, tracks, agent_radius=AGENT_R * s, supervise_radius=SUP_R * s, **scene_kwargs)
 
 
 def _assert_same(a, b, atol):
@@ -92,6 +94,41 @@ def test_scaled_scene_equals_scene_from_scaled_world(s):
     # and something really changed
     assert not torch.allclose(scaled["agent"].x, data["agent"].x, atol=1e-3)
     assert torch.allclose(scaled["agent"].y, data["agent"].y * s)
+
+
+def test_scale_reads_the_pair_pose_settings_the_scene_records():
+    data = _scene(num_freqs=4, freq_mode="paper")
+    scaled = scale_scene(data, 1.17)
+    assert scaled["agent"].x.shape[-1] == history_feature_dim(4)
+    _assert_same(scaled, _scene(1.17, num_freqs=4, freq_mode="paper"), atol=2e-5)
+    assert (scaled.history_num_freqs, scaled.history_freq_mode) == (4, "paper")
+    # the same through the transform, and on a batch, with no freq_mode given
+    batch = Batch.from_data_list([data, data])
+    out = RandomSceneScale(1.17, 1.17)(batch)
+    assert torch.equal(out["agent"].x[: data["agent"].num_nodes], scaled["agent"].x)
+
+
+def test_scale_checks_a_given_freq_mode_against_the_scene():
+    data = _scene(num_freqs=4, freq_mode="paper")
+    message = "freq_mode='inverse' was given but the scene's history features were built with freq_mode='paper'"
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        scale_scene(data, 1.2, freq_mode="inverse")
+    with pytest.raises(ValueError, match=re.escape(message)):
+        RandomSceneScale(freq_mode="inverse")(data)
+    assert torch.equal(scale_scene(data, 1.2, freq_mode="paper")["agent"].x, scale_scene(data, 1.2)["agent"].x)
+
+
+def test_scale_of_a_scene_without_recorded_settings_falls_back_to_the_width():
+    data = _scene(num_freqs=4, freq_mode="paper")
+    legacy = copy.copy(data)
+    del legacy.history_num_freqs, legacy.history_freq_mode
+    assert torch.equal(scale_scene(legacy, 1.2, freq_mode="paper")["agent"].x, scale_scene(data, 1.2)["agent"].x)
+    # without freq_mode: today's default, "inverse"
+    inverse = scale_scene(legacy, 1.2)["agent"].x
+    assert not torch.allclose(inverse, scale_scene(data, 1.2)["agent"].x, atol=1e-3)
+    legacy["agent"].x = data["agent"].x[..., :-1]
+    with pytest.raises(ValueError, match=r"has 28 features per step, which is not 2 \* \(4 \+ 2 n\) \+ 5"):
+        scale_scene(legacy, 1.2)
 
 
 def test_scale_does_not_modify_input():
