@@ -325,20 +325,37 @@ class GoRela(Module):
         return MapCache(self.encode_map(lane_graph), ei, edge_terms, self.map_weights_digest())
 
     def check_history_settings(self, data: HeteroData) -> None:
-        r"""Raises a :class:`ValueError` when the scene records history
-        PairPose settings (``data.history_num_freqs``,
-        ``data.history_freq_mode``) other than this model's ``num_freqs``
-        and ``freq_mode``. A scene that records none passes (only the width
-        of ``data['agent'].x`` is checked then)."""
+        r"""Checks the history inputs ``data['agent'].x`` against this
+        model's ``num_freqs`` and ``freq_mode``.
+
+        Raises:
+            ValueError: the scene records history PairPose settings
+                (``data.history_num_freqs``, ``data.history_freq_mode``)
+                other than the model's (the message names both), or ``x`` is
+                not ``[A, T_h, history_feature_dim(num_freqs)]`` (all a scene
+                that records no settings is checked for).
+        """
         recorded = history_pair_pose_settings(data)
         own = (self.config.num_freqs, self.config.freq_mode)
+        history = data["agent"].x
+        width = history_feature_dim(own[0])
+        shape_error = None
+        if history.dim() != 3 or history.size(-1) != width:
+            shape_error = (
+                f"data['agent'].x has shape {list(history.shape)} but "
+                f"this GoRela (num_freqs={own[0]}) expects "
+                f"[A, T_h, {width}]"
+            )
         if recorded is not None and recorded != own:
+            detail = f" ({shape_error})" if shape_error else ""
             raise ValueError(
                 f"the scene's history features were built with "
                 f"num_freqs={recorded[0]}, freq_mode={recorded[1]!r} but "
-                f"this GoRela has num_freqs={own[0]}, freq_mode={own[1]!r}: "
-                f"build the scenes with the model's settings"
+                f"this GoRela has num_freqs={own[0]}, freq_mode={own[1]!r}"
+                f"{detail}: build the scenes with the model's settings"
             )
+        if shape_error:
+            raise ValueError(f"{shape_error}: build the scenes with the model's num_freqs")
 
     def _current_velocity(self, data: HeteroData) -> Tensor:
         # scenes built before data['agent'].velocity existed: read it back
@@ -363,14 +380,6 @@ class GoRela(Module):
         if self.config.relative:
             self.check_history_settings(data)
             history = agent.x
-            width = history_feature_dim(self.config.num_freqs)
-            if history.dim() != 3 or history.size(-1) != width:
-                raise ValueError(
-                    f"data['agent'].x has shape {list(history.shape)} but "
-                    f"this GoRela (num_freqs={self.config.num_freqs}) "
-                    f"expects [A, T_h, {width}]: build the scenes with the "
-                    f"model's num_freqs"
-                )
         else:
             pose = agent.history_pose
             step = torch.diff(pose[..., :2], dim=1, prepend=pose[:, :1, :2])

@@ -30,7 +30,8 @@ def test_model_with_other_settings_names_both(paper_scene, small):
     model = GoRela(**small).eval()
     message = (
         "the scene's history features were built with num_freqs=8, freq_mode='paper' but this GoRela has "
-        "num_freqs=16, freq_mode='inverse': build the scenes with the model's settings"
+        "num_freqs=16, freq_mode='inverse' (data['agent'].x has shape [4, 20, 45] but this GoRela (num_freqs=16) "
+        "expects [A, T_h, 77]): build the scenes with the model's settings"
     )
     with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
         model(paper_scene)
@@ -43,9 +44,12 @@ def test_freq_mode_alone_is_checked(scene, small):
     model = GoRela(**small, freq_mode="paper").eval()
     with pytest.raises(
         ValueError,
-        match=re.escape(
-            "built with num_freqs=16, freq_mode='inverse' but this GoRela has num_freqs=16, freq_mode='paper'"
-        ),
+        match="^"
+        + re.escape(
+            "the scene's history features were built with num_freqs=16, freq_mode='inverse' but this GoRela has "
+            "num_freqs=16, freq_mode='paper': build the scenes with the model's settings"
+        )
+        + "$",
     ):
         model(scene)
 
@@ -77,3 +81,14 @@ def test_scene_without_recorded_settings_runs_as_before(scene, small):
     assert history_pair_pose_settings(legacy) is None
     with torch.no_grad():
         torch.testing.assert_close(model(legacy).trajectories, model(scene).trajectories, atol=0, rtol=0)
+
+
+def test_scene_without_recorded_settings_is_checked_for_its_width(paper_scene, small):
+    legacy = copy.copy(paper_scene)
+    del legacy.history_num_freqs, legacy.history_freq_mode
+    message = (
+        "data['agent'].x has shape [4, 20, 45] but this GoRela (num_freqs=16) expects [A, T_h, 77]: build the "
+        "scenes with the model's num_freqs"
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        GoRela(**small).eval()(legacy)
