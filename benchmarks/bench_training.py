@@ -8,7 +8,10 @@ matrix-product limit::
 
 Recipes: ``previous`` is the main job before the recipe change (4 decoded agents per scene, 250 m decoder
 copies); ``current`` is :data:`pyg_gorela.training.SMALL` (every agent decoded, copies restricted to the lane
-nodes an agent can reach within the horizon). Both are hidden 64, 2 layers a stack, batch 8.
+nodes an agent can reach within the horizon). Both are hidden 64, 2 layers a stack, batch 8. ``--variants gatv2
+heat`` adds the current recipe with those models (what a step of the model comparison costs)::
+
+    python benchmarks/bench_training.py --threads 2 --repeats 5 --variants gatv2 heat
 """
 
 import argparse
@@ -68,11 +71,15 @@ def main(argv=None):
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--scenes", type=int, default=32, help="HighwaySim training scenes the steps cycle over")
     p.add_argument("--root", default=None, help="HighwaySim folder (default: a temporary one)")
+    p.add_argument("--variants", nargs="*", default=[], help="also the current recipe with these models")
     args = p.parse_args(argv)
+    recipes = dict(RECIPES)
+    for variant in args.variants:
+        recipes[f"current, {variant}"] = dataclasses.replace(SMALL, model=variant)
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
         root = args.root or osp.join(tmp, "highway_sim")
-        runs = {name: training_step(cfg, root, args.scenes) for name, cfg in RECIPES.items()}
+        runs = {name: training_step(cfg, root, args.scenes) for name, cfg in recipes.items()}
         gmacs_before = gemm_gmacs()
         times = interleaved_times_ms([r[0] for r in runs.values()], args.warmup, args.repeats)
         gmacs_after = gemm_gmacs()
