@@ -19,7 +19,7 @@ from torch_geometric.data import Dataset, HeteroData
 
 from pyg_gorela.data.map import Crosswalk, Lane, MapElements, resample_polyline_count
 from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
-from pyg_gorela.datasets.processing import SkipReport, fingerprint, progress, run_jobs
+from pyg_gorela.datasets.processing import SkipReport, fingerprint, log_skipped, progress, run_jobs
 
 log = logging.getLogger(__name__)
 
@@ -494,14 +494,7 @@ class Argoverse2(Dataset):
         finally:  # also after a crash or an interrupt: what finished is kept, nothing else is recorded
             bar.close()
             report.save()
-        if errors:
-            log.warning(
-                "Argoverse2: skipped %d of %d scenarios (see %s): %s",
-                len(errors),
-                len(jobs),
-                report.path,
-                "; ".join(f"{k}: {v}" for k, v in sorted(errors.items())[:5]),
-            )
+        log_skipped(log, "Argoverse2", "scenarios", errors, len(jobs), report)
 
     def len(self) -> int:
         return len(self._ids)

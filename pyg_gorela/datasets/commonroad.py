@@ -27,7 +27,7 @@ from torch_geometric.data import Dataset, HeteroData
 from pyg_gorela.data.map import Crosswalk, Lane, MapElements
 from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
 from pyg_gorela.datasets.argoverse2 import _init_worker
-from pyg_gorela.datasets.processing import SkipReport, fingerprint, progress, run_jobs
+from pyg_gorela.datasets.processing import SkipReport, fingerprint, log_skipped, progress, run_jobs
 from pyg_gorela.datasets.protocol import HIGHWAY_SIM_PROTOCOL, ForecastProtocol
 
 log = logging.getLogger(__name__)
@@ -757,14 +757,7 @@ class CommonRoad(Dataset):
         finally:  # also after a crash or an interrupt: what finished is kept, nothing else is recorded
             bar.close()
             report.save()
-        if errors:
-            log.warning(
-                "CommonRoad: skipped %d of %d files (see %s): %s",
-                len(errors),
-                len(jobs),
-                report.path,
-                "; ".join(f"{k}: {v}" for k, v in sorted(errors.items())[:5]),
-            )
+        log_skipped(log, "CommonRoad", "files", errors, len(jobs), report)
 
     def len(self) -> int:
         return len(self._scenes)

@@ -167,6 +167,23 @@ class SkipReport:
 
 
 # --- running jobs ---------------------------------------------------------------------------------
+def log_skipped(
+    logger: logging.Logger, what: str, items: str, errors: Dict[str, str], total: int, report: SkipReport
+) -> None:
+    """One warning for the items ``errors`` skipped out of ``total`` (the first five with their reasons; all of
+    them are in ``report``), nothing when none was skipped."""
+    if errors:
+        logger.warning(
+            "%s: skipped %d of %d %s (see %s): %s",
+            what,
+            len(errors),
+            total,
+            items,
+            report.path,
+            "; ".join(f"{k}: {v}" for k, v in sorted(errors.items())[:5]),
+        )
+
+
 def _is_main_guard(node: ast.stmt) -> bool:
     """``if __name__ == "__main__":`` (either order of the comparison)."""
     if not isinstance(node, ast.If) or not isinstance(node.test, ast.Compare):
