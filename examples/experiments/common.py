@@ -88,6 +88,12 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
     return (load_checkpoint(result.checkpoint).model if need_model else None), result.metrics
 
 
+def run_minutes(out: str) -> float:
+    """Minutes a finished training run took (data, fit and its final validation), from its metrics.json."""
+    with open(osp.join(out, "metrics.json")) as f:
+        return json.load(f)["seconds"]["total"] / 60
+
+
 def parameter_count(model) -> int:
     return sum(p.numel() for p in model.parameters() if p.requires_grad)
 

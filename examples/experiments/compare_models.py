@@ -20,6 +20,8 @@ import os.path as osp
 import sys
 import time
 
+import numpy as np
+
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 
 from common import (
@@ -32,6 +34,7 @@ from common import (
     paired_difference,
     parameter_count,
     protocol,
+    run_minutes,
     train_or_load,
     val_states,
     write_results,
@@ -116,7 +119,7 @@ def main(argv=None):
     curve_every = max(1, cfg.max_epochs // max(1, args.curve_points))
     steps_per_epoch = math.ceil(round(cfg.train_fraction * cfg.num_train) / cfg.batch_size)
     total_steps = cfg.max_steps if cfg.max_steps > 0 else cfg.max_epochs * steps_per_epoch
-    states, curves, params = {}, {}, {}
+    states, curves, params, minutes = {}, {}, {}, {}
     for model in args.models:
         for seed in args.seeds:
             run = osp.join(args.out, f"{model}_seed{seed}")
@@ -133,6 +136,10 @@ def main(argv=None):
                 if curve:
                     curves[model] = learning_curve(run, steps_per_epoch, total_steps)
             params[model] = parameter_count(net)
+            # the training's own time from its metrics.json (M3 is GoRela's run)
+            minutes.setdefault(model, []).append(
+                run_minutes(osp.join(args.out, f"{'gorela' if model == 'm3' else model}_seed{seed}"))
+            )
             states.setdefault(model, []).append(st)
             print(
                 f"{model} seed {seed}: brier_minFDE_6 = {metrics_of(st)['brier_minFDE_6']:.3f} "
@@ -150,9 +157,9 @@ def main(argv=None):
     table = metrics_table(mean, HIGHWAY_TABLE_COLUMNS, spread=std if len(args.seeds) > 1 else None)
     reference = states.get("gorela")
     lines = [
-        "| model | parameters | brier-minFDE (K=6) - GoRela's, m (90 % interval) | minFDE (K=1) - GoRela's, "
-        "m (90 % interval) |",
-        "|---|---:|---|---|",
+        "| model | parameters | training, min per run | brier-minFDE (K=6) - GoRela's, m (90 % interval) | "
+        "minFDE (K=1) - GoRela's, m (90 % interval) |",
+        "|---|---:|---:|---|---|",
     ]
     differences = {}
     for model, st in states.items():
@@ -164,7 +171,8 @@ def main(argv=None):
             d, lo, hi = paired_difference(st, reference, metric)
             differences.setdefault(model, {})[metric] = (d, lo, hi)
             cells.append(f"{d:+.2f} ({lo:+.2f} to {hi:+.2f})")
-        lines.append(f"| {LABELS[model]} | {params[model]:,} | " + " | ".join(cells) + " |")
+        took = f"{np.mean(minutes[model]):.1f}" if model in minutes and model != "m3" else ""
+        lines.append(f"| {LABELS[model]} | {params[model]:,} | {took} | " + " | ".join(cells) + " |")
     table = table + "\n\n" + "\n".join(lines)
     fig = osp.join(args.out, "compare_models.png")
     figure(mean, std, curves, fig)
@@ -188,7 +196,15 @@ def main(argv=None):
         args.out,
         "compare_models",
         table,
-        {"mean": mean, "std": std, "runs": runs, "params": params, "differences": differences, "curves": curves},
+        {
+            "mean": mean,
+            "std": std,
+            "runs": runs,
+            "params": params,
+            "minutes": minutes,
+            "differences": differences,
+            "curves": curves,
+        },
         fig,
         "Model comparison and ablations",
         intro,

@@ -22,10 +22,12 @@ about as many parameters as the HMP stack over the same relations
 from typing import Callable, Dict, List, Optional
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 from torch.nn import Embedding, LayerNorm, Module, ModuleDict, ModuleList
 from torch_geometric.nn import MLP, GATv2Conv, HEATConv
 from torch_geometric.typing import EdgeType, NodeType
+from torch_geometric.utils import softmax
 
 __all__ = [
     "HomogeneousGraph",
@@ -219,7 +221,10 @@ class GATv2Stack(AttentionStack):
     embedding of the relation; as in PyG's layer they enter the attention
     logits only (the messages are the source nodes' projections), so
     geometry reaches the output through the attention over a node's
-    incoming edges and its self edge. (default: 8 heads, FFN ratio 4)"""
+    incoming edges and its self edge. The heads split the width, as in a
+    Transformer (``heads`` heads of ``channels / heads`` channels,
+    concatenated), so that an edge costs ``channels`` wide vectors, as in
+    HMP, not ``heads x channels``. (default: 8 heads, FFN ratio 12)"""
 
     def __init__(
         self,
@@ -229,15 +234,22 @@ class GATv2Stack(AttentionStack):
         edge_dim: Optional[int] = None,
         node_types: Optional[List[NodeType]] = None,
         heads: int = 8,
-        ffn_ratio: int = 4,
+        ffn_ratio: int = 12,
     ):
+        if channels % heads:
+            raise ValueError(f"GATv2Stack splits channels={channels} among heads={heads}: it must be a multiple")
         super().__init__(channels, edge_types, num_layers, edge_dim, node_types, heads, ffn_ratio)
         self.relation_emb = Embedding(self.num_relations, channels)
         self.edge_input = torch.nn.Linear(edge_dim, channels) if edge_dim is not None else None
 
     def make_conv(self) -> Module:
         return GATv2Conv(
-            self.channels, self.channels, heads=self.heads, concat=False, edge_dim=self.channels, add_self_loops=False
+            self.channels,
+            self.channels // self.heads,
+            heads=self.heads,
+            concat=True,
+            edge_dim=self.channels,
+            add_self_loops=False,
         )
 
     def edge_features(self, graph: HomogeneousGraph) -> Tensor:
@@ -275,7 +287,7 @@ class HEATStack(AttentionStack):
         super().__init__(channels, edge_types, num_layers, edge_dim, node_types, heads, ffn_ratio)
 
     def make_conv(self) -> Module:
-        return HEATConv(
+        return _FactoredHEATConv(
             self.channels,
             self.channels,
             len(self.node_types),
@@ -289,6 +301,78 @@ class HEATStack(AttentionStack):
 
     def conv(self, conv: Module, x: Tensor, graph: HomogeneousGraph, edge: Optional[Tensor]) -> Tensor:
         return conv(x, graph.edge_index, graph.node_type, graph.edge_type, edge)
+
+
+class _FactoredHEATConv(HEATConv):
+    r""":class:`~torch_geometric.nn.conv.HEATConv` with ``concat=False``,
+    computed with per-node and per-relation terms where its per-edge
+    products allow it. Both of its linear maps on concatenations split into
+    parts: the attention logits :math:`\mathbf{a}^\top [\mathbf{x}_i \Vert
+    \mathbf{x}_j \Vert \mathbf{t}_{ij} \Vert \mathbf{e}_{ij}]` are a sum of a
+    receiver, a sender, a relation and an edge term, and the message
+    :math:`\mathbf{W}[\mathbf{x}_j \Vert \mathbf{e}_{ij}]` of a sender and
+    an edge term, so no ``[E, 4C]`` concatenation is built. The heads share
+    one message, so the mean over heads of :math:`\sum_j \alpha^h_{ij}
+    \mathbf{m}_{ij}` is :math:`\sum_j \bar{\alpha}_{ij} \mathbf{m}_{ij}` with
+    the heads' mean attention: messages are ``channels`` wide, not
+    ``heads x channels``. Same parameters and outputs as PyG's layer
+    (``tests/models/test_baselines.py``), a fraction of its memory traffic."""
+
+    # the arguments of propagate (PyG reads them here, or it would take HEATConv's)
+    propagate_type = {
+        "dst_logit": Tensor,
+        "src_logit": Tensor,
+        "src_message": Tensor,
+        "type_logit": Tensor,
+        "edge_attr": Tensor,
+        "att_edge": Tensor,
+        "lin_edge": Tensor,
+    }
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.concat:
+            raise ValueError("_FactoredHEATConv averages the heads: it needs concat=False")
+
+    def forward(self, x: Tensor, edge_index: Tensor, node_type: Tensor, edge_type: Tensor, edge_attr: Tensor) -> Tensor:
+        x = self.hetero_lin(x, node_type)
+        c = self.out_channels
+        att_i, att_j, att_type, att_edge = self.att.weight.split(
+            [c, c, self.edge_type_emb.embedding_dim, self.edge_attr_emb.out_channels], dim=1
+        )
+        lin_x, lin_edge = self.lin.weight.split([c, self.edge_attr_emb.out_channels], dim=1)
+        type_logit = F.leaky_relu(self.edge_type_emb.weight, self.negative_slope) @ att_type.t()
+        out = self.propagate(
+            edge_index,
+            dst_logit=x @ att_i.t(),
+            src_logit=x @ att_j.t(),
+            src_message=x @ lin_x.t(),
+            type_logit=type_logit.index_select(0, edge_type),
+            edge_attr=edge_attr,
+            att_edge=att_edge,
+            lin_edge=lin_edge,
+        )
+        return out + x if self.root_weight else out
+
+    def message(
+        self,
+        dst_logit_i: Tensor,
+        src_logit_j: Tensor,
+        src_message_j: Tensor,
+        type_logit: Tensor,
+        edge_attr: Tensor,
+        att_edge: Tensor,
+        lin_edge: Tensor,
+        index: Tensor,
+        ptr: Optional[Tensor],
+        size_i: Optional[int],
+    ) -> Tensor:
+        edge = F.leaky_relu(self.edge_attr_emb(edge_attr), self.negative_slope)
+        alpha = F.leaky_relu(dst_logit_i + src_logit_j + type_logit + edge @ att_edge.t(), self.negative_slope)
+        alpha = softmax(alpha, index, ptr, size_i)
+        alpha = F.dropout(alpha, p=self.dropout, training=self.training)
+        message = src_message_j + F.linear(edge, lin_edge, self.lin.bias)
+        return message * alpha.mean(dim=-1, keepdim=True)
 
 
 #: Graph-layer stacks by name (besides ``"hmp"``): a factory

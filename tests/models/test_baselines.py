@@ -171,3 +171,45 @@ def test_unknown_layer_and_registration_errors(small):
         register_graph_layer("x", 3)
     with pytest.raises(ValueError, match="needs edge attributes"):
         HEATStack(8, LANE_EDGE_TYPES, 1, edge_dim=None)
+
+
+def test_mean_heads_heat_conv_equals_pyg_heat_conv():
+    """HEATStack's convolution factors HEAT's linear maps and averages the
+    heads' attention before the messages: outputs and gradients are PyG's HEATConv's, same parameters."""
+    from torch_geometric.nn import HEATConv
+
+    from pyg_gorela.models.baselines import _FactoredHEATConv
+
+    torch.manual_seed(0)
+    args = dict(
+        in_channels=8,
+        out_channels=8,
+        num_node_types=2,
+        num_edge_types=3,
+        edge_type_emb_dim=4,
+        edge_dim=5,
+        edge_attr_emb_dim=6,
+        heads=4,
+        concat=False,
+    )
+    ours, theirs = _FactoredHEATConv(**args).double(), HEATConv(**args).double()
+    theirs.load_state_dict(ours.state_dict())
+    x = torch.randn(10, 8, dtype=torch.double)
+    edge_index = torch.randint(0, 10, (2, 40))
+    node_type, edge_type = torch.randint(0, 2, (10,)), torch.randint(0, 3, (40,))
+    edge_attr = torch.randn(40, 5, dtype=torch.double)
+    outs = []
+    for conv in (ours, theirs):
+        out = conv(x, edge_index, node_type, edge_type, edge_attr)
+        grads = torch.autograd.grad(out.square().sum(), list(conv.parameters()))
+        outs.append((out, grads))
+    torch.testing.assert_close(outs[0][0], outs[1][0], atol=1e-12, rtol=0)
+    for a, b in zip(outs[0][1], outs[1][1]):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="needs concat=False"):
+        _FactoredHEATConv(**{**args, "concat": True})
+
+
+def test_gatv2_heads_split_the_width(small):
+    with pytest.raises(ValueError, match="channels=12 among heads=8"):
+        GoRela.variant("gatv2", **{**small, "hidden_channels": 12})

@@ -43,6 +43,9 @@ def test_compare_models(compare):
     res = json.load(open(osp.join(out, "results.json")))
     # parameter counts, paired differences to GoRela with their interval, learning curves of four models
     assert res["params"]["gatv2"] > 0 and res["params"]["constant_velocity"] == 0
+    # each trained run's own time, M3 scored from GoRela's runs
+    assert len(res["minutes"]["gatv2"]) == 2 and all(m > 0 for m in res["minutes"]["gatv2"])
+    assert "training, min per run" in table
     for model in ("heat", "gatv2", "m1", "m2", "m3", "m4", "constant_velocity"):
         d, lo, hi = res["differences"][model]["brier_minFDE_6"]
         assert lo <= d <= hi
