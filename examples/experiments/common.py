@@ -88,6 +88,19 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
     return (load_checkpoint(result.checkpoint).model if need_model else None), result.metrics
 
 
+def paper_verdict(paper_difference: float, low: float, high: float) -> str:
+    """Whether a measured difference to GoRela (its interval ``low``-``high``) shows the paper's finding
+    (``paper_difference``, the same variant's difference in the paper): the sign of the paper's difference
+    against an interval that excludes 0, or "not resolved" where the interval holds 0."""
+    if paper_difference == 0:
+        return "equal, as in the paper" if low == high == 0 else "the paper has them equal"
+    if low > 0 if paper_difference > 0 else high < 0:
+        return "reproduced"
+    if high < 0 if paper_difference > 0 else low > 0:
+        return "**the opposite**"
+    return "not resolved (the interval holds 0)"
+
+
 def run_minutes(out: str) -> float:
     """Minutes a finished training run took (data, fit and its final validation), from its metrics.json."""
     with open(osp.join(out, "metrics.json")) as f:

@@ -32,6 +32,7 @@ from common import (
     mean_std,
     metrics_of,  # noqa: E402
     paired_difference,
+    paper_verdict,
     parameter_count,
     protocol,
     run_minutes,
@@ -62,6 +63,29 @@ def topk_of_gorela(cfg, seed, out, **changes):
     model, _ = train_or_load(cfg, "gorela", seed, osp.join(out, f"gorela_seed{seed}"), **changes)
     model.config = dataclasses.replace(model.config, sampler="topk")
     return model, val_states(model, cfg, osp.join(out, f"gorela_seed{seed}", "val_states_topk.json"))
+
+
+def paper_table(differences: dict) -> str:
+    """Each variant's difference to GoRela in the paper beside the one measured here, and whether the
+    paper's finding shows (:func:`common.paper_verdict`)."""
+    lines = [
+        "What the paper reports (Argoverse 2 val, 25 % of its training set) beside what this run measured:",
+        "",
+        "| model | metric | paper: GoRela's | paper: - GoRela's | here: - GoRela's (90 % interval) | the paper's "
+        "finding here |",
+        "|---|---|---:|---:|---|---|",
+    ]
+    for model in PAPER:
+        if model not in differences:
+            continue
+        for i, metric in enumerate(("brier_minFDE_6", "minFDE_1")):
+            d, lo, hi = differences[model][metric]
+            paper = PAPER[model][i] - PAPER["gorela"][i]
+            lines.append(
+                f"| {LABELS[model]} | {metric} | {PAPER['gorela'][i]:.2f} | {paper:+.2f} | "
+                f"{d:+.2f} ({lo:+.2f} to {hi:+.2f}) | {paper_verdict(paper, lo, hi)} |"
+            )
+    return "\n".join(lines)
 
 
 def figure(mean, std, curves, path):
@@ -100,6 +124,17 @@ def figure(mean, std, curves, path):
 
 
 CURVE_MODELS = ["gorela", "gatv2", "heat", "m4"]
+#: The paper's brier-minFDE (K=6) and minFDE (K=1) on Argoverse 2 val, trained on 25 % of its training set
+#: (appendix Table III for the graph layers, Table II for M1-M4; the paper's M2 also drops the greedy sampler).
+PAPER = {
+    "gorela": (1.45, 2.77),
+    "heat": (1.52, 2.98),
+    "gatv2": (1.48, 2.86),
+    "m1": (1.53, 3.52),
+    "m2": (2.19, 5.67),
+    "m3": (1.65, 2.77),
+    "m4": (1.89, 3.44),
+}
 COLORS = {"gorela": "tab:orange", "gatv2": "tab:blue", "heat": "tab:green", "m4": "tab:red"}
 
 
@@ -174,6 +209,8 @@ def main(argv=None):
         took = f"{np.mean(minutes[model]):.1f}" if model in minutes and model != "m3" else ""
         lines.append(f"| {LABELS[model]} | {params[model]:,} | {took} | " + " | ".join(cells) + " |")
     table = table + "\n\n" + "\n".join(lines)
+    if differences:
+        table += "\n\n" + paper_table(differences)
     fig = osp.join(args.out, "compare_models.png")
     figure(mean, std, curves, fig)
     seeds = (
@@ -190,7 +227,9 @@ def main(argv=None):
         "(Table II): M1 bypasses the scene encoder, M2 replaces the goal decoder by an MLP, M3 replaces "
         "the greedy goal sampler by top-k, M4 removes PairPose (geometry as global-frame node features). "
         "M3 differs from GoRela only at inference (the sampler is not trained): it is each GoRela run "
-        "scored with the top-k sampler, so it has the same weights and the same K=1 columns."
+        "scored with the top-k sampler, so it has the same weights and the same K=1 columns. The last "
+        "table sets each difference beside the paper's; the paper trains on Argoverse 2, so only the signs "
+        "compare, and a finding counts as reproduced where the interval excludes 0 on the paper's side."
     )
     write_results(
         args.out,

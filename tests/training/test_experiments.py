@@ -50,6 +50,9 @@ def test_compare_models(compare):
         d, lo, hi = res["differences"][model]["brier_minFDE_6"]
         assert lo <= d <= hi
     assert "(reference)" in table and "90 % interval" in table
+    # the paper's difference beside the measured one, one verdict per variant and metric
+    assert table.count("| HEAT layers | brier_minFDE_6 | 1.45 | +0.07 |") == 1
+    assert table.count("| M3: top-k sampler | minFDE_1 | 2.77 | +0.00 | +0.00 (+0.00 to +0.00) | equal, as in") == 1
     assert set(res["curves"]) == {"gorela", "gatv2", "heat", "m4"}
     assert all(len(points) == 2 for points in res["curves"].values())  # validated after each of 2 epochs
     # the validation states are cached per run, and a rerun reuses every run
@@ -60,6 +63,17 @@ def test_compare_models(compare):
     gorela, m3 = mean["GoRela (HMP)"], mean["M3: top-k sampler"]
     assert gorela["minFDE_1"] == m3["minFDE_1"] and gorela["minADE_1"] == m3["minADE_1"]
     assert not osp.exists(osp.join(out, "m3_seed0"))
+
+
+def test_paper_verdict():
+    verdict = load("examples/experiments/common.py").paper_verdict
+    assert verdict(0.07, 0.1, 0.5) == "reproduced"
+    assert verdict(0.07, -0.5, -0.1) == "**the opposite**"
+    assert verdict(0.07, -0.1, 0.2) == "not resolved (the interval holds 0)"
+    assert verdict(-0.2, -0.5, -0.1) == "reproduced"
+    assert verdict(-0.2, 0.1, 0.5) == "**the opposite**"
+    assert verdict(0.0, 0.0, 0.0) == "equal, as in the paper"
+    assert verdict(0.0, -0.1, 0.3) == "the paper has them equal"
 
 
 def test_viewpoint_sensitivity(compare, root, tmp_path):
