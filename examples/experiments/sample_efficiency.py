@@ -21,9 +21,15 @@ from common import (
     base_config,
     constant_velocity_metrics,
     datamodule,
+    metrics_of,
+    paired_difference,
+    paper_verdict,
     train_or_load,  # noqa: E402
+    val_states,
     write_results,
 )
+
+from pyg_gorela.training.evaluate_checkpoint import load_checkpoint  # noqa: E402
 
 FRACTIONS = [0.1, 0.25, 0.5, 1.0]
 MODELS = {"gorela": "GoRela", "m4": "M4 (no PairPose)"}
@@ -67,19 +73,23 @@ def main(argv=None):
     steps = cfg.max_epochs * math.ceil(cfg.num_train / cfg.batch_size)
     label_cfg = cfg  # "N epochs" of the full split, for the docs
     cfg = dataclasses.replace(cfg, max_epochs=10**6, max_steps=steps)
-    curves, rows = {label: [] for label in MODELS.values()}, []
+    curves, rows, states = {label: [] for label in MODELS.values()}, [], {}
     for frac in args.fractions:
         for key, label in MODELS.items():
             out = osp.join(args.out, f"{key}_frac{frac:g}_seed{args.seed}")
-            reuse = osp.join(args.full_split_runs or "", f"{key}_seed{args.seed}", "metrics.json")
-            if frac == 1.0 and args.full_split_runs and osp.isfile(reuse):
-                with open(reuse) as f:
+            reuse = osp.join(args.full_split_runs or "", f"{key}_seed{args.seed}")
+            if frac == 1.0 and args.full_split_runs and osp.isfile(osp.join(reuse, "metrics.json")):
+                with open(osp.join(reuse, "metrics.json")) as f:
                     saved = json.load(f)
                 if saved["global_step"] != steps or saved["config"]["train_fraction"] != 1.0:
                     raise ValueError(f"{reuse} is not a {steps}-step run on the whole split")
-                m = saved["metrics"]
+                # the same training under another configuration record (epochs, not steps): its checkpoint
+                model, out = load_checkpoint(saved["checkpoint"]).model, reuse
             else:
-                _, m = train_or_load(cfg, key, args.seed, out, train_fraction=frac, need_model=False)
+                model, _ = train_or_load(cfg, key, args.seed, out, train_fraction=frac)
+            st = val_states(model, cfg, osp.join(out, "val_states.json"))
+            states[key, frac] = st
+            m = metrics_of(st)
             curves[label].append(m["brier_minFDE_6"])
             rows.append((label, frac, m))
             print(f"{label} {frac:g}: brier_minFDE_6 {m['brier_minFDE_6']:.3f}", flush=True)
@@ -93,6 +103,21 @@ def main(argv=None):
     for name, vals in curves.items():
         lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
     lines.append("| constant velocity | " + " | ".join(f"{cv:.2f}" for _ in args.fractions) + " |")
+    # The paper: GoRela beats the model without PairPose at every data scale, by more with less data.
+    cells, gaps = [], []
+    for frac in args.fractions:
+        d, lo, hi = paired_difference([states["m4", frac]], [states["gorela", frac]])
+        gaps.append((d, lo, hi))
+        cells.append(f"{d:+.2f} ({lo:+.2f} to {hi:+.2f}), {paper_verdict(1.0, lo, hi)}")
+    lines += [
+        "",
+        "M4's brier-minFDE (K=6) minus GoRela's, with a 90 % bootstrap interval over the validation batches "
+        "(one training seed), and whether the paper's finding shows (GoRela better at every data scale):",
+        "",
+        "| | " + " | ".join(f"{100 * f:g}%" for f in args.fractions) + " |",
+        "|---" * (len(args.fractions) + 1) + "|",
+        "| M4 - GoRela, m | " + " | ".join(cells) + " |",
+    ]
     table = "\n".join(lines)
     fig = osp.join(args.out, "sample_efficiency.png")
     figure(curves, args.fractions, cv, fig)
@@ -100,13 +125,21 @@ def main(argv=None):
         f"GoRela and M4 are trained on the first 10-100 % of the training split, each for the same "
         f"{steps} optimiser steps (so a smaller split is seen for more epochs; the learning-rate schedule "
         f"runs by step, so it is the same for every fraction), and evaluated on the fixed validation set. "
-        f"Cells: brier-minFDE at K=6 (m)."
+        f"Cells: brier-minFDE at K=6 (m). The paper (appendix, Fig. 7; Argoverse 2, 20,000 to 200,000 "
+        f"training examples) finds GoRela better than its baselines even with 90 % less data, and GoRela "
+        f"without PairPose far less sample efficient."
     )
     write_results(
         args.out,
         "sample_efficiency",
         table,
-        {"curves": curves, "fractions": args.fractions, "constant_velocity": cv, "steps": steps},
+        {
+            "curves": curves,
+            "fractions": args.fractions,
+            "constant_velocity": cv,
+            "steps": steps,
+            "m4_minus_gorela": gaps,
+        },
         fig,
         "Sample efficiency",
         intro,

@@ -106,9 +106,26 @@ def test_sample_efficiency(root, tmp_path):
     assert set(curves) == {"GoRela", "M4 (no PairPose)"} and all(len(v) == 2 for v in curves.values())
     res = json.load(open(osp.join(str(tmp_path), "results.json")))
     assert res["steps"] == 4  # 2 epochs x 16 / 8 of the full split, for every fraction
+    # M4 - GoRela per fraction with its interval and the paper's verdict
+    assert len(res["m4_minus_gorela"]) == 2 and all(lo <= d <= hi for d, lo, hi in res["m4_minus_gorela"])
+    assert "| M4 - GoRela, m |" in open(osp.join(str(tmp_path), "table.md")).read()
     # the 50 % run saw 8 scenes only (its own record says so)
     rec = json.load(open(osp.join(str(tmp_path), "gorela_frac0.5_seed0", "metrics.json")))
     assert rec["config"]["train_fraction"] == 0.5 and rec["global_step"] == 4
+
+
+def test_sample_efficiency_reuses_the_comparison_runs(compare, root, tmp_path):
+    out, _ = compare
+    record = osp.join(out, "gorela_seed0", "metrics.json")
+    before = open(record).read()
+    curves = load("examples/experiments/sample_efficiency.py").main(
+        ["--smoke", "--root", root, "--out", str(tmp_path), "--fractions", "0.5", "1.0", "--full-split-runs", out]
+    )
+    # the 100 % points are the comparison's runs, scored from their checkpoints: nothing trained or rewritten
+    assert not osp.exists(osp.join(str(tmp_path), "gorela_frac1_seed0"))
+    assert open(record).read() == before
+    gorela = json.load(open(osp.join(out, "gorela_seed0", "metrics.json")))["metrics"]["brier_minFDE_6"]
+    assert curves["GoRela"][1] == pytest.approx(gorela, rel=1e-5)
 
 
 def test_cli_train_and_evaluate(root, tmp_path, capsys):
