@@ -100,6 +100,14 @@ def main(argv=None):
     lines = [head, "|---" * (NUM_BUCKETS + 2) + "|"]
     for name, vals in per_bucket.items():
         lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + f" | {np.std(vals):.3f} |")
+    spread = {name: max(vals) - min(vals) for name, vals in per_bucket.items()}
+    gorela, m4 = spread[MODELS["gorela"]], spread[MODELS["m4"]]
+    lines += [
+        "",
+        f"The paper (appendix, Fig. 5) finds GoRela's error almost constant over the buckets and GoRela "
+        f"without PairPose far more variable. Here the largest minus the smallest bucket is {gorela:.3f} m "
+        f"for GoRela and {m4:.3f} m for M4: " + ("as in the paper." if gorela < m4 else "**not as in the paper.**"),
+    ]
     table = "\n".join(lines)
     fig = osp.join(args.out, "viewpoint_sensitivity.png")
     figure(per_bucket, fig)
@@ -114,7 +122,7 @@ def main(argv=None):
         args.out,
         "viewpoint_sensitivity",
         table,
-        {"per_bucket": per_bucket},
+        {"per_bucket": per_bucket, "spread": spread},
         fig,
         "Viewpoint sensitivity",
         intro,

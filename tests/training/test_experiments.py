@@ -89,6 +89,8 @@ def test_viewpoint_sensitivity(compare, root, tmp_path):
     m4 = per_bucket["M4 (no PairPose)"]
     assert max(m4) - min(m4) > 1e-2
     assert osp.isfile(osp.join(str(tmp_path), "viewpoint_sensitivity.png"))
+    table = open(osp.join(str(tmp_path), "table.md")).read()
+    assert f"{max(m4) - min(m4):.3f} m for M4: as in the paper." in table
 
 
 def test_qualitative(compare, root, tmp_path):
