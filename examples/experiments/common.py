@@ -79,10 +79,8 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
         current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
         # options added since that run count as their defaults (a new option must not orphan old runs)
         defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig()), default=str))
-        if {
-            **{k: defaults[k] for k in current if k not in saved.get("config", {})},
-            **saved.get("config", {}),
-        } == current:
+        recorded = {**{k: defaults[k] for k in current if k not in saved.get("config", {})}, **saved.get("config", {})}
+        if _what_is_trained(recorded) == _what_is_trained(current):
             return (load_checkpoint(saved["checkpoint"]).model if need_model else None), saved["metrics"]
     result = train(cfg, print_table=False)
     return (load_checkpoint(result.checkpoint).model if need_model else None), result.metrics
@@ -99,6 +97,14 @@ def paper_verdict(paper_difference: float, low: float, high: float) -> str:
     if high < 0 if paper_difference > 0 else low > 0:
         return "**the opposite**"
     return "not resolved (the interval holds 0)"
+
+
+#: Options that change how fast a run goes, not what it trains: a finished run is reused whatever they were.
+SPEED_ONLY_OPTIONS = ("threads", "progress")
+
+
+def _what_is_trained(config: dict) -> dict:
+    return {k: v for k, v in config.items() if k not in SPEED_ONLY_OPTIONS}
 
 
 def run_minutes(out: str) -> float:

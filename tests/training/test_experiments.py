@@ -65,6 +65,26 @@ def test_compare_models(compare):
     assert not osp.exists(osp.join(out, "m3_seed0"))
 
 
+def test_finished_runs_are_reused_whatever_the_threads(compare, root):
+    import argparse
+    import dataclasses
+
+    out, _ = compare
+    common = load("examples/experiments/common.py")
+    parser = argparse.ArgumentParser()
+    common.add_common_args(parser, out)
+    cfg = common.base_config(parser.parse_args(["--smoke", "--root", root]))
+    run = osp.join(out, "m1_seed1")
+    record = open(osp.join(run, "metrics.json")).read()
+    saved = json.loads(record)["metrics"]
+    # how fast it ran is not what it trained: reused
+    _, metrics = common.train_or_load(dataclasses.replace(cfg, threads=1, progress=True), "m1", 1, run, False)
+    assert metrics == saved and open(osp.join(run, "metrics.json")).read() == record
+    # another learning rate is another training
+    common.train_or_load(dataclasses.replace(cfg, lr=1e-3), "m1", 1, run, False)
+    assert json.load(open(osp.join(run, "metrics.json")))["config"]["lr"] == 1e-3
+
+
 def test_paper_verdict():
     verdict = load("examples/experiments/common.py").paper_verdict
     assert verdict(0.07, 0.1, 0.5) == "reproduced"
