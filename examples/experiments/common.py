@@ -10,6 +10,7 @@ import os
 import os.path as osp
 import shlex
 import sys
+import time
 from typing import Dict, Optional
 
 import numpy as np
@@ -69,21 +70,41 @@ def base_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model: bool = True, **changes):
-    """Trains ``model`` with ``seed`` into ``out`` (or reuses that run if it already finished with the same
-    configuration). Returns ``(torch model or None when not need_model, validation metrics)``."""
+    """Trains ``model`` with ``seed`` into ``out``, or reuses that run if it already finished with the same
+    configuration, or resumes it from its last epoch's checkpoint if it was interrupted (``started.json``
+    records the configuration a run started with). Returns ``(torch model or None when not need_model,
+    validation metrics)``."""
     cfg = dataclasses.replace(cfg, model=model, seed=seed, out=out, **changes)
     done = osp.join(out, "metrics.json")
-    if osp.isfile(done):
+    if osp.isfile(done) and _same_training(done, cfg):
         with open(done) as f:
             saved = json.load(f)
-        current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-        # options added since that run count as their defaults (a new option must not orphan old runs)
-        defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig()), default=str))
-        recorded = {**{k: defaults[k] for k in current if k not in saved.get("config", {})}, **saved.get("config", {})}
-        if _what_is_trained(recorded) == _what_is_trained(current):
-            return (load_checkpoint(saved["checkpoint"]).model if need_model else None), saved["metrics"]
+        return (load_checkpoint(saved["checkpoint"]).model if need_model else None), saved["metrics"]
+    started, last = osp.join(out, "started.json"), osp.join(out, "checkpoints", "last.ckpt")
+    record = {"config": dataclasses.asdict(cfg), "earlier_seconds": 0.0}
+    if osp.isfile(started) and osp.isfile(last) and _same_training(started, cfg):
+        with open(started) as f:
+            record = json.load(f)
+        # the interrupted piece's useful time ended with its last checkpoint
+        record["earlier_seconds"] += max(0.0, osp.getmtime(last) - record["start"])
+        cfg = dataclasses.replace(cfg, resume="last")
+    os.makedirs(out, exist_ok=True)
+    with open(started, "w") as f:
+        json.dump({**record, "start": time.time()}, f, indent=1, default=str)
     result = train(cfg, print_table=False)
     return (load_checkpoint(result.checkpoint).model if need_model else None), result.metrics
+
+
+def _same_training(record: str, cfg: TrainConfig) -> bool:
+    """Whether the JSON file ``record`` holds the configuration of a run that trains what ``cfg`` does."""
+    with open(record) as f:
+        saved = json.load(f).get("config", {})
+    current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    # options added since that run count as their defaults (a new option must not orphan old runs)
+    defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig()), default=str))
+    return _what_is_trained({**{k: defaults[k] for k in current if k not in saved}, **saved}) == _what_is_trained(
+        current
+    )
 
 
 def paper_verdict(paper_difference: float, low: float, high: float) -> str:
@@ -100,7 +121,7 @@ def paper_verdict(paper_difference: float, low: float, high: float) -> str:
 
 
 #: Options that change how fast a run goes, not what it trains: a finished run is reused whatever they were.
-SPEED_ONLY_OPTIONS = ("threads", "progress")
+SPEED_ONLY_OPTIONS = ("threads", "progress", "resume")
 
 
 def _what_is_trained(config: dict) -> dict:
@@ -108,9 +129,15 @@ def _what_is_trained(config: dict) -> dict:
 
 
 def run_minutes(out: str) -> float:
-    """Minutes a finished training run took (data, fit and its final validation), from its metrics.json."""
+    """Minutes a finished training run took (data, fit and its final validation; the pieces of a resumed
+    run added up), from its metrics.json and started.json."""
     with open(osp.join(out, "metrics.json")) as f:
-        return json.load(f)["seconds"]["total"] / 60
+        seconds = json.load(f)["seconds"]["total"]
+    started = osp.join(out, "started.json")
+    if osp.isfile(started):
+        with open(started) as f:
+            seconds += json.load(f).get("earlier_seconds", 0.0)
+    return seconds / 60
 
 
 def parameter_count(model) -> int:

@@ -85,6 +85,27 @@ def test_finished_runs_are_reused_whatever_the_threads(compare, root):
     assert json.load(open(osp.join(run, "metrics.json")))["config"]["lr"] == 1e-3
 
 
+def test_an_interrupted_run_resumes_from_its_last_checkpoint(compare, root):
+    import argparse
+    import os
+
+    out, _ = compare
+    common = load("examples/experiments/common.py")
+    parser = argparse.ArgumentParser()
+    common.add_common_args(parser, out)
+    cfg = common.base_config(parser.parse_args(["--smoke", "--root", root]))
+    run = osp.join(out, "m2_seed0")
+    saved = json.load(open(osp.join(run, "metrics.json")))
+    os.remove(osp.join(run, "metrics.json"))  # killed after its last checkpoint
+    _, metrics = common.train_or_load(cfg, "m2", 0, run, False)
+    record = json.load(open(osp.join(run, "metrics.json")))
+    assert record["config"]["resume"] == "last" and record["global_step"] == saved["global_step"]
+    assert metrics == pytest.approx(saved["metrics"])
+    started = json.load(open(osp.join(run, "started.json")))
+    assert started["earlier_seconds"] > 0
+    assert common.run_minutes(run) == pytest.approx((record["seconds"]["total"] + started["earlier_seconds"]) / 60)
+
+
 def test_paper_verdict():
     verdict = load("examples/experiments/common.py").paper_verdict
     assert verdict(0.07, 0.1, 0.5) == "reproduced"
