@@ -65,15 +65,26 @@ def test_compare_models(compare):
     assert not osp.exists(osp.join(out, "m3_seed0"))
 
 
-def test_finished_runs_are_reused_whatever_the_threads(compare, root):
+@pytest.fixture(scope="module")
+def common():
+    return load("examples/experiments/common.py")
+
+
+@pytest.fixture(scope="module")
+def smoke_config(common, root):
+    """The configuration the experiment scripts run under --smoke --root root."""
     import argparse
+
+    parser = argparse.ArgumentParser()
+    common.add_common_args(parser, "unused")
+    return common.base_config(parser.parse_args(["--smoke", "--root", root]))
+
+
+def test_finished_runs_are_reused_whatever_the_threads(compare, common, smoke_config):
     import dataclasses
 
     out, _ = compare
-    common = load("examples/experiments/common.py")
-    parser = argparse.ArgumentParser()
-    common.add_common_args(parser, out)
-    cfg = common.base_config(parser.parse_args(["--smoke", "--root", root]))
+    cfg = smoke_config
     run = osp.join(out, "m1_seed1")
     record = open(osp.join(run, "metrics.json")).read()
     saved = json.loads(record)["metrics"]
@@ -85,15 +96,11 @@ def test_finished_runs_are_reused_whatever_the_threads(compare, root):
     assert json.load(open(osp.join(run, "metrics.json")))["config"]["lr"] == 1e-3
 
 
-def test_an_interrupted_run_resumes_from_its_last_checkpoint(compare, root):
-    import argparse
+def test_an_interrupted_run_resumes_from_its_last_checkpoint(compare, common, smoke_config):
     import os
 
     out, _ = compare
-    common = load("examples/experiments/common.py")
-    parser = argparse.ArgumentParser()
-    common.add_common_args(parser, out)
-    cfg = common.base_config(parser.parse_args(["--smoke", "--root", root]))
+    cfg = smoke_config
     run = osp.join(out, "m2_seed0")
     saved = json.load(open(osp.join(run, "metrics.json")))
     os.remove(osp.join(run, "metrics.json"))  # killed after its last checkpoint
@@ -106,8 +113,8 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(compare, root):
     assert common.run_minutes(run) == pytest.approx((record["seconds"]["total"] + started["earlier_seconds"]) / 60)
 
 
-def test_paper_verdict():
-    verdict = load("examples/experiments/common.py").paper_verdict
+def test_paper_verdict(common):
+    verdict = common.paper_verdict
     assert verdict(0.07, 0.1, 0.5) == "reproduced"
     assert verdict(0.07, -0.5, -0.1) == "**the opposite**"
     assert verdict(0.07, -0.1, 0.2) == "not resolved (the interval holds 0)"
