@@ -75,6 +75,25 @@ def build_decoder_graph(
     ascend within each relation, so the scatter of the max over the
     messages reads them in order (about 2x faster on CPU).
     """
+    lane, owner, edge_index_dict, edge_id_dict = copy_lane_edges(lane_ptr, agent_scene, lane_edge_index_dict, keep)
+    nodes = torch.arange(lane.numel(), device=lane.device)
+    edge_index_dict[("agent", "to_lane", "lane")] = torch.stack([owner, nodes])
+    edge_index_dict[("lane", "to_agent", "agent")] = torch.stack([nodes, owner])
+    return DecoderGraph(lane, owner, edge_index_dict, edge_id_dict, keep is None)
+
+
+def full_copy_nodes(lane_ptr: Tensor, agent_scene: Tensor) -> Tuple[Tensor, Tensor]:
+    r"""The nodes of the full copies, ordered by agent, then lane node: ``[M]`` lane node and ``[M]``
+    predicted agent of each (what a ``keep`` mask of :func:`build_decoder_graph` is laid over)."""
+    counts = (lane_ptr[1:] - lane_ptr[:-1])[agent_scene]
+    return _segments(lane_ptr[agent_scene], counts)
+
+
+def copy_lane_edges(
+    lane_ptr: Tensor, agent_scene: Tensor, lane_edge_index_dict: Dict[EdgeType, Tensor], keep: Optional[Tensor] = None
+) -> Tuple[Tensor, Tensor, Dict[EdgeType, Tensor], Dict[EdgeType, Tensor]]:
+    r"""The map part of :func:`build_decoder_graph` (same arguments): ``lane [M]``, ``owner [M]`` and, per
+    copied relation, the copy edges ``[2, E']`` and their scene edge ids ``[E']``."""
     device = lane_ptr.device
     num_lanes = lane_ptr[1:] - lane_ptr[:-1]  # [B]
     counts = num_lanes[agent_scene]  # [P]
@@ -109,10 +128,7 @@ def build_decoder_graph(
         edge_index_dict, edge_id_dict = _kept_copy_edges(
             lane_edge_index_dict, int(lane_ptr[-1]), lane, owner, shift, new_id
         )
-    nodes = torch.arange(lane.numel(), device=device)
-    edge_index_dict[("agent", "to_lane", "lane")] = torch.stack([owner, nodes])
-    edge_index_dict[("lane", "to_agent", "agent")] = torch.stack([nodes, owner])
-    return DecoderGraph(lane, owner, edge_index_dict, edge_id_dict, keep is None)
+    return lane, owner, edge_index_dict, edge_id_dict
 
 
 def _kept_copy_edges(

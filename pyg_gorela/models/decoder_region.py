@@ -5,9 +5,12 @@ from typing import Dict, Optional
 
 import torch
 from torch import Tensor
+from torch_geometric.data import HeteroData
 from torch_geometric.typing import EdgeType
 
-from pyg_gorela.models.decoder_graph import build_decoder_graph
+from pyg_gorela.data.scene_graph import history_feature_columns, history_feature_dim
+from pyg_gorela.models.decoder_graph import copy_lane_edges, full_copy_nodes
+from pyg_gorela.models.input_frame import history_width_matches
 
 #: Relations a vehicle can travel along: downstream (the dilated successors
 #: make the search take few rounds) and lane changes.
@@ -22,6 +25,86 @@ def current_speed(velocity: Tensor) -> Tensor:
     return velocity.norm(dim=-1)
 
 
+def current_velocity(data: HeteroData, num_freqs: int) -> Tensor:
+    r"""``[A, 2]`` current velocity of every agent: ``data['agent'].velocity``, or, for scenes built before
+    it was stored, the current step's velocity columns of the history inputs ``data['agent'].x`` (built
+    with ``num_freqs``)."""
+    agent = data["agent"]
+    if "velocity" in agent:
+        return agent.velocity
+    if not history_width_matches(agent.x, num_freqs):
+        raise ValueError(
+            f"data['agent'] has no 'velocity' and its x "
+            f"{list(agent.x.shape)} is not [A, T_h, {history_feature_dim(num_freqs)}] "
+            f"(num_freqs={num_freqs}): build the scenes "
+            f"again with build_scene_graph"
+        )
+    return agent.x[:, -1, history_feature_columns(num_freqs)["velocity"]]
+
+
+class DecoderRegion:
+    r"""Which lane nodes each predicted agent's decoder copy holds: all of them (the paper's full copies,
+    both limits :obj:`None`), those within ``radius`` metres, and/or those it can reach within ``reach``
+    seconds (:func:`decoder_copy_mask`, with the budget :math:`v T + a T^2 / 2 + \text{margin}` of the
+    agent's current speed :math:`v`).
+
+    Args:
+        radius (float, optional): Euclidean radius in metres.
+        reach (float, optional): Horizon :math:`T` in seconds.
+        accel (float): :math:`a` in m/s². (default: 3)
+        margin (float): Metres around the agent always kept and where its travel starts. (default: 10)
+        num_freqs (int): PairPose frequencies of ``data['agent'].x``, read for the speed of scenes that
+            store no ``data['agent'].velocity``. (default: 16)
+    """
+
+    def __init__(
+        self,
+        radius: Optional[float] = None,
+        reach: Optional[float] = None,
+        accel: float = 3.0,
+        margin: float = 10.0,
+        num_freqs: int = 16,
+    ):
+        self.radius, self.reach, self.accel, self.margin = radius, reach, accel, margin
+        self.num_freqs = num_freqs
+
+    @property
+    def full_copies(self) -> bool:
+        return self.radius is None and self.reach is None
+
+    def keep(
+        self,
+        data: HeteroData,
+        agent_index: Tensor,
+        lane_ptr: Tensor,
+        agent_scene: Tensor,
+        lane_edge_index_dict: Dict[EdgeType, Tensor],
+    ) -> Optional[Tensor]:
+        r"""The ``keep`` mask of :func:`~pyg_gorela.models.decoder_graph.build_decoder_graph` for the
+        predicted agents ``agent_index`` (:obj:`None`: full copies)."""
+        if self.full_copies:
+            return None
+        budget = None
+        if self.reach is not None:
+            t = self.reach
+            speed = current_speed(current_velocity(data, self.num_freqs)[agent_index])
+            budget = speed * t + 0.5 * self.accel * t * t + self.margin
+        agent_xy = data["agent"].pose[agent_index, :2]
+        return decoder_copy_mask(
+            data["lane"].pose[:, :2],
+            lane_ptr,
+            agent_xy,
+            agent_scene,
+            lane_edge_index_dict,
+            self.radius,
+            budget,
+            self.margin,
+        )
+
+    def __repr__(self) -> str:
+        return f"{self.__class__.__name__}(radius={self.radius}, reach={self.reach})"
+
+
 def decoder_copy_mask(
     lane_xy: Tensor,
     lane_ptr: Tensor,
@@ -33,7 +116,8 @@ def decoder_copy_mask(
     margin: float = 10.0,
 ) -> Tensor:
     r"""``[M]`` bool mask over the full decoder copies (ordered by agent,
-    then lane node, as :func:`build_decoder_graph` lays them out) keeping:
+    then lane node, as
+    :func:`~pyg_gorela.models.decoder_graph.build_decoder_graph` lays them out) keeping:
 
     * with ``radius``: the lane nodes within ``radius`` metres of the agent;
     * with ``reach`` ``[P]`` (metres, per agent): the lane nodes whose travel
@@ -58,11 +142,11 @@ def decoder_copy_mask(
         reach (Tensor, optional): ``[P]`` travel budget in metres.
         margin (float, optional): Start region for ``reach``. (default: 10 m)
     """
-    full = build_decoder_graph(lane_ptr, agent_scene, {})
-    dist = (lane_xy.index_select(0, full.lane) - agent_xy.index_select(0, full.owner)).norm(dim=-1)
+    lane, owner = full_copy_nodes(lane_ptr, agent_scene)
+    dist = (lane_xy.index_select(0, lane) - agent_xy.index_select(0, owner)).norm(dim=-1)
     nearest = dist == dist.new_full((agent_xy.size(0),), float("inf")).scatter_reduce(
-        0, full.owner, dist, reduce="amin"
-    ).index_select(0, full.owner)
+        0, owner, dist, reduce="amin"
+    ).index_select(0, owner)
     keep = torch.ones_like(nearest)
     if radius is not None:
         keep &= dist <= radius
@@ -70,7 +154,7 @@ def decoder_copy_mask(
         return keep | nearest
     # Travel is never shorter than the straight line: only nodes within
     # the reach as the crow flies can be reachable (exact pruning).
-    limit = reach.index_select(0, full.owner)
+    limit = reach.index_select(0, owner)
     keep &= dist <= limit
     keep |= nearest
     relations = {e: v for e, v in lane_edge_index_dict.items() if e[1] in REACH_RELATIONS}
@@ -92,14 +176,15 @@ def _travel_distance(lane_ptr, agent_scene, lane_xy, relations, keep, dist, near
     best = torch.where(best <= limit, best, inf)
     if not relations:
         return best
-    graph = build_decoder_graph(lane_ptr, agent_scene, relations, keep)
-    src = torch.cat([graph.edge_index_dict[e][0] for e in relations])
-    dst = torch.cat([graph.edge_index_dict[e][1] for e in relations])
+    # the travel relations' edges between the candidate copies (the search's graph, not the decoder's)
+    _, _, edge_index_dict, edge_id_dict = copy_lane_edges(lane_ptr, agent_scene, relations, keep)
+    src = torch.cat([edge_index_dict[e][0] for e in relations])
+    dst = torch.cat([edge_index_dict[e][1] for e in relations])
     cost = torch.cat(
         [
             (lane_xy.index_select(0, ei[0]) - lane_xy.index_select(0, ei[1]))
             .norm(dim=-1)
-            .index_select(0, graph.edge_id_dict[e])
+            .index_select(0, edge_id_dict[e])
             for e, ei in relations.items()
         ]
     )

@@ -19,9 +19,10 @@ from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
+from torch.nn import Module
 from torch_geometric.utils import to_dense_batch
 
-__all__ = ['greedy_goal_sample', 'topk_goal_sample']
+__all__ = ['greedy_goal_sample', 'topk_goal_sample', 'GreedyGoalSampler', 'TopKGoalSampler']
 
 
 def _dense(prob: Tensor, pos: Tensor, agent_index: Tensor, num_agents: Optional[int], num_goals: int):
@@ -194,3 +195,58 @@ def topk_goal_sample(
         picks = torch.cat([picks, picks.new_zeros(P, pad)], dim=1)
         real = torch.cat([real, real.new_zeros(P, pad)], dim=1)
     return _finish(dense_prob, dense_pos, dense_idx, picks, real)
+
+
+class GreedyGoalSampler(Module):
+    r"""GoRela's goal sampler as a module (:func:`greedy_goal_sample`): the :math:`K` goals of each agent
+    picked greedily, removing the candidates within ``remove_radius`` of a pick and down-weighting those
+    within ``downweight_radius`` by ``downweight_factor``.
+
+    Args:
+        remove_radius (float): :math:`\gamma` in metres. (default: 2)
+        downweight_radius (float): :math:`\nu` in metres. (default: 4)
+        downweight_factor (float): :math:`\tau`. (default: 10)
+
+    Returns (of :meth:`forward`): ``[P, K, 2]`` goals and their ``[P, K]`` probabilities.
+    """
+
+    def __init__(self, remove_radius: float = 2.0, downweight_radius: float = 4.0, downweight_factor: float = 10.0):
+        super().__init__()
+        self.remove_radius = remove_radius
+        self.downweight_radius = downweight_radius
+        self.downweight_factor = downweight_factor
+
+    def forward(
+        self, prob: Tensor, pos: Tensor, agent_index: Tensor, num_goals: int, num_agents: Optional[int] = None
+    ) -> Tuple[Tensor, Tensor]:
+        _, goal, goal_prob = greedy_goal_sample(
+            prob,
+            pos,
+            agent_index,
+            num_goals,
+            self.remove_radius,
+            self.downweight_radius,
+            self.downweight_factor,
+            num_agents=num_agents,
+        )
+        return goal, goal_prob
+
+    def extra_repr(self) -> str:
+        return (
+            f"remove_radius={self.remove_radius}, downweight_radius={self.downweight_radius}, "
+            f"downweight_factor={self.downweight_factor}"
+        )
+
+
+class TopKGoalSampler(Module):
+    r"""Ablation M3's goal sampler as a module (:func:`topk_goal_sample`): each agent's :math:`K` most
+    likely candidates.
+
+    Returns (of :meth:`forward`): ``[P, K, 2]`` goals and their ``[P, K]`` probabilities.
+    """
+
+    def forward(
+        self, prob: Tensor, pos: Tensor, agent_index: Tensor, num_goals: int, num_agents: Optional[int] = None
+    ) -> Tuple[Tensor, Tensor]:
+        _, goal, goal_prob = topk_goal_sample(prob, pos, agent_index, num_goals, num_agents=num_agents)
+        return goal, goal_prob

@@ -6,17 +6,38 @@ from typing import Dict, List, Optional, Sequence, Union
 
 import torch
 from torch import Tensor
+from torch.optim.optimizer import register_optimizer_step_post_hook
 from torch_geometric.data import HeteroData
 from torch_geometric.typing import EdgeType
 
 _KEY_SEP = "__"
+STALE_MESSAGE = (
+    "the map cache was computed with other weights than the "
+    "model's (it was trained or loaded since): compute it "
+    "again with cache_map"
+)
+_optimizer_steps = 0
+
+
+def _count_optimizer_step(optimizer, args, kwargs) -> None:
+    global _optimizer_steps
+    _optimizer_steps += 1
+
+
+# Every optimizer step may change a model's map weights: GoRela recomputes their digest after one.
+register_optimizer_step_post_hook(_count_optimizer_step)
+
+
+def optimizer_steps() -> int:
+    r"""How many optimizer steps (of any :class:`torch.optim.Optimizer`) this process has taken."""
+    return _optimizer_steps
 
 
 @dataclass
 class MapCache:
     r"""The map-only part of a GoRela forward, computed once per map by
     :meth:`~pyg_gorela.models.GoRela.cache_map` and passed as
-    ``map_embedding`` to the forward of every scene on that map.
+    ``cache`` to the forward of every scene on that map.
 
     Besides the lane-graph encoder's output it holds, for every HMP layer of
     the scene encoder and of the goal decoder, the edge part of the messages
@@ -25,10 +46,15 @@ class MapCache:
     cache serves every frame. It is about
     ``num_layers x hidden x 4`` bytes per lane edge in float32 (18 MB on the
     real AV2 scenario's 5,983 lane edges and six layers), against
-    ``hidden x 4`` bytes per lane node for the embedding alone. A cache
-    belongs to the weights it was computed with: the forward raises if the
-    model's map weights have changed since (``weights``), so compute it
-    again after training or loading other weights.
+    ``hidden x 4`` bytes per lane node for the embedding alone.
+
+    **Staleness.** A cache belongs to the weights it was computed with: it records a digest of the model's
+    map weights (``weights``) and the forward refuses it when the model's digest differs. The model
+    recomputes its digest only after something that may have changed its weights: an optimizer step (of any
+    :class:`torch.optim.Optimizer`), :meth:`~torch.nn.Module.load_state_dict`, a move or cast (``to``,
+    ``double``, ...) or a call to :meth:`~pyg_gorela.models.GoRela.weights_changed` (for weights written by
+    other means, e.g. by hand under :func:`torch.no_grad`). Compute the cache again after training or
+    loading other weights.
 
     Attributes:
         embedding (Tensor): ``[N, hidden]`` lane-graph encoder output
@@ -57,10 +83,11 @@ class MapCache:
             f"dtype={self.embedding.dtype})"
         )
 
-    def check(self, data: HeteroData) -> None:
+    def check(self, data: HeteroData, weights: Optional[str] = None) -> None:
         r"""Raises a :class:`ValueError` unless ``data`` has the lane graph
         this cache was computed on (same node count, same lane relations
-        with the same edges) on the same device."""
+        with the same edges) on the same device and, where both are known,
+        the model's map weights digest ``weights`` is the cache's."""
         device = data["lane"].pose.device
         if self.embedding.device != device:
             raise ValueError(
@@ -81,6 +108,8 @@ class MapCache:
                 raise ValueError(
                     f"the map cache was computed for another lane graph: the edges of relation {edge_type} differ"
                 )
+        if weights is not None and self.weights is not None and weights != self.weights:
+            raise ValueError(STALE_MESSAGE)
 
     def to(self, device: Optional[Union[str, torch.device]] = None, dtype: Optional[torch.dtype] = None) -> "MapCache":
         r"""A copy on ``device`` with the embeddings cast to ``dtype``
