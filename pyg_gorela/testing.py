@@ -245,15 +245,18 @@ def goal_logit_change(model, data: HeteroData, seed: int = 0) -> float:
             output = {**output, AGENT_TO_COPY: attr[perm]}
         return output
 
-    if getattr(model, "decoder_pair_pose", None) is None:
-        raise ValueError("goal_logit_change needs a model with a goal decoder and PairPose (decoder_pair_pose)")
+    pair_pose = getattr(getattr(getattr(model, "decoder", None), "goal_decoder", None), "pair_pose", None)
+    if pair_pose is None:
+        raise ValueError(
+            "goal_logit_change needs a model with a goal decoder and PairPose (decoder.goal_decoder.pair_pose)"
+        )
     was_training = model.training
     model.eval()
     try:
         agent_index = model.predicted_agents(data)
         x_dict = model.encode_scene(data)
         logits = model.decode_goals(data, x_dict, agent_index)["logits"]
-        hook = model.decoder_pair_pose.register_forward_hook(permute)
+        hook = pair_pose.register_forward_hook(permute)
         try:
             permuted = model.decode_goals(data, x_dict, agent_index)["logits"]
         finally:

@@ -91,6 +91,11 @@ def test_per_relation_gatv2_is_blind_to_the_agent_map_geometry(registered, scene
         assert_geometry_reaches_output(model, _double(scene))
 
 
+def graph_stack(model, stage):
+    """The GraphStack of GoRela's scene encoder or goal decoder."""
+    return model.scene_encoder.stack if stage == "scene_encoder" else model.decoder.goal_decoder.stack
+
+
 def _double(scene):
     out = scene.clone()
     for store in out.node_stores:
@@ -112,12 +117,12 @@ def test_parameter_counts_within_a_quarter_of_hmp(layer, channels, num_layers):
     )
     hmp, other = GoRela(**kwargs), GoRela(layer=layer, **kwargs)
     for stack in ("scene_encoder", "decoder"):
-        ratio = parameter_count(getattr(other, stack)) / parameter_count(getattr(hmp, stack))
+        ratio = parameter_count(graph_stack(other, stack)) / parameter_count(graph_stack(hmp, stack))
         assert 0.75 <= ratio <= 1.25, (stack, ratio)
     # The lane-graph encoder stays HMP (the paper swaps the scene encoder
     # and goal decoder only).
-    assert other.lane_encoder.kind == "hmp"
-    assert parameter_count(other.lane_encoder) == parameter_count(hmp.lane_encoder)
+    assert other.lane_encoder.stack.kind == "hmp"
+    assert parameter_count(other.lane_encoder.stack) == parameter_count(hmp.lane_encoder.stack)
 
 
 def test_attention_spans_every_incoming_edge_and_a_self_edge(scene):
@@ -152,13 +157,14 @@ def test_baselines_train_every_parameter_and_reset(layer, scene, small):
     model = GoRela(layer=layer, **small)
     model.loss(scene)["total"].backward()
     for stack in ("scene_encoder", "decoder"):
-        for name, p in getattr(model, stack).named_parameters():
+        for name, p in graph_stack(model, stack).named_parameters():
             assert p.grad is not None and p.grad.abs().sum() > 0, name
-    before = [p.detach().clone() for p in model.decoder.parameters()]
-    model.decoder.reset_parameters()
-    model.scene_encoder.reset_parameters()
-    model.lane_encoder.reset_parameters()
-    after = list(model.decoder.parameters())
+    decoder = graph_stack(model, "decoder")
+    before = [p.detach().clone() for p in decoder.parameters()]
+    decoder.reset_parameters()
+    model.scene_encoder.stack.reset_parameters()
+    model.lane_encoder.stack.reset_parameters()
+    after = list(decoder.parameters())
     assert any(not torch.equal(a, b) for a, b in zip(before, after))
 
 

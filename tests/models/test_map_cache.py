@@ -109,7 +109,7 @@ def test_map_cache_is_tied_to_the_weights(lane_graph, scene, small, tmp_path):
         model(scene, map_embedding=MapCache.load(path))
     # weights the cache does not depend on may change
     with torch.no_grad():
-        for p in twin.completion.parameters():
+        for p in twin.decoder.completion.parameters():
             p.add_(1.0)
     twin(scene, map_embedding=cache.to(dtype=torch.float64))
     # a cache without a digest (built by hand) is not checked

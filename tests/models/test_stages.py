@@ -1,0 +1,201 @@
+"""GoRela is assembled from its paper stages: each ablation is a stage swapped in, forward and loss run the
+same stages, the decoder graph is built once a call, and checkpoints with the former parameter names load."""
+
+import re
+
+import pytest
+import torch
+
+import pyg_gorela.models.goal_decoder as goal_decoder_module
+import pyg_gorela.models.input_frame as input_frame_module
+from pyg_gorela.models import GoRela, MapCache
+from pyg_gorela.models.gorela import LEGACY_PARAMETER_PREFIXES, legacy_parameter_name
+from pyg_gorela.models.goal_based_decoder import GoalBasedDecoder
+from pyg_gorela.models.goal_sampler import GreedyGoalSampler, TopKGoalSampler
+from pyg_gorela.models.input_frame import GlobalFrameInputs, RelativeInputs
+from pyg_gorela.models.mlp_decoder import MLPDecoder
+from pyg_gorela.models.scene_encoder import NoSceneEncoder, SceneEncoder
+
+
+def test_each_ablation_is_a_stage_swapped_in(small):
+    stages = {
+        name: GoRela.variant(name, **small)
+        for name in ("gorela", "gatv2", "m1", "m2", "m3", "m4")
+    }
+    gorela = stages["gorela"]
+    assert isinstance(gorela.inputs, RelativeInputs)
+    assert isinstance(gorela.scene_encoder, SceneEncoder)
+    assert isinstance(gorela.decoder, GoalBasedDecoder)
+    assert isinstance(gorela.decoder.sampler, GreedyGoalSampler)
+    assert gorela.scene_encoder.stack.kind == "hmp" and stages["gatv2"].scene_encoder.stack.kind == "gatv2"
+    assert stages["gatv2"].decoder.goal_decoder.stack.kind == "gatv2"
+    assert stages["gatv2"].lane_encoder.stack.kind == "hmp"
+    assert isinstance(stages["m1"].scene_encoder, NoSceneEncoder)
+    assert list(stages["m1"].scene_encoder.parameters()) == []
+    assert isinstance(stages["m2"].decoder, MLPDecoder)
+    assert isinstance(stages["m3"].decoder.sampler, TopKGoalSampler)
+    m4 = stages["m4"]
+    assert isinstance(m4.inputs, GlobalFrameInputs)
+    assert m4.lane_encoder.pair_pose is None and m4.scene_encoder.pair_pose is None
+    assert m4.decoder.goal_decoder.pair_pose is None
+
+
+@pytest.mark.parametrize("overrides", [{}, {"decoder_reach": 3.0}, {"decoder_radius": 12.0}])
+def test_decoder_graph_is_built_once_a_forward_and_a_loss(scene, small, overrides, monkeypatch):
+    model = GoRela(**small, **overrides)
+    calls = []
+    build = goal_decoder_module.build_decoder_graph
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return build(*args, **kwargs)
+
+    monkeypatch.setattr(goal_decoder_module, "build_decoder_graph", counted)
+    with torch.no_grad():
+        model.eval()(scene)
+    assert len(calls) == 1
+    model.train().loss(scene)
+    assert len(calls) == 2
+
+
+def test_history_settings_of_a_batch_are_read_once(scene, other_scene, small, monkeypatch):
+    from torch_geometric.data import Batch
+
+    batch = Batch.from_data_list([scene, other_scene])
+    model = GoRela(**small).eval()
+    calls = []
+    read = input_frame_module.history_pair_pose_settings
+
+    def counted(data):
+        calls.append(1)
+        return read(data)
+
+    monkeypatch.setattr(input_frame_module, "history_pair_pose_settings", counted)
+    with torch.no_grad():
+        model(batch)
+        model(batch)
+    assert len(calls) == 1
+    with torch.no_grad():
+        model(Batch.from_data_list([scene, other_scene]))  # another batch object: read again
+    assert len(calls) == 2
+
+
+def test_cache_keyword_and_the_former_spelling(lane_graph, scene, small):
+    torch.manual_seed(0)
+    model = GoRela(**small).eval()
+    cache = model.cache_map(lane_graph)
+    with torch.no_grad():
+        new = model(scene, cache=cache)
+        old = model(scene, map_embedding=cache)
+        plain = model(scene)
+        embedded = model(scene, map_embedding=cache.embedding)
+    torch.testing.assert_close(new.trajectories, old.trajectories, atol=0, rtol=0)
+    torch.testing.assert_close(new.trajectories, plain.trajectories, atol=1e-4, rtol=0)
+    torch.testing.assert_close(embedded.trajectories, plain.trajectories, atol=1e-4, rtol=0)
+    with pytest.raises(TypeError, match="^cache= takes a MapCache from cache_map, got Tensor: pass a lane embedding"):
+        model(scene, cache=cache.embedding)
+    with pytest.raises(ValueError, match=re.escape("pass either cache= or map_embedding=, not both")):
+        model(scene, cache=cache, map_embedding=cache.embedding)
+    with pytest.raises(TypeError, match="pass the map cache once, as cache="):
+        model(scene, cache=cache, map_embedding=cache)
+
+
+STALE = "the map cache was computed with other weights"
+
+
+def test_cache_made_before_an_optimizer_step_is_refused(lane_graph, scene, small):
+    torch.manual_seed(0)
+    model = GoRela(**small).eval()
+    cache = model.cache_map(lane_graph)
+    with torch.no_grad():
+        model(scene, cache=cache)  # valid until the weights change
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    model.loss(scene)["total"].backward()
+    optimizer.step()
+    with pytest.raises(ValueError, match=STALE):
+        model(scene, cache=cache)
+    with torch.no_grad():
+        model(scene, cache=model.cache_map(lane_graph))
+
+
+def test_cache_made_before_a_load_state_dict_is_refused(lane_graph, scene, small):
+    torch.manual_seed(0)
+    model = GoRela(**small).eval()
+    cache = model.cache_map(lane_graph)
+    model.load_state_dict(GoRela(**small).state_dict())
+    with pytest.raises(ValueError, match=STALE):
+        model(scene, cache=cache)
+    # loading the same weights back keeps the cache valid
+    twin = GoRela(**small).eval()
+    twin.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        twin(scene, cache=model.cache_map(lane_graph))
+
+
+def test_weights_written_by_hand_count_once_announced(lane_graph, scene, small):
+    torch.manual_seed(0)
+    model = GoRela(**small).eval()
+    cache = model.cache_map(lane_graph)
+    with torch.no_grad():
+        model.lane_encoder.input.bias.add_(1.0)
+        model(scene, cache=cache)  # not announced: the digest is not recomputed (the documented rule)
+    model.weights_changed()
+    with pytest.raises(ValueError, match=STALE):
+        model(scene, cache=cache)
+
+
+def _legacy_state_dict(model):
+    """A state dict with the names GoRela's parameters had before its stage modules."""
+    return {legacy_parameter_name(k): v.clone() for k, v in model.state_dict().items()}
+
+
+@pytest.mark.parametrize("variant", ["gorela", "gatv2", "heat", "m1", "m2", "m3", "m4"])
+def test_state_dict_with_the_former_names_loads(variant, scene, small):
+    torch.manual_seed(0)
+    trained = GoRela.variant(variant, **small).eval()
+    legacy = _legacy_state_dict(trained)
+    assert "lane_input.weight" in legacy and not any(k.startswith("lane_encoder.input.") for k in legacy)
+    model = GoRela.variant(variant, **small).eval()
+    model.load_state_dict(legacy)  # strict
+    for name, value in trained.state_dict().items():
+        assert torch.equal(model.state_dict()[name], value), name
+    with torch.no_grad():
+        torch.testing.assert_close(model(scene).trajectories, trained(scene).trajectories, atol=0, rtol=0)
+
+
+def test_former_names_are_the_legacy_table():
+    assert legacy_parameter_name("lane_encoder.input.weight") == "lane_input.weight"
+    assert legacy_parameter_name("decoder.goal_decoder.stack.layers.0.x") == "decoder.layers.0.x"
+    assert legacy_parameter_name("decoder.completion.mlp.lins.0.bias") == "completion.lins.0.bias"
+    assert len(set(LEGACY_PARAMETER_PREFIXES.values())) == len(LEGACY_PARAMETER_PREFIXES)
+    with pytest.raises(ValueError, match="'criterion.x' is not a GoRela parameter name"):
+        legacy_parameter_name("criterion.x")
+
+
+def test_lightning_checkpoint_with_the_former_names_loads(scene, tmp_path):
+    import lightning
+
+    from pyg_gorela.training import ForecastingModule
+    from pyg_gorela.training.evaluate_checkpoint import load_checkpoint
+
+    torch.manual_seed(0)
+    module = ForecastingModule(num_future_steps=30, model_kwargs={"hidden_channels": 16})
+    state = {
+        ("model." + legacy_parameter_name(k[len("model.") :]) if k.startswith("model.") else k): v
+        for k, v in module.state_dict().items()
+    }
+    assert "model.lane_input.weight" in state
+    path = tmp_path / "legacy.ckpt"
+    torch.save(
+        {
+            "state_dict": state,
+            "hyper_parameters": dict(module.hparams),
+            "pytorch-lightning_version": lightning.__version__,
+        },
+        path,
+    )
+    loaded = load_checkpoint(str(path))
+    with torch.no_grad():
+        torch.testing.assert_close(
+            loaded.model(scene).trajectories, module.eval().model(scene).trajectories, atol=0, rtol=0
+        )
