@@ -58,4 +58,3 @@ class LaneGraphEncoder(Module):
         x = self.inputs.lane_features(lane, self.input.weight.dtype)
         edge_attr = self.pair_pose({"lane": lane.pose}, ei) if self.pair_pose is not None else None
         return self.stack({"lane": self.input(x)}, ei, edge_attr)["lane"]
-

@@ -8,7 +8,7 @@ import torch
 
 import pyg_gorela.models.goal_decoder as goal_decoder_module
 import pyg_gorela.models.input_frame as input_frame_module
-from pyg_gorela.models import GoRela, MapCache
+from pyg_gorela.models import GoRela
 from pyg_gorela.models.gorela import LEGACY_PARAMETER_PREFIXES, legacy_parameter_name
 from pyg_gorela.models.goal_based_decoder import GoalBasedDecoder
 from pyg_gorela.models.goal_sampler import GreedyGoalSampler, TopKGoalSampler
@@ -18,10 +18,7 @@ from pyg_gorela.models.scene_encoder import NoSceneEncoder, SceneEncoder
 
 
 def test_each_ablation_is_a_stage_swapped_in(small):
-    stages = {
-        name: GoRela.variant(name, **small)
-        for name in ("gorela", "gatv2", "m1", "m2", "m3", "m4")
-    }
+    stages = {name: GoRela.variant(name, **small) for name in ("gorela", "gatv2", "m1", "m2", "m3", "m4")}
     gorela = stages["gorela"]
     assert isinstance(gorela.inputs, RelativeInputs)
     assert isinstance(gorela.scene_encoder, SceneEncoder)
