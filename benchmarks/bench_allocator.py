@@ -48,8 +48,8 @@ def child(args) -> None:
             rows += [
                 (name, "faithful decoder", lambda s=scene: faithful(s)),
                 (name, "decoder_reach=6", lambda s=scene: model(s)),
-                (name, "decoder_reach=6 + map cache", lambda s=scene, c=cache: model(s, map_embedding=c)),
-                (name, "decoder_reach=6, bfloat16 + map cache", lambda s=scene, c=low_cache: low(s, map_embedding=c)),
+                (name, "decoder_reach=6 + map cache", lambda s=scene, c=cache: model(s, cache=c)),
+                (name, "decoder_reach=6, bfloat16 + map cache", lambda s=scene, c=low_cache: low(s, cache=c)),
             ]
         ms = interleaved_median_ms([r[2] for r in rows], 2, args.repeats)
         faults = [page_faults(r[2]) for r in rows]

@@ -230,9 +230,7 @@ def main():
                 lambda m=model, s=scene, e=emb: m(s, map_embedding=e),
             )
         )
-        runs.append(
-            (name, scene, f"{label} + map cache", copies, lambda m=model, s=scene, c=cache: m(s, map_embedding=c))
-        )
+        runs.append((name, scene, f"{label} + map cache", copies, lambda m=model, s=scene, c=cache: m(s, cache=c)))
         # bfloat16 weights (the scene and the outputs stay float32).
         low = copy.deepcopy(model).to(torch.bfloat16)
         low_cache = low.cache_map(scene)
@@ -243,7 +241,7 @@ def main():
                 scene,
                 f"{label}, bfloat16 + map cache",
                 copies,
-                lambda m=low, s=scene, c=low_cache: m(s, map_embedding=c),
+                lambda m=low, s=scene, c=low_cache: m(s, cache=c),
             )
         )
     with torch.no_grad():

@@ -87,12 +87,12 @@ def main(argv: Optional[List[str]] = None) -> List[dict]:
         for sc in sim_scenes:
             scene = build_scene_graph(lane_graph, sc.tracks)
             plain = model(scene)
-            cached = model(scene, map_embedding=cache)
+            cached = model(scene, cache=cache)
             row = dict(
                 scene=sc.scene_index,
                 agents=scene["agent"].num_nodes,
                 ms_plain=median_ms(lambda: model(scene), args.repeats),
-                ms_cached=median_ms(lambda: model(scene, map_embedding=cache), args.repeats),
+                ms_cached=median_ms(lambda: model(scene, cache=cache), args.repeats),
                 difference=float((plain.trajectories - cached.trajectories).abs().max()),
             )
             rows.append(row)

@@ -306,7 +306,7 @@ class GoRela(Module):
         self, data: HeteroData, cache: Optional[MapCache], map_embedding: Optional[Tensor]
     ) -> Dict[str, Tensor]:
         if cache is not None:
-            cache.check(data, self.map_weights_digest())
+            cache.check(data, self.map_weights_digest() if cache.weights is not None else None)
             map_embedding = cache.embedding
         if map_embedding is None:
             lane_x = self.encode_map(data)
