@@ -220,6 +220,8 @@ def make_trainer(cfg: TrainConfig, **overrides: Any):
             monitor=None,
             auto_insert_metric_name=False,
             every_n_train_steps=cfg.checkpoint_every_steps,
+            # every epoch even when validation runs rarely (val_every), so an interrupted run resumes
+            save_on_train_epoch_end=True,
         ),
         LearningRateMonitor(logging_interval="epoch"),
     ]

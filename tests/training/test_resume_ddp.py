@@ -62,6 +62,34 @@ def test_resume_continues_exactly(data_root, tmp_path):
     assert _logged_steps(str(tmp_path / "full"), 0)[0] == 0
 
 
+def test_an_interrupted_run_leaves_its_last_epoch_checkpoint(data_root, tmp_path, monkeypatch):
+    # validation only at the end (val_every=None): the checkpoint is still written after every epoch
+    from lightning.pytorch.callbacks import Callback
+
+    import pyg_gorela.training.run as run
+
+    class Killed(Callback):
+        def on_train_epoch_start(self, trainer, pl_module):
+            if trainer.current_epoch == 1:
+                raise RuntimeError("killed")
+
+    make_trainer = run.make_trainer
+
+    def interrupted(cfg):
+        trainer = make_trainer(cfg)
+        trainer.callbacks.append(Killed())
+        return trainer
+
+    monkeypatch.setattr(run, "make_trainer", interrupted)
+    out = str(tmp_path / "cut")
+    cfg = dataclasses.replace(
+        SMOKE, root=data_root, batch_size=4, max_epochs=3, num_train=12, compare_constant_velocity=False, out=out
+    )
+    with pytest.raises(RuntimeError, match="killed"):
+        train(cfg, print_table=False)
+    assert _ckpt(out)["global_step"] == 3 and _ckpt(out)["epoch"] == 0
+
+
 def test_resume_missing_checkpoint_raises(tmp_path):
     with pytest.raises(FileNotFoundError, match="resume"):
         train(dataclasses.replace(SMOKE, out=str(tmp_path), resume="last"))
