@@ -14,7 +14,7 @@ from pyg_gorela.models.decoder_region import DecoderRegion
 from pyg_gorela.models.graph_stack import GraphStack
 from pyg_gorela.models.input_frame import GlobalFrameInputs, RelativeInputs
 from pyg_gorela.models.lane_encoder import LANE_EDGE_TYPES
-from pyg_gorela.models.scene_encoder import AGENT_EDGE_TYPES, EdgeTerms, without_cached
+from pyg_gorela.models.scene_encoder import AGENT_EDGE_TYPES, EdgeTerms, lane_edge_terms, without_cached
 
 DECODER_EDGE_TYPES = LANE_EDGE_TYPES + AGENT_EDGE_TYPES[1:]
 
@@ -121,11 +121,8 @@ class GoalDecoder(Module):
         }
 
     def map_edge_terms(self, lane_pose: Tensor, lane_edge_index_dict) -> Optional[EdgeTerms]:
-        r"""Per layer, the edge terms of the lane-lane relations (what a
-        :class:`~pyg_gorela.models.MapCache` keeps); :obj:`None` without PairPose or HMP."""
-        if self.pair_pose is None or self.stack.kind != "hmp":
-            return None
-        return self.stack.edge_terms(self.pair_pose({"lane": lane_pose}, lane_edge_index_dict))
+        r""":func:`~pyg_gorela.models.scene_encoder.lane_edge_terms` of this stage's layers."""
+        return lane_edge_terms(self.pair_pose, self.stack, lane_pose, lane_edge_index_dict)
 
     def map_parameters(self):
         r"""The parameters the map cache's edge terms depend on (PairPose and the graph layers)."""

@@ -25,6 +25,14 @@ def without_cached(edge_index_dict: Dict[EdgeType, Tensor], terms: Optional[Edge
     return {e: v for e, v in edge_index_dict.items() if e not in terms[0]}
 
 
+def lane_edge_terms(pair_pose, stack: GraphStack, lane_pose: Tensor, lane_edge_index_dict) -> Optional[EdgeTerms]:
+    r"""Per layer of ``stack``, the edge terms of the lane-lane relations (what a
+    :class:`~pyg_gorela.models.MapCache` keeps); :obj:`None` without PairPose or HMP."""
+    if pair_pose is None or stack.kind != "hmp":
+        return None
+    return stack.edge_terms(pair_pose({"lane": lane_pose}, lane_edge_index_dict))
+
+
 class SceneEncoder(Module):
     r"""Fuses the agents' and the map's embeddings (Sec. IV, "Heterogeneous scene encoder"): ``num_layers``
     graph layers over the scene's :obj:`SCENE_EDGE_TYPES` (map-map, agent-agent, agent-map and map-agent),
@@ -65,11 +73,8 @@ class SceneEncoder(Module):
         return self.stack(x_dict, ei, edge_attr, edge_term_dicts=edge_terms)
 
     def map_edge_terms(self, lane_pose: Tensor, lane_edge_index_dict: Dict[EdgeType, Tensor]) -> Optional[EdgeTerms]:
-        r"""Per layer, the edge terms of the lane-lane relations (what a
-        :class:`~pyg_gorela.models.MapCache` keeps); :obj:`None` without PairPose or HMP."""
-        if self.pair_pose is None or self.stack.kind != "hmp":
-            return None
-        return self.stack.edge_terms(self.pair_pose({"lane": lane_pose}, lane_edge_index_dict))
+        r""":func:`lane_edge_terms` of this stage's layers."""
+        return lane_edge_terms(self.pair_pose, self.stack, lane_pose, lane_edge_index_dict)
 
 
 class NoSceneEncoder(Module):
