@@ -224,7 +224,9 @@ def learning_curve(out: str, steps_per_epoch: int, total_steps: int, metric: str
     import glob
 
     points = {}
-    for path in sorted(glob.glob(osp.join(out, "logs", "version_*", "metrics.csv"))):
+    paths = glob.glob(osp.join(out, "logs", "version_*", "metrics.csv"))
+    # in the order the versions were written (version_10 after version_9): a later one overrides
+    for path in sorted(paths, key=lambda p: int(osp.basename(osp.dirname(p)).split("_")[1])):
         with open(path) as f:
             for row in csv.DictReader(f):
                 value = row.get(f"val/{metric}")

@@ -113,6 +113,17 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(compare, common, sm
     assert common.run_minutes(run) == pytest.approx((record["seconds"]["total"] + started["earlier_seconds"]) / 60)
 
 
+def test_learning_curve_reads_the_log_versions_in_order(common, tmp_path):
+    import os
+
+    for version, value in ((2, 5.0), (10, 4.0), (9, 6.0)):
+        os.makedirs(tmp_path / "logs" / f"version_{version}")
+        with open(tmp_path / "logs" / f"version_{version}" / "metrics.csv", "w") as f:
+            f.write(f"epoch,step,val/brier_minFDE_6\n0,5,{value}\n{version},{version},{value}\n")
+    # the latest version's validation of epoch 0 wins; the final point sits at the last step
+    assert common.learning_curve(str(tmp_path), 4, 30) == [(4, 4.0), (12, 5.0), (30, 4.0)]
+
+
 def test_paper_verdict(common):
     verdict = common.paper_verdict
     assert verdict(0.07, 0.1, 0.5) == "reproduced"
