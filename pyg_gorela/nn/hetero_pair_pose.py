@@ -8,7 +8,7 @@ from torch.nn import Module, ModuleDict
 from torch_geometric.typing import EdgeType, NodeType
 
 from pyg_gorela.nn.pair_pose import FreqMode, PairPose, _features_of_checked
-from pyg_gorela.nn.validation import check_edge_indices, check_poses
+from pyg_gorela.nn.validation import check_edge_indices, check_poses, check_relations
 
 
 class HeteroPairPose(Module):
@@ -112,13 +112,7 @@ class HeteroPairPose(Module):
     def forward(
         self, pose_dict: Dict[NodeType, Tensor], edge_index_dict: Dict[EdgeType, Tensor]
     ) -> Dict[EdgeType, Tensor]:
-        unknown = [e for e in edge_index_dict if tuple(e) not in self.edge_types]
-        if unknown:
-            raise ValueError(
-                f"edge_index_dict has relations {unknown} that "
-                f"this layer has no weights for; its relations "
-                f"are {self.edge_types}"
-            )
+        check_relations(edge_index_dict, self.edge_types, "edge_index_dict")
         present = [e for e in self.edge_types if e in edge_index_dict]
         if not present:
             return {}

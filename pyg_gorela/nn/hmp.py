@@ -10,7 +10,7 @@ from torch_geometric.nn.dense.linear import Linear
 from torch_geometric.typing import EdgeType, NodeType
 
 from pyg_gorela.nn.scatter_max import scatter_max
-from pyg_gorela.nn.validation import check_edge_attr, check_edge_index, check_edge_indices
+from pyg_gorela.nn.validation import check_edge_attr, check_edge_index, check_edge_indices, check_relations
 
 
 class HMPUpdate(Module):
@@ -335,13 +335,7 @@ class HeteroHMP(Module):
     def check_relations(self, dict_of_relations: Dict[EdgeType, object], name: str) -> None:
         r"""Raises a :class:`ValueError` naming the keys of
         ``dict_of_relations`` that are not relations of this layer."""
-        unknown = [e for e in dict_of_relations if tuple(e) not in self.edge_dim]
-        if unknown:
-            raise ValueError(
-                f"{name} has relations {unknown} that this layer "
-                f"has no weights for; its relations are "
-                f"{self.edge_types}"
-            )
+        check_relations(dict_of_relations, self.edge_types, name)
 
     def __repr__(self) -> str:
         return f"{self.__class__.__name__}({self.out_channels}, num_relations={len(self.edge_types)})"

@@ -1,6 +1,6 @@
 """Input checks shared by the layers: clear errors instead of silent NaNs."""
 
-from typing import Optional, Sequence, Tuple
+from typing import Iterable, Optional, Sequence, Tuple
 
 import torch
 from torch import Tensor
@@ -84,3 +84,13 @@ def check_edge_attr(
         raise ValueError(f"{name} must have shape [E, {width}], got {list(edge_attr.shape)}")
     if num_edges >= 0 and edge_attr.size(0) != num_edges:
         raise ValueError(f"{name} has {edge_attr.size(0)} rows but there are {num_edges} edges")
+
+
+def check_relations(given: Iterable, relations: Sequence[Tuple[str, str, str]], name: str) -> None:
+    r"""Raises a :class:`ValueError` naming the relations of ``given`` (the
+    keys of an ``*_dict``) that are not among the layer's ``relations``."""
+    unknown = [e for e in given if tuple(e) not in relations]
+    if unknown:
+        raise ValueError(
+            f"{name} has relations {unknown} that this layer has no weights for; its relations are {list(relations)}"
+        )
