@@ -133,7 +133,9 @@ class AttentionStack(Module):
             :obj:`None` for none.
         node_types (list, optional): Node types; defaults to those of
             ``edge_types``.
-        heads (int): Attention heads (averaged). (default: ``8``)
+        heads (int): Attention heads (how they combine is the subclass's:
+            GATv2 splits the width among them, HEAT averages them).
+            (default: ``8``)
         ffn_ratio (int): Hidden width of the feed-forward networks in units
             of ``channels``. (default: ``4``)
     """
