@@ -168,13 +168,10 @@ def main(argv=None):
             else:
                 net, _ = train_or_load(cfg, model, seed, run, **changes)
                 st = val_states(net, cfg, osp.join(run, "val_states.json"))
+                minutes.setdefault(model, []).append(run_minutes(run))  # M3 trains nothing of its own
                 if curve:
                     curves[model] = learning_curve(run, steps_per_epoch, total_steps)
             params[model] = parameter_count(net)
-            # the training's own time from its metrics.json (M3 is GoRela's run)
-            minutes.setdefault(model, []).append(
-                run_minutes(osp.join(args.out, f"{'gorela' if model == 'm3' else model}_seed{seed}"))
-            )
             states.setdefault(model, []).append(st)
             print(
                 f"{model} seed {seed}: brier_minFDE_6 = {metrics_of(st)['brier_minFDE_6']:.3f} "
@@ -206,7 +203,7 @@ def main(argv=None):
             d, lo, hi = paired_difference(st, reference, metric)
             differences.setdefault(model, {})[metric] = (d, lo, hi)
             cells.append(f"{d:+.2f} ({lo:+.2f} to {hi:+.2f})")
-        took = f"{np.mean(minutes[model]):.1f}" if model in minutes and model != "m3" else ""
+        took = f"{np.mean(minutes[model]):.1f}" if model in minutes else ""
         lines.append(f"| {LABELS[model]} | {params[model]:,} | {took} | " + " | ".join(cells) + " |")
     table = table + "\n\n" + "\n".join(lines)
     if differences:
