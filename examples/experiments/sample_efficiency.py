@@ -24,6 +24,7 @@ from common import (
     metrics_of,
     paired_difference,
     paper_verdict,
+    run_minutes,
     train_or_load,  # noqa: E402
     val_states,
     write_results,
@@ -74,6 +75,7 @@ def main(argv=None):
     label_cfg = cfg  # "N epochs" of the full split, for the docs
     cfg = dataclasses.replace(cfg, max_epochs=10**6, max_steps=steps)
     curves, rows, states = {label: [] for label in MODELS.values()}, [], {}
+    minutes = {label: [] for label in MODELS.values()}
     for frac in args.fractions:
         for key, label in MODELS.items():
             out = osp.join(args.out, f"{key}_frac{frac:g}_seed{args.seed}")
@@ -88,6 +90,7 @@ def main(argv=None):
             else:
                 model, _ = train_or_load(cfg, key, args.seed, out, train_fraction=frac)
             st = val_states(model, cfg, osp.join(out, "val_states.json"))
+            minutes[label].append(run_minutes(out))
             states[key, frac] = st
             m = metrics_of(st)
             curves[label].append(m["brier_minFDE_6"])
@@ -103,6 +106,8 @@ def main(argv=None):
     for name, vals in curves.items():
         lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
     lines.append("| constant velocity | " + " | ".join(f"{cv:.2f}" for _ in args.fractions) + " |")
+    for name, vals in minutes.items():
+        lines.append(f"| {name}: training, min | " + " | ".join(f"{v:.1f}" for v in vals) + " |")
     # The paper: GoRela beats the model without PairPose at every data scale, by more with less data.
     cells, gaps = [], []
     for frac in args.fractions:
@@ -139,6 +144,7 @@ def main(argv=None):
             "constant_velocity": cv,
             "steps": steps,
             "m4_minus_gorela": gaps,
+            "minutes": minutes,
         },
         fig,
         "Sample efficiency",

@@ -170,6 +170,8 @@ def test_sample_efficiency(root, tmp_path):
     # M4 - GoRela per fraction with its interval and the paper's verdict
     assert len(res["m4_minus_gorela"]) == 2 and all(lo <= d <= hi for d, lo, hi in res["m4_minus_gorela"])
     assert "| M4 - GoRela, m |" in open(osp.join(str(tmp_path), "table.md")).read()
+    # how long each run trained, per fraction
+    assert all(len(v) == 2 and all(m > 0 for m in v) for v in res["minutes"].values())
     # the 50 % run saw 8 scenes only (its own record says so)
     rec = json.load(open(osp.join(str(tmp_path), "gorela_frac0.5_seed0", "metrics.json")))
     assert rec["config"]["train_fraction"] == 0.5 and rec["global_step"] == 4
