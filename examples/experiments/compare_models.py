@@ -41,7 +41,6 @@ from common import (
     write_results,
 )
 
-from pyg_gorela.models.goal_sampler import TopKGoalSampler  # noqa: E402
 from pyg_gorela.training import HIGHWAY_TABLE_COLUMNS, build_model, metrics_table  # noqa: E402
 
 MODELS = ["gorela", "heat", "gatv2", "m1", "m2", "m3", "m4"]
@@ -62,8 +61,6 @@ def topk_of_gorela(cfg, seed, out, **changes):
     run of the same seed (trained with ``changes``) is scored again instead of training an identical model
     twice."""
     model, _ = train_or_load(cfg, "gorela", seed, osp.join(out, f"gorela_seed{seed}"), **changes)
-    # the sampler is a stage of the decoder: swap the stage (the config alone only records the choice)
-    model.decoder.sampler = TopKGoalSampler()
     model.config = dataclasses.replace(model.config, sampler="topk")
     return model, val_states(model, cfg, osp.join(out, f"gorela_seed{seed}", "val_states_m3.json"))
 

@@ -1,7 +1,7 @@
 """GoRela (Sec. IV): the reference model assembled from its stages."""
 
 import hashlib
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Dict, List, Literal, Optional, Tuple
 
 import torch
@@ -37,6 +37,7 @@ __all__ = [
     "GoRela",
     "GoRelaConfig",
     "VARIANTS",
+    "INFERENCE_OPTIONS",
     "LEGACY_PARAMETER_PREFIXES",
     "legacy_parameter_name",
     "LANE_EDGE_TYPES",
@@ -196,6 +197,37 @@ class GoRelaConfig:
             raise ValueError("layer='heat' needs edge attributes, which the M4 ablation (relative=False) removes")
 
 
+#: The options of :class:`GoRelaConfig` that carry no parameters: assigning
+#: :attr:`GoRela.config` on a built model may change these (the goal sampler
+#: and which lane nodes each agent decodes), nothing else.
+INFERENCE_OPTIONS = (
+    "sampler",
+    "remove_radius",
+    "downweight_radius",
+    "downweight_factor",
+    "decoder_radius",
+    "decoder_reach",
+    "decoder_reach_accel",
+    "decoder_reach_margin",
+)
+
+
+def _region(config: "GoRelaConfig") -> DecoderRegion:
+    return DecoderRegion(
+        config.decoder_radius,
+        config.decoder_reach,
+        config.decoder_reach_accel,
+        config.decoder_reach_margin,
+        config.num_freqs,
+    )
+
+
+def _sampler(config: "GoRelaConfig") -> Module:
+    if config.sampler == "greedy":
+        return GreedyGoalSampler(config.remove_radius, config.downweight_radius, config.downweight_factor)
+    return TopKGoalSampler()
+
+
 class GoRela(Module):
     r"""GoRela from `"GoRela: Go Relative for Viewpoint-Invariant Motion
     Forecasting" <https://arxiv.org/abs/2211.02545>`_ (Sec. IV), and, through
@@ -252,24 +284,38 @@ class GoRela(Module):
         else:
             self.scene_encoder = NoSceneEncoder()
         if config.decoder == "goal":
-            region = DecoderRegion(
-                config.decoder_radius,
-                config.decoder_reach,
-                config.decoder_reach_accel,
-                config.decoder_reach_margin,
-                config.num_freqs,
-            )
-            goal_decoder = GoalDecoder(self.inputs, config.layer, c, config.num_decoder_layers, region)
-            if config.sampler == "greedy":
-                sampler = GreedyGoalSampler(config.remove_radius, config.downweight_radius, config.downweight_factor)
-            else:
-                sampler = TopKGoalSampler()
+            goal_decoder = GoalDecoder(self.inputs, config.layer, c, config.num_decoder_layers, _region(config))
             completion = TrajectoryCompletion(c, config.num_future_steps, config.goal_interpolation)
-            self.decoder = GoalBasedDecoder(goal_decoder, sampler, completion, config.num_modes)
+            self.decoder = GoalBasedDecoder(goal_decoder, _sampler(config), completion, config.num_modes)
         else:
             self.decoder = MLPDecoder(c, config.num_future_steps, config.num_modes)
         self.criterion = GoRelaLoss()
         self.register_load_state_dict_pre_hook(_read_legacy_names)
+
+    @property
+    def config(self) -> GoRelaConfig:
+        r"""The configuration the model was built with. Assigning a new one
+        to a built model applies the options that carry no parameters
+        (:obj:`INFERENCE_OPTIONS`: the goal sampler and the decoder region);
+        a change of any other option raises a :class:`ValueError`."""
+        return self.__dict__["_config"]
+
+    @config.setter
+    def config(self, config: GoRelaConfig) -> None:
+        built = self.__dict__.get("_config")
+        if built is not None:
+            changed = [f.name for f in fields(config) if getattr(config, f.name) != getattr(built, f.name)]
+            fixed = [name for name in changed if name not in INFERENCE_OPTIONS]
+            if fixed:
+                raise ValueError(
+                    f"GoRela.config: {fixed} are fixed when the model is built "
+                    f"(build a new GoRela); only {list(INFERENCE_OPTIONS)} can change"
+                )
+            # the stages hold these options: rebuild them, or the assignment would change nothing
+            if config.decoder == "goal":
+                self.decoder.sampler = _sampler(config)
+                self.decoder.goal_decoder.region = _region(config)
+        self.__dict__["_config"] = config
 
     @classmethod
     def variant(cls, name: str, **kwargs) -> "GoRela":

@@ -1,6 +1,7 @@
 """GoRela is assembled from its paper stages: each ablation is a stage swapped in, forward and loss run the
 same stages, the decoder graph is built once a call, and checkpoints with the former parameter names load."""
 
+import dataclasses
 import re
 
 import pytest
@@ -9,7 +10,7 @@ import torch
 import pyg_gorela.models.goal_decoder as goal_decoder_module
 import pyg_gorela.models.input_frame as input_frame_module
 from pyg_gorela.models import GoRela
-from pyg_gorela.models.gorela import LEGACY_PARAMETER_PREFIXES, legacy_parameter_name
+from pyg_gorela.models.gorela import INFERENCE_OPTIONS, LEGACY_PARAMETER_PREFIXES, legacy_parameter_name
 from pyg_gorela.models.goal_based_decoder import GoalBasedDecoder
 from pyg_gorela.models.goal_sampler import GreedyGoalSampler, TopKGoalSampler
 from pyg_gorela.models.input_frame import GlobalFrameInputs, RelativeInputs
@@ -35,6 +36,30 @@ def test_each_ablation_is_a_stage_swapped_in(small):
     assert isinstance(m4.inputs, GlobalFrameInputs)
     assert m4.lane_encoder.pair_pose is None and m4.scene_encoder.pair_pose is None
     assert m4.decoder.goal_decoder.pair_pose is None
+
+
+@pytest.mark.parametrize("options", [{"sampler": "topk"}, {"decoder_reach": 3.0}, {"remove_radius": 30.0}])
+def test_a_config_assigned_to_a_built_model_reaches_its_stages(scene, small, options):
+    torch.manual_seed(0)
+    model = GoRela(**small).eval()
+    built = GoRela(**small, **options).eval()
+    built.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        before = model(scene).trajectories
+        model.config = dataclasses.replace(model.config, **options)
+        after, expected = model(scene).trajectories, built(scene).trajectories
+    # the same forecasts as a model built with the options, and not those of the old ones
+    assert torch.equal(after, expected) and not torch.equal(after, before)
+    assert set(options) <= set(INFERENCE_OPTIONS)
+
+
+def test_a_config_that_changes_parameters_is_refused_on_a_built_model(small):
+    model = GoRela(**small)
+    with pytest.raises(
+        ValueError, match=re.escape("GoRela.config: ['hidden_channels'] are fixed when the model is built")
+    ):
+        model.config = dataclasses.replace(model.config, hidden_channels=2 * small["hidden_channels"])
+    assert model.config.hidden_channels == small["hidden_channels"]
 
 
 @pytest.mark.parametrize("overrides", [{}, {"decoder_reach": 3.0}, {"decoder_radius": 12.0}])
