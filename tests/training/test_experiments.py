@@ -62,7 +62,7 @@ def test_compare_models(compare):
     # M3 is GoRela's weights with the top-k sampler: identical single-mode columns
     gorela, m3 = mean["GoRela (HMP)"], mean["M3: top-k sampler"]
     assert gorela["minFDE_1"] == m3["minFDE_1"] and gorela["minADE_1"] == m3["minADE_1"]
-    # ... and its own six goals (setting the config alone would keep the greedy sampler)
+    # ... and its own six goals: the top-k sampler reaches the model (GoRela.config rebuilds the stage)
     assert gorela["minFDE_6"] != m3["minFDE_6"]
     assert not osp.exists(osp.join(out, "m3_seed0"))
 
