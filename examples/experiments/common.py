@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import os.path as osp
 import shlex
@@ -19,7 +20,7 @@ from pyg_gorela.metrics import ForecastMetrics
 from pyg_gorela.training import SMALL, SMOKE, TrainConfig, evaluate, train
 from pyg_gorela.training.evaluation import update_metrics
 from pyg_gorela.training.datamodule import ForecastingDataModule
-from pyg_gorela.training.evaluate_checkpoint import load_checkpoint
+from pyg_gorela.training.evaluate_checkpoint import load_checkpoint, read_checkpoint
 
 REPO = osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__))))
 DOCS = osp.join(REPO, "docs")
@@ -93,6 +94,59 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
         json.dump({**record, "start": time.time()}, f, indent=1, default=str)
     result = train(cfg, print_table=False)
     return (load_checkpoint(result.checkpoint).model if need_model else None), result.metrics
+
+
+def training_steps(cfg: TrainConfig) -> int:
+    """Optimiser steps a run of ``cfg`` takes (``max_steps``, or its epochs over its share of the split)."""
+    if cfg.max_steps > 0:
+        return cfg.max_steps
+    return cfg.max_epochs * math.ceil(max(1, round(cfg.train_fraction * cfg.num_train)) / cfg.batch_size)
+
+
+#: Options a reused run may differ in from the asking script's: how its budget is written (epochs or
+#: steps, checked as the steps it took instead), how often it validated, and where it lives.
+_BUDGET_OPTIONS = ("max_epochs", "max_steps", "val_every", "out", "model", "seed")
+
+
+def finished_run(folder: str, model: str, seed: int, cfg: TrainConfig):
+    """``(torch model, run folder)`` of the finished run ``<folder>/<model>_seed<seed>`` that another script
+    (compare_models.py) trained, loaded from the checkpoint its metrics.json records. The folder is only
+    read, never trained into. Raises ``FileNotFoundError`` if the run has not finished and ``ValueError`` if
+    it is not the training ``cfg`` asks for: another option, another number of steps, or a share of the
+    training split."""
+    run = osp.join(folder, f"{model}_seed{seed}")
+    done = osp.join(run, "metrics.json")
+    if not osp.isfile(done):
+        raise FileNotFoundError(f"{run} holds no finished run (no metrics.json): run compare_models.py first")
+    with open(done) as f:
+        saved = json.load(f)
+    current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig()), default=str))
+    recorded = {**defaults, **saved["config"]}
+    other = sorted(
+        k
+        for k in _what_is_trained(current)
+        if k not in _BUDGET_OPTIONS and k != "train_fraction" and recorded.get(k) != current[k]
+    )
+    if other:
+        raise ValueError(f"{run} trained with other options than asked: {other}")
+    steps = training_steps(dataclasses.replace(cfg, train_fraction=1.0))
+    if saved["global_step"] != steps or recorded["train_fraction"] != 1.0:
+        raise ValueError(
+            f"{run} is a {saved['global_step']}-step run on {100 * recorded['train_fraction']:g} % of the "
+            f"training split, not a {steps}-step run on the whole split"
+        )
+    if read_checkpoint(saved["checkpoint"]).get("global_step") != steps:
+        raise ValueError(f"{saved['checkpoint']} is no longer the {steps}-step checkpoint {done} records")
+    return load_checkpoint(saved["checkpoint"]).model, run
+
+
+def trained_model(cfg: TrainConfig, model: str, seed: int, out: str, reuse: Optional[str] = None):
+    """The torch model of ``model`` trained with ``seed``: compare_models.py's finished run in the folder
+    ``reuse`` when given (see :func:`finished_run`), otherwise trained (or reused) in ``out``."""
+    if reuse:
+        return finished_run(reuse, model, seed, cfg)[0]
+    return train_or_load(cfg, model, seed, osp.join(out, f"{model}_seed{seed}"))[0]
 
 
 def _same_training(record: str, cfg: TrainConfig) -> bool:

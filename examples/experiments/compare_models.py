@@ -37,6 +37,7 @@ from common import (
     protocol,
     run_minutes,
     train_or_load,
+    training_steps,
     val_states,
     write_results,
 )
@@ -153,7 +154,7 @@ def main(argv=None):
     cfg = base_config(args)
     curve_every = max(1, cfg.max_epochs // max(1, args.curve_points))
     steps_per_epoch = math.ceil(round(cfg.train_fraction * cfg.num_train) / cfg.batch_size)
-    total_steps = cfg.max_steps if cfg.max_steps > 0 else cfg.max_epochs * steps_per_epoch
+    total_steps = training_steps(cfg)
     states, curves, params, minutes = {}, {}, {}, {}
     for model in args.models:
         for seed in args.seeds:

@@ -14,7 +14,7 @@ sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 
 import torch  # noqa: E402
 
-from common import add_common_args, base_config, datamodule, train_or_load, write_results  # noqa: E402
+from common import add_common_args, base_config, datamodule, trained_model, write_results  # noqa: E402
 
 MODELS = {"gorela": "GoRela", "m4": "M4 (no PairPose)"}
 
@@ -31,7 +31,9 @@ def pick_agent(data) -> int:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, osp.join("results", "qualitative"))
-    p.add_argument("--checkpoints", default=None, help="compare_models.py results folder to reuse")
+    p.add_argument(
+        "--checkpoints", default=None, help="compare_models.py results folder: use its finished runs (read only)"
+    )
     p.add_argument("--scenes", type=int, default=3, help="number of validation scenes")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
@@ -45,8 +47,7 @@ def main(argv=None):
     cfg = base_config(args)
     models = {}
     for key, label in MODELS.items():
-        run_dir = osp.join(args.checkpoints or args.out, f"{key}_seed{args.seed}")
-        models[label], _ = train_or_load(cfg, key, args.seed, run_dir)
+        models[label] = trained_model(cfg, key, args.seed, args.out, args.checkpoints)
     ds = datamodule(cfg).make_dataset("val", log=False)
     n = min(args.scenes, len(ds))
     step = max(1, len(ds) // n)

@@ -9,8 +9,6 @@ full validation split.
 
 import argparse
 import dataclasses
-import json
-import math
 import os.path as osp
 import sys
 
@@ -21,16 +19,16 @@ from common import (
     base_config,
     constant_velocity_metrics,
     datamodule,
+    finished_run,
     metrics_of,
     paired_difference,
     paper_verdict,
     run_minutes,
     train_or_load,  # noqa: E402
+    training_steps,
     val_states,
     write_results,
 )
-
-from pyg_gorela.training.evaluate_checkpoint import load_checkpoint  # noqa: E402
 
 FRACTIONS = [0.1, 0.25, 0.5, 1.0]
 MODELS = {"gorela": "GoRela", "m4": "M4 (no PairPose)"}
@@ -65,13 +63,13 @@ def main(argv=None):
     p.add_argument(
         "--full-split-runs",
         default=None,
-        help="compare_models.py results folder: take the 100 %% points from its <model>_seed<s> runs "
-        "(the same training when its epochs x steps per epoch equal this budget)",
+        help="compare_models.py results folder: take the 100 %% points from its finished <model>_seed<s> "
+        "runs (read only; they must be this training: the same options and as many steps)",
     )
     args = p.parse_args(argv)
     cfg = base_config(args)
     # the same budget for every fraction: as many steps as the full split's epochs take
-    steps = cfg.max_epochs * math.ceil(cfg.num_train / cfg.batch_size)
+    steps = training_steps(cfg)
     label_cfg = cfg  # "N epochs" of the full split, for the docs
     cfg = dataclasses.replace(cfg, max_epochs=10**6, max_steps=steps)
     curves, rows, states = {label: [] for label in MODELS.values()}, [], {}
@@ -79,14 +77,9 @@ def main(argv=None):
     for frac in args.fractions:
         for key, label in MODELS.items():
             out = osp.join(args.out, f"{key}_frac{frac:g}_seed{args.seed}")
-            reuse = osp.join(args.full_split_runs or "", f"{key}_seed{args.seed}")
-            if frac == 1.0 and args.full_split_runs and osp.isfile(osp.join(reuse, "metrics.json")):
-                with open(osp.join(reuse, "metrics.json")) as f:
-                    saved = json.load(f)
-                if saved["global_step"] != steps or saved["config"]["train_fraction"] != 1.0:
-                    raise ValueError(f"{reuse} is not a {steps}-step run on the whole split")
-                # the same training under another configuration record (epochs, not steps): its checkpoint
-                model, out = load_checkpoint(saved["checkpoint"]).model, reuse
+            if frac == 1.0 and args.full_split_runs:
+                # the same training, recorded by compare_models.py under epochs instead of steps
+                model, out = finished_run(args.full_split_runs, key, args.seed, cfg)
             else:
                 model, _ = train_or_load(cfg, key, args.seed, out, train_fraction=frac)
             st = val_states(model, cfg, osp.join(out, "val_states.json"))

@@ -6,8 +6,8 @@ PairPose, geometry in a global frame) and constant velocity, with a line plot an
     python examples/experiments/viewpoint_sensitivity.py --checkpoints results/compare_models --docs
     python examples/experiments/viewpoint_sensitivity.py --full
 
-With ``--checkpoints DIR`` the models trained by compare_models.py (DIR/<model>_seed0/) are used; otherwise
-they are trained here with the same configuration.
+With ``--checkpoints DIR`` the finished runs of compare_models.py (DIR/<model>_seed0/) are used, and DIR is only
+read; otherwise the models are trained here (in --out) with the same configuration.
 """
 
 import argparse
@@ -26,7 +26,7 @@ from common import (
     base_config,
     constant_velocity_metrics,
     datamodule,
-    train_or_load,  # noqa: E402
+    trained_model,  # noqa: E402
     write_results,
 )
 
@@ -77,7 +77,9 @@ def figure(per_bucket, path):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(p, osp.join("results", "viewpoint_sensitivity"))
-    p.add_argument("--checkpoints", default=None, help="compare_models.py results folder to reuse")
+    p.add_argument(
+        "--checkpoints", default=None, help="compare_models.py results folder: use its finished runs (read only)"
+    )
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     cfg = base_config(args)
@@ -85,8 +87,7 @@ def main(argv=None):
     dm = datamodule(cfg)
     models = {}
     for key, label in MODELS.items():
-        run_dir = osp.join(args.checkpoints or args.out, f"{key}_seed{args.seed}")
-        models[label], _ = train_or_load(cfg, key, args.seed, run_dir)
+        models[label] = trained_model(cfg, key, args.seed, args.out, args.checkpoints)
     loader = dm.eval_loader("val")
     per_bucket = {label: [] for label in list(models) + ["constant velocity"]}
     for b in range(NUM_BUCKETS):

@@ -137,11 +137,27 @@ def test_paper_verdict(common):
     assert verdict(0.0, -0.1, 0.3) == "the paper has them equal"
 
 
+def snapshot(folder):
+    """Every file under ``folder`` with its content, to tell that a script only read it."""
+    import hashlib
+    import os
+
+    return {
+        osp.relpath(osp.join(d, name), folder): hashlib.sha1(open(osp.join(d, name), "rb").read()).hexdigest()
+        for d, _, names in os.walk(folder)
+        for name in names
+    }
+
+
 def test_viewpoint_sensitivity(compare, root, tmp_path):
     out, _ = compare
+    before = snapshot(out)
     per_bucket = load("examples/experiments/viewpoint_sensitivity.py").main(
         ["--smoke", "--root", root, "--out", str(tmp_path), "--checkpoints", out]
     )
+    # the comparison's runs are scored as they are: nothing trained, rewritten or added in its folder
+    # (its learning-curve runs validated more often than this script's configuration asks)
+    assert snapshot(out) == before and not osp.exists(osp.join(str(tmp_path), "gorela_seed0"))
     assert set(per_bucket) == {"GoRela", "M4 (no PairPose)", "constant velocity"}
     assert all(len(v) == 8 for v in per_bucket.values())
     # the invariant models do not care about the rotation; M4 does
@@ -156,10 +172,43 @@ def test_viewpoint_sensitivity(compare, root, tmp_path):
 
 def test_qualitative(compare, root, tmp_path):
     out, _ = compare
+    before = snapshot(out)
     shown = load("examples/experiments/qualitative.py").main(
         ["--smoke", "--root", root, "--out", str(tmp_path), "--checkpoints", out, "--scenes", "2"]
     )
     assert len(shown) == 2 and osp.isfile(osp.join(str(tmp_path), "qualitative.png"))
+    assert snapshot(out) == before
+
+
+def test_finished_run_is_the_training_asked_for(compare, common, smoke_config, tmp_path):
+    import dataclasses
+    import shutil
+
+    import torch
+
+    out, _ = compare
+    cfg = smoke_config
+    model, run = common.finished_run(out, "m4", 0, cfg)
+    assert run == osp.join(out, "m4_seed0") and model.training is False
+    # ... whatever its budget was written as (sample_efficiency.py asks for steps, the comparison for epochs)
+    common.finished_run(out, "m4", 0, dataclasses.replace(cfg, max_epochs=10**6, max_steps=4))
+    with pytest.raises(FileNotFoundError, match="m4_seed7 holds no finished run"):
+        common.finished_run(out, "m4", 7, cfg)
+    with pytest.raises(ValueError, match=r"trained with other options than asked: \['hidden_channels'\]"):
+        common.finished_run(out, "m4", 0, dataclasses.replace(cfg, hidden_channels=8))
+    with pytest.raises(ValueError, match="is a 4-step run on 100 % of the training split, not a 6-step run"):
+        common.finished_run(out, "m4", 0, dataclasses.replace(cfg, max_epochs=3))
+    # a checkpoint written over since (a later training in that folder) is refused
+    copy = str(tmp_path / "copy")
+    shutil.copytree(osp.join(out, "m4_seed0"), osp.join(copy, "m4_seed0"))
+    record = json.load(open(osp.join(copy, "m4_seed0", "metrics.json")))
+    ckpt = torch.load(osp.join(out, "m4_seed1", "checkpoints", "last.ckpt"), weights_only=False)
+    ckpt["global_step"] = 3
+    torch.save(ckpt, osp.join(copy, "overwritten.ckpt"))
+    record["checkpoint"] = osp.join(copy, "overwritten.ckpt")
+    json.dump(record, open(osp.join(copy, "m4_seed0", "metrics.json"), "w"))
+    with pytest.raises(ValueError, match="is no longer the 4-step checkpoint"):
+        common.finished_run(copy, "m4", 0, cfg)
 
 
 def test_sample_efficiency(root, tmp_path):
@@ -181,14 +230,13 @@ def test_sample_efficiency(root, tmp_path):
 
 def test_sample_efficiency_reuses_the_comparison_runs(compare, root, tmp_path):
     out, _ = compare
-    record = osp.join(out, "gorela_seed0", "metrics.json")
-    before = open(record).read()
+    before = snapshot(out)
     curves = load("examples/experiments/sample_efficiency.py").main(
         ["--smoke", "--root", root, "--out", str(tmp_path), "--fractions", "0.5", "1.0", "--full-split-runs", out]
     )
     # the 100 % points are the comparison's runs, scored from their checkpoints: nothing trained or rewritten
     assert not osp.exists(osp.join(str(tmp_path), "gorela_frac1_seed0"))
-    assert open(record).read() == before
+    assert snapshot(out) == before
     gorela = json.load(open(osp.join(out, "gorela_seed0", "metrics.json")))["metrics"]["brier_minFDE_6"]
     assert curves["GoRela"][1] == pytest.approx(gorela, rel=1e-5)
 
