@@ -120,9 +120,7 @@ def finished_run(folder: str, model: str, seed: int, cfg: TrainConfig):
         raise FileNotFoundError(f"{run} holds no finished run (no metrics.json): run compare_models.py first")
     with open(done) as f:
         saved = json.load(f)
-    current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-    defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig()), default=str))
-    recorded = {**defaults, **saved["config"]}
+    current, recorded = _as_json(cfg), _with_defaults(saved["config"])
     other = sorted(
         k
         for k in _what_is_trained(current)
@@ -153,12 +151,18 @@ def _same_training(record: str, cfg: TrainConfig) -> bool:
     """Whether the JSON file ``record`` holds the configuration of a run that trains what ``cfg`` does."""
     with open(record) as f:
         saved = json.load(f).get("config", {})
-    current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-    # options added since that run count as their defaults (a new option must not orphan old runs)
-    defaults = json.loads(json.dumps(dataclasses.asdict(TrainConfig()), default=str))
-    return _what_is_trained({**{k: defaults[k] for k in current if k not in saved}, **saved}) == _what_is_trained(
-        current
-    )
+    return _what_is_trained(_with_defaults(saved)) == _what_is_trained(_as_json(cfg))
+
+
+def _as_json(cfg: TrainConfig) -> dict:
+    """``cfg`` as its run records write it."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+
+
+def _with_defaults(recorded: dict) -> dict:
+    """A run record's configuration, with the options added since that run at their defaults (a new option
+    must not orphan old runs)."""
+    return {**_as_json(TrainConfig()), **recorded}
 
 
 def paper_verdict(paper_difference: float, low: float, high: float) -> str:
