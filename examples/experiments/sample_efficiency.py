@@ -144,7 +144,13 @@ def main(argv=None):
         intro,
         label_cfg,
         args.docs,
-        scale_note=f"{steps} steps per run (the epochs above are those of the full split).",
+        scale_note=f"{steps} steps per run (the epochs above are those of the full split)."
+        + (
+            f" The 100 % points are compare_models.py's seed-{args.seed} runs, scored from their "
+            "checkpoints; their minutes are those runs' own."
+            if args.full_split_runs
+            else ""
+        ),
     )
     return curves
 

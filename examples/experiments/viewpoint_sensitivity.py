@@ -103,11 +103,16 @@ def main(argv=None):
         lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + f" | {np.std(vals):.3f} |")
     spread = {name: max(vals) - min(vals) for name, vals in per_bucket.items()}
     gorela, m4 = spread[MODELS["gorela"]], spread[MODELS["m4"]]
+    m4_share = 100 * m4 / np.mean(per_bucket[MODELS["m4"]])
     lines += [
         "",
-        f"The paper (appendix, Fig. 5) finds GoRela's error almost constant over the buckets and GoRela "
-        f"without PairPose far more variable. Here the largest minus the smallest bucket is {gorela:.3f} m "
-        f"for GoRela and {m4:.3f} m for M4: " + ("as in the paper." if gorela < m4 else "**not as in the paper.**"),
+        f"The paper (appendix, Fig. 5) finds GoRela's error almost constant over the buckets and the models "
+        f"without viewpoint invariance, GoRela without PairPose among them, much more variable. Here the largest "
+        f"minus the smallest bucket is {gorela:.3f} m for GoRela and {m4:.3f} m for M4: M4 varies "
+        + ("more than GoRela, as in the paper" if gorela < m4 else "**no more than GoRela, not as in the paper**")
+        + f", by {m4_share:.1f} % of its mean error. HighwaySim draws every map at a uniformly random heading, so "
+        "M4 was trained on scenes of every heading and a rotated scene is not a rare one for it; in the "
+        "paper's setting (Argoverse 2, rotations about the SDV) a rotation makes the SDV's heading rare.",
     ]
     table = "\n".join(lines)
     fig = osp.join(args.out, "viewpoint_sensitivity.png")
@@ -117,7 +122,7 @@ def main(argv=None):
         "(all scenes in every bucket, so the buckets differ only by the rotation; the paper instead puts "
         "different scenes in each bucket and rotates about the SDV). Cells: brier-minFDE at K=6 (m). GoRela "
         "and constant velocity are invariant by construction, so their rows are flat up to float32 "
-        "rounding; M4 sees the geometry in the scene frame and was trained on unrotated scenes only."
+        "rounding; M4 sees the geometry in the scene frame and was trained on unrotated scenes."
     )
     write_results(
         args.out,

@@ -167,7 +167,7 @@ def test_viewpoint_sensitivity(compare, root, tmp_path):
     assert max(m4) - min(m4) > 1e-2
     assert osp.isfile(osp.join(str(tmp_path), "viewpoint_sensitivity.png"))
     table = open(osp.join(str(tmp_path), "table.md")).read()
-    assert f"{max(m4) - min(m4):.3f} m for M4: as in the paper." in table
+    assert f"{max(m4) - min(m4):.3f} m for M4: M4 varies more than GoRela, as in the paper, by " in table
 
 
 def test_qualitative(compare, root, tmp_path):
