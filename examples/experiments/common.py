@@ -96,11 +96,14 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
     return (load_checkpoint(result.checkpoint).model if need_model else None), result.metrics
 
 
+def steps_per_epoch(cfg: TrainConfig) -> int:
+    """Optimiser steps of one epoch over the run's share of the training split."""
+    return math.ceil(max(1, round(cfg.train_fraction * cfg.num_train)) / cfg.batch_size)
+
+
 def training_steps(cfg: TrainConfig) -> int:
-    """Optimiser steps a run of ``cfg`` takes (``max_steps``, or its epochs over its share of the split)."""
-    if cfg.max_steps > 0:
-        return cfg.max_steps
-    return cfg.max_epochs * math.ceil(max(1, round(cfg.train_fraction * cfg.num_train)) / cfg.batch_size)
+    """Optimiser steps a run of ``cfg`` takes (``max_steps``, or its epochs)."""
+    return cfg.max_steps if cfg.max_steps > 0 else cfg.max_epochs * steps_per_epoch(cfg)
 
 
 #: Options a reused run may differ in from the asking script's: how its budget is written (epochs or

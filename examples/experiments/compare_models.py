@@ -15,7 +15,6 @@ the checkpoints).
 
 import argparse
 import dataclasses
-import math
 import os.path as osp
 import sys
 import time
@@ -36,6 +35,7 @@ from common import (
     parameter_count,
     protocol,
     run_minutes,
+    steps_per_epoch,
     train_or_load,
     training_steps,
     val_states,
@@ -153,8 +153,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     cfg = base_config(args)
     curve_every = max(1, cfg.max_epochs // max(1, args.curve_points))
-    steps_per_epoch = math.ceil(round(cfg.train_fraction * cfg.num_train) / cfg.batch_size)
-    total_steps = training_steps(cfg)
+    epoch_steps, total_steps = steps_per_epoch(cfg), training_steps(cfg)
     states, curves, params, minutes = {}, {}, {}, {}
     for model in args.models:
         for seed in args.seeds:
@@ -171,7 +170,7 @@ def main(argv=None):
                 st = val_states(net, cfg, osp.join(run, "val_states.json"))
                 minutes.setdefault(model, []).append(run_minutes(run))  # M3 trains nothing of its own
                 if curve:
-                    curves[model] = learning_curve(run, steps_per_epoch, total_steps)
+                    curves[model] = learning_curve(run, epoch_steps, total_steps)
             params[model] = parameter_count(net)
             states.setdefault(model, []).append(st)
             print(
