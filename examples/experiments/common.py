@@ -12,7 +12,7 @@ import os.path as osp
 import shlex
 import sys
 import time
-from typing import Dict, Optional
+from typing import Callable, Dict, Optional
 
 import numpy as np
 
@@ -82,7 +82,7 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
             saved = json.load(f)
         return (load_checkpoint(saved["checkpoint"]).model if need_model else None), saved["metrics"]
     started, last = osp.join(out, "started.json"), osp.join(out, "checkpoints", "last.ckpt")
-    record = {"config": dataclasses.asdict(cfg), "earlier_seconds": 0.0}
+    record = {"config": dataclasses.asdict(cfg), "earlier_seconds": 0.0, "machine": machine(torch_threads(cfg))}
     if osp.isfile(started) and osp.isfile(last) and _same_training(started, cfg):
         with open(started) as f:
             record = json.load(f)
@@ -123,23 +123,152 @@ def finished_run(folder: str, model: str, seed: int, cfg: TrainConfig):
         raise FileNotFoundError(f"{run} holds no finished run (no metrics.json): run compare_models.py first")
     with open(done) as f:
         saved = json.load(f)
-    current, recorded = _as_json(cfg), _with_defaults(saved["config"])
-    other = sorted(
-        k
-        for k in _what_is_trained(current)
-        if k not in _BUDGET_OPTIONS and k != "train_fraction" and recorded.get(k) != current[k]
-    )
-    if other:
-        raise ValueError(f"{run} trained with other options than asked: {other}")
-    steps = training_steps(dataclasses.replace(cfg, train_fraction=1.0))
-    if saved["global_step"] != steps or recorded["train_fraction"] != 1.0:
-        raise ValueError(
-            f"{run} is a {saved['global_step']}-step run on {100 * recorded['train_fraction']:g} % of the "
-            f"training split, not a {steps}-step run on the whole split"
-        )
+    steps = _check_full_split_run(run, saved["config"], saved["global_step"], cfg)
     if read_checkpoint(saved["checkpoint"]).get("global_step") != steps:
         raise ValueError(f"{saved['checkpoint']} is no longer the {steps}-step checkpoint {done} records")
     return load_checkpoint(saved["checkpoint"]).model, run
+
+
+def full_split_record(folder: str, model: str, seed: int, cfg: TrainConfig) -> dict:
+    """The :func:`run_record` of compare_models.py's finished run of ``model`` and ``seed``: ``folder`` is
+    either its records folder (``<folder>/<model>_seed<seed>.json``) or its results folder (the run is
+    then scored from its checkpoint, see :func:`finished_run`). Raises as :func:`finished_run` if it is not
+    the full-split training ``cfg`` asks for."""
+    path = osp.join(folder, f"{model}_seed{seed}.json")
+    if osp.isfile(path):
+        with open(path) as f:
+            record = json.load(f)
+        _check_full_split_run(path, record["config"], record["global_step"], cfg)
+        return record
+    net, run = finished_run(folder, model, seed, cfg)
+    return {"val_states": val_states(net, cfg, osp.join(run, "val_states.json")).tolist(), "minutes": run_minutes(run)}
+
+
+def _check_full_split_run(what: str, recorded: dict, global_step: int, cfg: TrainConfig) -> int:
+    """Checks that a run (its recorded configuration and steps) is the training ``cfg`` asks for on the whole
+    training split, whatever ``cfg``'s own share and however its budget was written; returns the steps."""
+    full = dataclasses.replace(cfg, train_fraction=1.0)
+    return _check_training(what, recorded, global_step, full, may_differ=_BUDGET_OPTIONS + _LOCATION_OPTIONS)
+
+
+def _check_training(what: str, recorded: dict, global_step: int, cfg: TrainConfig, may_differ: tuple) -> int:
+    """Raises ``ValueError`` naming ``what`` unless the run it records (configuration ``recorded``,
+    ``global_step`` steps) trained what ``cfg`` asks for: the same options but ``may_differ`` (and the
+    speed-only ones), and as many steps; returns the steps."""
+    current, recorded = _as_json(cfg), _with_defaults(recorded)
+    other = sorted(k for k in _what_is_trained(current) if k not in may_differ and recorded.get(k) != current[k])
+    if other:
+        raise ValueError(f"{what} trained with other options than asked: {other}")
+    steps = training_steps(cfg)
+    if global_step != steps:
+        asked = "the whole split" if cfg.train_fraction == 1 else f"{100 * cfg.train_fraction:g} % of it"
+        raise ValueError(
+            f"{what} is a {global_step}-step run on {100 * recorded['train_fraction']:g} % of the training "
+            f"split, not a {steps}-step run on {asked}"
+        )
+    return steps
+
+
+#: Options that say where a run's data and files live, not what it trains (HighwaySim is its seeds and sizes).
+_LOCATION_OPTIONS = ("out", "root")
+
+
+def run_record(
+    cfg: TrainConfig,
+    model: str,
+    seed: int,
+    run: str,
+    records: Optional[str] = None,
+    more: Optional[Callable] = None,
+    **changes,
+) -> dict:
+    """The record of ``model`` trained with ``seed`` (and ``changes``) in the run folder ``run``: what the
+    experiment pages need from a finished run, as a small JSON file ``<records>/<basename of run>.json``
+    (the configuration, ``global_step``, ``minutes``, ``parameters``, the ``machine`` it trained on, the
+    per-batch ``val_states`` of :func:`val_states`, and what ``more(torch model, run)`` adds).
+
+    A record that holds this training is used as is: nothing is trained or loaded, so a comparison longer
+    than one session resumes from a fresh clone whose records folder is committed (checkpoints are not).
+    Otherwise the run is trained (or reused, or resumed, see :func:`train_or_load`) and its record written
+    when ``records`` is given. A record of another training raises ``ValueError``: records are not written
+    over."""
+    run_cfg = dataclasses.replace(cfg, model=model, seed=seed, out=run, **changes)
+    path = None if records is None else osp.join(records, osp.basename(osp.normpath(run)) + ".json")
+    if path is not None and osp.isfile(path):
+        with open(path) as f:
+            record = json.load(f)
+        _check_training(path, record["config"], record["global_step"], run_cfg, may_differ=_LOCATION_OPTIONS)
+        return record
+    net, _ = train_or_load(cfg, model, seed, run, **changes)
+    with open(osp.join(run, "metrics.json")) as f:
+        saved = json.load(f)
+    started = {}
+    if osp.isfile(osp.join(run, "started.json")):
+        with open(osp.join(run, "started.json")) as f:
+            started = json.load(f)
+    record = {
+        "config": saved["config"],
+        "global_step": saved["global_step"],
+        "minutes": run_minutes(run),
+        "parameters": parameter_count(net),
+        # runs trained before machines were recorded: the machine that records them
+        "machine": started.get("machine") or machine(torch_threads(run_cfg)),
+        "names": METRIC_NAMES,
+        "val_states": val_states(net, cfg, osp.join(run, "val_states.json")).tolist(),
+        **(more(net, run) if more is not None else {}),
+    }
+    if path is not None:
+        os.makedirs(records, exist_ok=True)
+        with open(path, "w") as f:
+            json.dump(record, f, default=str)
+            f.write("\n")
+    return record
+
+
+def machines_note(machines: list) -> str:
+    """A sentence on the machines that the runs' minutes were measured on (their records' ``machine``)."""
+    by_cpu = {}
+    for m in machines:
+        by_cpu.setdefault((m["cpu"], m["threads"]), []).append(m["gemm_gmacs"])
+    parts = [
+        f"{len(g)} on {cpu} at {threads} thread{'s' if threads > 1 else ''} (float32 GEMM "
+        + (f"{min(g):g}-{max(g):g}" if min(g) != max(g) else f"{g[0]:g}")
+        + " GMAC/s)"
+        for (cpu, threads), g in sorted(by_cpu.items())
+    ]
+    return f"Training minutes of the {len(machines)} runs: " + "; ".join(parts) + "." if machines else ""
+
+
+def torch_threads(cfg: TrainConfig) -> int:
+    import torch
+
+    return cfg.threads or torch.get_num_threads()
+
+
+def machine(threads: int) -> dict:
+    """Which machine a run's minutes were measured on: its CPU, the run's torch threads, and the float32
+    GEMM speed at those threads now (``benchmarks/bench_support.gemm_gmacs``; the machines these runs share
+    differ by several times in it)."""
+    import platform
+
+    import torch
+
+    if osp.join(REPO, "benchmarks") not in sys.path:
+        sys.path.insert(0, osp.join(REPO, "benchmarks"))
+    from bench_support import gemm_gmacs
+
+    cpu = platform.processor() or platform.machine()
+    if osp.isfile("/proc/cpuinfo"):
+        with open("/proc/cpuinfo") as f:
+            names = [line.split(":", 1)[1].strip() for line in f if line.startswith("model name")]
+        cpu = names[0] if names else cpu
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        gmacs = gemm_gmacs(repeats=10)
+    finally:
+        torch.set_num_threads(before)
+    return {"cpu": cpu, "threads": threads, "gemm_gmacs": round(gmacs, 1)}
 
 
 def trained_model(cfg: TrainConfig, model: str, seed: int, out: str, reuse: Optional[str] = None):

@@ -2,7 +2,7 @@
 (scene encoder and goal decoder; the lane encoder stays HMP), the ablations M1-M4 and constant velocity; same
 data, recipe and budget, every model scored on one fixed validation set (256 scenes from 64 maps, independent of
 the training seed), 3 seeds, mean ± std, and each variant's paired difference to GoRela with a 90 % bootstrap
-interval over seeds and validation scenes; learning curves (first seed) of GoRela, GATv2, HEAT and M4.
+interval over seeds and validation scenes; learning curves (seed 0) of GoRela, GATv2, HEAT and M4.
 
     python examples/experiments/compare_models.py --smoke                       # seconds (CI)
     python examples/experiments/compare_models.py --threads 2 --docs            # the CPU-sized run in the docs
@@ -15,6 +15,7 @@ the checkpoints).
 
 import argparse
 import dataclasses
+import os
 import os.path as osp
 import sys
 import time
@@ -28,15 +29,14 @@ from common import (
     base_config,
     batch_states,
     learning_curve,
+    machines_note,
     mean_std,
     metrics_of,  # noqa: E402
     paired_difference,
     paper_verdict,
-    parameter_count,
     protocol,
-    run_minutes,
+    run_record,
     steps_per_epoch,
-    train_or_load,
     training_steps,
     val_states,
     write_results,
@@ -57,13 +57,15 @@ LABELS = {
 }
 
 
-def topk_of_gorela(cfg, seed, out, **changes):
-    """M3 = GoRela's trained weights with the top-k goal sampler (the sampler is not trained): the GoRela
-    run of the same seed (trained with ``changes``) is scored again instead of training an identical model
-    twice."""
-    model, _ = train_or_load(cfg, "gorela", seed, osp.join(out, f"gorela_seed{seed}"), **changes)
-    model.config = dataclasses.replace(model.config, sampler="topk")
-    return model, val_states(model, cfg, osp.join(out, f"gorela_seed{seed}", "val_states_m3.json"))
+def topk_states(model, cfg, run: str) -> list:
+    """M3's validation states: M3 is GoRela's trained weights with the top-k goal sampler (the sampler is
+    not trained), so each GoRela run is scored again instead of training an identical model twice."""
+    trained = model.config
+    model.config = dataclasses.replace(trained, sampler="topk")
+    try:
+        return val_states(model, cfg, osp.join(run, "val_states_m3.json")).tolist()
+    finally:
+        model.config = trained
 
 
 def paper_table(differences: dict) -> str:
@@ -89,7 +91,7 @@ def paper_table(differences: dict) -> str:
     return "\n".join(lines)
 
 
-def figure(mean, std, curves, path):
+def figure(mean, std, curves, curve_seed, path):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,7 +119,7 @@ def figure(mean, std, curves, path):
         bx.axhline(mean["constant velocity"]["brier_minFDE_6"], color="gray", ls="--", lw=1, label="constant velocity")
     bx.set_xlabel("training step")
     bx.set_ylabel("validation brier-minFDE (K=6), m")
-    bx.set_title("learning curves (first seed)", fontsize=9)
+    bx.set_title(f"learning curves (seed {curve_seed})", fontsize=9)
     bx.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -145,6 +147,13 @@ def main(argv=None):
     p.add_argument("--models", nargs="+", default=MODELS, choices=MODELS)
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument(
+        "--records",
+        default=None,
+        help="folder of the runs' records (small JSON files, meant to be committed): a run recorded there is "
+        "not trained again, so a comparison resumes from a fresh clone",
+    )
+    p.add_argument("--curve-seed", type=int, default=0, help="the seed whose runs draw the learning curves")
+    p.add_argument(
         "--curve-points",
         type=int,
         default=5,
@@ -152,26 +161,34 @@ def main(argv=None):
     )
     args = p.parse_args(argv)
     cfg = base_config(args)
+    os.makedirs(args.out, exist_ok=True)  # records alone may train nothing into it
     curve_every = max(1, cfg.max_epochs // max(1, args.curve_points))
     epoch_steps, total_steps = steps_per_epoch(cfg), training_steps(cfg)
-    states, curves, params, minutes = {}, {}, {}, {}
+    states, curves, params, minutes, machines = {}, {}, {}, {}, {}
     for model in args.models:
         for seed in args.seeds:
-            run = osp.join(args.out, f"{model}_seed{seed}")
             t0 = time.perf_counter()
-            # the learning-curve models validate during training with the first seed (the training itself
-            # is the same; M3 reuses GoRela's run)
-            curve = model in CURVE_MODELS + ["m3"] and seed == args.seeds[0]
+            # the learning-curve models validate during training with the curve seed (the training itself
+            # is the same; M3 is GoRela's run)
+            curve = model in CURVE_MODELS + ["m3"] and seed == args.curve_seed
             changes = {"val_every": curve_every} if curve else {}
-            if model == "m3":
-                net, st = topk_of_gorela(cfg, seed, args.out, **changes)
-            else:
-                net, _ = train_or_load(cfg, model, seed, run, **changes)
-                st = val_states(net, cfg, osp.join(run, "val_states.json"))
-                minutes.setdefault(model, []).append(run_minutes(run))  # M3 trains nothing of its own
+            trained = "gorela" if model == "m3" else model
+
+            def extras(net, run, trained=trained):  # what the comparison adds to a run's record
+                more = {"curve": learning_curve(run, epoch_steps, total_steps)}
+                if trained == "gorela":
+                    more["val_states_topk"] = topk_states(net, cfg, run)
+                return more
+
+            run = osp.join(args.out, f"{trained}_seed{seed}")
+            record = run_record(cfg, trained, seed, run, args.records, extras, **changes)
+            st = np.asarray(record["val_states_topk" if model == "m3" else "val_states"])
+            if model != "m3":  # M3 trains nothing of its own
+                minutes.setdefault(model, []).append(record["minutes"])
+                machines.setdefault(model, []).append(record["machine"])
                 if curve:
-                    curves[model] = learning_curve(run, epoch_steps, total_steps)
-            params[model] = parameter_count(net)
+                    curves[model] = [tuple(point) for point in record["curve"]]
+            params[model] = record["parameters"]
             states.setdefault(model, []).append(st)
             print(
                 f"{model} seed {seed}: brier_minFDE_6 = {metrics_of(st)['brier_minFDE_6']:.3f} "
@@ -209,7 +226,7 @@ def main(argv=None):
     if differences:
         table += "\n\n" + paper_table(differences)
     fig = osp.join(args.out, "compare_models.png")
-    figure(mean, std, curves, fig)
+    figure(mean, std, curves, args.curve_seed, fig)
     seeds = (
         f"{len(args.seeds)} training seeds ({', '.join(map(str, args.seeds))}) on one fixed validation "
         f"set; cells are mean ± standard deviation over seeds; the second table gives each variant's "
@@ -238,6 +255,7 @@ def main(argv=None):
             "runs": runs,
             "params": params,
             "minutes": minutes,
+            "machines": machines,
             "differences": differences,
             "curves": curves,
         },
@@ -246,7 +264,7 @@ def main(argv=None):
         intro,
         cfg,
         args.docs,
-        scale_note=seeds + ".",
+        scale_note=seeds + ". " + machines_note([m for ms in machines.values() for m in ms]),
     )
     return mean
 

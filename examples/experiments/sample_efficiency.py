@@ -9,24 +9,26 @@ full validation split.
 
 import argparse
 import dataclasses
+import os
 import os.path as osp
 import sys
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 
-from common import (
+import numpy as np  # noqa: E402
+
+from common import (  # noqa: E402
     add_common_args,
     base_config,
     constant_velocity_metrics,
     datamodule,
-    finished_run,
+    full_split_record,
+    machines_note,
     metrics_of,
     paired_difference,
     paper_verdict,
-    run_minutes,
-    train_or_load,  # noqa: E402
+    run_record,
     training_steps,
-    val_states,
     write_results,
 )
 
@@ -63,27 +65,36 @@ def main(argv=None):
     p.add_argument(
         "--full-split-runs",
         default=None,
-        help="compare_models.py results folder: take the 100 %% points from its finished <model>_seed<s> "
-        "runs (read only; they must be this training: the same options and as many steps)",
+        help="compare_models.py's records folder or results folder: take the 100 %% points from its finished "
+        "<model>_seed<s> runs (read only; they must be this training: the same options and as many steps)",
+    )
+    p.add_argument(
+        "--records",
+        default=None,
+        help="folder of the runs' records (small JSON files, meant to be committed): a run recorded there is "
+        "not trained again",
     )
     args = p.parse_args(argv)
     cfg = base_config(args)
+    os.makedirs(args.out, exist_ok=True)  # records alone may train nothing into it
     # the same budget for every fraction: as many steps as the full split's epochs take
     steps = training_steps(cfg)
     label_cfg = cfg  # "N epochs" of the full split, for the docs
     cfg = dataclasses.replace(cfg, max_epochs=10**6, max_steps=steps)
     curves, rows, states = {label: [] for label in MODELS.values()}, [], {}
     minutes = {label: [] for label in MODELS.values()}
+    machines = []
     for frac in args.fractions:
         for key, label in MODELS.items():
-            out = osp.join(args.out, f"{key}_frac{frac:g}_seed{args.seed}")
             if frac == 1.0 and args.full_split_runs:
                 # the same training, recorded by compare_models.py under epochs instead of steps
-                model, out = finished_run(args.full_split_runs, key, args.seed, cfg)
+                record = full_split_record(args.full_split_runs, key, args.seed, cfg)
             else:
-                model, _ = train_or_load(cfg, key, args.seed, out, train_fraction=frac)
-            st = val_states(model, cfg, osp.join(out, "val_states.json"))
-            minutes[label].append(run_minutes(out))
+                run = osp.join(args.out, f"{key}_frac{frac:g}_seed{args.seed}")
+                record = run_record(cfg, key, args.seed, run, args.records, train_fraction=frac)
+                machines.append(record["machine"])
+            st = np.asarray(record["val_states"])
+            minutes[label].append(record["minutes"])
             states[key, frac] = st
             m = metrics_of(st)
             curves[label].append(m["brier_minFDE_6"])
@@ -138,6 +149,7 @@ def main(argv=None):
             "steps": steps,
             "m4_minus_gorela": gaps,
             "minutes": minutes,
+            "machines": machines,
         },
         fig,
         "Sample efficiency",
@@ -146,11 +158,11 @@ def main(argv=None):
         args.docs,
         scale_note=f"{steps} steps per run (the epochs above are those of the full split)."
         + (
-            f" The 100 % points are compare_models.py's seed-{args.seed} runs, scored from their "
-            "checkpoints; their minutes are those runs' own."
+            f" The 100 % points are compare_models.py's seed-{args.seed} runs; their minutes are those runs' own."
             if args.full_split_runs
             else ""
-        ),
+        )
+        + (" " + machines_note(machines) if machines else ""),
     )
     return curves
 

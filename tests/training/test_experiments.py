@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import os
 import os.path as osp
 
 import pytest
@@ -99,7 +100,6 @@ def test_finished_runs_are_reused_whatever_the_threads(compare, common, smoke_co
 
 
 def test_an_interrupted_run_resumes_from_its_last_checkpoint(compare, common, smoke_config):
-    import os
 
     out, _ = compare
     cfg = smoke_config
@@ -116,7 +116,6 @@ def test_an_interrupted_run_resumes_from_its_last_checkpoint(compare, common, sm
 
 
 def test_learning_curve_reads_the_log_versions_in_order(common, tmp_path):
-    import os
 
     for version, value in ((2, 5.0), (10, 4.0), (9, 6.0)):
         os.makedirs(tmp_path / "logs" / f"version_{version}")
@@ -140,7 +139,6 @@ def test_paper_verdict(common):
 def snapshot(folder):
     """Every file under ``folder`` with its content, to tell that a script only read it."""
     import hashlib
-    import os
 
     return {
         osp.relpath(osp.join(d, name), folder): hashlib.sha1(open(osp.join(d, name), "rb").read()).hexdigest()
@@ -239,6 +237,69 @@ def test_sample_efficiency_reuses_the_comparison_runs(compare, root, tmp_path):
     assert snapshot(out) == before
     gorela = json.load(open(osp.join(out, "gorela_seed0", "metrics.json")))["metrics"]["brier_minFDE_6"]
     assert curves["GoRela"][1] == pytest.approx(gorela, rel=1e-5)
+
+
+@pytest.fixture(scope="module")
+def records(compare, root, tmp_path_factory):
+    """The comparison's runs recorded (``--records``), and the records' folder."""
+    out, _ = compare
+    folder = str(tmp_path_factory.mktemp("records"))
+    compare_models = load("examples/experiments/compare_models.py")
+    mean = compare_models.main(["--smoke", "--root", root, "--out", out, "--seeds", "0", "1", "--records", folder])
+    return folder, mean
+
+
+def test_records_resume_a_comparison_from_a_fresh_clone(records, common, smoke_config, root, tmp_path):
+    import dataclasses
+
+    folder, mean = records
+    record = json.load(open(osp.join(folder, "gorela_seed0.json")))
+    assert record["global_step"] == 4 and record["config"]["val_every"] == 1  # the curve seed validated
+    assert [step for step, _ in record["curve"]] == [2, 4] and record["parameters"] > 0
+    assert set(record["machine"]) == {"cpu", "threads", "gemm_gmacs"} and record["machine"]["gemm_gmacs"] > 0
+    assert len(record["val_states_topk"]) == len(record["val_states"])  # M3 is scored with GoRela's weights
+    assert not osp.exists(osp.join(folder, "m3_seed0.json"))
+    # a fresh clone holds the records but no run folder: the table comes back, nothing is trained or loaded
+    fresh = str(tmp_path / "fresh")
+    again = load("examples/experiments/compare_models.py").main(
+        ["--smoke", "--root", root, "--out", fresh, "--seeds", "0", "1", "--records", folder]
+    )
+    assert again == mean
+    assert sorted(os.listdir(fresh)) == ["compare_models.png", "results.json", "table.md"]
+    machines = [m for ms in json.load(open(osp.join(fresh, "results.json")))["machines"].values() for m in ms]
+    note = common.machines_note(machines)  # the page's sentence on where the minutes were measured
+    assert note.startswith(f"Training minutes of the 12 runs: 12 on {machines[0]['cpu']} at ")
+    # ... one seed at a time (a later piece of the comparison) reads the same records
+    load("examples/experiments/compare_models.py").main(
+        ["--smoke", "--root", root, "--out", fresh, "--seeds", "1", "--models", "gatv2", "m3", "--records", folder]
+    )
+    assert sorted(os.listdir(fresh)) == ["compare_models.png", "results.json", "table.md"]
+    # a record is never written over by another training
+    with pytest.raises(ValueError, match=r"gorela_seed0.json trained with other options than asked: \['lr'\]"):
+        cfg = dataclasses.replace(smoke_config, val_every=1, lr=1e-3)
+        common.run_record(cfg, "gorela", 0, osp.join(fresh, "gorela_seed0"), folder)
+
+
+def test_sample_efficiency_reads_the_comparison_records(records, root, tmp_path):
+    folder, mean = records
+    out = str(tmp_path / "sample")
+    argv = ["--smoke", "--root", root, "--out", out, "--fractions", "0.5", "1.0", "--full-split-runs", folder]
+    curves = load("examples/experiments/sample_efficiency.py").main(argv + ["--records", str(tmp_path / "rec")])
+    gorela = json.load(open(osp.join(folder, "gorela_seed0.json")))
+    assert curves["GoRela"][1] == pytest.approx(gorela_brier(gorela), rel=1e-12)
+    assert sorted(os.listdir(tmp_path / "rec")) == ["gorela_frac0.5_seed0.json", "m4_frac0.5_seed0.json"]
+    # its own runs come back from its records, without their folders
+    again = load("examples/experiments/sample_efficiency.py").main(
+        argv[:4] + [str(tmp_path / "fresh")] + argv[5:] + ["--records", str(tmp_path / "rec")]
+    )
+    assert again == curves and not osp.exists(tmp_path / "fresh" / "gorela_frac0.5_seed0")
+
+
+def gorela_brier(record):
+    import numpy as np
+
+    states = np.asarray(record["val_states"]).sum(0)
+    return states[record["names"].index("brier_minFDE_6")] / states[-1]
 
 
 def test_cli_train_and_evaluate(root, tmp_path, capsys):
