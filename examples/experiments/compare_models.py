@@ -10,7 +10,9 @@ interval over seeds and validation scenes; learning curves (seed 0) of GoRela, G
 
 Every run lands in OUT/<model>_seed<s>/ with its checkpoint, logs and validation states; a rerun skips what is
 done, so an interrupted comparison resumes where it stopped (viewpoint_sensitivity.py and qualitative.py reuse
-the checkpoints).
+the checkpoints). With ``--records FOLDER`` every finished run also gets a small JSON record there, and a
+recorded run is not trained again: commit the folder, and the comparison goes on from a fresh clone, one
+``--models`` / ``--seeds`` piece at a time, on any machine (docs/experiments.md, Resuming).
 """
 
 import argparse
