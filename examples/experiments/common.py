@@ -82,13 +82,14 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
             saved = json.load(f)
         return (load_checkpoint(saved["checkpoint"]).model if need_model else None), saved["metrics"]
     started, last = osp.join(out, "started.json"), osp.join(out, "checkpoints", "last.ckpt")
-    record = {"config": dataclasses.asdict(cfg), "earlier_seconds": 0.0, "machine": machine(torch_threads(cfg))}
     if osp.isfile(started) and osp.isfile(last) and _same_training(started, cfg):
         with open(started) as f:
             record = json.load(f)
         # the interrupted piece's useful time ended with its last checkpoint
         record["earlier_seconds"] += max(0.0, osp.getmtime(last) - record["start"])
         cfg = dataclasses.replace(cfg, resume="last")
+    else:  # the machine is probed once, when the run starts
+        record = {"config": dataclasses.asdict(cfg), "earlier_seconds": 0.0, "machine": machine(torch_threads(cfg))}
     os.makedirs(out, exist_ok=True)
     with open(started, "w") as f:
         json.dump({**record, "start": time.time()}, f, indent=1, default=str)
@@ -138,17 +139,18 @@ def full_split_record(folder: str, model: str, seed: int, cfg: TrainConfig) -> d
     if osp.isfile(path):
         with open(path) as f:
             record = json.load(f)
-        _check_full_split_run(path, record["config"], record["global_step"], cfg)
+        _check_full_split_run(path, record["config"], record["global_step"], cfg, _LOCATION_OPTIONS)
         return record
     net, run = finished_run(folder, model, seed, cfg)
     return {"val_states": val_states(net, cfg, osp.join(run, "val_states.json")).tolist(), "minutes": run_minutes(run)}
 
 
-def _check_full_split_run(what: str, recorded: dict, global_step: int, cfg: TrainConfig) -> int:
+def _check_full_split_run(what: str, recorded: dict, global_step: int, cfg: TrainConfig, may_differ=()) -> int:
     """Checks that a run (its recorded configuration and steps) is the training ``cfg`` asks for on the whole
-    training split, whatever ``cfg``'s own share and however its budget was written; returns the steps."""
+    training split, whatever ``cfg``'s own share and however its budget was written (and whatever the
+    options ``may_differ``); returns the steps."""
     full = dataclasses.replace(cfg, train_fraction=1.0)
-    return _check_training(what, recorded, global_step, full, may_differ=_BUDGET_OPTIONS + _LOCATION_OPTIONS)
+    return _check_training(what, recorded, global_step, full, may_differ=_BUDGET_OPTIONS + tuple(may_differ))
 
 
 def _check_training(what: str, recorded: dict, global_step: int, cfg: TrainConfig, may_differ: tuple) -> int:
