@@ -125,9 +125,10 @@ def finished_run(folder: str, model: str, seed: int, cfg: TrainConfig):
     with open(done) as f:
         saved = json.load(f)
     steps = _check_full_split_run(run, saved["config"], saved["global_step"], cfg)
-    if read_checkpoint(saved["checkpoint"]).get("global_step") != steps:
+    ckpt = read_checkpoint(saved["checkpoint"])
+    if ckpt.get("global_step") != steps:
         raise ValueError(f"{saved['checkpoint']} is no longer the {steps}-step checkpoint {done} records")
-    return load_checkpoint(saved["checkpoint"]).model, run
+    return load_checkpoint(ckpt).model, run
 
 
 def full_split_record(folder: str, model: str, seed: int, cfg: TrainConfig) -> dict:
@@ -142,7 +143,11 @@ def full_split_record(folder: str, model: str, seed: int, cfg: TrainConfig) -> d
         _check_full_split_run(path, record["config"], record["global_step"], cfg, _LOCATION_OPTIONS)
         return record
     net, run = finished_run(folder, model, seed, cfg)
-    return {"val_states": val_states(net, cfg, osp.join(run, "val_states.json")).tolist(), "minutes": run_minutes(run)}
+    return {
+        "val_states": val_states(net, cfg, osp.join(run, "val_states.json")).tolist(),
+        "minutes": run_minutes(run),
+        "machine": started_record(run).get("machine"),
+    }
 
 
 def _check_full_split_run(what: str, recorded: dict, global_step: int, cfg: TrainConfig, may_differ=()) -> int:
@@ -204,10 +209,7 @@ def run_record(
     net, _ = train_or_load(cfg, model, seed, run, **changes)
     with open(osp.join(run, "metrics.json")) as f:
         saved = json.load(f)
-    started = {}
-    if osp.isfile(osp.join(run, "started.json")):
-        with open(osp.join(run, "started.json")) as f:
-            started = json.load(f)
+    started = started_record(run)
     record = {
         "config": saved["config"],
         "global_step": saved["global_step"],
@@ -239,6 +241,12 @@ def machines_note(machines: list) -> str:
         for (cpu, threads), g in sorted(by_cpu.items())
     ]
     return f"Training minutes of the {len(machines)} runs: " + "; ".join(parts) + "." if machines else ""
+
+
+def minutes_cell(minutes: list, machines: list) -> str:
+    """Each run's training minutes with, in brackets, the float32 GEMM speed (GMAC/s) of the machine it
+    trained on (its record's ``machine``; none for a run without one): minutes compare only at like speeds."""
+    return ", ".join(f"{t:.1f}" + (f" ({m['gemm_gmacs']:.0f})" if m else "") for t, m in zip(minutes, machines))
 
 
 def torch_threads(cfg: TrainConfig) -> int:
@@ -325,11 +333,17 @@ def run_minutes(out: str) -> float:
     run added up), from its metrics.json and started.json."""
     with open(osp.join(out, "metrics.json")) as f:
         seconds = json.load(f)["seconds"]["total"]
-    started = osp.join(out, "started.json")
-    if osp.isfile(started):
-        with open(started) as f:
-            seconds += json.load(f).get("earlier_seconds", 0.0)
-    return seconds / 60
+    return (seconds + started_record(out).get("earlier_seconds", 0.0)) / 60
+
+
+def started_record(run: str) -> dict:
+    """What a run's started.json records (its configuration, machine and earlier pieces' seconds; see
+    :func:`train_or_load`), or ``{}`` for a run without one."""
+    path = osp.join(run, "started.json")
+    if not osp.isfile(path):
+        return {}
+    with open(path) as f:
+        return json.load(f)
 
 
 def parameter_count(model) -> int:

@@ -34,6 +34,7 @@ from common import (
     machines_note,
     mean_std,
     metrics_of,  # noqa: E402
+    minutes_cell,
     paired_difference,
     paper_verdict,
     protocol,
@@ -208,8 +209,8 @@ def main(argv=None):
     table = metrics_table(mean, HIGHWAY_TABLE_COLUMNS, spread=std if len(args.seeds) > 1 else None)
     reference = states.get("gorela")
     lines = [
-        "| model | parameters | training, min per run | brier-minFDE (K=6) - GoRela's, m (90 % interval) | "
-        "minFDE (K=1) - GoRela's, m (90 % interval) |",
+        "| model | parameters | training, min per run (GEMM GMAC/s) | "
+        "brier-minFDE (K=6) - GoRela's, m (90 % interval) | minFDE (K=1) - GoRela's, m (90 % interval) |",
         "|---|---:|---:|---|---|",
     ]
     differences = {}
@@ -222,7 +223,7 @@ def main(argv=None):
             d, lo, hi = paired_difference(st, reference, metric)
             differences.setdefault(model, {})[metric] = (d, lo, hi)
             cells.append(f"{d:+.2f} ({lo:+.2f} to {hi:+.2f})")
-        took = f"{np.mean(minutes[model]):.1f}" if model in minutes else ""
+        took = minutes_cell(minutes[model], machines[model]) if model in minutes else ""
         lines.append(f"| {LABELS[model]} | {params[model]:,} | {took} | " + " | ".join(cells) + " |")
     table = table + "\n\n" + "\n".join(lines)
     if differences:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os.path as osp
 import pickle
 import zipfile
-from typing import Any, Dict, Optional, Tuple
+from typing import Any, Dict, Optional, Tuple, Union
 
 import torch
 
@@ -76,15 +76,18 @@ def read_checkpoint(path: str) -> Dict[str, Any]:
     return ckpt
 
 
-def load_checkpoint(path: str, map_location: str = "cpu") -> ForecastingModule:
-    r"""The :class:`~pyg_gorela.training.ForecastingModule` of a checkpoint, in eval mode.
+def load_checkpoint(checkpoint: Union[str, Dict[str, Any]], map_location: str = "cpu") -> ForecastingModule:
+    r"""The :class:`~pyg_gorela.training.ForecastingModule` of a checkpoint, in eval mode, on the device
+    ``map_location``. ``checkpoint`` is its path or the dictionary :func:`read_checkpoint` returned for it
+    (so a caller that reads the checkpoint's other entries reads the file once).
 
     Raises:
-        CheckpointError: ``path`` is not a readable gorela checkpoint (see :func:`read_checkpoint`).
+        CheckpointError: ``checkpoint`` is not a readable gorela checkpoint (see :func:`read_checkpoint`).
     """
-    read_checkpoint(path)
-    module = ForecastingModule.load_from_checkpoint(path, map_location=map_location)
-    return module.eval()
+    ckpt = read_checkpoint(checkpoint) if isinstance(checkpoint, str) else checkpoint
+    module = ForecastingModule(**ckpt["hyper_parameters"])
+    module.load_state_dict(ckpt["state_dict"])
+    return module.to(map_location).eval()
 
 
 def datamodule_from_checkpoint(path: str, **overrides: Any) -> ForecastingDataModule:

@@ -198,7 +198,7 @@ def test_lightning_checkpoint_with_the_former_names_loads(scene, tmp_path):
     import lightning
 
     from pyg_gorela.training import ForecastingModule
-    from pyg_gorela.training.evaluate_checkpoint import load_checkpoint
+    from pyg_gorela.training.evaluate_checkpoint import load_checkpoint, read_checkpoint
 
     torch.manual_seed(0)
     module = ForecastingModule(num_future_steps=30, model_kwargs={"hidden_channels": 16})
@@ -217,7 +217,10 @@ def test_lightning_checkpoint_with_the_former_names_loads(scene, tmp_path):
         path,
     )
     loaded = load_checkpoint(str(path))
+    # ... also from the dictionary read_checkpoint returned, so a caller reads the file once
+    from_dict = load_checkpoint(read_checkpoint(str(path)))
     with torch.no_grad():
-        torch.testing.assert_close(
-            loaded.model(scene).trajectories, module.eval().model(scene).trajectories, atol=0, rtol=0
-        )
+        expected = module.eval().model(scene).trajectories
+        torch.testing.assert_close(loaded.model(scene).trajectories, expected, atol=0, rtol=0)
+        torch.testing.assert_close(from_dict.model(scene).trajectories, expected, atol=0, rtol=0)
+    assert not from_dict.training

@@ -46,7 +46,7 @@ def test_compare_models(compare):
     assert res["params"]["gatv2"] > 0 and res["params"]["constant_velocity"] == 0
     # each trained run's own time, M3 scored from GoRela's runs
     assert len(res["minutes"]["gatv2"]) == 2 and all(m > 0 for m in res["minutes"]["gatv2"])
-    assert "training, min per run" in table
+    assert "training, min per run (GEMM GMAC/s)" in table
     for model in ("heat", "gatv2", "m1", "m2", "m3", "m4", "constant_velocity"):
         d, lo, hi = res["differences"][model]["brier_minFDE_6"]
         assert lo <= d <= hi
@@ -269,6 +269,11 @@ def test_records_resume_a_comparison_from_a_fresh_clone(records, common, smoke_c
     machines = [m for ms in json.load(open(osp.join(fresh, "results.json")))["machines"].values() for m in ms]
     note = common.machines_note(machines)  # the page's sentence on where the minutes were measured
     assert note.startswith(f"Training minutes of the 12 runs: 12 on {machines[0]['cpu']} at ")
+    # ... and each row gives every run's minutes with the GEMM speed of its machine
+    assert common.minutes_cell([13.26, 50.0], [{"gemm_gmacs": 55.4}, None]) == "13.3 (55), 50.0"
+    table = open(osp.join(fresh, "table.md")).read()
+    gatv2 = json.load(open(osp.join(folder, "gatv2_seed0.json")))
+    assert f"| {gatv2['minutes']:.1f} ({gatv2['machine']['gemm_gmacs']:.0f}), " in table
     # ... one seed at a time (a later piece of the comparison) reads the same records
     load("examples/experiments/compare_models.py").main(
         ["--smoke", "--root", root, "--out", fresh, "--seeds", "1", "--models", "gatv2", "m3", "--records", folder]
@@ -288,6 +293,9 @@ def test_sample_efficiency_reads_the_comparison_records(records, root, tmp_path)
     gorela = json.load(open(osp.join(folder, "gorela_seed0.json")))
     assert curves["GoRela"][1] == pytest.approx(gorela_brier(gorela), rel=1e-12)
     assert sorted(os.listdir(tmp_path / "rec")) == ["gorela_frac0.5_seed0.json", "m4_frac0.5_seed0.json"]
+    own = json.load(open(tmp_path / "rec" / "m4_frac0.5_seed0.json"))
+    cell = f"{own['minutes']:.1f} ({own['machine']['gemm_gmacs']:.0f})"
+    assert f"| M4 (no PairPose): training, min (GEMM GMAC/s) | {cell} | " in open(osp.join(out, "table.md")).read()
     # its own runs come back from its records, without their folders
     again = load("examples/experiments/sample_efficiency.py").main(
         argv[:4] + [str(tmp_path / "fresh")] + argv[5:] + ["--records", str(tmp_path / "rec")]
