@@ -1,7 +1,7 @@
 r"""The main job as a function: train a model variant, validate it against constant velocity, print the table.
 
 :func:`train` is what ``gorela train`` and ``examples/train_gorela.py`` run. :class:`TrainConfig` holds every
-option; :data:`SMALL` is the default (a CPU-sized run, 8 minutes on 2 cores) and :data:`FULL` the
+option; :data:`SMALL` is the default (a CPU-sized run, about 7 minutes on 2 cores) and :data:`FULL` the
 paper-sized one (``--full``).
 """
 
@@ -71,7 +71,7 @@ class TrainConfig:
     lr_gamma: float = 0.25
     lr_step_size: Optional[int] = None
     scale_augment: Optional[List[float]] = field(default_factory=lambda: [0.8, 1.2])
-    max_epochs: int = 10
+    max_epochs: int = 16
     max_steps: int = -1
     accelerator: str = "auto"
     devices: Any = 1
@@ -101,8 +101,8 @@ class TrainConfig:
 
 
 #: The default: HighwaySim 384 / 64 scenes, hidden 64, 2 layers per stack, every agent decoded, each decoder
-#: copy restricted to the lane nodes its agent can reach within the 6 s horizon (and 250 m), batch 8, 10
-#: epochs with the rate decayed by 0.25 at 15/17 of the steps.
+#: copy restricted to the lane nodes its agent can reach within the 6 s horizon (and 250 m), batch 8, 16
+#: epochs (768 steps, where GoRela's learning curve flattens) with the rate decayed by 0.25 at 15/17 of the steps.
 SMALL = TrainConfig()
 #: The paper's configuration (Sec. IV, appendix): hidden 128, 3 layers, every agent decoded, total batch 64,
 #: 17 epochs, HighwaySim at the paper's size (70,000 frames: 60,000 train / 5,000 val here).
