@@ -83,8 +83,7 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
         return (load_checkpoint(saved["checkpoint"]).model if need_model else None), saved["metrics"]
     started, last = osp.join(out, "started.json"), osp.join(out, "checkpoints", "last.ckpt")
     if osp.isfile(started) and osp.isfile(last) and _same_training(started, cfg):
-        with open(started) as f:
-            record = json.load(f)
+        record = started_record(out)
         # the interrupted piece's useful time ended with its last checkpoint
         record["earlier_seconds"] += max(0.0, osp.getmtime(last) - record["start"])
         cfg = dataclasses.replace(cfg, resume="last")

@@ -84,7 +84,7 @@ def main(argv=None):
     cfg = dataclasses.replace(cfg, max_epochs=10**6, max_steps=steps)
     curves, rows, states = {label: [] for label in MODELS.values()}, [], {}
     minutes = {label: [] for label in MODELS.values()}
-    speeds = {label: [] for label in MODELS.values()}  # the machine each run trained on
+    took = {label: [] for label in MODELS.values()}  # the table's cells: minutes and the machine's speed
     machines = []
     for frac in args.fractions:
         for key, label in MODELS.items():
@@ -97,7 +97,7 @@ def main(argv=None):
                 machines.append(record["machine"])
             st = np.asarray(record["val_states"])
             minutes[label].append(record["minutes"])
-            speeds[label].append(record.get("machine"))
+            took[label].append(minutes_cell([record["minutes"]], [record.get("machine")]))
             states[key, frac] = st
             m = metrics_of(st)
             curves[label].append(m["brier_minFDE_6"])
@@ -113,8 +113,7 @@ def main(argv=None):
     for name, vals in curves.items():
         lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
     lines.append("| constant velocity | " + " | ".join(f"{cv:.2f}" for _ in args.fractions) + " |")
-    for name, vals in minutes.items():
-        cells = (minutes_cell([v], [m]) for v, m in zip(vals, speeds[name]))
+    for name, cells in took.items():
         lines.append(f"| {name}: training, min (GEMM GMAC/s) | " + " | ".join(cells) + " |")
     # The paper: GoRela beats the model without PairPose at every data scale, by more with less data.
     cells, gaps = [], []
