@@ -9,6 +9,7 @@ r"""The ``gorela`` command: ``gorela train``, ``gorela evaluate``, ``gorela subm
     gorela evaluate CKPT --dataset commonroad --root DIR --split test   # CommonRoad XML files in DIR/test/
     gorela submit CKPT --root /data/av2 --split test --output submission.parquet
     gorela export OUT_DIR --maps 4                 # HighwaySim maps and traffic as CommonRoad XML
+    gorela stats highway:data/highway_sim:val commonroad:DIR:test   # traffic statistics side by side
 
 A mistake on the command line (a missing file, a value out of range, an unknown command) prints one line
 on stderr and exits with status 2; add --debug to any command for the full traceback.
@@ -31,6 +32,7 @@ __all__ = [
     "evaluate_main",
     "submit_main",
     "export_main",
+    "stats_main",
     "train_parser",
     "config_from_args",
     "UsageError",
@@ -477,7 +479,88 @@ def submit_main(argv: Optional[List[str]] = None):
     return path
 
 
-COMMANDS = {"train": train_main, "evaluate": evaluate_main, "submit": submit_main, "export": export_main}
+def _stats_dataset(spec: str, num_scenes: int, stride: float):
+    r"""A dataset from ``KIND:ROOT[:SPLIT]`` (``highway``, ``commonroad``, ``av2``) for ``gorela stats``."""
+    kind, _, rest = spec.partition(":")
+    root, _, split = rest.rpartition(":") if rest.count(":") else (rest, "", "")
+    if kind not in ("highway", "commonroad", "av2") or not root:
+        raise UsageError(
+            f"stats: {spec!r} is not KIND:ROOT[:SPLIT] with KIND one of highway, commonroad, av2 "
+            "(e.g. highway:data/highway_sim:val, commonroad:../shared/data/commonroad:us101)"
+        )
+    if kind == "highway":
+        from pyg_gorela.datasets import HighwaySim
+
+        return HighwaySim(root, split or "val", num_scenes=num_scenes, log=False)
+    if kind == "commonroad":
+        _require_commonroad()
+        from dataclasses import replace
+
+        from pyg_gorela.datasets import HIGHWAY_SIM_PROTOCOL, CommonRoad
+
+        split_dir = osp.join(osp.expanduser(root), split or "test")
+        if not osp.isdir(split_dir):
+            raise UsageError(f"stats: {spec!r}: no folder '{split_dir}' of CommonRoad .xml files")
+        # HighwaySim's protocol and lane spacing, so that the two are compared on the same windows
+        protocol = replace(HIGHWAY_SIM_PROTOCOL, stride=stride)
+        return CommonRoad(root, split or "test", protocol=protocol, spacing=10.0, log=False)
+    _check_av2_root(root, [split or "val"])
+    from pyg_gorela.datasets import Argoverse2
+
+    return Argoverse2(root, split or "val", log=False)
+
+
+def stats_main(argv: Optional[List[str]] = None):
+    r"""``gorela stats A B``: the traffic statistics of two datasets side by side, with a distance each."""
+    p = _Parser(
+        prog="gorela stats",
+        description="Traffic statistics (speed, acceleration, jerk, distance from the lane centre, headway, "
+        "yaw rate, history noise, lane changes, slow vehicles) of two datasets side by side, with one distance "
+        "each: the 1-D Wasserstein distance over the second one's interquartile range.",
+    )
+    p.add_argument("first", help="KIND:ROOT[:SPLIT], e.g. highway:data/highway_sim:val")
+    p.add_argument("reference", help="KIND:ROOT[:SPLIT], e.g. commonroad:../shared/data/commonroad:us101")
+    p.add_argument("--num-scenes", type=_count, default=256, help="HighwaySim scenes (default: 256)")
+    p.add_argument(
+        "--stride", type=_number(float, low=0.0, low_open=True), default=1.0, help="CommonRoad window stride, s"
+    )
+    p.add_argument("--plot", help="also draw overlaid histograms into this image file (needs matplotlib)")
+    p.add_argument("--json", help="also write both datasets' statistics and the distances to this JSON file")
+    p.add_argument("--debug", action="store_true", help="show the traceback of errors")
+    args = p.parse_args(argv)
+    from pyg_gorela.datasets.statistics import compare_statistics, traffic_statistics
+
+    for path in (args.plot, args.json):
+        if path and not osp.isdir(osp.dirname(osp.abspath(path))):
+            raise UsageError(f"stats: the folder of '{path}' does not exist")
+    stats = []
+    for spec in (args.first, args.reference):
+        try:
+            stats.append(traffic_statistics(_stats_dataset(spec, args.num_scenes, args.stride)))
+        except (ValueError, FileNotFoundError) as e:
+            raise UsageError(f"stats: {spec}: {e}") from e
+    comparison = compare_statistics(*stats)
+    names = (args.first, args.reference)
+    print(comparison.table(names))
+    if args.plot:
+        comparison.plot(args.plot, names)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(
+                {"first": stats[0].to_dict(), "reference": stats[1].to_dict(), "distance": comparison.distance},
+                f,
+                indent=1,
+            )
+    return comparison
+
+
+COMMANDS = {
+    "train": train_main,
+    "evaluate": evaluate_main,
+    "submit": submit_main,
+    "export": export_main,
+    "stats": stats_main,
+}
 
 
 def main(argv: Optional[List[str]] = None) -> int:

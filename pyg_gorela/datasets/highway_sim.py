@@ -87,6 +87,8 @@ class HighwaySim(Dataset):
         warmup_seconds (float): Simulated seconds before the first recorded scene. (default: ``20.0``)
         scenes_per_map (int): Scenes cut from each simulated map. (default: ``4``)
         scene_interval (float): Seconds between consecutive scenes of a map. (default: ``6.5``)
+        scene_radius (float, optional): Vehicles within this distance (m) of the scene's focal agent at
+            t = 0 make the scene; ``None``: every vehicle on the map. (default: ``150.0``)
         lane_spacing (float): Lane graph node spacing in metres. (default: ``10.0``)
         map_config (HighwayMapConfig, optional): Map generator parameters.
         traffic_config (TrafficConfig, optional): Traffic model parameters.
@@ -115,6 +117,7 @@ class HighwaySim(Dataset):
         warmup_seconds: float = 20.0,
         scenes_per_map: int = 4,
         scene_interval: float = 6.5,
+        scene_radius: Optional[float] = 150.0,
         lane_spacing: float = 10.0,
         map_config: Optional[HighwayMapConfig] = None,
         traffic_config: Optional[TrafficConfig] = None,
@@ -139,6 +142,7 @@ class HighwaySim(Dataset):
             warmup_seconds=warmup_seconds,
             scenes_per_map=_check_int("scenes_per_map", scenes_per_map, 1),
             scene_interval=scene_interval,
+            scene_radius=scene_radius,
         )
         self.map_config = map_config or HighwayMapConfig()
         self.traffic_config = traffic_config or TrafficConfig()
@@ -169,7 +173,7 @@ class HighwaySim(Dataset):
     def config(self) -> Dict[str, Any]:
         """Everything the generated scenes depend on (its hash names the processed folder)."""
         return dict(
-            version=2,  # 2: scenes record agent.velocity and the history PairPose settings
+            version=3,  # 3: calibrated traffic (congestion, lateral wander, observation noise), scene_radius
             split=self.split,
             num_scenes=self.num_scenes,
             seed=self.seed,

@@ -34,6 +34,9 @@ class SceneProtocol:
         scenes_per_map (int): Scenes cut from one run on one map. (default: ``4``)
         scene_interval (float): Seconds between the t = 0 of consecutive scenes of one map.
             (default: ``6.5``)
+        scene_radius (float, optional): A scene holds the vehicles within this distance (m) of its focal
+            agent at t = 0, as a recording sees a stretch of road around a vehicle; ``None`` keeps every
+            vehicle on the map. (default: ``150.0``)
     """
 
     history_seconds: float = 0.5
@@ -43,6 +46,7 @@ class SceneProtocol:
     warmup_seconds: float = 20.0
     scenes_per_map: int = 4
     scene_interval: float = 6.5
+    scene_radius: Optional[float] = 150.0
 
     def steps(self, sim_dt: float) -> Dict[str, int]:
         """Integer step counts at simulation step ``sim_dt``; raises :class:`ValueError` naming the parameter."""
@@ -69,6 +73,9 @@ class SceneProtocol:
         if not (isinstance(self.scenes_per_map, (int, np.integer)) and self.scenes_per_map >= 1):
             raise ValueError(f"'scenes_per_map' must be an integer >= 1, got {self.scenes_per_map!r}")
         iv = ratio("scene_interval", self.scene_interval, sim_dt, "the simulation step 'dt'")
+        r = self.scene_radius
+        if r is not None and not (isinstance(r, (int, float)) and math.isfinite(r) and r > 0):
+            raise ValueError(f"'scene_radius' must be a finite number > 0 or None, got {r!r}")
         return dict(
             history_stride=hs,
             future_stride=fs,
@@ -121,7 +128,7 @@ def simulate_scenes(
     needed = np.unique((current[:, None] + np.concatenate([hist_off, fut_off])[None, :]).reshape(-1))
     sim = TrafficSimulator(maps, keys, traffic)
     rec = sim.run(last, record_steps=needed)
-    return extract_scenes(rec, sim, current, st, num_scenes)
+    return extract_scenes(rec, sim, current, st, num_scenes, radius=protocol.scene_radius)
 
 
 def extract_scenes(
@@ -130,8 +137,10 @@ def extract_scenes(
     current: np.ndarray,
     st: Dict[str, int],
     num_scenes: Optional[Sequence[int]] = None,
+    radius: Optional[float] = None,
 ) -> List[SimScene]:
-    """Cut scenes at steps ``current`` of every map out of a recording (see :func:`simulate_scenes`)."""
+    """Cut scenes at steps ``current`` of every map out of a recording (see :func:`simulate_scenes`);
+    ``radius``: keep the vehicles within it of the focal agent at t = 0 (every vehicle when ``None``)."""
     tab = rec.table()
     step0 = int(tab["step"].min())
     n_steps = int(tab["step"].max()) - step0 + 1
@@ -171,11 +180,14 @@ def extract_scenes(
             hyaw = tab["yaw"][hr]
             fp = np.stack([tab["x"][fr], tab["y"][fr]], -1)
             hp[~hv], hvel[~hv], hyaw[~hv], fp[~fv] = 0.0, 0.0, 0.0, 0.0
-            uids = tab["uid"][rows]
             full = fv.all(1)
             focal = np.zeros(len(rows), bool)
             pick = np.flatnonzero(full) if full.any() else np.arange(len(rows))
             focal[pick[int(uniform(sim.keys[m], j, 99) * len(pick))]] = True
+            if radius is not None:
+                near = np.hypot(*(hp[:, -1] - hp[focal][0, -1]).T) <= radius
+                rows, hv, fv, hp, hvel, hyaw, fp, focal = (a[near] for a in (rows, hv, fv, hp, hvel, hyaw, fp, focal))
+            uids = tab["uid"][rows]
             tracks = AgentTracks(
                 track_ids=[str(u) for u in uids],
                 object_type=tab["type"][rows].astype(np.int64),

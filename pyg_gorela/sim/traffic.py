@@ -32,18 +32,20 @@ import numpy as np
 
 from pyg_gorela.data.tracks import OBJECT_TYPES
 from pyg_gorela.sim.highway_map import HighwayMap
-from pyg_gorela.sim.random import uniform
+from pyg_gorela.sim.random import normal, uniform
 
 _KEY = 1.0e5  # lane stride of the sort key; |s| of any entry stays far below it
 _KOFF = 2.0e4  # s offset so that copies with negative s keep their lane's key range
 _FREE = 1.0e4  # gap used when nobody is ahead
+#: Metres a vehicle drives on past a congested map's through exit, in the downstream jam, before it leaves.
+EXIT_RUN = 150.0
 
 VEHICLE = OBJECT_TYPES.index("vehicle")
 BUS = OBJECT_TYPES.index("bus")
 MOTORCYCLIST = OBJECT_TYPES.index("motorcyclist")
 
 # Random streams: one integer per purpose so no two draws coincide.
-_S_TYPE, _S_PARAM, _S_ROUTE, _S_LC, _S_SPAWN, _S_INIT, _S_COOL = range(1, 8)
+_S_TYPE, _S_PARAM, _S_ROUTE, _S_LC, _S_SPAWN, _S_INIT, _S_COOL, _S_WAVE, _S_WANDER, _S_NOISE = range(1, 11)
 
 
 @dataclass
@@ -62,9 +64,37 @@ class TrafficConfig:
         type_mix (tuple[float, float, float]): Fractions of trucks/buses, motorcycles and vans among
             arrivals; the rest are cars. (default: ``(0.1, 0.05, 0.1)``)
         lane_change_rate (float): Per-evaluation chance (evaluations every 0.2 s per direction) of starting
-            a beneficial discretionary change: the timing of lane changes is random. (default: ``0.3``)
+            a beneficial discretionary change: the timing of lane changes is random. (default: ``1.0``)
         max_speed (float): Physical speed cap in m/s. (default: ``45.0``)
         max_decel (float): Physical braking cap in m/s^2. (default: ``8.0``)
+        congestion_share (float): Share of maps whose traffic leaves into congestion: the road beyond
+            the map's downstream ends is jammed, a phantom leader at each end drives at the downstream
+            speed, and the queue behind it (with its stop-and-go waves) fills the map. The other maps are
+            free flow. (default: ``0.9``)
+        downstream_speed (tuple[float, float]): Mean speed (m/s) of the downstream traffic of a
+            congested map. (default: ``(9.0, 17.0)``)
+        downstream_wave (tuple[float, float]): Amplitude of the downstream speed's oscillation, as a
+            fraction of its mean (a stop-and-go wave when above 1: the phantom leader stops).
+            (default: ``(0.05, 0.3)``)
+        wave_period (tuple[float, float]): Period (s) of that oscillation. (default: ``(40.0, 120.0)``)
+        congested_flow (tuple[float, float]): Arrivals per second and entry lane of a congested map's
+            main road (more than the jam lets through, so the queue holds). (default: ``(0.5, 0.8)``)
+        lateral_bias (float): Largest offset (m) of a driver's preferred path from the lane centre, drawn
+            per driver. (default: ``0.5``)
+        lateral_wander (tuple[float, float]): Amplitude (m) of a driver's slow weave around that path,
+            a sinusoid over the distance driven. Bias and weave are scaled down so that the vehicle's box
+            stays inside its lane. (default: ``(0.1, 0.6)``)
+        wander_wavelength (tuple[float, float]): Distance (m) driven per period of the weave.
+            (default: ``(150.0, 600.0)``)
+        position_noise (tuple[float, float]): Standard deviation (m) of the white noise on each recorded
+            position, drawn per driver: the observation noise of a recording, not the vehicle's motion.
+            (default: ``(0.0, 0.01)``)
+        heading_noise (tuple[float, float]): The same for the recorded heading (rad), drawn skewed toward
+            its low end (``low + (high - low) * u^3``): most tracks are steady, a few are jittery.
+            (default: ``(0.0, 0.02)``)
+
+    :meth:`free_flow` gives the traffic without congestion and lateral wander: every driver on its lane
+    centre, every map in free flow, no observation noise.
     """
 
     dt: float = 0.1
@@ -73,9 +103,33 @@ class TrafficConfig:
     exit_probability: Tuple[float, float] = (0.15, 0.45)
     fork_probability: Tuple[float, float] = (0.3, 0.7)
     type_mix: Tuple[float, float, float] = (0.1, 0.05, 0.1)
-    lane_change_rate: float = 0.3
+    lane_change_rate: float = 1.0
     max_speed: float = 45.0
     max_decel: float = 8.0
+    congestion_share: float = 0.9
+    downstream_speed: Tuple[float, float] = (9.0, 17.0)
+    downstream_wave: Tuple[float, float] = (0.05, 0.3)
+    wave_period: Tuple[float, float] = (40.0, 120.0)
+    congested_flow: Tuple[float, float] = (0.5, 0.8)
+    lateral_bias: float = 0.5
+    lateral_wander: Tuple[float, float] = (0.1, 0.6)
+    wander_wavelength: Tuple[float, float] = (150.0, 600.0)
+    position_noise: Tuple[float, float] = (0.0, 0.01)
+    heading_noise: Tuple[float, float] = (0.0, 0.02)
+
+    @classmethod
+    def free_flow(cls, **overrides) -> "TrafficConfig":
+        """Free-flow traffic on the lane centres: no congested map, no lateral bias or wander (the traffic
+        of HighwaySim 1)."""
+        base = dict(
+            congestion_share=0.0,
+            lateral_bias=0.0,
+            lateral_wander=(0.0, 0.0),
+            position_noise=(0.0, 0.0),
+            heading_noise=(0.0, 0.0),
+        )
+        base.update(overrides)
+        return cls(**base)
 
     def validate(self) -> None:
         """Raise :class:`ValueError` naming the first invalid parameter."""
@@ -95,6 +149,25 @@ class TrafficConfig:
         for name in ("max_speed", "max_decel"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"'{name}' must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.congestion_share <= 1:
+            raise ValueError(f"'congestion_share' must be in [0, 1], got {self.congestion_share}")
+        if not (math.isfinite(self.lateral_bias) and self.lateral_bias >= 0):
+            raise ValueError(f"'lateral_bias' must be >= 0 metres, got {self.lateral_bias}")
+        for name, positive in (
+            ("downstream_speed", False),
+            ("downstream_wave", False),
+            ("wave_period", True),
+            ("congested_flow", False),
+            ("lateral_wander", False),
+            ("wander_wavelength", True),
+            ("position_noise", False),
+            ("heading_noise", False),
+        ):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi) or (positive and lo <= 0):
+                raise ValueError(
+                    f"'{name}' must be a range {'0 < ' if positive else '0 <= '}low <= high, got {getattr(self, name)}"
+                )
 
 
 def _quintic(t: np.ndarray) -> np.ndarray:
@@ -291,6 +364,13 @@ _STATE = (
     "cool",
     "mand_lc",
     "spawn_step",
+    "odo",
+    "w_bias",
+    "w_amp",
+    "w_k",
+    "w_phase",
+    "n_xy",
+    "n_yaw",
 )
 
 
@@ -313,9 +393,31 @@ class TrafficSimulator:
         self.keys = np.array([int(k) % (2**63) for k in keys], dtype=np.int64)
         self.step_index = 0
         net, cfg = self.net, self.cfg
+        # Congested maps: the traffic beyond the downstream ends drives at v_c (1 + A sin(2 pi t / P + phi)).
+        wave = uniform(self.keys[:, None], np.arange(6)[None, :], _S_WAVE)
+        self.congested = wave[:, 0] < cfg.congestion_share
+        lo, hi = cfg.downstream_speed
+        self.down_speed = lo + (hi - lo) * wave[:, 1]
+        lo, hi = cfg.downstream_wave
+        self.down_amp = lo + (hi - lo) * wave[:, 2]
+        lo, hi = cfg.wave_period
+        self.down_omega = 2.0 * np.pi / (lo + (hi - lo) * wave[:, 3])
+        self.down_phase = 2.0 * np.pi * wave[:, 4]
+        # ... and the traffic that arrives from upstream is in the jam too: it enters no faster than this.
+        self.up_speed = np.where(self.congested, self.down_speed * (1.0 + 0.3 * wave[:, 5]), np.inf)
+        # Through exits of congested maps lead into the jam: vehicles are kept for EXIT_RUN metres past the
+        # end, driving at the downstream speed, so that the traffic behind them queues (not recorded there).
+        self.exit_jam = net.ls_terminal & (net.road_kind[net.ls_road] != 2) & self.congested[net.road_map[net.ls_road]]
+        # Lanes of one jam move at different speeds (+-20 %), which gives drivers a reason to change lanes.
+        slot_local = np.arange(len(net.ls_road)) - np.asarray(net.map_ls_base)[net.road_map[net.ls_road]]
+        self.exit_lane_factor = 0.8 + 0.4 * uniform(self.keys[net.road_map[net.ls_road]], slot_local, 7, _S_WAVE)
         lo, hi = cfg.flow
         u = uniform(self.keys, 0, _S_SPAWN)
-        map_flow = lo + (hi - lo) * u
+        map_flow = np.where(
+            self.congested,
+            cfg.congested_flow[0] + (cfg.congested_flow[1] - cfg.congested_flow[0]) * u,
+            lo + (hi - lo) * u,
+        )
         lo, hi = cfg.ramp_flow
         map_ramp_flow = lo + (hi - lo) * uniform(self.keys, 1, _S_SPAWN)
         ent_map = net.road_map[net.ls_road[net.entries]]
@@ -366,15 +468,32 @@ class TrafficSimulator:
             length=length,
             width=width,
             v0=v0,
-            T=np.where(truck, 1.5 + 0.6 * u(5), np.where(moto, 0.8 + 0.6 * u(5), 1.0 + 0.8 * u(5))),
+            T=np.where(truck, 1.2 + 0.6 * u(5), np.where(moto, 0.7 + 0.6 * u(5), 0.8 + 0.8 * u(5))),
             s0=np.where(truck, 2.5 + 1.0 * u(6), 1.5 + 1.5 * u(6)),
             amax=np.where(truck, 0.7 + 0.5 * u(7), np.where(moto, 2.0 + 1.0 * u(7), 1.0 + 1.0 * u(7))),
             b=np.where(truck, 1.5 + 0.5 * u(8), 1.5 + 1.0 * u(8)),
             p=np.where(truck, 0.3 + 0.5 * u(9), 0.6 * u(9)),
-            dath=0.1 + 0.2 * u(10),
+            dath=0.02 + 0.15 * u(10),
             bias=np.where(truck, 0.3 + 0.3 * u(11), 0.05 + 0.3 * u(11)),
             lc_T=np.where(truck, 4.5 + 1.5 * u(12), np.where(moto, 3.0 + 1.0 * u(12), 3.0 + 2.0 * u(12))),
             coop=u(13) < 0.6,
+            **self._new_wander(map_idx, uid),
+        )
+
+    def _new_wander(self, map_idx: np.ndarray, uid: np.ndarray) -> Dict[str, np.ndarray]:
+        """A driver's preferred lateral offset and slow weave (a stream of its own, so that the other
+        draws of a driver are those of the traffic without wander)."""
+        cfg = self.cfg
+        w = uniform(self.keys[map_idx][:, None], uid[:, None], np.arange(6)[None, :], _S_WANDER)
+        lo, hi = cfg.lateral_wander
+        wl_lo, wl_hi = cfg.wander_wavelength
+        return dict(
+            w_bias=cfg.lateral_bias * (2.0 * w[:, 0] - 1.0),
+            w_amp=lo + (hi - lo) * w[:, 1],
+            w_k=2.0 * np.pi / (wl_lo + (wl_hi - wl_lo) * w[:, 2]),
+            w_phase=2.0 * np.pi * w[:, 3],
+            n_xy=cfg.position_noise[0] + (cfg.position_noise[1] - cfg.position_noise[0]) * w[:, 4],
+            n_yaw=cfg.heading_noise[0] + (cfg.heading_noise[1] - cfg.heading_noise[0]) * w[:, 5] ** 3,
         )
 
     def _add(self, cols: Dict[str, np.ndarray]) -> None:
@@ -389,6 +508,7 @@ class TrafficSimulator:
             cool=np.zeros(n),
             mand_lc=np.zeros(n, bool),
             spawn_step=np.full(n, self.step_index, np.int64),
+            odo=np.zeros(n),
         )
         full.update(cols)
         if not hasattr(self, "uid"):
@@ -421,14 +541,19 @@ class TrafficSimulator:
         v = 0.9 * net.road_vlim[g]
         q = np.where(net.road_kind[g] == 1, map_ramp_flow[m], map_flow[m])
         mean_gap = v / np.maximum(0.8 * q, 1e-3)  # spawning loses ~20 % of arrivals to the room check
-        count = (net.ls_end[l] / 20.0).astype(np.int64) + 1
-        local = l - np.asarray(net.map_ls_base)[m]  # per-map slot index: draws must not depend on the batch
         min_gap = 15.0 + 1.2 * v
+        # Congested maps start in their jam: at the downstream speed, spaced (centre to centre) about a car
+        # length plus the equilibrium gap of a typical driver, s0 + v T.
+        jam = self.congested[m] & (net.road_kind[g] != 1)
+        v = np.where(jam, np.minimum(v, self.down_speed[m] + 1.0), v)
+        min_gap = np.where(jam, 6.5 + 1.2 * v, min_gap)
+        extra = np.where(jam, 3.0, np.maximum(mean_gap - min_gap, 10.0))
+        count = (net.ls_end[l] / np.where(jam, 6.0, 20.0)).astype(np.int64) + 1
+        local = l - np.asarray(net.map_ls_base)[m]  # per-map slot index: draws must not depend on the batch
         j = np.arange(int(count.max()) if len(l) else 0)
         gaps = (
             min_gap[:, None]
-            - np.log1p(-uniform(self.keys[m][:, None], local[:, None], j[None, :], _S_INIT))
-            * np.maximum(mean_gap - min_gap, 10.0)[:, None]
+            - np.log1p(-uniform(self.keys[m][:, None], local[:, None], j[None, :], _S_INIT)) * extra[:, None]
         )
         # row-wise cumsum: the same sequential sums per slot as one slot at a time (padding comes after)
         s = (
@@ -459,7 +584,7 @@ class TrafficSimulator:
             ls, s, L = self.ls[order], self.s[order], self.length[order]
             same = ls[1:] == ls[:-1]
             gap = s[1:] - s[:-1] - 0.5 * (L[1:] + L[:-1])
-            bad = same & (gap < 10.0)
+            bad = same & (gap < 2.0)
             if not bad.any():
                 return
             drop = np.ones(len(order), bool)
@@ -470,7 +595,7 @@ class TrafficSimulator:
     def _idm(self, i: np.ndarray, gap: np.ndarray, v_lead: np.ndarray, v: Optional[np.ndarray] = None) -> np.ndarray:
         """IDM acceleration of drivers ``i`` (at speed ``v``, default their own) behind a leader at ``gap``."""
         v = self.v[i] if v is None else v
-        v0 = np.maximum(self.v0[i], 0.1)
+        v0 = np.maximum(np.minimum(self.v0[i], self._v0_cap[i]), 0.1)
         amax, b = self.amax[i], self.b[i]
         free = np.maximum(amax * (1.0 - (v / v0) ** 4), -b)
         s_star = self.s0[i] + np.maximum(0.0, v * self.T[i] + v * (v - v_lead) / (2.0 * np.sqrt(amax * b)))
@@ -583,9 +708,15 @@ class TrafficSimulator:
         """Advance every vehicle by ``dt``."""
         net, cfg = self.net, self.cfg
         V = len(self.uid)
+        t = self.step_index * cfg.dt
+        self._v_down = np.maximum(
+            self.down_speed * (1.0 + self.down_amp * np.sin(self.down_omega * t + self.down_phase)), 0.0
+        )
         if V:
             if self.step_index % _REORDER_EVERY == 0:
                 self._sort_vehicles()
+            past_end = self.exit_jam[self.ls] & (self.s > net.road_len[self.road])
+            self._v0_cap = np.where(past_end, self._v_down[self.map] * self.exit_lane_factor[self.ls], np.inf)
             self._build_entries()
             # a slice, not arange(V): the per-driver parameters are then views, not gathered copies
             acc, lead, lead_gap = self._accel_in(slice(None), self.ls, self._query_entries(np.arange(V)))
@@ -667,7 +798,7 @@ class TrafficSimulator:
         # Safety: more daring the closer a mandatory change gets to the end of its chance.
         left = np.minimum(net.ls_lc_end[cur, side], net.road_len[self.road[cand]] + 400.0) - s
         urgency = np.clip(1.0 - left / 200.0, 0.0, 1.0) * mand
-        b_safe = np.where(mand, 3.5 + 2.5 * urgency, 3.0)
+        b_safe = np.where(mand, 3.5 + 2.5 * urgency, 3.5)
         min_gap = np.where(mand, 1.5, 2.5)
         safe = (gap_nl > min_gap) & (gap_nf > min_gap) & (a_nf_new >= -b_safe) & (a_new >= -b_safe)
         bias = np.where(direction < 0, -self.bias[cand], self.bias[cand])
@@ -704,6 +835,7 @@ class TrafficSimulator:
             s_new = self.s + ds + self.d * (net.heading(self.road, s_new) - th0)
         self.s = s_new
         self.v = v_new
+        self.odo = self.odo + ds
         self.cool = self.cool - dt
         ch = self.changing
         if ch.any():
@@ -724,7 +856,8 @@ class TrafficSimulator:
         over = np.nonzero(self.s >= net.road_len[self.road])[0]
         if len(over):
             succ = net.ls_succ[self.ls[over]]
-            gone = over[succ < 0]
+            run_on = self.exit_jam[self.ls[over]] & (self.s[over] < net.road_len[self.road[over]] + EXIT_RUN)
+            gone = over[(succ < 0) & ~run_on]
             move = over[succ >= 0]
             nxt = succ[succ >= 0]
             if len(move):
@@ -793,13 +926,14 @@ class TrafficSimulator:
         jj = np.maximum(rear, 0)
         safe_len = self.length[jj] if len(self.uid) else np.zeros(len(lanes))
         v_lead = np.where(has, self.v[jj] if len(self.uid) else 0.0, drv["v0"])
-        v = np.minimum(drv["v0"] * 0.95, v_lead + 1.0)
         s_new = 0.5 * drv["length"]
         s_lead = self.s[jj] if len(self.uid) else np.zeros(len(lanes))
-        # Room behind the rearmost vehicle, judged for the worst case (a long, cautious truck) so that the
-        # check does not favour short vehicles over long ones and keeps the type mix as configured.
         rear_gap = np.where(has, s_lead - 0.5 * safe_len, _FREE)
-        room = rear_gap > 16.0 + 3.5 + 2.1 * v + 5.0
+        # An arrival enters at the speed the gap ahead of it allows (queued traffic upstream of the map
+        # arrives close behind, slowly), bumper to bumper at least 4 m plus 1.3 s.
+        gap = rear_gap - drv["length"]
+        v = np.minimum(np.minimum(drv["v0"] * 0.95, v_lead + 1.0), np.minimum((gap - 4.0) / 1.3, self.up_speed[m]))
+        room = v > 0.5
         if not room.any():
             return
         sel = np.nonzero(room)[0]
@@ -822,16 +956,28 @@ class TrafficSimulator:
         net = self.net
         p, th, kappa, _ = net.sample(self.road, self.s)
         normal = np.stack([-np.sin(th), np.cos(th)], axis=1)
-        xy = p + self.d[:, None] * normal
+        w, w_dot = self.wander()
+        xy = p + (self.d + w)[:, None] * normal
         tangent = np.stack([np.cos(th), np.sin(th)], axis=1)
-        d_dot = np.zeros(len(self.uid))
+        d_dot = w_dot.copy()
         ch = self.changing
         if ch.any():
             rate = 1.0 / self.lc_T[ch] * np.clip(self.v[ch] / 8.0, 0.15, 1.0)
-            d_dot[ch] = (self.d1[ch] - self.d0[ch]) * _quintic_rate(self.lc_tau[ch]) * rate
+            d_dot[ch] += (self.d1[ch] - self.d0[ch]) * _quintic_rate(self.lc_tau[ch]) * rate
         vel = self.v[:, None] * tangent + d_dot[:, None] * normal
         yaw = th + np.arctan2(d_dot, np.maximum(self.v, 0.5))
         return dict(xy=xy, yaw=np.arctan2(np.sin(yaw), np.cos(yaw)), velocity=vel)
+
+    def wander(self) -> Tuple[np.ndarray, np.ndarray]:
+        """Each driver's lateral offset from its planned path (the lane centre, or the lane change) and its
+        rate, ``[V]`` each: bias plus a sinusoid over the distance driven, scaled so that the box keeps
+        5 cm inside the lane. Only the recorded poses move; car following sees the planned path."""
+        room = np.maximum(0.5 * (self.net.road_width[self.road] - self.width) - 0.05, 0.0)
+        reach = np.abs(self.w_bias) + self.w_amp
+        scale = np.where(reach > room, room / np.maximum(reach, 1e-9), 1.0)
+        phase = self.w_k * self.odo + self.w_phase
+        w = scale * (self.w_bias + self.w_amp * np.sin(phase))
+        return w, scale * self.w_amp * self.w_k * self.v * np.cos(phase)
 
     def run(self, num_steps: int, record_from: int = 0, record_steps: Optional[Sequence[int]] = None) -> "Recording":
         """Step ``num_steps`` times; record every step ``>= record_from`` (counted from now), or only the
@@ -886,18 +1032,23 @@ class Recording:
         self.events = np.zeros((0, 5), np.int64)
 
     def add(self, sim: TrafficSimulator) -> None:
-        pose = sim.poses()
-        n = len(sim.uid)
+        # vehicles that drove on past the map's end into the downstream jam have left the map
+        on_map = np.flatnonzero(sim.s <= sim.net.road_len[sim.road])
+        pose = {k: v[on_map] for k, v in sim.poses().items()}
+        # observation noise, a pure function of (map, vehicle, step) like every draw of the simulator
+        key, uid = sim.keys[sim.map[on_map]], sim.uid[on_map]
+        noise = normal(key[:, None], uid[:, None], sim.step_index, np.arange(3)[None, :], _S_NOISE)
+        yaw = pose["yaw"] + sim.n_yaw[on_map] * noise[:, 2]
         vals = dict(
-            step=np.full(n, sim.step_index),
-            x=pose["xy"][:, 0],
-            y=pose["xy"][:, 1],
-            yaw=pose["yaw"],
+            step=np.full(len(on_map), sim.step_index),
+            x=pose["xy"][:, 0] + sim.n_xy[on_map] * noise[:, 0],
+            y=pose["xy"][:, 1] + sim.n_xy[on_map] * noise[:, 1],
+            yaw=np.arctan2(np.sin(yaw), np.cos(yaw)),
             vx=pose["velocity"][:, 0],
             vy=pose["velocity"][:, 1],
         )
         for k in self._FIELDS:
-            self._rows[k].append(vals[k] if k in vals else getattr(sim, k).copy())
+            self._rows[k].append(vals[k] if k in vals else getattr(sim, k)[on_map])
 
     def table(self) -> Dict[str, np.ndarray]:
         """All rows as a dict of flat arrays."""

@@ -8,12 +8,60 @@ SEEDS = [0, 1, 4, 5, 7, 11]
 STEPS = 400
 
 
+#: The motion itself: the default traffic (congestion, lateral wander) without observation noise, so that
+#: the recorded poses are the vehicles' true poses.
+NOISE_FREE = TrafficConfig(position_noise=(0.0, 0.0), heading_noise=(0.0, 0.0))
+
+
 @pytest.fixture(scope="module")
 def run():
     maps = [generate_highway_map(s) for s in SEEDS]
-    sim = TrafficSimulator(maps, [100 + s for s in SEEDS])
+    sim = TrafficSimulator(maps, [100 + s for s in SEEDS], NOISE_FREE)
     rec = sim.run(STEPS, record_from=100)
     return maps, sim, rec, rec.table()
+
+
+def _rows_by_key(tab):
+    return {(int(m), int(u), int(t)): i for i, (m, u, t) in enumerate(zip(tab["map"], tab["uid"], tab["step"]))}
+
+
+def test_observation_noise_is_on_the_recording_only(run):
+    maps, _, _, clean = run
+    cfg = TrafficConfig(position_noise=(0.02, 0.02), heading_noise=(0.01, 0.01))
+    sim = TrafficSimulator(maps, [100 + s for s in SEEDS], cfg)
+    noisy = sim.run(STEPS, record_from=100).table()
+    # the same motion (noise never enters the simulation), observed with the configured noise
+    assert np.array_equal(noisy["s"], clean["s"]) and np.array_equal(noisy["v"], clean["v"])
+    dx = np.concatenate([noisy["x"] - clean["x"], noisy["y"] - clean["y"]])
+    assert 0.019 < dx.std() < 0.021 and abs(dx.mean()) < 0.001
+    dyaw = np.angle(np.exp(1j * (noisy["yaw"] - clean["yaw"])))
+    assert 0.0095 < dyaw.std() < 0.0105
+    again = TrafficSimulator(maps, [100 + s for s in SEEDS], cfg).run(STEPS, record_from=100).table()
+    assert np.array_equal(again["x"], noisy["x"])  # counter-based: the same noise every time
+
+
+def test_congestion_slows_traffic_and_free_flow_keeps_lane_centres():
+    maps = [generate_highway_map(s) for s in SEEDS]
+    keys = [100 + s for s in SEEDS]
+    jam = TrafficSimulator(maps, keys, TrafficConfig(congestion_share=1.0)).run(300, record_from=200).table()
+    free_sim = TrafficSimulator(maps, keys, TrafficConfig.free_flow())
+    free = free_sim.run(300, record_from=200).table()
+    assert not free_sim.congested.any() and free_sim.exit_jam.sum() == 0
+    assert np.median(jam["v"]) < 0.75 * np.median(free["v"])
+    # free flow: every vehicle not changing lanes drives on its lane centre
+    net = free_sim.net
+    steady = free["changing"] == 0
+    assert np.abs(free["d"][steady] - net.ls_center[free["ls"][steady].astype(np.int64)]).max() < 1e-9
+    w, _ = free_sim.wander()
+    assert np.abs(w).max() == 0.0
+
+
+def test_lateral_wander_stays_inside_the_lane(run):
+    _, sim, _, _ = run
+    w, w_dot = sim.wander()
+    room = 0.5 * (sim.net.road_width[sim.road] - sim.width) - 0.05 + 1e-9
+    assert (np.abs(w) <= room).all() and np.abs(w).max() > 0.2
+    assert np.isfinite(w_dot).all() and (w_dot[sim.v == 0] == 0).all()  # a standing car does not weave
 
 
 def test_box_overlap_detector():
@@ -58,7 +106,7 @@ def test_physical_bounds(run):
         moving = speed > 2.0
         heading = np.arctan2(np.diff(xy[:, 1]), np.diff(xy[:, 0]))
         err = np.angle(np.exp(1j * (heading - tab["yaw"][rows][:-1])))
-        assert np.abs(err[moving]).max() < 0.1
+        assert np.abs(err[moving]).max(initial=0.0) < 0.1  # (a car queued in a jam may never move)
 
 
 def test_lane_changes_take_seconds(run):
