@@ -157,3 +157,34 @@ def test_real_process_prints_one_line(files):
         f"a .ckpt file written by `gorela train` (for example runs/gorela/checkpoints/"
         f"last.ckpt)\n"
     ), run.stderr
+
+
+def test_stats_two_datasets(tmp_path, capsys):
+    root = str(tmp_path / "hs")
+    out = tmp_path / "stats.json"
+    comparison = cli.stats_main(
+        [f"highway:{root}:val", f"highway:{root}:test", "--num-scenes", "4", "--json", str(out)]
+    )
+    table = capsys.readouterr().out
+    assert "| speed at t = 0 (m/s) |" in table and "| share of vehicles below 5 m/s at t = 0 |" in table
+    import json
+
+    saved = json.loads(out.read_text())
+    assert set(saved) == {"first", "reference", "distance"}
+    assert saved["distance"] == pytest.approx(comparison.distance, nan_ok=True)
+    assert saved["first"]["num_scenes"] == 4
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["stats", "nope:x", "highway:y"], "'nope:x' is not KIND:ROOT[:SPLIT]"),
+        (["stats", "highway:x"], "the following arguments are required: reference"),
+        (["stats", "highway:x", "commonroad:/no/such:test"], "no folder '/no/such/test'"),
+        (["stats", "highway:x", "highway:y", "--json", "/no/such/dir/s.json"], "the folder of '/no/such/dir/s.json'"),
+    ],
+)
+def test_stats_mistakes(argv, message, capsys):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
