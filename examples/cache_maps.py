@@ -53,9 +53,7 @@ def main(argv: Optional[List[str]] = None) -> List[dict]:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.checkpoint:
-        from pyg_gorela.training.evaluate_checkpoint import load_checkpoint
-
-        model = load_checkpoint(args.checkpoint).model
+        model = GoRela.from_checkpoint(args.checkpoint)  # in eval mode; no Lightning needed
     else:
         torch.manual_seed(0)
         model = GoRela(num_future_steps=12).eval()  # HighwaySim: 6 s of future at 2 Hz

@@ -280,6 +280,7 @@ def _check_train_args(args: argparse.Namespace) -> None:
                     f"--resume last: no checkpoint at '{path}' (no earlier run in --out '{out}'); "
                     f"drop --resume to start a new run"
                 )
+            _check_checkpoint(path, "--resume last")
         else:
             _check_checkpoint(args.resume, "--resume")
 

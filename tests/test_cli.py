@@ -157,3 +157,66 @@ def test_real_process_prints_one_line(files):
         f"a .ckpt file written by `gorela train` (for example runs/gorela/checkpoints/"
         f"last.ckpt)\n"
     ), run.stderr
+
+
+class TouchMarker:
+    """Unpickling this runs ``os.system("touch <marker>")``."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+@pytest.fixture
+def evil(tmp_path):
+    """A checkpoint whose hyper-parameters run code when unpickled, as ``out/checkpoints/last.ckpt`` of a run."""
+    path = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    path.parent.mkdir(parents=True)
+    marker = tmp_path / "PWNED"
+    torch.save(
+        {
+            "state_dict": {"model.w": torch.zeros(2)},
+            "hyper_parameters": {"model": "gorela", "model_kwargs": {"hidden_channels": TouchMarker(marker)}},
+        },
+        path,
+    )
+    return path, marker
+
+
+REFUSED = (
+    "refused to open checkpoint '{}': it holds a 'posix.system', which is not a tensor, a plain container or an "
+    "allow-listed type, so loading it could run code (a checkpoint you trust can be converted: see 'Opening files "
+    "safely' in docs/model.md)\n"
+)
+
+
+@pytest.mark.parametrize("command", ["evaluate", "submit", "train --resume", "train --resume last"])
+def test_checkpoint_that_would_run_code_is_refused(evil, tmp_path, capsys, command):
+    path, marker = evil
+    argv = {
+        "evaluate": ["evaluate", str(path)],
+        "submit": ["submit", str(path), "--root", str(tmp_path)],
+        "train --resume": ["train", "--resume", str(path), "--out", str(tmp_path / "new")],
+        "train --resume last": ["train", "--resume", "last", "--out", str(tmp_path / "run")],
+    }[command]
+    assert cli.main(argv) == 2
+    out, err = capsys.readouterr()
+    flag = {"train --resume": "--resume: ", "train --resume last": "--resume last: "}.get(command, "")
+    assert err == "gorela: error: " + flag + REFUSED.format(path) and out == ""
+    assert not marker.exists()
+
+
+def test_refused_checkpoint_in_a_real_process(evil):
+    path, marker = evil
+    env = dict(os.environ, PYTHONPATH=REPO)
+    run = subprocess.run(
+        [sys.executable, "-m", "pyg_gorela.cli", "evaluate", str(path)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+    assert run.returncode == 2 and run.stdout == "" and run.stderr == "gorela: error: " + REFUSED.format(path)
+    assert not marker.exists()

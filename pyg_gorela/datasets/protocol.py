@@ -90,12 +90,16 @@ def protocol_from_checkpoint(path: str) -> ForecastProtocol:
     AV2's for ``dataset="av2"``, HighwaySim's (with the checkpoint's ``highway_kwargs`` overrides of
     ``history_seconds``, ``history_dt``, ``future_seconds``, ``future_dt`` and ``scene_interval``) otherwise.
 
+    The file is opened with ``weights_only=True``: it cannot run code.
+
     Raises:
+        UnsafeCheckpointError: the file holds objects other than tensors and plain settings (nothing of it
+            ran).
         ValueError: the file holds no datamodule hyper-parameters (not a ``gorela train`` checkpoint).
     """
-    import torch
+    from pyg_gorela.models.checkpoint import open_checkpoint
 
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = open_checkpoint(path)
     hp = ckpt.get("datamodule_hyper_parameters") if isinstance(ckpt, dict) else None
     if hp is None:
         raise ValueError(f"'{path}' has no 'datamodule_hyper_parameters': not a checkpoint of gorela train")

@@ -4,6 +4,7 @@ from pyg_gorela.models.forecast import Forecast
 from pyg_gorela.models.goal_sampler import greedy_goal_sample, topk_goal_sample
 from pyg_gorela.models.constant_velocity import ConstantVelocity
 from pyg_gorela.models.gorela import GoRela, GoRelaConfig
+from pyg_gorela.models.checkpoint import CheckpointError, UnsafeCheckpointError
 from pyg_gorela.models.map_cache import MapCache
 from pyg_gorela.models.decoder_region import decoder_copy_mask
 from pyg_gorela.models.baselines import GATv2Stack, HEATStack, register_graph_layer
@@ -15,6 +16,8 @@ __all__ = [
     'ConstantVelocity',
     'GoRela',
     'GoRelaConfig',
+    'CheckpointError',
+    'UnsafeCheckpointError',
     'MapCache',
     'decoder_copy_mask',
     'GATv2Stack',

@@ -1,17 +1,20 @@
 """GoRela (Sec. IV): the reference model assembled from its stages."""
 
 import hashlib
+import os
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Dict, List, Literal, Optional, Tuple
+from typing import Dict, List, Literal, Optional, Tuple, Union
 
 import torch
 from torch import Tensor
 from torch.nn import Module
 from torch_geometric.data import HeteroData
 
+from pyg_gorela import __version__
 from pyg_gorela.geometry import to_global, to_local
 from pyg_gorela.losses import GoRelaLoss
 from pyg_gorela.models.baselines import GRAPH_LAYERS
+from pyg_gorela.models.checkpoint import CheckpointError, checkpoint_source, load_model_state
 from pyg_gorela.models.decoder_graph import DecoderGraph
 from pyg_gorela.models.decoder_region import DecoderRegion
 from pyg_gorela.models.forecast import Forecast
@@ -32,6 +35,7 @@ from pyg_gorela.models.map_cache import MapCache, optimizer_steps
 from pyg_gorela.models.mlp_decoder import MLPDecoder
 from pyg_gorela.models.scene_encoder import AGENT_EDGE_TYPES, SCENE_EDGE_TYPES, NoSceneEncoder, SceneEncoder
 from pyg_gorela.models.trajectory_completion import GOAL_SCALE, TrajectoryCompletion
+from pyg_gorela.serialization import plain_value
 
 __all__ = [
     "GoRela",
@@ -324,6 +328,63 @@ class GoRela(Module):
         if name not in VARIANTS:
             raise ValueError(f"unknown variant {name!r}; choose one of {sorted(VARIANTS)}")
         return cls(GoRelaConfig(**{**VARIANTS[name], **kwargs}))
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: Union[str, "os.PathLike[str]", Dict], map_location="cpu") -> "GoRela":
+        r"""The trained model of a checkpoint, in eval mode: any variant (``"gorela"``, ``"heat"``,
+        ``"gatv2"``, ``"m1"``-``"m4"``) trained by ``gorela train`` (its ``.ckpt``), or written by
+        :meth:`save_checkpoint`. Needs only the core install (no Lightning).
+
+        The file is opened with ``weights_only=True`` (it cannot run code), the model is rebuilt from the
+        checkpoint's ``hyper_parameters`` (variant name, ``num_future_steps``, :class:`GoRelaConfig` fields)
+        and gets its ``state_dict`` entries under ``model.``.
+
+        Args:
+            checkpoint (str, path or dict): the file, or the dictionary
+                :func:`~pyg_gorela.models.checkpoint.read_checkpoint` returned for it.
+            map_location (str or torch.device): the device of the returned model. (default: ``"cpu"``)
+
+        Raises:
+            UnsafeCheckpointError: the file holds objects other than tensors and plain settings; nothing of
+                it ran.
+            CheckpointError: the file is missing, not a checkpoint, of another model
+                (``"constant_velocity"`` has no weights), or its tensors do not fit its hyper-parameters.
+        """
+        ckpt, name = checkpoint_source(checkpoint)
+        hp = ckpt["hyper_parameters"]
+        variant = hp["model"]
+        if variant not in VARIANTS:
+            raise CheckpointError(f"{name} holds a {variant!r} model, not a GoRela variant (one of {sorted(VARIANTS)})")
+        try:
+            model = cls.variant(
+                variant, num_future_steps=int(hp.get("num_future_steps", 60)), **dict(hp.get("model_kwargs") or {})
+            )
+        except (TypeError, ValueError) as e:
+            raise CheckpointError(f"{name}: its hyper_parameters do not build a GoRela: {e}") from None
+        load_model_state(model, ckpt, name)
+        return model.to(map_location).eval()
+
+    def save_checkpoint(self, path: Union[str, "os.PathLike[str]"]) -> None:
+        r"""Saves the model as :meth:`from_checkpoint` (and ``gorela evaluate``) read it: its tensors under
+        ``model.`` and its configuration as plain ``hyper_parameters`` (variant name,
+        ``num_future_steps``, the other :class:`GoRelaConfig` fields), the entries a ``gorela train``
+        checkpoint holds for the model. Nothing in the file can run code when it is opened."""
+        fields_ = asdict(self.config)
+        num_future_steps = fields_.pop("num_future_steps")
+        # the name the evaluation tables show; the fields alone rebuild the model
+        variant = next((n for n, o in VARIANTS.items() if o and all(fields_[k] == v for k, v in o.items())), "gorela")
+        torch.save(
+            {
+                "hyper_parameters": {
+                    "model": variant,
+                    "num_future_steps": int(num_future_steps),
+                    "model_kwargs": plain_value(fields_, "config"),
+                },
+                "state_dict": {"model." + k: v for k, v in self.state_dict().items()},
+                "pyg_gorela_version": __version__,
+            },
+            path,
+        )
 
     # Stages ################################################################
 

@@ -10,6 +10,8 @@ from torch.optim.optimizer import register_optimizer_step_post_hook
 from torch_geometric.data import HeteroData
 from torch_geometric.typing import EdgeType
 
+from pyg_gorela.serialization import safe_load
+
 _KEY_SEP = "__"
 STALE_MESSAGE = (
     "the map cache was computed with other weights than the "
@@ -171,10 +173,11 @@ class MapCache:
 
     @classmethod
     def load(cls, path, map_location=None) -> "MapCache":
-        r"""Loads a cache written by :meth:`save`; any other file raises a
-        :class:`ValueError` that names it."""
+        r"""Loads a cache written by :meth:`save` with ``weights_only=True`` (a file cannot run code); any
+        other file raises a :class:`ValueError` that names it, one holding other objects than tensors and
+        plain containers an :class:`~pyg_gorela.serialization.UnsafeFileError` that also names the type."""
         try:
-            state = torch.load(path, map_location=map_location, weights_only=True)
+            state = safe_load(path, map_location=map_location, what="map cache")
         except (pickle.UnpicklingError, RuntimeError, EOFError) as e:
             raise ValueError(f"{path} is not a MapCache file (torch.load failed: {str(e).splitlines()[0]})") from e
         missing = [

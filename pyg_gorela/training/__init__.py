@@ -6,6 +6,8 @@ r"""Training and evaluation with PyTorch Lightning (the ``train`` extra: ``pip i
 - :func:`evaluate`, :func:`metrics_table`: evaluation without Lightning; :func:`invariance_summary`: how far
   forecasts move under a rigid motion of the map frame.
 - :func:`train`, :class:`TrainConfig`: the main job (``gorela train``).
+- :func:`load_checkpoint`: a checkpoint's :class:`ForecastingModule` (opened with ``weights_only=True``;
+  :meth:`GoRela.from_checkpoint <pyg_gorela.models.GoRela.from_checkpoint>` gives the model without Lightning).
 """
 
 from pyg_gorela.training.evaluation import (
@@ -31,6 +33,13 @@ except ImportError as e:  # pragma: no cover - exercised only without the extra
         ) from _missing
 else:
     from pyg_gorela.training.datamodule import ForecastingDataModule
+    from pyg_gorela.training.evaluate_checkpoint import (
+        CheckpointError,
+        UnsafeCheckpointError,
+        datamodule_from_checkpoint,
+        load_checkpoint,
+        read_checkpoint,
+    )
     from pyg_gorela.training.module import MODEL_NAMES, ForecastingModule, build_model
     from pyg_gorela.training.run import FULL, SMALL, SMOKE, TrainConfig, TrainResult, make_trainer, train
 
@@ -54,4 +63,9 @@ __all__ = [
     "SMOKE",
     "train",
     "make_trainer",
+    "load_checkpoint",
+    "read_checkpoint",
+    "datamodule_from_checkpoint",
+    "CheckpointError",
+    "UnsafeCheckpointError",
 ]

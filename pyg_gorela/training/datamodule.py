@@ -10,6 +10,7 @@ from torch.utils.data import Dataset, DistributedSampler, Subset
 from torch_geometric.loader import DataLoader
 
 from pyg_gorela.data.batching import SceneLoader
+from pyg_gorela.serialization import plain_value
 
 __all__ = ["ForecastingDataModule", "DATASETS", "DEFAULT_HIGHWAY_ROOT"]
 
@@ -18,6 +19,17 @@ DATASETS = ("highway", "av2")
 DEFAULT_HIGHWAY_ROOT = osp.join("data", "highway_sim")
 # HighwaySim's recording protocol (its defaults: 0.5 s of history at 10 Hz, 6 s of future at 2 Hz).
 _HIGHWAY_PROTOCOL = {"history_dt": 0.1, "future_seconds": 6.0, "future_dt": 0.5}
+
+
+def _highway_kwargs(saved: Dict[str, Any]) -> Dict[str, Any]:
+    r"""HighwaySim's arguments from their saved (plain) form: the map and traffic configs as data classes."""
+    from pyg_gorela.sim import HighwayMapConfig, TrafficConfig
+
+    kwargs = dict(saved)
+    for key, config in (("map_config", HighwayMapConfig), ("traffic_config", TrafficConfig)):
+        if isinstance(kwargs.get(key), dict):
+            kwargs[key] = config(**kwargs[key])
+    return kwargs
 
 
 class ForecastingDataModule(L.LightningDataModule):
@@ -55,7 +67,10 @@ class ForecastingDataModule(L.LightningDataModule):
         val_split (str): AV2 validation split folder. (default: ``"val"``)
         test_split (str): AV2 test split folder. (default: ``"test"``)
         processed_root (str, optional): AV2 processed files go to ``processed_root/<split>``.
-        highway_kwargs (dict, optional): More :class:`~pyg_gorela.datasets.HighwaySim` arguments.
+        highway_kwargs (dict, optional): More :class:`~pyg_gorela.datasets.HighwaySim` arguments: plain values
+            and its ``map_config`` / ``traffic_config`` (saved in checkpoints as dicts of their fields; a
+            function or another object is refused with a :class:`ValueError`, since a checkpoint that held
+            it could not be opened safely).
         eval_transform (callable, optional): Transform of the val / test scenes (e.g. a rotation).
         progress (bool): Show the progress of generating / processing the splits in :meth:`prepare_data`
             (progress bars on stderr). (default: :obj:`True`)
@@ -97,8 +112,11 @@ class ForecastingDataModule(L.LightningDataModule):
         if dataset == "highway" and (num_train is None or num_val is None or num_test is None):
             raise ValueError("HighwaySim needs explicit 'num_train', 'num_val' and 'num_test' sizes")
         self.save_hyperparameters(ignore=["eval_transform"])
+        # Saved in every checkpoint, which must open with weights_only=True: plain values only (a path as its
+        # string, a NumPy number as Python's, HighwaySim's map and traffic configs as dicts of their fields).
+        self.hparams.update({name: plain_value(value, name) for name, value in self.hparams.items()})
         self.dataset_name = dataset
-        self.root = root if root is not None else DEFAULT_HIGHWAY_ROOT
+        self.root = self.hparams.root if root is not None else DEFAULT_HIGHWAY_ROOT
         self.batch_size = int(batch_size)
         self.eval_batch_size = int(eval_batch_size or batch_size)
         self.num_train, self.num_val, self.num_test = num_train, num_val, num_test
@@ -107,8 +125,8 @@ class ForecastingDataModule(L.LightningDataModule):
         self.seed = int(seed)
         self.val_seed = self.seed if val_seed is None else int(val_seed)
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
-        self.processed_root = processed_root
-        self.highway_kwargs = dict(highway_kwargs or {})
+        self.processed_root = self.hparams.processed_root
+        self.highway_kwargs = _highway_kwargs(self.hparams.highway_kwargs or {})
         self.eval_transform = eval_transform
         self.progress = bool(progress)
         self.train_set: Optional[Dataset] = None

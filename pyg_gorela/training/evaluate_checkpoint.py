@@ -2,13 +2,18 @@ r"""Load a training checkpoint (model and data settings) and evaluate it on a sp
 
 from __future__ import annotations
 
-import os.path as osp
-import pickle
-import zipfile
+import os
 from typing import Any, Dict, Optional, Tuple, Union
 
 import torch
 
+from pyg_gorela.models.checkpoint import (
+    CheckpointError,
+    UnsafeCheckpointError,
+    checkpoint_source,
+    load_model_state,
+    read_checkpoint,
+)
 from pyg_gorela.training.datamodule import ForecastingDataModule
 from pyg_gorela.training.evaluation import (
     HIGHWAY_TABLE_COLUMNS,
@@ -21,79 +26,43 @@ from pyg_gorela.training.evaluation import (
 )
 from pyg_gorela.training.module import ForecastingModule, build_model
 
-__all__ = ["CheckpointError", "read_checkpoint", "load_checkpoint", "datamodule_from_checkpoint", "evaluate_checkpoint"]
-
-_WRITTEN_BY = "pass a .ckpt file written by `gorela train` (for example runs/gorela/checkpoints/last.ckpt)"
-
-
-class CheckpointError(ValueError):
-    r"""A checkpoint path that does not exist, cannot be read, is not a checkpoint of
-    :class:`~pyg_gorela.training.ForecastingModule`, or does not fit the data asked for (another horizon,
-    an empty split); the message names the file or setting and what to pass."""
-
-
-def read_checkpoint(path: str) -> Dict[str, Any]:
-    r"""The checkpoint dictionary at ``path`` (on the CPU), checked to come from
-    :class:`~pyg_gorela.training.ForecastingModule`.
-
-    Raises:
-        CheckpointError: ``path`` is missing, a folder, unreadable, not a PyTorch file, or a PyTorch file
-            without a ForecastingModule's ``state_dict`` and ``hyper_parameters``.
-    """
-    if not osp.exists(path):
-        raise CheckpointError(f"checkpoint '{path}' does not exist: {_WRITTEN_BY}")
-    if osp.isdir(path):
-        raise CheckpointError(f"checkpoint '{path}' is a folder, not a file: {_WRITTEN_BY}")
-    try:
-        with open(path, "rb"):
-            pass
-    except OSError as e:
-        raise CheckpointError(f"cannot read checkpoint '{path}' ({e.strerror or e}): check its permissions")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except (
-        pickle.UnpicklingError,
-        zipfile.BadZipFile,
-        EOFError,
-        RuntimeError,
-        KeyError,
-        ValueError,
-        AttributeError,
-        ImportError,
-        IndexError,
-        TypeError,
-        UnicodeDecodeError,
-        OSError,
-    ) as e:
-        raise CheckpointError(
-            f"'{path}' is not a checkpoint (torch.load failed: {type(e).__name__}: {e}): {_WRITTEN_BY}"
-        ) from e
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "model" not in ckpt.get("hyper_parameters", {}):
-        raise CheckpointError(
-            f"'{path}' is a PyTorch file but not a gorela checkpoint (no ForecastingModule "
-            f"state_dict and hyper_parameters): {_WRITTEN_BY}"
-        )
-    return ckpt
+__all__ = [
+    "CheckpointError",
+    "UnsafeCheckpointError",
+    "read_checkpoint",
+    "load_checkpoint",
+    "datamodule_from_checkpoint",
+    "evaluate_checkpoint",
+]
 
 
-def load_checkpoint(checkpoint: Union[str, Dict[str, Any]], map_location: str = "cpu") -> ForecastingModule:
+def load_checkpoint(
+    checkpoint: Union[str, "os.PathLike[str]", Dict[str, Any]], map_location: str = "cpu"
+) -> ForecastingModule:
     r"""The :class:`~pyg_gorela.training.ForecastingModule` of a checkpoint, in eval mode, on the device
     ``map_location``. ``checkpoint`` is its path or the dictionary :func:`read_checkpoint` returned for it
-    (so a caller that reads the checkpoint's other entries reads the file once).
+    (so a caller that reads the checkpoint's other entries reads the file once). It reads the file as
+    :meth:`GoRela.from_checkpoint <pyg_gorela.models.GoRela.from_checkpoint>` does (``weights_only=True``),
+    which gives the model alone without Lightning.
 
     Raises:
-        CheckpointError: ``checkpoint`` is not a readable gorela checkpoint (see :func:`read_checkpoint`).
+        UnsafeCheckpointError: the file holds objects other than tensors and plain settings (nothing ran).
+        CheckpointError: ``checkpoint`` is not a readable gorela checkpoint (see :func:`read_checkpoint`), or
+            its tensors do not fit its hyper-parameters.
     """
-    ckpt = read_checkpoint(checkpoint) if isinstance(checkpoint, str) else checkpoint
+    ckpt, name = checkpoint_source(checkpoint)
     module = ForecastingModule(**ckpt["hyper_parameters"])
-    module.load_state_dict(ckpt["state_dict"])
+    load_model_state(module.model, ckpt, name)
     return module.to(map_location).eval()
 
 
-def datamodule_from_checkpoint(path: str, **overrides: Any) -> ForecastingDataModule:
+def datamodule_from_checkpoint(
+    checkpoint: Union[str, "os.PathLike[str]", Dict[str, Any]], **overrides: Any
+) -> ForecastingDataModule:
     r"""The data settings a checkpoint was trained with (its saved datamodule hyper-parameters), with
-    ``overrides`` (those that are not :obj:`None`)."""
-    ckpt = read_checkpoint(path)
+    ``overrides`` (those that are not :obj:`None`). ``checkpoint``: a path or a :func:`read_checkpoint`
+    dictionary."""
+    ckpt, _ = checkpoint_source(checkpoint)
     hp = dict(ckpt.get("datamodule_hyper_parameters", {}))
     hp.update({k: v for k, v in overrides.items() if v is not None})
     return ForecastingDataModule(**hp)
@@ -121,7 +90,8 @@ def evaluate_checkpoint(
     and a second table.
 
     Returns ``(rows, table)``: ``rows[model_name] = metrics`` and the Markdown table."""
-    module = load_checkpoint(path)
+    ckpt = read_checkpoint(path)
+    module = load_checkpoint(ckpt)
     if dtype is not None:
         module.model.to(dtype)
     over: Dict[str, Any] = {
@@ -134,7 +104,7 @@ def evaluate_checkpoint(
         over[f"{split}_split"] = split_folder
     if num_scenes is not None:
         over[f"num_{split}"] = num_scenes
-    dm = datamodule_from_checkpoint(path, **over)
+    dm = datamodule_from_checkpoint(ckpt, **over)
     if dm.num_future_steps != module.hparams.num_future_steps:
         raise CheckpointError(
             f"the checkpoint '{path}' predicts {module.hparams.num_future_steps} steps but the "

@@ -2,23 +2,27 @@ r"""Evaluate a training checkpoint on CommonRoad scenes under the checkpoint's o
 
 from __future__ import annotations
 
-from typing import Any, Dict, Optional, Tuple
-
-import torch
+import os
+from typing import Any, Dict, Optional, Tuple, Union
 
 from pyg_gorela.datasets.protocol import ForecastProtocol, protocol_from_datamodule_config
+from pyg_gorela.models.checkpoint import checkpoint_source, read_checkpoint
 
 __all__ = ["scene_settings_from_checkpoint", "evaluate_commonroad"]
 
 
-def scene_settings_from_checkpoint(path: str) -> Tuple[ForecastProtocol, float, Dict[str, Any]]:
+def scene_settings_from_checkpoint(
+    checkpoint: Union[str, "os.PathLike[str]", Dict[str, Any]],
+) -> Tuple[ForecastProtocol, float, Dict[str, Any]]:
     r"""``(protocol, lane spacing, scene_kwargs)`` a checkpoint's training scenes were built with, from its
     saved datamodule hyper-parameters (HighwaySim: its ``lane_spacing`` (10 m) and ``scene_kwargs``; AV2:
-    3 m)."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    hp = ckpt.get("datamodule_hyper_parameters") if isinstance(ckpt, dict) else None
+    3 m). ``checkpoint``: a path (read with
+    :func:`~pyg_gorela.models.checkpoint.read_checkpoint`, ``weights_only=True``) or the
+    dictionary it returned."""
+    ckpt, name = checkpoint_source(checkpoint)
+    hp = ckpt.get("datamodule_hyper_parameters")
     if hp is None:
-        raise ValueError(f"'{path}' has no 'datamodule_hyper_parameters': not a checkpoint of gorela train")
+        raise ValueError(f"{name} has no 'datamodule_hyper_parameters': not a checkpoint of gorela train")
     if hp.get("dataset", "highway") == "av2":
         return protocol_from_datamodule_config(hp), 3.0, {}
     kw = dict(hp.get("highway_kwargs") or {})
@@ -58,9 +62,10 @@ def evaluate_commonroad(
     from pyg_gorela.training.evaluation import HIGHWAY_TABLE_COLUMNS, evaluate, metrics_table
     from pyg_gorela.training.module import build_model
 
-    own, spacing, scene_kwargs = scene_settings_from_checkpoint(path)
+    ckpt = read_checkpoint(path)
+    own, spacing, scene_kwargs = scene_settings_from_checkpoint(ckpt)
     protocol = protocol or own
-    module = load_checkpoint(path)
+    module = load_checkpoint(ckpt)
     if protocol.num_future != module.hparams.num_future_steps:
         raise ValueError(
             f"the checkpoint predicts {module.hparams.num_future_steps} future steps but the "

@@ -13,6 +13,7 @@ from torch_geometric.data import HeteroData
 from pyg_gorela.metrics import ForecastMetrics
 from pyg_gorela.models import ConstantVelocity, GoRela
 from pyg_gorela.models.gorela import VARIANTS
+from pyg_gorela.serialization import plain_value
 from pyg_gorela.training.evaluation import update_metrics
 from pyg_gorela.transforms import RandomSceneScale, sample_predicted_agents
 
@@ -154,7 +155,8 @@ class ForecastingModule(L.LightningModule):
                 raise ValueError(f"'scale_augment' must be (low, high) or None, got {scale_augment}")
         if max_train_agents is not None and (isinstance(max_train_agents, bool) or int(max_train_agents) < 1):
             raise ValueError(f"'max_train_agents' must be an integer >= 1 or None, got {max_train_agents}")
-        model_kwargs = dict(model_kwargs or {})
+        # saved in every checkpoint, which must open with weights_only=True: plain values only
+        model_kwargs = plain_value(dict(model_kwargs or {}), "model_kwargs")
         self.save_hyperparameters(
             {
                 "model": model,
@@ -167,7 +169,7 @@ class ForecastingModule(L.LightningModule):
                 "lr_schedule": lr_schedule,
                 "lr_decay_at": float(lr_decay_at),
                 "scale_augment": scale_augment,
-                "max_train_agents": max_train_agents,
+                "max_train_agents": None if max_train_agents is None else int(max_train_agents),
                 "ks": tuple(int(k) for k in ks),
                 "along_cross_track": bool(along_cross_track),
                 "seed": int(seed),

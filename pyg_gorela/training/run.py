@@ -8,6 +8,7 @@ paper-sized one (``--full``).
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import json
 import os
 import os.path as osp
@@ -18,6 +19,8 @@ from typing import Any, Dict, List, Optional
 
 import torch
 
+from pyg_gorela.models.checkpoint import checkpoint_globals, read_checkpoint
+from pyg_gorela.serialization import allow_globals
 from pyg_gorela.training.datamodule import ForecastingDataModule
 from pyg_gorela.training.evaluation import HIGHWAY_TABLE_COLUMNS, TABLE_COLUMNS, evaluate, metrics_table
 from pyg_gorela.training.module import PAPER_DECAY_AT, PAPER_LR, ForecastingModule, build_model
@@ -255,12 +258,24 @@ def make_trainer(cfg: TrainConfig, **overrides: Any):
 
 
 def _resume_path(cfg: TrainConfig) -> Optional[str]:
+    r"""The checkpoint to resume from, opened once with ``weights_only=True`` first (Lightning's own load
+    unpickles without that restriction on some versions): a file that could run code is refused here."""
     if cfg.resume is None:
         return None
-    path = osp.join(cfg.out, "checkpoints", "last.ckpt") if cfg.resume == "last" else cfg.resume
+    path = osp.join(cfg.out, "checkpoints", "last.ckpt") if cfg.resume == "last" else os.fspath(cfg.resume)
     if not osp.isfile(path):
         raise FileNotFoundError(f"'resume': no checkpoint at '{path}'")
+    read_checkpoint(path)
     return path
+
+
+def _fit(trainer, module, dm, ckpt_path: Optional[str]) -> None:
+    r"""``trainer.fit``, resuming with ``weights_only=True`` where Lightning takes it (2.5 and later)."""
+    kwargs: Dict[str, Any] = {}
+    if ckpt_path is not None and "weights_only" in inspect.signature(trainer.fit).parameters:
+        kwargs["weights_only"] = True
+    with allow_globals(checkpoint_globals()):
+        trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path, **kwargs)
 
 
 def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainResult]:
@@ -278,13 +293,14 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
     warnings.filterwarnings("ignore", message=".*smaller than the logging interval.*")
     warnings.filterwarnings("ignore", message=".*exists and is not empty.*")  # resuming into the same folder
     warnings.filterwarnings("ignore", message=".*litlogger.*")
+    resume = _resume_path(cfg)  # refused before anything is built when it is not a safe checkpoint
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     t0 = time.perf_counter()
     dm = make_datamodule(cfg)
     module = make_module(cfg, dm)
     trainer = make_trainer(cfg)
     t_data = time.perf_counter()
-    trainer.fit(module, datamodule=dm, ckpt_path=_resume_path(cfg))
+    _fit(trainer, module, dm, resume)
     t_fit = time.perf_counter()
     # Validation over all processes (the reduced metrics), then the table on one process.
     dist_metrics = trainer.validate(module, datamodule=dm, verbose=False)[0] if cfg.num_val else {}

@@ -365,6 +365,8 @@ DOC_ONLY = [
     "horizon other than the model's",
     "scenes with and without `y` in one batch",
     "relation typo",
+    "checkpoint that would run code",
+    "map cache that would run code",
 ]
 
 

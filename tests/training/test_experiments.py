@@ -200,7 +200,7 @@ def test_finished_run_is_the_training_asked_for(compare, common, smoke_config, t
     copy = str(tmp_path / "copy")
     shutil.copytree(osp.join(out, "m4_seed0"), osp.join(copy, "m4_seed0"))
     record = json.load(open(osp.join(copy, "m4_seed0", "metrics.json")))
-    ckpt = torch.load(osp.join(out, "m4_seed1", "checkpoints", "last.ckpt"), weights_only=False)
+    ckpt = torch.load(osp.join(out, "m4_seed1", "checkpoints", "last.ckpt"), weights_only=True)
     ckpt["global_step"] = 3
     torch.save(ckpt, osp.join(copy, "overwritten.ckpt"))
     record["checkpoint"] = osp.join(copy, "overwritten.ckpt")

@@ -14,6 +14,8 @@ import torch
 pytest.importorskip("lightning")
 
 from pyg_gorela.training import SMOKE, evaluate, train  # noqa: E402
+from pyg_gorela.models import GoRela, UnsafeCheckpointError  # noqa: E402
+from pyg_gorela.serialization import safe_load  # noqa: E402
 from pyg_gorela.training.evaluate_checkpoint import datamodule_from_checkpoint, load_checkpoint  # noqa: E402
 
 REPO = osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__))))
@@ -25,7 +27,8 @@ def data_root(tmp_path_factory):
 
 
 def _ckpt(out):
-    return torch.load(osp.join(out, "checkpoints", "last.ckpt"), map_location="cpu", weights_only=False)
+    # what gorela train writes opens with weights_only=True
+    return safe_load(osp.join(out, "checkpoints", "last.ckpt"), what="checkpoint")
 
 
 def _logged_steps(out, version):
@@ -95,6 +98,27 @@ def test_resume_missing_checkpoint_raises(tmp_path):
         train(dataclasses.replace(SMOKE, out=str(tmp_path), resume="last"))
 
 
+class TouchMarker:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_resume_from_a_checkpoint_that_would_run_code_is_refused(tmp_path):
+    # refused before Lightning (whose own load may unpickle anything) opens it
+    marker = tmp_path / "PWNED"
+    path = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    path.parent.mkdir(parents=True)
+    torch.save({"state_dict": {}, "hyper_parameters": {"model": "gorela"}, "loops": TouchMarker(marker)}, path)
+    for resume in ("last", str(path)):
+        cfg = dataclasses.replace(SMOKE, root=str(tmp_path / "data"), out=str(tmp_path / "run"), resume=resume)
+        with pytest.raises(UnsafeCheckpointError, match=r"refused to open checkpoint .*it holds a 'posix.system'"):
+            train(cfg, print_table=False)
+    assert not marker.exists() and not (tmp_path / "data").exists()  # nothing ran, no data generated
+
+
 def test_ddp_two_cpu_processes(data_root, tmp_path):
     out = str(tmp_path / "ddp")
     env = {**os.environ, "PYTHONPATH": REPO + os.pathsep + os.environ.get("PYTHONPATH", ""), "OMP_NUM_THREADS": "1"}
@@ -140,4 +164,9 @@ def test_training_with_a_reachable_decoder_region(data_root, tmp_path):
     result = train(cfg, print_table=False)
     model = load_checkpoint(result.checkpoint).model
     assert model.config.decoder_reach == 6.0
+    # the model alone, without Lightning's module: the same configuration and weights
+    alone = GoRela.from_checkpoint(result.checkpoint)
+    assert alone.config == model.config and not alone.training
+    for (key, a), (_, b) in zip(model.state_dict().items(), alone.state_dict().items()):
+        assert torch.equal(a, b), key
     assert all(torch.isfinite(torch.tensor(v)) for v in result.metrics.values())
