@@ -8,18 +8,17 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import os.path as osp
-from contextlib import closing
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
-import torch
-from torch_geometric.data import Dataset, HeteroData
+from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.map import Crosswalk, Lane, MapElements, resample_polyline_count
 from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
-from pyg_gorela.datasets.processing import SkipReport, fingerprint, log_skipped, progress, run_jobs
+from pyg_gorela.datasets.processing import ProcessedDataset, scene_graph_settings
 
 log = logging.getLogger(__name__)
 
@@ -322,64 +321,57 @@ def build_av2_scene(
 
 
 # --- dataset -------------------------------------------------------------------------------------
-def _init_worker() -> None:
-    torch.set_num_threads(1)
+def _build_scenario(args: Tuple[str, float, Dict[str, Any], bool]) -> List[Tuple[List[HeteroData], Dict[str, Any]]]:
+    """Worker job of :class:`Argoverse2`: one scenario's scene (a bad file raises, and is skipped)."""
+    scenario_dir, spacing, scene_kwargs, require_future = args
+    return [([build_av2_scene(scenario_dir, spacing=spacing, require_future=require_future, **scene_kwargs)], {})]
 
 
-def _process_one(
-    args: Tuple[str, str, float, Dict[str, Any], bool, Optional[Callable], Optional[Callable]],
-) -> Optional[str]:
-    """Worker: build one scenario and save it atomically. Returns the reason it is skipped, or None. A bad
-    file raises (reported by :func:`~pyg_gorela.datasets.processing.run_jobs` as the item's error)."""
-    scenario_dir, out_path, spacing, scene_kwargs, require_future, pre_filter, pre_transform = args
-    data = build_av2_scene(scenario_dir, spacing=spacing, require_future=require_future, **scene_kwargs)
-    if pre_filter is not None and not pre_filter(data):
-        return "rejected by pre_filter"
-    if pre_transform is not None:
-        data = pre_transform(data)
-    tmp = f"{out_path}.tmp{os.getpid()}"
-    torch.save(data, tmp)
-    os.replace(tmp, out_path)  # a crash never leaves a half-written file that looks processed
-    return None
-
-
-class Argoverse2(Dataset):
+class Argoverse2(ProcessedDataset):
     r"""The `Argoverse 2 motion forecasting <https://www.argoverse.org/av2.html>`_ dataset as scene
     graphs (:func:`pyg_gorela.data.build_scene_graph`), one processed file per scenario.
 
     Expects AV2's layout: ``root/<split>/<scenario_id>/{scenario_<id>.parquet, log_map_archive_<id>.json}``.
-    Processed files go to ``root/processed/<split>/<scenario_id>.pt`` (or ``processed_dir``).
-    Processing runs in ``num_workers`` worker processes with a progress bar; scenarios already processed
-    are kept, so an interrupted run resumes. A scenario that cannot be read or built is skipped and
-    listed, with the reason and a fingerprint of its files, in ``processed_dir/report.json``
-    (``{"skipped": {id: reason}, "fingerprints": {...}}``); every other scenario is processed. A skipped
-    scenario is tried again once its files change. A failure of the processing itself (a worker killed,
-    for example by the out-of-memory killer, or Ctrl-C) raises and records nothing as skipped: run again
-    to resume. A script that creates the dataset outside ``if __name__ == "__main__":`` is processed in
-    the calling process (with a warning), since spawned workers would re-run the script.
+    Processed files go to ``root/processed/<split>_<hash of the settings>/<scenario_id>.pt``, so that other
+    settings (``spacing``, ``scene_kwargs``, ``require_future``, ``pre_transform``, ``pre_filter``) never
+    serve these scenes. Processing runs in ``num_workers`` worker processes with a progress bar; scenarios
+    already processed are kept, so an interrupted run resumes. Each time the dataset is opened, the files of
+    every processed scenario are checked: an edited or replaced scenario is processed again
+    (:attr:`redone`), a removed one dropped (:attr:`dropped`). A scenario that cannot be read or built is
+    skipped and listed, with the reason and a fingerprint of its files, in ``processed_dir/report.json``
+    (:attr:`skipped`); every other scenario is processed, and a skipped one is tried again once its files
+    change. A failure of the processing itself (a worker killed, for example by the out-of-memory killer, or
+    Ctrl-C) raises and records nothing as skipped: run again to resume. A script that creates the dataset
+    outside ``if __name__ == "__main__":`` is processed in the calling process (with a warning), since
+    spawned workers would re-run the script. See :class:`~pyg_gorela.datasets.processing.ProcessedDataset`.
 
     Args:
         root (str): Folder holding the split folders.
         split (str): ``"train"``, ``"val"``, ``"test"`` or any sub-folder name. (default: ``"train"``)
         spacing (float, optional): Lane node spacing in metres. (default: :obj:`3.0`)
         scene_kwargs (dict, optional): More arguments of :func:`~pyg_gorela.data.build_scene_graph`.
-        processed_dir (str, optional): Where to store processed files. (default: ``root/processed/split``)
+        processed_dir (str, optional): One folder for the processed files instead of one per settings; it is
+            processed again whenever the settings differ from those it holds. (default: :obj:`None`)
         num_workers (int, optional): Worker processes for processing; ``0`` processes in this process.
             (default: ``min(8, os.cpu_count())``)
-        require_future (bool, optional): Skip (and report) scenarios without future rows for their focal
-            or scored agents. (default: :obj:`True`, except for splits whose name starts with ``"test"``,
-            which keep scenes without ``y``)
         transform (callable, optional): As in :class:`torch_geometric.data.Dataset`.
         pre_transform (callable, optional): As in :class:`torch_geometric.data.Dataset`; must be
             picklable when ``num_workers > 0``.
         pre_filter (callable, optional): As in :class:`torch_geometric.data.Dataset`; must be picklable
             when ``num_workers > 0``.
-        log (bool, optional): Show the progress bar and the skip summary. (default: :obj:`True`)
+        log (bool, optional): Show the progress bar. (default: :obj:`True`)
+        require_future (bool, optional): Skip (and report) scenarios without future rows for their focal
+            or scored agents. (default: :obj:`True`, except for splits whose name starts with ``"test"``,
+            which keep scenes without ``y``)
+        processed_root (str, optional): Where the processed folders go. (default: ``root/processed``)
+        force_reload (bool, optional): Process every scenario again. (default: :obj:`False`)
 
     Raises:
         ~pyg_gorela.datasets.processing.ProcessingError: a worker process died or a job could not be sent
             to one; the message names the cause and the remedy.
     """
+
+    item_name = "scenarios"
 
     def __init__(
         self,
@@ -394,15 +386,16 @@ class Argoverse2(Dataset):
         pre_filter: Optional[Callable] = None,
         log: bool = True,
         require_future: Optional[bool] = None,
+        processed_root: Optional[str] = None,
+        force_reload: bool = False,
     ) -> None:
         _require_pyarrow()
-        self.split = split
+        if not (isinstance(spacing, (int, float)) and math.isfinite(spacing) and spacing > 0):
+            raise ValueError(f"'spacing' must be a finite number > 0, got {spacing!r}")
         self.spacing = float(spacing)
-        self.scene_kwargs = dict(scene_kwargs or {})
-        self._processed_dir = processed_dir
-        self.num_workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
-        if self.num_workers < 0:
-            raise ValueError(f"Argoverse2: 'num_workers' must be >= 0, got {num_workers}")
+        # validated here (build_av2_scene validates the map and tracks itself, naming the files)
+        self.scene_kwargs = {"validate": False, **dict(scene_kwargs or {})}
+        self._graph_settings = scene_graph_settings({"spacing": self.spacing, "validate": False}, self.scene_kwargs)
         self.require_future = (
             not osp.basename(osp.normpath(split)).startswith("test") if require_future is None else bool(require_future)
         )
@@ -414,39 +407,34 @@ class Argoverse2(Dataset):
                 f"'{split}/<scenario_id>/' as 'root'."
             )
         self._scenarios = sorted(d for d in os.listdir(split_dir) if osp.isdir(osp.join(split_dir, d)))
-        super().__init__(root, transform, pre_transform, pre_filter, log=log)
-        skipped = self.skipped
-        self._ids = [s for s in self._scenarios if s not in skipped]
+        super().__init__(
+            root,
+            split,
+            processed_root=processed_root,
+            processed_dir=processed_dir,
+            num_workers=min(8, os.cpu_count() or 1) if num_workers is None else num_workers,
+            force_reload=force_reload,
+            transform=transform,
+            pre_transform=pre_transform,
+            pre_filter=pre_filter,
+            log=log,
+        )
 
-    @property
-    def raw_dir(self) -> str:
-        return osp.join(self.root, self.split)
-
-    @property
-    def processed_dir(self) -> str:
-        return self._processed_dir or osp.join(self.root, "processed", self.split)
+    def settings(self) -> Dict[str, Any]:
+        return dict(require_future=self.require_future, **self._graph_settings)
 
     @property
     def raw_file_names(self) -> List[str]:
         return self._scenarios
 
-    def _report(self) -> SkipReport:
-        return SkipReport(osp.join(self.processed_dir, "report.json"))
+    def raw_keys(self) -> List[str]:
+        return self._scenarios
 
-    def _is_skipped(self, report: SkipReport, sid: str) -> bool:
-        return report.is_skipped(sid, lambda: fingerprint(osp.join(self.raw_dir, sid)))
+    def item_paths(self, key: str) -> str:
+        return osp.join(self.raw_dir, key)  # the scenario folder: its parquet and its map
 
-    @property
-    def skipped(self) -> Dict[str, str]:
-        """Scenario id -> reason for the scenarios of this split that could not be processed (and whose
-        files have not changed since)."""
-        report = self._report()
-        return {s: r for s, r in report.skipped.items() if s in self._scenarios and self._is_skipped(report, s)}
-
-    @property
-    def processed_file_names(self) -> List[str]:
-        skipped = self.skipped
-        return [f"{s}.pt" for s in self._scenarios if s not in skipped]
+    def item_job(self, key: str) -> Tuple[Callable, Any]:
+        return _build_scenario, (osp.join(self.raw_dir, key), self.spacing, self.scene_kwargs, self.require_future)
 
     def download(self) -> None:
         raise RuntimeError(
@@ -454,58 +442,7 @@ class Argoverse2(Dataset):
             f"'{self.root}' (https://www.argoverse.org/av2.html)."
         )
 
-    def process(self) -> None:
-        os.makedirs(self.processed_dir, exist_ok=True)
-        report = self._report()
-        todo = [
-            s
-            for s in self._scenarios
-            if not self._is_skipped(report, s) and not osp.isfile(osp.join(self.processed_dir, f"{s}.pt"))
-        ]
-        jobs = [
-            (
-                s,
-                (
-                    osp.join(self.raw_dir, s),
-                    osp.join(self.processed_dir, f"{s}.pt"),
-                    self.spacing,
-                    self.scene_kwargs,
-                    self.require_future,
-                    self.pre_filter,
-                    self.pre_transform,
-                ),
-            )
-            for s in todo
-        ]
-        bar = progress(len(jobs), f"Processing AV2 {self.split}", self.log)
-        errors: Dict[str, str] = {}
-        try:
-            with closing(
-                run_jobs(_process_one, jobs, self.num_workers, what="Argoverse2", initializer=_init_worker)
-            ) as results:
-                for sid, rejected, error in results:
-                    reason = f"{type(error).__name__}: {error}" if error is not None else rejected
-                    if reason is None:
-                        report.discard(sid)
-                    else:
-                        errors[sid] = reason
-                        report.record(sid, reason, fingerprint(osp.join(self.raw_dir, sid)))
-                    bar.update()
-        finally:  # also after a crash or an interrupt: what finished is kept, nothing else is recorded
-            bar.close()
-            report.save()
-        log_skipped(log, "Argoverse2", "scenarios", errors, len(jobs), report)
-
-    def len(self) -> int:
-        return len(self._ids)
-
-    def get(self, idx: int) -> HeteroData:
-        return torch.load(osp.join(self.processed_dir, f"{self._ids[idx]}.pt"), weights_only=False)
-
     @property
     def scenario_ids(self) -> List[str]:
         """Ids of the scenarios this dataset serves, in index order."""
-        return list(self._ids)
-
-    def __repr__(self) -> str:
-        return f"{self.__class__.__name__}({len(self)}, split={self.split!r})"
+        return [key for key, record in self._records.items() if record["scenes"]]

@@ -9,25 +9,20 @@ How lanelets, markings, obstacles and states map onto :class:`~pyg_gorela.data.M
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
 import math
 import os
 import os.path as osp
-from contextlib import closing
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Tuple
 from xml.etree import ElementTree
 
 import numpy as np
-import torch
-from torch_geometric.data import Dataset, HeteroData
+from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.map import Crosswalk, Lane, MapElements
 from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
-from pyg_gorela.datasets.argoverse2 import _init_worker
-from pyg_gorela.datasets.processing import SkipReport, fingerprint, log_skipped, progress, run_jobs
+from pyg_gorela.datasets.processing import ProcessedDataset, scene_graph_settings
 from pyg_gorela.datasets.protocol import HIGHWAY_SIM_PROTOCOL, ForecastProtocol
 
 log = logging.getLogger(__name__)
@@ -545,36 +540,14 @@ def build_commonroad_scenes(
 
 
 # --- dataset -------------------------------------------------------------------------------------
-def _process_file(
-    args: Tuple[str, str, ForecastProtocol, float, bool, Dict[str, Any], Optional[Callable], Optional[Callable]],
-) -> Dict[str, Any]:
-    """Worker: build one file's scenes, save one file per scene, then the file's record (all atomically).
-    Returns the record (``{"scenes": [names], ...info}``); a bad file raises (reported by
-    :func:`~pyg_gorela.datasets.processing.run_jobs` as the item's error)."""
-    path, out_dir, protocol, spacing, yellow, scene_kwargs, pre_filter, pre_transform = args
-    stem = osp.splitext(osp.basename(path))[0]
-    scenes, info = build_commonroad_scenes(path, protocol, spacing, yellow, **scene_kwargs)
-    names, rejected = [], 0
-    for k, data in enumerate(scenes):
-        if pre_filter is not None and not pre_filter(data):
-            rejected += 1
-            continue
-        if pre_transform is not None:
-            data = pre_transform(data)
-        name = f"{stem}__{k:04d}.pt"
-        tmp = osp.join(out_dir, f"{name}.tmp{os.getpid()}")
-        torch.save(data, tmp)
-        os.replace(tmp, osp.join(out_dir, name))  # never a half-written file that looks processed
-        names.append(name)
-    record: Dict[str, Any] = dict(scenes=names, rejected_by_pre_filter=rejected, **info)
-    tmp = osp.join(out_dir, f"{stem}.json.tmp{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(record, f, default=str)
-    os.replace(tmp, osp.join(out_dir, f"{stem}.json"))  # written last: the file's scenes are all there
-    return record
+def _build_file(args: Tuple[str, ForecastProtocol, float, bool, Dict[str, Any]]) -> List[Tuple[List[HeteroData], Dict]]:
+    """Worker job of :class:`CommonRoad`: one file's scenes and what reading it gave (a bad file raises, and
+    is skipped)."""
+    path, protocol, spacing, yellow, scene_kwargs = args
+    return [build_commonroad_scenes(path, protocol, spacing, yellow, **scene_kwargs)]
 
 
-class CommonRoad(Dataset):
+class CommonRoad(ProcessedDataset):
     r"""`CommonRoad <https://commonroad.in.tum.de>`_ scenarios cut into forecasting windows, as scene graphs
     (:func:`pyg_gorela.data.build_scene_graph`), one processed file per window.
 
@@ -582,15 +555,18 @@ class CommonRoad(Dataset):
     extra). Each recording is cut into the windows of ``protocol`` (:func:`cut_windows`), so the same files
     serve the AV2 protocol (:obj:`~pyg_gorela.datasets.AV2_PROTOCOL`), HighwaySim's
     (:obj:`~pyg_gorela.datasets.HIGHWAY_SIM_PROTOCOL`) or a checkpoint's
-    (:func:`~pyg_gorela.datasets.protocol_from_checkpoint`). Processing runs in ``num_workers`` worker
-    processes; files already processed are skipped, so an interrupted run resumes. A file that cannot be
-    read or is too short for the protocol is skipped and listed, with the reason and a fingerprint of the
-    file, in ``processed_dir/report.json`` (``{"skipped": {file: reason}, "fingerprints": {...}}``; see
-    :class:`~pyg_gorela.datasets.processing.SkipReport`); every other file is processed, and a skipped file
-    is tried again once it changes. A failure of the processing itself (a worker killed, Ctrl-C) raises and
-    records nothing as skipped: run again to resume. :attr:`records` holds what each processed file gave
-    (its scenes and the reader's repairs). The processed folder depends on the protocol, ``spacing``,
-    ``yellow_left_edge`` and ``scene_kwargs``.
+    (:func:`~pyg_gorela.datasets.protocol_from_checkpoint`). The processed folder is
+    ``processed_root/<split>_<hash of the settings>`` (the protocol, ``spacing``, ``yellow_left_edge``,
+    ``scene_kwargs``, ``pre_transform``, ``pre_filter``), so other settings never share it. Processing runs in
+    ``num_workers`` worker processes; files already processed are kept, so an interrupted run resumes, and
+    each time the dataset is opened an edited or replaced file is processed again (:attr:`redone`) and a
+    removed one dropped (:attr:`dropped`). A file that cannot be read or is too short for the protocol is
+    skipped and listed, with the reason and a fingerprint of the file, in ``processed_dir/report.json``
+    (:attr:`skipped`, see :class:`~pyg_gorela.datasets.processing.SkipReport`); every other file is
+    processed, and a skipped file is tried again once it changes. A failure of the processing itself (a
+    worker killed, Ctrl-C) raises and records nothing as skipped: run again to resume. :attr:`records` holds
+    what each processed file gave (its number of scenes, ``dt``, duration and the reader's repairs). See
+    :class:`~pyg_gorela.datasets.processing.ProcessedDataset`.
 
     Args:
         root (str): Folder holding the split folders.
@@ -600,9 +576,7 @@ class CommonRoad(Dataset):
         yellow_left_edge (bool, optional): Colour rule of line markings (see :func:`commonroad_map`).
             (default: :obj:`True`)
         scene_kwargs (dict, optional): More arguments of :func:`~pyg_gorela.data.build_scene_graph`.
-        processed_root (str, optional): Where the processed folders go: the scenes are stored in
-            ``processed_root/<split>_<hash of the settings>``, so that other protocols never share them.
-            (default: ``root/processed``)
+        processed_root (str, optional): Where the processed folders go. (default: ``root/processed``)
         num_workers (int, optional): Worker processes; ``0`` processes in this process.
             (default: ``min(8, os.cpu_count())``)
         transform (callable, optional): As in :class:`torch_geometric.data.Dataset`.
@@ -610,8 +584,14 @@ class CommonRoad(Dataset):
             ``num_workers > 0``.
         pre_filter (callable, optional): As in :class:`torch_geometric.data.Dataset`; picklable when
             ``num_workers > 0``.
-        log (bool, optional): Show the progress bar and the skip summary. (default: :obj:`True`)
+        log (bool, optional): Show the progress bar. (default: :obj:`True`)
+        processed_dir (str, optional): One folder for the processed files instead of one per settings; it is
+            processed again whenever the settings differ from those it holds. (default: :obj:`None`)
+        force_reload (bool, optional): Process every file again. (default: :obj:`False`)
     """
+
+    item_name = "files"
+    scenes_in_one_file = False  # a recording gives many windows: one file each, read one at a time
 
     def __init__(
         self,
@@ -627,6 +607,8 @@ class CommonRoad(Dataset):
         pre_transform: Optional[Callable] = None,
         pre_filter: Optional[Callable] = None,
         log: bool = True,
+        processed_dir: Optional[str] = None,
+        force_reload: bool = False,
     ) -> None:
         _require_commonroad()
         self.protocol = protocol if protocol is not None else HIGHWAY_SIM_PROTOCOL
@@ -634,14 +616,10 @@ class CommonRoad(Dataset):
             raise TypeError(f"'protocol' must be a ForecastProtocol, got {type(protocol).__name__}")
         if not (isinstance(spacing, (int, float)) and math.isfinite(spacing) and spacing > 0):
             raise ValueError(f"'spacing' must be a finite number > 0, got {spacing!r}")
-        self.split = split
         self.spacing = float(spacing)
         self.yellow_left_edge = bool(yellow_left_edge)
         self.scene_kwargs = dict(scene_kwargs or {})
-        self.processed_root = (
-            osp.join(osp.expanduser(root), "processed") if processed_root is None else osp.expanduser(processed_root)
-        )
-        self.num_workers = min(8, os.cpu_count() or 1) if num_workers is None else int(num_workers)
+        self._graph_settings = scene_graph_settings({"spacing": self.spacing}, self.scene_kwargs)
         split_dir = osp.join(osp.expanduser(root), split)
         if not osp.isdir(split_dir):
             raise FileNotFoundError(
@@ -652,118 +630,43 @@ class CommonRoad(Dataset):
         self._files = sorted(f for f in os.listdir(split_dir) if f.endswith(".xml"))
         if not self._files:
             raise FileNotFoundError(f"CommonRoad: no .xml file in '{split_dir}'")
-        super().__init__(osp.expanduser(root), transform, pre_transform, pre_filter, log=log)
-        records = self.records
-        self._scenes = [s for f in self._files for s in records.get(f, {}).get("scenes", [])]
-
-    def settings(self) -> Dict[str, Any]:
-        """Everything the processed scenes depend on (its hash names the processed folder)."""
-        return dict(
-            version=2,  # 2: scenes record agent.velocity and the history PairPose settings
-            protocol=self.protocol.to_dict(),
-            spacing=self.spacing,
-            yellow_left_edge=self.yellow_left_edge,
-            scene_kwargs=self.scene_kwargs,
+        super().__init__(
+            root,
+            split,
+            processed_root=processed_root,
+            processed_dir=processed_dir,
+            num_workers=min(8, os.cpu_count() or 1) if num_workers is None else num_workers,
+            force_reload=force_reload,
+            transform=transform,
+            pre_transform=pre_transform,
+            pre_filter=pre_filter,
+            log=log,
         )
 
-    @property
-    def raw_dir(self) -> str:
-        return osp.join(self.root, self.split)
-
-    @property
-    def processed_dir(self) -> str:
-        digest = hashlib.sha1(json.dumps(self.settings(), sort_keys=True, default=str).encode()).hexdigest()[:10]
-        return osp.join(self.processed_root, f"{self.split}_{digest}")
+    def settings(self) -> Dict[str, Any]:
+        return dict(protocol=self.protocol.to_dict(), yellow_left_edge=self.yellow_left_edge, **self._graph_settings)
 
     @property
     def raw_file_names(self) -> List[str]:
         return self._files
 
-    @property
-    def processed_file_names(self) -> List[str]:
-        # one record per raw file that is not skipped: a file added later gets processed, the others are kept
-        skipped = self.skipped
-        return [f"{osp.splitext(f)[0]}.json" for f in self._files if f not in skipped]
+    def raw_keys(self) -> List[str]:
+        return self._files
+
+    def file_stem(self, key: str) -> str:
+        return osp.splitext(key)[0]
+
+    def item_job(self, key: str) -> Tuple[Callable, Any]:
+        return _build_file, (
+            osp.join(self.raw_dir, key),
+            self.protocol,
+            self.spacing,
+            self.yellow_left_edge,
+            self.scene_kwargs,
+        )
 
     def download(self) -> None:
         raise RuntimeError(
             f"CommonRoad cannot download scenarios; place the '{self.split}' files under "
             f"'{self.root}' (https://commonroad.in.tum.de/scenarios)."
         )
-
-    @property
-    def records(self) -> Dict[str, Dict[str, Any]]:
-        """File name -> its processing record (``scenes``, ``scenario_id``, ``dt``, ``duration``,
-        ``windows_without_scored_agent``, ``repairs``), for the processed files."""
-        out = {}
-        for f in self._files:
-            path = osp.join(self.processed_dir, f"{osp.splitext(f)[0]}.json")
-            if osp.isfile(path):
-                with open(path) as fh:
-                    out[f] = json.load(fh)
-        return out
-
-    def _report(self) -> SkipReport:
-        return SkipReport(osp.join(self.processed_dir, "report.json"))
-
-    def _is_skipped(self, report: SkipReport, name: str) -> bool:
-        return report.is_skipped(name, lambda: fingerprint([osp.join(self.raw_dir, name)]))
-
-    @property
-    def skipped(self) -> Dict[str, str]:
-        """File name -> reason, for the files that gave no scene (unreadable, too short for the protocol,
-        ...) and have not changed since."""
-        report = self._report()
-        return {f: r for f, r in report.skipped.items() if f in self._files and self._is_skipped(report, f)}
-
-    def process(self) -> None:
-        os.makedirs(self.processed_dir, exist_ok=True)
-        report = self._report()
-        todo = [
-            f
-            for f in self._files
-            if not self._is_skipped(report, f)
-            and not osp.isfile(osp.join(self.processed_dir, f"{osp.splitext(f)[0]}.json"))
-        ]
-        jobs = [
-            (
-                f,
-                (
-                    osp.join(self.raw_dir, f),
-                    self.processed_dir,
-                    self.protocol,
-                    self.spacing,
-                    self.yellow_left_edge,
-                    self.scene_kwargs,
-                    self.pre_filter,
-                    self.pre_transform,
-                ),
-            )
-            for f in todo
-        ]
-        bar = progress(len(jobs), f"Processing CommonRoad {self.split}", self.log)
-        errors: Dict[str, str] = {}
-        try:
-            with closing(
-                run_jobs(_process_file, jobs, self.num_workers, what="CommonRoad", initializer=_init_worker)
-            ) as results:
-                for name, _, error in results:
-                    if error is None:
-                        report.discard(name)
-                    else:
-                        errors[name] = f"{type(error).__name__}: {error}"
-                        report.record(name, errors[name], fingerprint([osp.join(self.raw_dir, name)]))
-                    bar.update()
-        finally:  # also after a crash or an interrupt: what finished is kept, nothing else is recorded
-            bar.close()
-            report.save()
-        log_skipped(log, "CommonRoad", "files", errors, len(jobs), report)
-
-    def len(self) -> int:
-        return len(self._scenes)
-
-    def get(self, idx: int) -> HeteroData:
-        return torch.load(osp.join(self.processed_dir, self._scenes[idx]), weights_only=False)
-
-    def __repr__(self) -> str:
-        return f"{self.__class__.__name__}({len(self)}, split={self.split!r})"

@@ -2,24 +2,16 @@
 
 from __future__ import annotations
 
-import copy
-import hashlib
-import json
 import math
 import os
-import os.path as osp
-from collections import OrderedDict
-from contextlib import closing
-from dataclasses import asdict
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
-import torch
-from torch_geometric.data import Dataset, HeteroData
+from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.lane_graph import build_lane_graph
 from pyg_gorela.data.scene_graph import build_scene_graph
-from pyg_gorela.datasets.processing import progress as _progress, run_jobs
+from pyg_gorela.datasets.processing import ProcessedDataset, scene_graph_settings
 from pyg_gorela.sim.highway_map import HighwayMapConfig, generate_highway_map
 from pyg_gorela.sim.scenes import SceneProtocol, simulate_scenes
 from pyg_gorela.sim.traffic import TrafficConfig
@@ -57,7 +49,7 @@ def _check_int(name: str, value: Any, low: int) -> int:
     return int(value)
 
 
-class HighwaySim(Dataset):
+class HighwaySim(ProcessedDataset):
     r"""Simulated reactive highway traffic on procedural highway maps, as GoRela scene graphs.
 
     The paper's second benchmark (HighwaySim, not public) reproduced in kind: maps of 2-5 lanes with curves,
@@ -72,7 +64,11 @@ class HighwaySim(Dataset):
     same arguments give byte-identical scenes whatever ``num_workers`` is. Scenes are generated once, in
     ``num_workers`` processes, into ``root/processed/<split>_<hash of the configuration>/`` (one file per
     map holding its ``scenes_per_map`` scenes, which share the map's lane tensors) and loaded from there
-    afterwards. ``stats`` gives per-scene statistics (agents, speed, lane changes, merges, exits).
+    afterwards. The hash covers every argument below that changes the scenes, the map and traffic
+    configurations field by field (their defaults included), the scene-graph builders' defaults and
+    ``pre_transform``, so that a changed setting or default never serves old scenes. ``stats`` gives
+    per-scene statistics (agents, speed, lane changes, merges, exits). See
+    :class:`~pyg_gorela.datasets.processing.ProcessedDataset`.
 
     Args:
         root (str): Folder for the processed files.
@@ -100,7 +96,11 @@ class HighwaySim(Dataset):
         pre_transform (callable, optional): As in :class:`torch_geometric.data.Dataset`; must be
             picklable when ``num_workers > 0``.
         log (bool): Show a progress bar while generating. (default: :obj:`True`)
+        force_reload (bool): Generate every map again. (default: :obj:`False`)
     """
+
+    item_name = "maps"
+    skip_failed = False  # a map that fails is a bug or a bad setting, not a bad file: raise
 
     def __init__(
         self,
@@ -125,10 +125,10 @@ class HighwaySim(Dataset):
         transform: Optional[Callable] = None,
         pre_transform: Optional[Callable] = None,
         log: bool = True,
+        force_reload: bool = False,
     ) -> None:
         if split not in SPLITS:
             raise ValueError(f"'split' must be one of {sorted(SPLITS)}, got {split!r}")
-        self.split = split
         self.num_scenes = _check_int("num_scenes", num_scenes, 1)
         self.seed = _check_int("seed", seed, 0)
         self.protocol = SceneProtocol(
@@ -153,143 +153,77 @@ class HighwaySim(Dataset):
             raise ValueError(f"'lane_spacing' must be a finite number > 0, got {lane_spacing!r}")
         self.lane_spacing = float(lane_spacing)
         self.scene_kwargs = dict(scene_kwargs or {})
-        self.cache_size = _check_int("cache_size", cache_size, 0)
+        self._graph_settings = scene_graph_settings({"spacing": self.lane_spacing}, self.scene_kwargs)
         if num_workers is None:
             num_workers = min(os.cpu_count() or 1, self.num_scenes // SCENES_PER_WORKER)
             num_workers = 0 if num_workers < 2 else num_workers
-        self.num_workers = _check_int("num_workers", num_workers, 0)
+        num_workers = _check_int("num_workers", num_workers, 0)
         self.num_maps = -(-self.num_scenes // self.protocol.scenes_per_map)
         if maps_per_batch is None:
-            maps_per_batch = max(1, min(MAX_MAPS_PER_BATCH, -(-self.num_maps // max(1, self.num_workers))))
+            maps_per_batch = max(1, min(MAX_MAPS_PER_BATCH, -(-self.num_maps // max(1, num_workers))))
         self.maps_per_batch = _check_int("maps_per_batch", maps_per_batch, 1)
-        self._cache: "OrderedDict[int, List[HeteroData]]" = OrderedDict()
-        super().__init__(osp.expanduser(root), transform, pre_transform, None, log=log)
-
-    # -------------------------------------------------------------------------------- configuration
-    def config(self) -> Dict[str, Any]:
-        """Everything the generated scenes depend on (its hash names the processed folder)."""
-        return dict(
-            version=2,  # 2: scenes record agent.velocity and the history PairPose settings
-            split=self.split,
-            num_scenes=self.num_scenes,
-            seed=self.seed,
-            protocol=asdict(self.protocol),
-            lane_spacing=self.lane_spacing,
-            map_config=asdict(self.map_config),
-            traffic_config=asdict(self.traffic_config),
-            scene_kwargs=self.scene_kwargs,
+        super().__init__(
+            root,
+            split,
+            num_workers=num_workers,
+            cache_size=_check_int("cache_size", cache_size, 0),
+            force_reload=force_reload,
+            transform=transform,
+            pre_transform=pre_transform,
+            log=log,
         )
 
-    @property
-    def processed_dir(self) -> str:
-        digest = hashlib.sha1(json.dumps(self.config(), sort_keys=True, default=str).encode()).hexdigest()[:10]
-        return osp.join(self.root, "processed", f"{self.split}_{digest}")
+    # -------------------------------------------------------------------------------- configuration
+    def settings(self) -> Dict[str, Any]:
+        """Everything the generated scenes depend on (with :meth:`processed_settings`, its hash names the
+        processed folder)."""
+        return dict(
+            num_scenes=self.num_scenes,
+            seed=self.seed,
+            protocol=self.protocol,
+            map_config=self.map_config,
+            traffic_config=self.traffic_config,
+            **self._graph_settings,
+        )
 
     @property
     def raw_file_names(self) -> List[str]:
         return []
 
-    @property
-    def processed_file_names(self) -> List[str]:
-        return ["meta.json"] + [self._map_file(i) for i in range(self.num_maps)]
+    def raw_keys(self) -> List[str]:
+        return [f"map_{i:06d}" for i in range(self.num_maps)]
 
-    def _map_file(self, i: int) -> str:
-        return f"map_{i:06d}.pt"
+    def item_paths(self, key: str) -> List[str]:
+        return []  # generated: made from the settings alone
 
-    def download(self) -> None:
-        pass
-
-    def _scenes_on(self, i: int) -> int:
-        spm = self.protocol.scenes_per_map
-        return min(spm, self.num_scenes - i * spm)
-
-    # -------------------------------------------------------------------------------- generation
-    def process(self) -> None:
-        os.makedirs(self.processed_dir, exist_ok=True)
+    def jobs(self, keys: List[str]) -> List[Tuple[Callable, Any, List[str]]]:
+        """Batches of ``maps_per_batch`` maps, simulated together."""
         seeds = map_seeds(self.seed, self.split, self.num_maps)
-        batches = [
-            list(range(a, min(a + self.maps_per_batch, self.num_maps)))
-            for a in range(0, self.num_maps, self.maps_per_batch)
-        ]
-        meta_stats: Dict[int, List[Dict[str, float]]] = {}
-        jobs = [
-            (
-                b,
-                [tuple(int(x) for x in seeds[i]) for i in b],
-                [self._scenes_on(i) for i in b],
-                [osp.join(self.processed_dir, self._map_file(i)) for i in b],
-                self._job_config(),
-            )
-            for b in batches
-        ]
-        bar = _progress(self.num_scenes, f"Generating HighwaySim {self.split}", self.log)
-        # Batches finished by an earlier, interrupted run are kept (resume).
-        todo = []
-        for job in jobs:
-            stats_path = osp.join(self.processed_dir, f"stats_{job[0][0]:06d}.json")
-            if osp.isfile(stats_path) and all(osp.isfile(p) for p in job[3]):
-                with open(stats_path) as f:
-                    meta_stats.update({int(k): v for k, v in json.load(f).items()})
-                bar.update(sum(job[2]))
-            else:
-                todo.append(job)
-        jobs = todo
-        # A crashed or interrupted run keeps the batches it finished (each writes its files atomically).
-        with closing(
-            run_jobs(_generate_batch, [(str(job[0][0]), job) for job in jobs], self.num_workers, what="HighwaySim")
-        ) as results:
-            for _, stats, error in results:
-                if error is not None:
-                    raise error
-                meta_stats.update(stats)
-                bar.update(sum(len(v) for v in stats.values()))
-        bar.close()
-        meta = dict(
-            config=self.config(),
-            map_seeds=seeds.tolist(),
-            stats=[s for i in range(self.num_maps) for s in meta_stats[i]],
-        )
-        tmp = osp.join(self.processed_dir, f"meta.json.tmp{os.getpid()}")
-        with open(tmp, "w") as f:
-            json.dump(meta, f, default=str)
-        os.replace(tmp, osp.join(self.processed_dir, "meta.json"))
-
-    def _job_config(self) -> Dict[str, Any]:
-        return dict(
+        spm = self.protocol.scenes_per_map
+        cfg = dict(
             protocol=self.protocol,
             map_config=self.map_config,
             traffic_config=self.traffic_config,
             lane_spacing=self.lane_spacing,
             scene_kwargs=self.scene_kwargs,
             split=self.split,
-            pre_transform=self.pre_transform,
         )
+        maps = [int(key[len("map_") :]) for key in keys]
+        out = []
+        for a in range(0, len(maps), self.maps_per_batch):
+            batch = maps[a : a + self.maps_per_batch]
+            counts = [min(spm, self.num_scenes - i * spm) for i in batch]
+            args = (batch, [tuple(int(x) for x in seeds[i]) for i in batch], counts, cfg)
+            out.append((_generate_batch, args, keys[a : a + self.maps_per_batch]))
+        return out
 
     # -------------------------------------------------------------------------------- access
-    def len(self) -> int:
-        return self.num_scenes
-
-    def get(self, idx: int) -> HeteroData:
-        i, j = divmod(int(idx), self.protocol.scenes_per_map)
-        scenes = self._cache.get(i)
-        if scenes is None:
-            scenes = torch.load(osp.join(self.processed_dir, self._map_file(i)), weights_only=False)
-            if self.cache_size:
-                self._cache[i] = scenes
-                while len(self._cache) > self.cache_size:
-                    self._cache.popitem(last=False)
-        else:
-            self._cache.move_to_end(i)
-        # A shallow copy: transforms that set attributes must not change the cached scene.
-        return copy.copy(scenes[j])
-
     @property
     def stats(self) -> List[Dict[str, float]]:
         """Per-scene statistics in index order: ``num_agents``, ``mean_speed`` (m/s), ``lane_changes``,
         ``merges``, ``exits``, ``branch_choices`` (events of the scene's agents within its window),
         ``agents_changing_lane_in_future``, ``agents_leaving_in_future``."""
-        with open(osp.join(self.processed_dir, "meta.json")) as f:
-            return json.load(f)["stats"]
+        return [s for record in self._records.values() for s in record["stats"]]
 
     @property
     def seeds(self) -> np.ndarray:
@@ -315,29 +249,18 @@ class HighwaySim(Dataset):
 
 
 def _generate_batch(
-    job: Tuple[List[int], List[Tuple[int, int]], List[int], List[str], Dict[str, Any]],
-) -> Dict[int, List[Dict[str, float]]]:
-    """Worker: simulate one batch of maps together and write one file per map (atomically)."""
-    # small tensors: intra-op threads only add overhead (restored for the caller when run in-process)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return _generate(job)
-    finally:
-        torch.set_num_threads(threads)
-
-
-def _generate(
-    job: Tuple[List[int], List[Tuple[int, int]], List[int], List[str], Dict[str, Any]],
-) -> Dict[int, List[Dict[str, float]]]:
-    index, seeds, counts, paths, cfg = job
+    args: Tuple[List[int], List[Tuple[int, int]], List[int], Dict[str, Any]],
+) -> List[Tuple[List[HeteroData], Dict[str, Any]]]:
+    """Worker job of :class:`HighwaySim`: simulate one batch of maps together; per map, its scenes and
+    their statistics."""
+    index, seeds, counts, cfg = args
     maps = [generate_highway_map(s, cfg["map_config"]) for s, _ in seeds]
     scenes = simulate_scenes(maps, [k for _, k in seeds], cfg["protocol"], cfg["traffic_config"], counts)
     by_map: Dict[int, list] = {m: [] for m in range(len(maps))}
     for sc in scenes:
         by_map[sc.map_index].append(sc)
-    stats: Dict[int, List[Dict[str, float]]] = {}
-    for m, (i, path) in enumerate(zip(index, paths)):
+    out = []
+    for m, i in enumerate(index):
         if len(by_map[m]) != counts[m]:
             raise RuntimeError(
                 f"HighwaySim: map {i} (seed {seeds[m][0]}) produced {len(by_map[m])} of "
@@ -351,15 +274,6 @@ def _generate(
                 lane_graph, sc.tracks, scenario_id=f"{cfg['split']}_{i:06d}_{sc.scene_index}", **cfg["scene_kwargs"]
             )
             data.map_index = i
-            if cfg["pre_transform"] is not None:
-                data = cfg["pre_transform"](data)
             datas.append(data)
-        tmp = f"{path}.tmp{os.getpid()}"
-        torch.save(datas, tmp)
-        os.replace(tmp, path)
-        stats[i] = [sc.stats for sc in by_map[m]]
-    stats_path = osp.join(osp.dirname(paths[0]), f"stats_{index[0]:06d}.json")
-    with open(f"{stats_path}.tmp{os.getpid()}", "w") as f:
-        json.dump(stats, f)
-    os.replace(f"{stats_path}.tmp{os.getpid()}", stats_path)
-    return stats
+        out.append((datas, {"stats": [sc.stats for sc in by_map[m]]}))
+    return out

@@ -292,7 +292,7 @@ def test_bad_input_named_errors_and_repairs(real, tmp_path):
     records = ds.records
     assert records["obstacle_without_states.xml"]["repairs"]["dropped_obstacles"] == ["507"]
     assert records["dangling_successor.xml"]["repairs"]["dropped_references"] == 1
-    assert len(records["good.xml"]["scenes"]) == len(records["dangling_successor.xml"]["scenes"]) == 4
+    assert records["good.xml"]["scenes"] == records["dangling_successor.xml"]["scenes"] == 4
     assert len(ds) == 12  # good + the two repaired files, 4 windows each
     report = json.load(open(osp.join(ds.processed_dir, "report.json")))
     assert report["skipped"] == skipped and set(report["fingerprints"]) == set(skipped)

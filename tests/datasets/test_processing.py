@@ -2,6 +2,7 @@
 script without a ``__main__`` guard works, skipped scenarios are retried when their files change, and
 splits know whether they need futures."""
 
+import glob
 import json
 import os
 import os.path as osp
@@ -44,8 +45,15 @@ def _make_root(av2_scenario_dir, tmp_path, split="val"):
     return str(tmp_path / "av2")
 
 
+def _processed_dir(root, split="val"):
+    """The one processed folder of ``split`` (named by the hash of the default settings)."""
+    found = glob.glob(osp.join(root, "processed", f"{split}_*"))
+    assert len(found) == 1, found
+    return found[0]
+
+
 def _report(root, split="val"):
-    path = osp.join(root, "processed", split, "report.json")
+    path = osp.join(_processed_dir(root, split), "report.json")
     return json.load(open(path)) if osp.isfile(path) else {"skipped": {}}
 
 
@@ -125,7 +133,7 @@ def test_worker_killed_mid_run(av2_scenario_dir, tmp_path):
     assert osp.exists(tmp_path / "killed")
     # nothing recorded about the scenarios that did not finish; what finished is kept
     assert set(_report(root)["skipped"]) <= {"corrupt"}
-    done = {f[:-3] for f in os.listdir(osp.join(root, "processed", "val")) if f.endswith(".pt")}
+    done = {f[:-3] for f in os.listdir(_processed_dir(root)) if f.endswith(".pt")}
     assert done < set(GOOD)
     _check_clean_second_run(root, pre_transform=kill, num_workers=0)
 
@@ -138,7 +146,7 @@ def test_keyboard_interrupt_during_processing(av2_scenario_dir, tmp_path, num_wo
         Argoverse2(root, split="val", num_workers=num_workers, log=False, pre_transform=interrupt)
     assert set(_report(root)["skipped"]) <= {"corrupt"}
     if num_workers == 0:  # in order: good-1 was finished before good-2 was interrupted, and is kept
-        assert os.listdir(osp.join(root, "processed", "val")).count("good-1.pt") == 1
+        assert os.listdir(_processed_dir(root)).count("good-1.pt") == 1
     _check_clean_second_run(root, pre_transform=interrupt, num_workers=0)
 
 
@@ -164,8 +172,9 @@ def test_skipped_scenario_retried_when_its_files_change(av2_scenario_dir, tmp_pa
 def test_report_of_a_crashed_run_without_fingerprints_is_retried(av2_scenario_dir, tmp_path):
     """A report written before fingerprints existed (every scenario 'worker failed') loses nothing."""
     root = _make_root(av2_scenario_dir, tmp_path)
-    os.makedirs(osp.join(root, "processed", "val"))
-    with open(osp.join(root, "processed", "val", "report.json"), "w") as f:
+    folder = Argoverse2(root, split="val", num_workers=0, log=False).processed_dir
+    os.remove(osp.join(folder, "records.jsonl"))  # nothing recorded as processed, every item in the report
+    with open(osp.join(folder, "report.json"), "w") as f:
         json.dump({"skipped": {s: "worker failed: BrokenProcessPool: ..." for s in GOOD + ["corrupt"]}}, f)
     _check_clean_second_run(root, num_workers=0)
 
