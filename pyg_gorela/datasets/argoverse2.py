@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
-import os
 import os.path as osp
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
@@ -18,7 +16,7 @@ from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.map import Crosswalk, Lane, MapElements, resample_polyline_count
 from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
-from pyg_gorela.datasets.processing import ProcessedDataset, scene_graph_settings
+from pyg_gorela.datasets.processing import ProcessedDataset, check_positive, raw_entries, scene_graph_settings
 
 log = logging.getLogger(__name__)
 
@@ -390,9 +388,7 @@ class Argoverse2(ProcessedDataset):
         force_reload: bool = False,
     ) -> None:
         _require_pyarrow()
-        if not (isinstance(spacing, (int, float)) and math.isfinite(spacing) and spacing > 0):
-            raise ValueError(f"'spacing' must be a finite number > 0, got {spacing!r}")
-        self.spacing = float(spacing)
+        self.spacing = check_positive("spacing", spacing)
         # validated here (build_av2_scene validates the map and tracks itself, naming the files)
         self.scene_kwargs = {"validate": False, **dict(scene_kwargs or {})}
         self._graph_settings = scene_graph_settings({"spacing": self.spacing, "validate": False}, self.scene_kwargs)
@@ -400,32 +396,29 @@ class Argoverse2(ProcessedDataset):
             not osp.basename(osp.normpath(split)).startswith("test") if require_future is None else bool(require_future)
         )
         split_dir = osp.join(osp.expanduser(root), split)
-        if not osp.isdir(split_dir):
-            raise FileNotFoundError(
-                f"Argoverse2: no folder '{split_dir}'. Download AV2 motion forecasting "
-                f"(https://www.argoverse.org/av2.html) and pass the folder holding "
-                f"'{split}/<scenario_id>/' as 'root'."
-            )
-        self._scenarios = sorted(d for d in os.listdir(split_dir) if osp.isdir(osp.join(split_dir, d)))
+        self._scenarios = raw_entries(
+            split_dir,
+            lambda name: osp.isdir(osp.join(split_dir, name)),
+            "Argoverse2",
+            "scenario folder",
+            f"Download AV2 motion forecasting (https://www.argoverse.org/av2.html) and pass the folder holding "
+            f"'{split}/<scenario_id>/' as 'root'.",
+        )
         super().__init__(
             root,
             split,
-            processed_root=processed_root,
-            processed_dir=processed_dir,
-            num_workers=min(8, os.cpu_count() or 1) if num_workers is None else num_workers,
-            force_reload=force_reload,
-            transform=transform,
-            pre_transform=pre_transform,
-            pre_filter=pre_filter,
-            log=log,
+            transform,
+            pre_transform,
+            pre_filter,
+            log,
+            force_reload,
+            processed_root,
+            processed_dir,
+            num_workers,
         )
 
     def settings(self) -> Dict[str, Any]:
         return dict(require_future=self.require_future, **self._graph_settings)
-
-    @property
-    def raw_file_names(self) -> List[str]:
-        return self._scenarios
 
     def raw_keys(self) -> List[str]:
         return self._scenarios
@@ -435,12 +428,6 @@ class Argoverse2(ProcessedDataset):
 
     def item_job(self, key: str) -> Tuple[Callable, Any]:
         return _build_scenario, (osp.join(self.raw_dir, key), self.spacing, self.scene_kwargs, self.require_future)
-
-    def download(self) -> None:
-        raise RuntimeError(
-            f"Argoverse2 cannot download AV2; place the '{self.split}' split under "
-            f"'{self.root}' (https://www.argoverse.org/av2.html)."
-        )
 
     @property
     def scenario_ids(self) -> List[str]:

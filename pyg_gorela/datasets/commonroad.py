@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 import os.path as osp
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Tuple
@@ -22,7 +21,7 @@ from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.map import Crosswalk, Lane, MapElements
 from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
-from pyg_gorela.datasets.processing import ProcessedDataset, scene_graph_settings
+from pyg_gorela.datasets.processing import ProcessedDataset, check_positive, raw_entries, scene_graph_settings
 from pyg_gorela.datasets.protocol import HIGHWAY_SIM_PROTOCOL, ForecastProtocol
 
 log = logging.getLogger(__name__)
@@ -614,41 +613,33 @@ class CommonRoad(ProcessedDataset):
         self.protocol = protocol if protocol is not None else HIGHWAY_SIM_PROTOCOL
         if not isinstance(self.protocol, ForecastProtocol):
             raise TypeError(f"'protocol' must be a ForecastProtocol, got {type(protocol).__name__}")
-        if not (isinstance(spacing, (int, float)) and math.isfinite(spacing) and spacing > 0):
-            raise ValueError(f"'spacing' must be a finite number > 0, got {spacing!r}")
-        self.spacing = float(spacing)
+        self.spacing = check_positive("spacing", spacing)
         self.yellow_left_edge = bool(yellow_left_edge)
         self.scene_kwargs = dict(scene_kwargs or {})
         self._graph_settings = scene_graph_settings({"spacing": self.spacing}, self.scene_kwargs)
-        split_dir = osp.join(osp.expanduser(root), split)
-        if not osp.isdir(split_dir):
-            raise FileNotFoundError(
-                f"CommonRoad: no folder '{split_dir}'. Download CommonRoad scenarios "
-                f"(https://commonroad.in.tum.de/scenarios) and pass the folder holding "
-                f"'{split}/*.xml' as 'root'."
-            )
-        self._files = sorted(f for f in os.listdir(split_dir) if f.endswith(".xml"))
-        if not self._files:
-            raise FileNotFoundError(f"CommonRoad: no .xml file in '{split_dir}'")
+        self._files = raw_entries(
+            osp.join(osp.expanduser(root), split),
+            lambda name: name.endswith(".xml"),
+            "CommonRoad",
+            ".xml file",
+            f"Download CommonRoad scenarios (https://commonroad.in.tum.de/scenarios) and pass the folder holding "
+            f"'{split}/*.xml' as 'root'.",
+        )
         super().__init__(
             root,
             split,
-            processed_root=processed_root,
-            processed_dir=processed_dir,
-            num_workers=min(8, os.cpu_count() or 1) if num_workers is None else num_workers,
-            force_reload=force_reload,
-            transform=transform,
-            pre_transform=pre_transform,
-            pre_filter=pre_filter,
-            log=log,
+            transform,
+            pre_transform,
+            pre_filter,
+            log,
+            force_reload,
+            processed_root,
+            processed_dir,
+            num_workers,
         )
 
     def settings(self) -> Dict[str, Any]:
         return dict(protocol=self.protocol.to_dict(), yellow_left_edge=self.yellow_left_edge, **self._graph_settings)
-
-    @property
-    def raw_file_names(self) -> List[str]:
-        return self._files
 
     def raw_keys(self) -> List[str]:
         return self._files
@@ -663,10 +654,4 @@ class CommonRoad(ProcessedDataset):
             self.spacing,
             self.yellow_left_edge,
             self.scene_kwargs,
-        )
-
-    def download(self) -> None:
-        raise RuntimeError(
-            f"CommonRoad cannot download scenarios; place the '{self.split}' files under "
-            f"'{self.root}' (https://commonroad.in.tum.de/scenarios)."
         )

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 from typing import Any, Callable, Dict, List, Optional, Tuple
 
@@ -11,7 +10,7 @@ from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.lane_graph import build_lane_graph
 from pyg_gorela.data.scene_graph import build_scene_graph
-from pyg_gorela.datasets.processing import ProcessedDataset, scene_graph_settings
+from pyg_gorela.datasets.processing import ProcessedDataset, check_positive, scene_graph_settings
 from pyg_gorela.sim.highway_map import HighwayMapConfig, generate_highway_map
 from pyg_gorela.sim.scenes import SceneProtocol, simulate_scenes
 from pyg_gorela.sim.traffic import TrafficConfig
@@ -149,9 +148,7 @@ class HighwaySim(ProcessedDataset):
         self.map_config.validate()
         self.traffic_config.validate()
         self.protocol.steps(self.traffic_config.dt)  # validates the protocol
-        if not (isinstance(lane_spacing, (int, float)) and math.isfinite(lane_spacing) and lane_spacing > 0):
-            raise ValueError(f"'lane_spacing' must be a finite number > 0, got {lane_spacing!r}")
-        self.lane_spacing = float(lane_spacing)
+        self.lane_spacing = check_positive("lane_spacing", lane_spacing)
         self.scene_kwargs = dict(scene_kwargs or {})
         self._graph_settings = scene_graph_settings({"spacing": self.lane_spacing}, self.scene_kwargs)
         if num_workers is None:
@@ -162,15 +159,9 @@ class HighwaySim(ProcessedDataset):
         if maps_per_batch is None:
             maps_per_batch = max(1, min(MAX_MAPS_PER_BATCH, -(-self.num_maps // max(1, num_workers))))
         self.maps_per_batch = _check_int("maps_per_batch", maps_per_batch, 1)
+        cache_size = _check_int("cache_size", cache_size, 0)
         super().__init__(
-            root,
-            split,
-            num_workers=num_workers,
-            cache_size=_check_int("cache_size", cache_size, 0),
-            force_reload=force_reload,
-            transform=transform,
-            pre_transform=pre_transform,
-            log=log,
+            root, split, transform, pre_transform, None, log, force_reload, None, None, num_workers, cache_size
         )
 
     # -------------------------------------------------------------------------------- configuration

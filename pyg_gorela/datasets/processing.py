@@ -36,6 +36,7 @@ import hashlib
 import inspect
 import json
 import logging
+import math
 import multiprocessing
 import os
 import os.path as osp
@@ -670,6 +671,28 @@ def _process_job(job: _Job) -> List[Dict[str, Any]]:
         torch.set_num_threads(threads)
 
 
+def check_positive(name: str, value: Any) -> float:
+    """``value`` as a float, or a :class:`ValueError` naming ``name`` when it is not a finite number > 0."""
+    if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"'{name}' must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def raw_entries(folder: str, keep: Callable[[str], bool], what: str, entries: str, hint: str) -> List[str]:
+    """The sorted names in ``folder`` that ``keep`` accepts (a dataset's raw items).
+
+    Raises:
+        FileNotFoundError: ``folder`` is missing (``"<what>: no folder '<folder>'. <hint>"``) or holds no
+            such name (``"<what>: no <entries> in '<folder>'. <hint>"``).
+    """
+    if not osp.isdir(folder):
+        raise FileNotFoundError(f"{what}: no folder '{folder}'. {hint}")
+    names = sorted(name for name in os.listdir(folder) if keep(name))
+    if not names:
+        raise FileNotFoundError(f"{what}: no {entries} in '{folder}'. {hint}")
+    return names
+
+
 # --- the base dataset -----------------------------------------------------------------------------
 class ProcessedDataset(Dataset):
     r"""Base of the datasets that process raw *items* (a file, a folder, a generated map) into scenes, one
@@ -707,19 +730,20 @@ class ProcessedDataset(Dataset):
     Args:
         root (str): The dataset's folder.
         split (str): The split (a sub-folder of ``root`` for file datasets).
-        processed_root (str, optional): Where the processed folders go. (default: ``root/processed``)
-        processed_dir (str, optional): One folder to use instead of ``processed_root/<split>_<hash>``; it is
-            processed again whenever the settings differ from those it holds. (default: :obj:`None`)
-        num_workers (int): Worker processes; ``0`` processes in this process. (default: ``0``)
-        cache_size (int): Processed files kept in memory by :meth:`get` (for files of many scenes).
-            (default: ``0``)
-        force_reload (bool): Process every item again. (default: :obj:`False`)
         transform (callable, optional): As in :class:`torch_geometric.data.Dataset`.
         pre_transform (callable, optional): As in :class:`torch_geometric.data.Dataset`; part of the
             settings (by :func:`describe`), picklable when ``num_workers > 0``.
         pre_filter (callable, optional): As ``pre_transform``; a scene it rejects is not stored (counted in
             the item's record).
         log (bool): Show a progress bar while processing. (default: :obj:`True`)
+        force_reload (bool): Process every item again. (default: :obj:`False`)
+        processed_root (str, optional): Where the processed folders go. (default: ``root/processed``)
+        processed_dir (str, optional): One folder to use instead of ``processed_root/<split>_<hash>``; it is
+            processed again whenever the settings differ from those it holds. (default: :obj:`None`)
+        num_workers (int, optional): Worker processes; ``0`` processes in this process.
+            (default: ``min(8, os.cpu_count())``)
+        cache_size (int): Processed files kept in memory by :meth:`get` (for files of many scenes).
+            (default: ``0``)
     """
 
     #: Version of the processed scenes; part of the settings, so that a new version gets a new folder.
@@ -736,17 +760,18 @@ class ProcessedDataset(Dataset):
         self,
         root: str,
         split: str,
-        processed_root: Optional[str] = None,
-        processed_dir: Optional[str] = None,
-        num_workers: int = 0,
-        cache_size: int = 0,
-        force_reload: bool = False,
         transform: Optional[Callable] = None,
         pre_transform: Optional[Callable] = None,
         pre_filter: Optional[Callable] = None,
         log: bool = True,
+        force_reload: bool = False,
+        processed_root: Optional[str] = None,
+        processed_dir: Optional[str] = None,
+        num_workers: Optional[int] = None,
+        cache_size: int = 0,
     ) -> None:
         name = type(self).__name__
+        num_workers = min(8, os.cpu_count() or 1) if num_workers is None else num_workers
         for arg, value in (("num_workers", num_workers), ("cache_size", cache_size)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise TypeError(f"{name}: '{arg}' must be an integer >= 0, got {value!r}")
@@ -817,6 +842,10 @@ class ProcessedDataset(Dataset):
     @property
     def raw_dir(self) -> str:
         return osp.join(self.root, self.split)
+
+    @property
+    def raw_file_names(self) -> List[str]:
+        return self.raw_keys()
 
     @property
     def processed_dir(self) -> str:
