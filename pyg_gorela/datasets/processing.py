@@ -890,13 +890,16 @@ class ProcessedDataset(Dataset):
         for key in report.skipped:
             if key not in present:
                 report.discard(key)
-        todo, self.redone = [], []
+        todo, self.redone, lost = [], [], []
         for key in keys:
             record = records.items.get(key)
             if record is not None:
                 now = unchanged(record["fingerprint"], self.item_paths(key))
                 if now is None:
                     self.redone.append(key)
+                    todo.append(key)
+                elif not all(osp.isfile(osp.join(self.processed_dir, file)) for file, _ in record["files"]):
+                    lost.append(key)  # a processed file deleted by hand: made again
                     todo.append(key)
                 elif now is not record["fingerprint"]:
                     records.update(key, fingerprint=now)
@@ -915,6 +918,15 @@ class ProcessedDataset(Dataset):
                 len(self.redone),
                 what,
                 ", ".join(self.redone[:5]) + (", ..." if len(self.redone) > 5 else ""),
+            )
+        if lost:
+            log.warning(
+                "%s: the processed files of %d %s were missing from '%s' and were made again: %s",
+                name,
+                len(lost),
+                self.item_name,
+                self.processed_dir,
+                ", ".join(lost[:5]) + (", ..." if len(lost) > 5 else ""),
             )
         if self.dropped:
             log.warning(

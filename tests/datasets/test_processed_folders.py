@@ -471,6 +471,16 @@ def test_force_reload_processes_everything_again(make):
     assert _equal(_scenes(reloaded), base)
 
 
+def test_a_deleted_processed_file_is_made_again(make, caplog):
+    ds = make()
+    base, files = _scenes(ds), _scene_files(ds)
+    os.remove(files[-1])
+    with caplog.at_level(logging.WARNING, logger=WARNINGS):
+        again = make()
+    assert f"were missing from '{ds.processed_dir}' and were made again" in caplog.text
+    assert osp.isfile(files[-1]) and _equal(_scenes(again), base) and again.redone == []
+
+
 def test_code_running_payloads_are_refused_and_never_run(make, tmp_path):
     ds = make()
     marker = tmp_path / "PWNED"
