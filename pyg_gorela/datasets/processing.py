@@ -402,6 +402,8 @@ def run_jobs(
 SCENE_FILE_VERSION = 1
 _SCENE_TYPES = {"HeteroData": HeteroData, "Data": Data}
 _PLAIN = (str, int, float, bool, type(None))
+#: The key of the dict that stands for a tensor in a stored scene: ``{"__tensor__": i}``.
+_TENSOR = "__tensor__"
 
 
 class ProcessedFileError(ValueError):
@@ -409,55 +411,84 @@ class ProcessedFileError(ValueError):
     message names the file and the remedy."""
 
 
-def _check_plain(value: Any, where: str) -> None:
-    if isinstance(value, (torch.Tensor,) + _PLAIN):
-        return
+def _pack(value: Any, where: str, tensors: List[torch.Tensor], index: Dict[int, int]) -> Any:
+    """``value`` with each tensor replaced by ``{"__tensor__": i}`` (``tensors[i]``; one ``i`` per tensor
+    object, so that tensors shared between scenes are stored once)."""
+    if isinstance(value, torch.Tensor):
+        if value.layout != torch.strided:
+            raise TypeError(f"{where} is a {value.layout} tensor: processed scenes hold dense tensors only")
+        if id(value) not in index:
+            index[id(value)] = len(tensors)
+            tensors.append(value)
+        return {_TENSOR: index[id(value)]}
+    if isinstance(value, _PLAIN):
+        return value
     if isinstance(value, (list, tuple)):
-        for i, v in enumerate(value):
-            _check_plain(v, f"{where}[{i}]")
-        return
-    if isinstance(value, dict):
-        for k, v in value.items():
-            _check_plain(v, f"{where}[{k!r}]")
-        return
+        return type(value)(_pack(v, f"{where}[{i}]", tensors, index) for i, v in enumerate(value))
+    if isinstance(value, dict) and _TENSOR not in value:
+        return {k: _pack(v, f"{where}[{k!r}]", tensors, index) for k, v in value.items()}
     raise TypeError(
         f"{where} is a {type(value).__module__}.{type(value).__qualname__}: processed scenes hold tensors and "
         f"plain values (str, int, float, bool, None, lists, dicts) only, since they are read with weights_only=True"
     )
 
 
+def _unpack(value: Any, tensor: Callable[[int], torch.Tensor]) -> Any:
+    if isinstance(value, dict):
+        if _TENSOR in value:
+            return tensor(value[_TENSOR])
+        return {k: _unpack(v, tensor) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_unpack(v, tensor) for v in value)
+    return value
+
+
 def save_scenes(path: str, scenes: Sequence[Union[Data, HeteroData]]) -> None:
-    r"""Write ``scenes`` to ``path`` atomically (a crash never leaves a half-written file) as plain data:
-    ``{"version": 1, "scenes": [{"type": "HeteroData", "stores": data.to_dict()}, ...]}``, a format
-    :func:`load_scenes` reads with ``weights_only=True``. Tensors shared between the scenes are stored once.
+    r"""Write ``scenes`` to ``path`` atomically (a crash never leaves a half-written file) as plain data that
+    :func:`load_scenes` reads with ``weights_only=True``: ``{"version": 1, "buffers": {dtype: tensor},
+    "tensors": [[dtype, offset, shape], ...], "scenes": [{"type": "HeteroData", "stores": ...}, ...]}``,
+    where ``stores`` is ``data.to_dict()`` with each tensor replaced by ``{"__tensor__": i}``. The tensors
+    are packed into one flat buffer per dtype (PyTorch's restricted unpickler costs about as much per
+    tensor as a whole scene's data otherwise); a tensor shared between scenes is stored once. The same
+    scenes give the same bytes (under the same file name, which names torch's archive).
 
     Raises:
         TypeError: a scene is not a :class:`~torch_geometric.data.Data` or
-            :class:`~torch_geometric.data.HeteroData`, or holds a value other than a tensor or a plain value
-            (the message names the attribute, e.g. one a ``pre_transform`` set).
+            :class:`~torch_geometric.data.HeteroData`, or holds a value other than a dense tensor or a plain
+            value (the message names the attribute, e.g. one a ``pre_transform`` set).
     """
+    tensors: List[torch.Tensor] = []
+    index: Dict[int, int] = {}
     entries = []
     for i, data in enumerate(scenes):
         kind = type(data).__name__
         if _SCENE_TYPES.get(kind) is not type(data):
             raise TypeError(f"scene {i} is a {kind}: processed scenes are Data or HeteroData objects")
-        stores = data.to_dict()
         if isinstance(data, HeteroData):
-            for key, store in stores.items():
-                for attr, value in store.items():
-                    _check_plain(value, f"data.{attr}" if key == "_global_store" else f"data[{key!r}].{attr}")
+            stores = {}
+            for key, store in data.to_dict().items():
+                owner = "data" if key == "_global_store" else f"data[{key!r}]"
+                stores[key] = {attr: _pack(v, f"{owner}.{attr}", tensors, index) for attr, v in store.items()}
         else:
-            for attr, value in stores.items():
-                _check_plain(value, f"data.{attr}")
+            stores = {attr: _pack(v, f"data.{attr}", tensors, index) for attr, v in data.to_dict().items()}
         entries.append({"type": kind, "stores": stores})
+    groups: Dict[str, List[torch.Tensor]] = {}
+    table = []
+    for t in tensors:
+        name = str(t.dtype).replace("torch.", "")
+        group = groups.setdefault(name, [])
+        table.append([name, sum(g.numel() for g in group), list(t.shape)])
+        group.append(t.detach().cpu().reshape(-1))
+    buffers = {name: torch.cat(group) for name, group in groups.items()}
     tmp = f"{path}.tmp{os.getpid()}"
-    torch.save({"version": SCENE_FILE_VERSION, "scenes": entries}, tmp)
+    torch.save({"version": SCENE_FILE_VERSION, "buffers": buffers, "tensors": table, "scenes": entries}, tmp)
     os.replace(tmp, path)
 
 
 def load_scenes(path: str) -> List[Union[Data, HeteroData]]:
     r"""The scenes :func:`save_scenes` wrote to ``path``, read with ``weights_only=True``: nothing in the
-    file can run code.
+    file can run code. The tensors are views into the file's buffers (one per dtype); tensors shared in the
+    file stay shared.
 
     Raises:
         ~pyg_gorela.serialization.UnsafeFileError: the file holds an object that is not a tensor or plain
@@ -475,15 +506,25 @@ def load_scenes(path: str) -> List[Union[Data, HeteroData]]:
             f"cannot read the processed scene file '{path}' ({type(e).__name__}: {lines[0] if lines else ''}): "
             f"it is missing, truncated or corrupt; {remedy}"
         ) from e
-    scenes = payload.get("scenes") if isinstance(payload, dict) else None
-    if not isinstance(payload, dict) or payload.get("version") != SCENE_FILE_VERSION or not isinstance(scenes, list):
+    if not isinstance(payload, dict) or payload.get("version") != SCENE_FILE_VERSION:
         raise ProcessedFileError(f"'{path}' is not a processed scene file of version {SCENE_FILE_VERSION}; {remedy}")
-    out = []
-    for entry in scenes:
-        cls = _SCENE_TYPES.get(entry.get("type")) if isinstance(entry, dict) else None
-        if cls is None or not isinstance(entry.get("stores"), dict):
-            raise ProcessedFileError(f"'{path}' holds an entry that is not a stored scene; {remedy}")
-        out.append(cls.from_dict(entry["stores"]))
+    made: Dict[int, torch.Tensor] = {}
+
+    def tensor(i: int) -> torch.Tensor:
+        if i not in made:
+            dtype, offset, shape = payload["tensors"][i]
+            # a view: cloning each tensor would cost more than reading the file
+            made[i] = payload["buffers"][dtype][offset : offset + math.prod(shape)].view(shape)
+        return made[i]
+
+    try:
+        out = []
+        for entry in payload["scenes"]:
+            out.append(_SCENE_TYPES[entry["type"]].from_dict(_unpack(entry["stores"], tensor)))
+    except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as e:
+        raise ProcessedFileError(
+            f"'{path}' is not a well-formed processed scene file ({type(e).__name__}: {e}); {remedy}"
+        ) from e
     return out
 
 

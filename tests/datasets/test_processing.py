@@ -302,3 +302,47 @@ def test_highway_sim_in_workers_survives_a_killed_worker(tmp_path):
     for i in range(4):
         assert ds[i].scenario_id == ref[i].scenario_id
         assert (ds[i]["agent"].y == ref[i]["agent"].y).all()
+
+
+def test_scene_files_round_trip_plain_data(tmp_path):
+    """Every dtype, empty and 0-dim tensors, graph-level values, Data and HeteroData come back equal; a
+    tensor shared by two scenes stays one tensor; the same scenes give the same bytes."""
+    import torch
+    from torch_geometric.data import Data, HeteroData
+
+    from pyg_gorela.datasets.processing import load_scenes, save_scenes
+
+    shared = torch.arange(12, dtype=torch.float32).view(3, 4)
+    scenes = []
+    for k in range(2):
+        data = HeteroData()
+        data["lane"].x = shared
+        data["agent"].x = torch.randn(2, 5, 3, dtype=torch.float64)
+        data["agent"].mask = torch.tensor([True, k == 0])
+        data["agent"].none = torch.zeros(0, 2, dtype=torch.long)
+        data["agent", "to", "lane"].edge_index = torch.tensor([[0, 1], [2, k]])
+        data.scalar = torch.tensor(3.5)
+        data.scenario_id, data.track_ids, data.window = f"s{k}", ["a", "b"], (1.0, None)
+        scenes.append(data)
+    scenes.append(Data(x=torch.ones(2, 2, dtype=torch.int32), name="plain"))
+    (tmp_path / "other").mkdir()
+    a, b = str(tmp_path / "a.pt"), str(tmp_path / "other" / "a.pt")  # torch names the archive by the file
+    save_scenes(a, scenes)
+    save_scenes(b, scenes)
+    assert open(a, "rb").read() == open(b, "rb").read()
+    back = load_scenes(a)
+    assert [type(s) for s in back] == [HeteroData, HeteroData, Data]
+    for s, r in zip(scenes, back):
+        for x, y in zip(s.stores, r.stores):
+            assert list(x.keys()) == list(y.keys())
+            for key in x.keys():
+                if isinstance(x[key], torch.Tensor):
+                    assert x[key].dtype == y[key].dtype and torch.equal(x[key], y[key]), key
+                else:
+                    assert x[key] == y[key], key
+    assert back[0]["lane"].x is back[1]["lane"].x
+    with pytest.raises(TypeError, match=r"scene 0 is a dict: processed scenes are Data or HeteroData objects"):
+        save_scenes(a, [{"x": 1}])
+    with pytest.raises(TypeError, match=r"data\['agent'\]\.odd is a builtins\.set: processed scenes hold tensors"):
+        scenes[0]["agent"].odd = {1}
+        save_scenes(a, scenes)
