@@ -531,12 +531,14 @@ def load_scenes(path: str) -> List[Union[Data, HeteroData]]:
 # --- settings -------------------------------------------------------------------------------------
 def describe(obj: Any) -> Optional[str]:
     """A description of a callable (``pre_transform``, ``pre_filter``) that is the same in every process:
-    the module and qualified name of a function or class, else the ``repr`` without memory addresses (PyG's
-    transforms print their arguments). :obj:`None` for :obj:`None`."""
+    the module and qualified name of a function or class (and the line of a lambda), else the ``repr``
+    without memory addresses (PyG's transforms print their arguments). :obj:`None` for :obj:`None`."""
     if obj is None:
         return None
     if inspect.isfunction(obj) or inspect.isbuiltin(obj) or inspect.isclass(obj) or inspect.ismethod(obj):
-        return f"{getattr(obj, '__module__', None)}.{getattr(obj, '__qualname__', repr(obj))}"
+        name = f"{getattr(obj, '__module__', None)}.{getattr(obj, '__qualname__', repr(obj))}"
+        # the lambdas of one module share a name: their line tells them apart
+        return f"{name}@{obj.__code__.co_firstlineno}" if obj.__name__ == "<lambda>" else name
     return re.sub(r" at 0x[0-9a-fA-F]+", "", repr(obj))
 
 
@@ -857,7 +859,8 @@ class ProcessedDataset(Dataset):
     def item_job(self, key: str) -> Tuple[Callable[[Any], Any], Any]:
         """``(function, args)`` building item ``key``: a module-level function (picklable) whose
         ``function(args)`` returns ``[(scenes, info)]``, ``info`` a JSON-able dict kept in the item's
-        record."""
+        record (its keys other than ``key``, ``fingerprint``, ``files``, ``scenes`` and
+        ``rejected_by_pre_filter``)."""
         raise NotImplementedError
 
     def jobs(self, keys: List[str]) -> List[Tuple[Callable[[Any], Any], Any, List[str]]]:
