@@ -99,6 +99,7 @@ class HighwaySim(ProcessedDataset):
     """
 
     item_name = "maps"
+    action = "Generating"
     skip_failed = False  # a map that fails is a bug or a bad setting, not a bad file: raise
 
     def __init__(

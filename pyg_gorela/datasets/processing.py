@@ -793,6 +793,8 @@ class ProcessedDataset(Dataset):
     processed_format: int = 3
     #: What the items are called in messages.
     item_name: str = "items"
+    #: The progress bar's first word.
+    action: str = "Processing"
     #: Whether an item's scenes are stored in one file (sharing tensors, e.g. a map's lane graph) or in one
     #: file each.
     scenes_in_one_file: bool = True
@@ -1049,7 +1051,7 @@ class ProcessedDataset(Dataset):
             )
             jobs.append((keys[0], job))
             keys_of[keys[0]] = keys
-        bar = progress(len(todo), f"Processing {name} {self.split}", self.log and bool(todo))
+        bar = progress(len(todo), f"{self.action} {name} {self.split}", self.log and bool(todo))
         errors: Dict[str, str] = {}
         try:
             with closing(run_jobs(_process_job, jobs, self.num_workers, what=name)) as results:
