@@ -2,6 +2,7 @@
 script without a ``__main__`` guard works, skipped scenarios are retried when their files change, and
 splits know whether they need futures."""
 
+import glob
 import json
 import os
 import os.path as osp
@@ -44,8 +45,15 @@ def _make_root(av2_scenario_dir, tmp_path, split="val"):
     return str(tmp_path / "av2")
 
 
+def _processed_dir(root, split="val"):
+    """The one processed folder of ``split`` (named by the hash of the default settings)."""
+    found = glob.glob(osp.join(root, "processed", f"{split}_*"))
+    assert len(found) == 1, found
+    return found[0]
+
+
 def _report(root, split="val"):
-    path = osp.join(root, "processed", split, "report.json")
+    path = osp.join(_processed_dir(root, split), "report.json")
     return json.load(open(path)) if osp.isfile(path) else {"skipped": {}}
 
 
@@ -125,7 +133,7 @@ def test_worker_killed_mid_run(av2_scenario_dir, tmp_path):
     assert osp.exists(tmp_path / "killed")
     # nothing recorded about the scenarios that did not finish; what finished is kept
     assert set(_report(root)["skipped"]) <= {"corrupt"}
-    done = {f[:-3] for f in os.listdir(osp.join(root, "processed", "val")) if f.endswith(".pt")}
+    done = {f[:-3] for f in os.listdir(_processed_dir(root)) if f.endswith(".pt")}
     assert done < set(GOOD)
     _check_clean_second_run(root, pre_transform=kill, num_workers=0)
 
@@ -138,7 +146,7 @@ def test_keyboard_interrupt_during_processing(av2_scenario_dir, tmp_path, num_wo
         Argoverse2(root, split="val", num_workers=num_workers, log=False, pre_transform=interrupt)
     assert set(_report(root)["skipped"]) <= {"corrupt"}
     if num_workers == 0:  # in order: good-1 was finished before good-2 was interrupted, and is kept
-        assert os.listdir(osp.join(root, "processed", "val")).count("good-1.pt") == 1
+        assert os.listdir(_processed_dir(root)).count("good-1.pt") == 1
     _check_clean_second_run(root, pre_transform=interrupt, num_workers=0)
 
 
@@ -164,8 +172,9 @@ def test_skipped_scenario_retried_when_its_files_change(av2_scenario_dir, tmp_pa
 def test_report_of_a_crashed_run_without_fingerprints_is_retried(av2_scenario_dir, tmp_path):
     """A report written before fingerprints existed (every scenario 'worker failed') loses nothing."""
     root = _make_root(av2_scenario_dir, tmp_path)
-    os.makedirs(osp.join(root, "processed", "val"))
-    with open(osp.join(root, "processed", "val", "report.json"), "w") as f:
+    folder = Argoverse2(root, split="val", num_workers=0, log=False).processed_dir
+    os.remove(osp.join(folder, "records.jsonl"))  # nothing recorded as processed, every item in the report
+    with open(osp.join(folder, "report.json"), "w") as f:
         json.dump({"skipped": {s: "worker failed: BrokenProcessPool: ..." for s in GOOD + ["corrupt"]}}, f)
     _check_clean_second_run(root, num_workers=0)
 
@@ -293,3 +302,47 @@ def test_highway_sim_in_workers_survives_a_killed_worker(tmp_path):
     for i in range(4):
         assert ds[i].scenario_id == ref[i].scenario_id
         assert (ds[i]["agent"].y == ref[i]["agent"].y).all()
+
+
+def test_scene_files_round_trip_plain_data(tmp_path):
+    """Every dtype, empty and 0-dim tensors, graph-level values, Data and HeteroData come back equal; a
+    tensor shared by two scenes stays one tensor; the same scenes give the same bytes."""
+    import torch
+    from torch_geometric.data import Data, HeteroData
+
+    from pyg_gorela.datasets.processing import load_scenes, save_scenes
+
+    shared = torch.arange(12, dtype=torch.float32).view(3, 4)
+    scenes = []
+    for k in range(2):
+        data = HeteroData()
+        data["lane"].x = shared
+        data["agent"].x = torch.randn(2, 5, 3, dtype=torch.float64)
+        data["agent"].mask = torch.tensor([True, k == 0])
+        data["agent"].none = torch.zeros(0, 2, dtype=torch.long)
+        data["agent", "to", "lane"].edge_index = torch.tensor([[0, 1], [2, k]])
+        data.scalar = torch.tensor(3.5)
+        data.scenario_id, data.track_ids, data.window = f"s{k}", ["a", "b"], (1.0, None)
+        scenes.append(data)
+    scenes.append(Data(x=torch.ones(2, 2, dtype=torch.int32), name="plain"))
+    (tmp_path / "other").mkdir()
+    a, b = str(tmp_path / "a.pt"), str(tmp_path / "other" / "a.pt")  # torch names the archive by the file
+    save_scenes(a, scenes)
+    save_scenes(b, scenes)
+    assert open(a, "rb").read() == open(b, "rb").read()
+    back = load_scenes(a)
+    assert [type(s) for s in back] == [HeteroData, HeteroData, Data]
+    for s, r in zip(scenes, back):
+        for x, y in zip(s.stores, r.stores):
+            assert list(x.keys()) == list(y.keys())
+            for key in x.keys():
+                if isinstance(x[key], torch.Tensor):
+                    assert x[key].dtype == y[key].dtype and torch.equal(x[key], y[key]), key
+                else:
+                    assert x[key] == y[key], key
+    assert back[0]["lane"].x is back[1]["lane"].x
+    with pytest.raises(TypeError, match=r"scene 0 is a dict: processed scenes are Data or HeteroData objects"):
+        save_scenes(a, [{"x": 1}])
+    with pytest.raises(TypeError, match=r"data\['agent'\]\.odd is a builtins\.set: processed scenes hold tensors"):
+        scenes[0]["agent"].odd = {1}
+        save_scenes(a, scenes)
