@@ -16,7 +16,7 @@ from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.map import Crosswalk, Lane, MapElements, resample_polyline_count
 from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
-from pyg_gorela.datasets.processing import ProcessedDataset, check_positive, raw_entries, scene_graph_settings
+from pyg_gorela.datasets.processing import ProcessedDataset, check_positive, scene_graph_settings
 
 log = logging.getLogger(__name__)
 
@@ -348,21 +348,13 @@ class Argoverse2(ProcessedDataset):
         split (str): ``"train"``, ``"val"``, ``"test"`` or any sub-folder name. (default: ``"train"``)
         spacing (float, optional): Lane node spacing in metres. (default: :obj:`3.0`)
         scene_kwargs (dict, optional): More arguments of :func:`~pyg_gorela.data.build_scene_graph`.
-        processed_dir (str, optional): One folder for the processed files instead of one per settings; it is
-            processed again whenever the settings differ from those it holds. (default: :obj:`None`)
-        num_workers (int, optional): Worker processes for processing; ``0`` processes in this process.
-            (default: ``min(8, os.cpu_count())``)
-        transform (callable, optional): As in :class:`torch_geometric.data.Dataset`.
-        pre_transform (callable, optional): As in :class:`torch_geometric.data.Dataset`; must be
-            picklable when ``num_workers > 0``.
-        pre_filter (callable, optional): As in :class:`torch_geometric.data.Dataset`; must be picklable
-            when ``num_workers > 0``.
-        log (bool, optional): Show the progress bar. (default: :obj:`True`)
         require_future (bool, optional): Skip (and report) scenarios without future rows for their focal
             or scored agents. (default: :obj:`True`, except for splits whose name starts with ``"test"``,
             which keep scenes without ``y``)
-        processed_root (str, optional): Where the processed folders go. (default: ``root/processed``)
-        force_reload (bool, optional): Process every scenario again. (default: :obj:`False`)
+        **kwargs: The arguments of :class:`~pyg_gorela.datasets.processing.ProcessedDataset`:
+            ``transform``, ``pre_transform``, ``pre_filter`` (as in :class:`torch_geometric.data.Dataset`;
+            picklable when ``num_workers > 0``), ``log``, ``force_reload``, ``processed_root``,
+            ``processed_dir``, ``num_workers`` (default: ``min(8, os.cpu_count())``).
 
     Raises:
         ~pyg_gorela.datasets.processing.ProcessingError: a worker process died or a job could not be sent
@@ -370,6 +362,11 @@ class Argoverse2(ProcessedDataset):
     """
 
     item_name = "scenarios"
+    raw_entry_name = "scenario folder"
+    raw_hint = (
+        "Download AV2 motion forecasting (https://www.argoverse.org/av2.html) and pass the folder holding "
+        "'{split}/<scenario_id>/' as 'root'."
+    )
 
     def __init__(
         self,
@@ -377,15 +374,8 @@ class Argoverse2(ProcessedDataset):
         split: str = "train",
         spacing: float = 3.0,
         scene_kwargs: Optional[Dict[str, Any]] = None,
-        processed_dir: Optional[str] = None,
-        num_workers: Optional[int] = None,
-        transform: Optional[Callable] = None,
-        pre_transform: Optional[Callable] = None,
-        pre_filter: Optional[Callable] = None,
-        log: bool = True,
         require_future: Optional[bool] = None,
-        processed_root: Optional[str] = None,
-        force_reload: bool = False,
+        **kwargs: Any,
     ) -> None:
         _require_pyarrow()
         self.spacing = check_positive("spacing", spacing)
@@ -395,33 +385,13 @@ class Argoverse2(ProcessedDataset):
         self.require_future = (
             not osp.basename(osp.normpath(split)).startswith("test") if require_future is None else bool(require_future)
         )
-        split_dir = osp.join(osp.expanduser(root), split)
-        self._scenarios = raw_entries(
-            split_dir,
-            lambda name: osp.isdir(osp.join(split_dir, name)),
-            "Argoverse2",
-            "scenario folder",
-            f"Download AV2 motion forecasting (https://www.argoverse.org/av2.html) and pass the folder holding "
-            f"'{split}/<scenario_id>/' as 'root'.",
-        )
-        super().__init__(
-            root,
-            split,
-            transform,
-            pre_transform,
-            pre_filter,
-            log,
-            force_reload,
-            processed_root,
-            processed_dir,
-            num_workers,
-        )
+        super().__init__(root, split, **kwargs)
 
     def settings(self) -> Dict[str, Any]:
         return dict(require_future=self.require_future, **self._graph_settings)
 
-    def raw_keys(self) -> List[str]:
-        return self._scenarios
+    def is_raw_item(self, folder: str, entry: str) -> bool:
+        return osp.isdir(osp.join(folder, entry))
 
     def item_paths(self, key: str) -> str:
         return osp.join(self.raw_dir, key)  # the scenario folder: its parquet and its map

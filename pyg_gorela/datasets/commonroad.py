@@ -21,7 +21,7 @@ from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.map import Crosswalk, Lane, MapElements
 from pyg_gorela.data.tracks import OBJECT_TYPES, AgentTracks, default_box_size
-from pyg_gorela.datasets.processing import ProcessedDataset, check_positive, raw_entries, scene_graph_settings
+from pyg_gorela.datasets.processing import ProcessedDataset, check_positive, scene_graph_settings
 from pyg_gorela.datasets.protocol import HIGHWAY_SIM_PROTOCOL, ForecastProtocol
 
 log = logging.getLogger(__name__)
@@ -575,21 +575,18 @@ class CommonRoad(ProcessedDataset):
         yellow_left_edge (bool, optional): Colour rule of line markings (see :func:`commonroad_map`).
             (default: :obj:`True`)
         scene_kwargs (dict, optional): More arguments of :func:`~pyg_gorela.data.build_scene_graph`.
-        processed_root (str, optional): Where the processed folders go. (default: ``root/processed``)
-        num_workers (int, optional): Worker processes; ``0`` processes in this process.
-            (default: ``min(8, os.cpu_count())``)
-        transform (callable, optional): As in :class:`torch_geometric.data.Dataset`.
-        pre_transform (callable, optional): As in :class:`torch_geometric.data.Dataset`; picklable when
-            ``num_workers > 0``.
-        pre_filter (callable, optional): As in :class:`torch_geometric.data.Dataset`; picklable when
-            ``num_workers > 0``.
-        log (bool, optional): Show the progress bar. (default: :obj:`True`)
-        processed_dir (str, optional): One folder for the processed files instead of one per settings; it is
-            processed again whenever the settings differ from those it holds. (default: :obj:`None`)
-        force_reload (bool, optional): Process every file again. (default: :obj:`False`)
+        **kwargs: The arguments of :class:`~pyg_gorela.datasets.processing.ProcessedDataset`:
+            ``transform``, ``pre_transform``, ``pre_filter`` (as in :class:`torch_geometric.data.Dataset`;
+            picklable when ``num_workers > 0``), ``log``, ``force_reload``, ``processed_root``,
+            ``processed_dir``, ``num_workers`` (default: ``min(8, os.cpu_count())``).
     """
 
     item_name = "files"
+    raw_entry_name = ".xml file"
+    raw_hint = (
+        "Download CommonRoad scenarios (https://commonroad.in.tum.de/scenarios) and pass the folder holding "
+        "'{split}/*.xml' as 'root'."
+    )
     scenes_in_one_file = False  # a recording gives many windows: one file each, read one at a time
 
     def __init__(
@@ -600,14 +597,7 @@ class CommonRoad(ProcessedDataset):
         spacing: float = 3.0,
         yellow_left_edge: bool = True,
         scene_kwargs: Optional[Dict[str, Any]] = None,
-        processed_root: Optional[str] = None,
-        num_workers: Optional[int] = None,
-        transform: Optional[Callable] = None,
-        pre_transform: Optional[Callable] = None,
-        pre_filter: Optional[Callable] = None,
-        log: bool = True,
-        processed_dir: Optional[str] = None,
-        force_reload: bool = False,
+        **kwargs: Any,
     ) -> None:
         _require_commonroad()
         self.protocol = protocol if protocol is not None else HIGHWAY_SIM_PROTOCOL
@@ -617,32 +607,13 @@ class CommonRoad(ProcessedDataset):
         self.yellow_left_edge = bool(yellow_left_edge)
         self.scene_kwargs = dict(scene_kwargs or {})
         self._graph_settings = scene_graph_settings({"spacing": self.spacing}, self.scene_kwargs)
-        self._files = raw_entries(
-            osp.join(osp.expanduser(root), split),
-            lambda name: name.endswith(".xml"),
-            "CommonRoad",
-            ".xml file",
-            f"Download CommonRoad scenarios (https://commonroad.in.tum.de/scenarios) and pass the folder holding "
-            f"'{split}/*.xml' as 'root'.",
-        )
-        super().__init__(
-            root,
-            split,
-            transform,
-            pre_transform,
-            pre_filter,
-            log,
-            force_reload,
-            processed_root,
-            processed_dir,
-            num_workers,
-        )
+        super().__init__(root, split, **kwargs)
 
     def settings(self) -> Dict[str, Any]:
         return dict(protocol=self.protocol.to_dict(), yellow_left_edge=self.yellow_left_edge, **self._graph_settings)
 
-    def raw_keys(self) -> List[str]:
-        return self._files
+    def is_raw_item(self, folder: str, entry: str) -> bool:
+        return entry.endswith(".xml")
 
     def file_stem(self, key: str) -> str:
         return osp.splitext(key)[0]

@@ -800,6 +800,11 @@ class ProcessedDataset(Dataset):
     scenes_in_one_file: bool = True
     #: Whether an item whose building raises is skipped and reported (else the error propagates).
     skip_failed: bool = True
+    #: For datasets whose items are the entries of ``root/<split>`` that :meth:`is_raw_item` accepts: how to
+    #: get them (``{split}`` is replaced), said when there are none. :obj:`None` for items that are not files.
+    raw_hint: Optional[str] = None
+    #: What such an entry is called in that message.
+    raw_entry_name: str = "entries"
 
     def __init__(
         self,
@@ -837,6 +842,16 @@ class ProcessedDataset(Dataset):
         self._index: List[Tuple[str, int]] = []
         self._cache: "OrderedDict[str, List[Any]]" = OrderedDict()
         self._folder: Optional[str] = None
+        self._raw_items: List[str] = []
+        if self.raw_hint is not None:
+            folder = osp.join(root, split)
+            self._raw_items = raw_entries(
+                folder,
+                lambda entry: self.is_raw_item(folder, entry),
+                name,
+                self.raw_entry_name,
+                self.raw_hint.format(split=split),
+            )
         super().__init__(root, transform, pre_transform, pre_filter, log=log, force_reload=force_reload)
 
     # ---------------------------------------------------------------------------- what subclasses say
@@ -846,8 +861,15 @@ class ProcessedDataset(Dataset):
         raise NotImplementedError
 
     def raw_keys(self) -> List[str]:
-        """The items, in index order."""
-        raise NotImplementedError
+        """The items, in index order. (default: the entries of ``root/<split>`` that :meth:`is_raw_item`
+        accepts, sorted by name)"""
+        if self.raw_hint is None:
+            raise NotImplementedError(f"{type(self).__name__} sets no raw_hint: it must say its items")
+        return self._raw_items
+
+    def is_raw_item(self, folder: str, entry: str) -> bool:
+        """Whether ``entry`` of the raw ``folder`` is an item (with :attr:`raw_hint`). (default: all)"""
+        return True
 
     def item_paths(self, key: str) -> Union[str, List[str]]:
         """The raw files item ``key`` is made from: a list of files, or a folder (its files). (default:
