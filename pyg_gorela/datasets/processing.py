@@ -766,9 +766,10 @@ class ProcessedDataset(Dataset):
       :class:`ProcessedFileError`, each naming the file. PyG's own ``pre_transform.pt`` / ``pre_filter.pt``
       (which PyG reads with ``weights_only=False``) are neither written nor read.
 
-    A subclass sets its attributes, then calls ``super().__init__``, and implements :meth:`settings`,
-    :meth:`raw_keys` and :meth:`item_job` (or :meth:`jobs` for jobs of several items), and
-    :meth:`item_paths` where an item's files are not ``raw_dir/<key>``.
+    A subclass sets its attributes, then calls ``super().__init__``. It implements :meth:`settings` and
+    :meth:`item_job` (or :meth:`jobs`, for jobs of several items); its items are the entries of
+    ``root/<split>`` that :meth:`is_raw_item` accepts when it sets :attr:`raw_hint`, else it implements
+    :meth:`raw_keys`; it implements :meth:`item_paths` where an item's files are not ``raw_dir/<key>``.
 
     Args:
         root (str): The dataset's folder.
