@@ -15,7 +15,7 @@ import torch
 from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.map import LANE_TYPES, MARK_TYPES, MapElements
-from pyg_gorela.data.spatial import first_minimum_per_group, radius_pairs
+from pyg_gorela.data.spatial import first_minimum_per_group, nearest_in_groups, radius_pairs
 
 #: Lane-lane relations, each stored as ``('lane', name, 'lane')``, in this order.
 #: ``successor_k``: edge ``i -> j`` when ``j`` is reached from ``i`` in ``k`` successor hops;
@@ -87,41 +87,108 @@ def _wrap(a: np.ndarray) -> np.ndarray:
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+#: Groups (a lane and its boundary, a pair of neighbour lanes) with at most this many (node, candidate)
+#: pairs measure them all; larger ones search spatially. Both give the same bits; the bound keeps the
+#: all-pairs work linear (at most 64 pairs a node) and spares the search's overhead on urban maps.
+_ALL_PAIRS_LIMIT = 4096
+
+
+class _Segments:
+    """The segments of a list of polylines (a one-point polyline is one segment of length 0) and the
+    distance of points to chosen segments, computed on 1-D components in a fixed order of operations:
+    a pair's distance has the same bits whichever other pairs are computed with it."""
+
+    def __init__(self, polylines: List[np.ndarray]):
+        a = np.concatenate([p[:-1] if len(p) > 1 else p for p in polylines])
+        b = np.concatenate([p[1:] if len(p) > 1 else p for p in polylines])
+        self.count = np.array([max(len(p) - 1, 1) for p in polylines], dtype=np.int64)
+        self.start = np.cumsum(self.count) - self.count
+        self.half_length = 0.5 * np.linalg.norm(b - a, axis=1)
+        self.ax, self.ay = a[:, 0].copy(), a[:, 1].copy()
+        self.abx, self.aby = b[:, 0] - self.ax, b[:, 1] - self.ay
+        denom = self.abx * self.abx + self.aby * self.aby
+        self.denom = np.where(denom > 0, denom, 1.0)
+
+    def distance(self, px: np.ndarray, py: np.ndarray, seg: np.ndarray) -> np.ndarray:
+        """Distance of the points ``(px[i], py[i])`` to the segments ``seg[i]``."""
+        ax, ay, sx, sy = self.ax[seg], self.ay[seg], self.abx[seg], self.aby[seg]
+        t = (px - ax) * sx
+        t += (py - ay) * sy
+        t /= self.denom[seg]
+        np.clip(t, 0.0, 1.0, out=t)
+        # p - (a + t * ab), squared norm, square root
+        dx = px - (ax + t * sx)
+        dy = py - (ay + t * sy)
+        dx *= dx
+        dy *= dy
+        dx += dy
+        return np.sqrt(dx, out=dx)
+
+
 def _point_polyline_distance(points: np.ndarray, point_group: np.ndarray, polylines: List[np.ndarray]) -> np.ndarray:
     """Distance of each point to the polyline ``polylines[point_group[i]]`` (vectorised over groups).
 
-    ``point_group`` must be sorted. Returns ``[len(points)]`` float64."""
-    seg_a = [p[:-1] if len(p) > 1 else p for p in polylines]
-    seg_b = [p[1:] if len(p) > 1 else p for p in polylines]
-    m = np.array([len(a) for a in seg_a], dtype=np.int64)
-    seg_start = np.cumsum(m) - m
-    a = np.concatenate(seg_a)
-    b = np.concatenate(seg_b)
-    # per-segment terms once, then per (point, segment) pair on 1-D components: the same operations
-    # in the same order as the [pairs, 2] formulation, so the same bits, with far fewer temporaries
-    ax, ay = a[:, 0].copy(), a[:, 1].copy()
-    abx, aby = b[:, 0] - ax, b[:, 1] - ay
-    denom = abx * abx + aby * aby
-    denom = np.where(denom > 0, denom, 1.0)
-    reps = m[point_group]
-    starts = np.cumsum(reps) - reps
-    owner = np.repeat(np.arange(len(points)), reps)
-    pos = np.arange(int(reps.sum())) + np.repeat(seg_start[point_group] - starts, reps)
-    px, py = points[:, 0][owner], points[:, 1][owner]
-    pax, pay = px - ax[pos], py - ay[pos]
-    sx, sy = abx[pos], aby[pos]
-    t = pax * sx
-    t += pay * sy
-    t /= denom[pos]
-    np.clip(t, 0.0, 1.0, out=t)
-    # p - (a + t * ab), squared norm, square root
-    dx = px - (ax[pos] + t * sx)
-    dy = py - (ay[pos] + t * sy)
-    dx *= dx
-    dy *= dy
-    dx += dy
-    d = np.sqrt(dx, out=dx)
-    return np.minimum.reduceat(d, starts)
+    Only the segments that can be the nearest are measured where a polyline has many (long highway
+    lanes), so the cost is linear in the number of points and vertices, not in their product. With ``U``
+    the distance to the nearest vertex of the polyline, the nearest segment has an end point within
+    ``U + half its length`` (its closest point lies on it, at most half its length from one end): those
+    segments are the candidates, and the result is the minimum over all segments, bit for bit.
+    Returns ``[len(points)]`` float64."""
+    segs = _Segments(polylines)
+    cost = np.bincount(point_group, minlength=len(polylines)) * segs.count
+    dense = cost[point_group] <= _ALL_PAIRS_LIMIT
+    out = np.full(len(points), np.nan)
+    # small groups: every (point, segment) pair, in point order
+    q = np.flatnonzero(dense)
+    if len(q):
+        reps = segs.count[point_group[q]]
+        owner, seg = _expand_lanes(segs.start[point_group[q]], reps)
+        d = segs.distance(points[q, 0][owner], points[q, 1][owner], seg)
+        out[q] = np.minimum.reduceat(d, np.cumsum(reps) - reps)
+    q_sparse = np.flatnonzero(~dense)
+    if len(q_sparse):
+        q, seg = _candidate_segments(points[q_sparse], point_group[q_sparse], polylines, segs)
+        q = q_sparse[q]
+        order = np.argsort(q, kind="stable")
+        q, seg = q[order], seg[order]
+        d = segs.distance(points[q, 0], points[q, 1], seg)
+        start = np.flatnonzero(np.r_[True, q[1:] != q[:-1]])
+        out[q[start]] = np.minimum.reduceat(d, start)
+    return out
+
+
+def _candidate_segments(
+    points: np.ndarray, point_group: np.ndarray, polylines: List[np.ndarray], segs: _Segments
+) -> Tuple[np.ndarray, np.ndarray]:
+    """(point, segment) pairs that include a nearest segment of each point's polyline (see
+    :func:`_point_polyline_distance`), found by radius searches around the points."""
+    groups = np.unique(point_group)
+    nv = np.array([len(polylines[g]) for g in groups], dtype=np.int64)
+    vert = np.concatenate([polylines[g] for g in groups])
+    vert_group = np.repeat(groups, nv)
+    vert_local = np.arange(len(vert)) - np.repeat(np.cumsum(nv) - nv, nv)
+    half_max = np.maximum.reduceat(segs.half_length, segs.start)
+    first = max(float(half_max[groups].max()), 1.0)
+    _, u = nearest_in_groups(points, point_group, vert, vert_group, search_radius=first)
+    scale = float(np.abs(vert).max(initial=0.0)) + float(np.abs(points).max(initial=0.0))
+    reach = u + half_max[point_group] + 1e-6 * (1.0 + scale * 1e-3)  # a margin far above rounding
+    # radius search in bins of reaches within a factor two, each point's vertices within its reach
+    level = np.floor(np.log2(reach / reach.min())).astype(np.int64)
+    q_all, v_all = [], []
+    for k in np.unique(level):
+        sel = np.flatnonzero(level == k)
+        qi, vi, d = radius_pairs(points[sel], vert, float(reach[sel].max()), point_group[sel], vert_group)
+        keep = d < reach[sel[qi]]
+        q_all.append(sel[qi[keep]])
+        v_all.append(vi[keep])
+    q, v = np.concatenate(q_all), np.concatenate(v_all)
+    # the segments before and after each candidate vertex
+    g, j = vert_group[v], vert_local[v]
+    q = np.concatenate([q, q])
+    local = np.concatenate([j - 1, j])
+    g = np.concatenate([g, g])
+    ok = (local >= 0) & (local < segs.count[g])
+    return q[ok], segs.start[g[ok]] + local[ok]
 
 
 def _resample_lanes(map: MapElements, spacing: float) -> Dict[str, np.ndarray]:
@@ -218,6 +285,44 @@ def _points_in_polygon(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     dy = b[:, 1] - a[:, 1]
     x_cross = a[None, :, 0] + (py - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / np.where(dy == 0, 1, dy)
     return ((cond & (px < x_cross)).sum(1) % 2) == 1
+
+
+def _expand_lanes(first: np.ndarray, count: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """(range index, element) of every element ``first[i] .. first[i] + count[i] - 1`` of every range ``i``."""
+    owner = np.repeat(np.arange(len(first)), count)
+    return owner, np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count) + first[owner]
+
+
+def _neighbour_edges(
+    pos: np.ndarray, first_node: np.ndarray, n_seg: np.ndarray, lane_pairs: np.ndarray, n: int, spacing: float
+) -> np.ndarray:
+    """Edges ``s -> t`` from every node ``s`` of lane ``a`` to the nearest node ``t`` of lane ``b`` (ties to
+    the lower ``t``), for every lane pair ``(a, b)`` of ``lane_pairs`` ``[K, 2]``.
+
+    Pairs of long lanes use a nearest-neighbour search grouped by lane pair, so the cost grows with the
+    nodes of the two lanes, not with their product (two parallel 20 km lanes have 45 million node pairs)."""
+    if len(lane_pairs) == 0:
+        return np.zeros((2, 0), dtype=np.int64)
+    na, nb = n_seg[lane_pairs[:, 0]], n_seg[lane_pairs[:, 1]]
+    dense = na * nb <= _ALL_PAIRS_LIMIT
+    # small pairs: all (node of a, node of b) combinations; per node s (its candidates t contiguous,
+    # t ascending) the nearest t, ties to the lower t
+    lp = lane_pairs[dense]
+    pair_of, w = _expand_lanes(np.zeros(len(lp), dtype=np.int64), na[dense] * nb[dense])
+    nb_of = nb[dense][pair_of]
+    s = first_node[lp[pair_of, 0]] + w // nb_of
+    t = first_node[lp[pair_of, 1]] + w % nb_of
+    hit = first_minimum_per_group(s, np.linalg.norm(pos[s] - pos[t], axis=1)) if len(s) else s
+    src, dst = [s[hit]], [t[hit]]
+    lp = lane_pairs[~dense]
+    if len(lp):
+        # large pairs (long lanes side by side): the nearest node is usually within a few spacings
+        pair_s, s = _expand_lanes(first_node[lp[:, 0]], n_seg[lp[:, 0]])
+        pair_t, t = _expand_lanes(first_node[lp[:, 1]], n_seg[lp[:, 1]])
+        hit, _ = nearest_in_groups(pos[s], pair_s, pos[t], pair_t, search_radius=max(4.0 * spacing, 10.0))
+        src.append(s)
+        dst.append(t[hit])
+    return _unique_edges(np.concatenate(src), np.concatenate(dst), n)
 
 
 def _unique_edges(src: np.ndarray, dst: np.ndarray, n: int) -> np.ndarray:
@@ -341,19 +446,7 @@ def build_lane_graph(
             dtype=np.int64,
         ).reshape(-1, 2)
         lp = lp[lp[:, 0] != lp[:, 1]]
-        if len(lp) == 0:
-            edges[side] = np.zeros((2, 0), dtype=np.int64)
-            continue
-        na, nb = ln["n_seg"][lp[:, 0]], ln["n_seg"][lp[:, 1]]
-        # all (node of a, node of b) combinations of each lane pair
-        pair_of = np.repeat(np.arange(len(lp)), na * nb)
-        w = np.arange(int((na * nb).sum())) - np.repeat(np.cumsum(na * nb) - na * nb, na * nb)
-        s = first_node[lp[pair_of, 0]] + w // nb[pair_of]
-        t = first_node[lp[pair_of, 1]] + w % nb[pair_of]
-        d = np.linalg.norm(ln["pos"][s] - ln["pos"][t], axis=1)
-        # per node s (its candidates t are contiguous, t ascending): the nearest t, ties to the lower t
-        hit = first_minimum_per_group(s, d)
-        edges[side] = _unique_edges(s[hit], t[hit], n)
+        edges[side] = _neighbour_edges(ln["pos"], first_node, ln["n_seg"], lp, n, spacing)
 
     pos = np.concatenate([ln["pos"], cw["pos"]])
     yaw = np.concatenate([ln["yaw"], cw["yaw"]])

@@ -6,7 +6,7 @@ cost grows with the number of points and the number of returned pairs, never wit
 
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import numpy as np
 
@@ -30,13 +30,22 @@ def first_minimum_per_group(group: np.ndarray, value: np.ndarray) -> np.ndarray:
     return hit[np.r_[True, group[hit[1:]] != group[hit[:-1]]]]
 
 
-def radius_pairs(query: np.ndarray, points: np.ndarray, r: float) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """All pairs ``(q, p)`` with ``|query[q] - points[p]| < r``.
+def radius_pairs(
+    query: np.ndarray,
+    points: np.ndarray,
+    r: float,
+    query_group: Optional[np.ndarray] = None,
+    point_group: Optional[np.ndarray] = None,
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """All pairs ``(q, p)`` with ``|query[q] - points[p]| < r`` (and, when groups are given,
+    ``query_group[q] == point_group[p]``).
 
     Args:
         query (np.ndarray): ``[Q, 2]`` float64.
         points (np.ndarray): ``[P, 2]`` float64.
         r (float): Radius (strict), > 0.
+        query_group (np.ndarray, optional): ``[Q]`` non-negative int64 group of each query.
+        point_group (np.ndarray, optional): ``[P]`` group of each point; given with ``query_group``.
 
     Returns:
         ``(q_index [M], p_index [M], distance [M])``, sorted by ``q`` then ``p``.
@@ -44,6 +53,8 @@ def radius_pairs(query: np.ndarray, points: np.ndarray, r: float) -> Tuple[np.nd
     query = np.asarray(query, dtype=np.float64)
     points = np.asarray(points, dtype=np.float64)
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float64))
+    if (query_group is None) != (point_group is None):
+        raise ValueError("'query_group' and 'point_group' must be given together")
     if len(query) == 0 or len(points) == 0:
         return empty
     if not r > 0:
@@ -51,11 +62,20 @@ def radius_pairs(query: np.ndarray, points: np.ndarray, r: float) -> Tuple[np.nd
     lo = np.minimum(query.min(0), points.min(0))
     cq = np.floor((query - lo) / r).astype(np.int64) + 1
     cp = np.floor((points - lo) / r).astype(np.int64) + 1
+    nx = int(max(cq[:, 0].max(), cp[:, 0].max())) + 2
     ny = int(max(cq[:, 1].max(), cp[:, 1].max())) + 2
     kp = cp[:, 0] * ny + cp[:, 1]
+    kq = cq[:, 0] * ny + cq[:, 1]
+    if query_group is not None:
+        # one block of nx * ny cells per group: the 3 x 3 neighbourhood never leaves its block
+        gq = np.asarray(query_group, dtype=np.int64)
+        gp = np.asarray(point_group, dtype=np.int64)
+        if (int(max(gq.max(), gp.max())) + 1) * nx * ny >= 2**62:
+            raise ValueError(f"radius {r} is too small for the extent of the points and the number of groups")
+        kp = kp + gp * (nx * ny)
+        kq = kq + gq * (nx * ny)
     order = np.argsort(kp, kind="stable")
     kp_sorted = kp[order]
-    kq = cq[:, 0] * ny + cq[:, 1]
     # The three cells (x + dx, y - 1 .. y + 1) are consecutive keys: one range per column, three per query.
     keys = (kq[:, None] + (np.arange(-1, 2) * ny)[None, :]).reshape(-1)  # [Q * 3]
     start = np.searchsorted(kp_sorted, keys - 1, side="left")
@@ -103,4 +123,54 @@ def nearest(
         j = dd.argmin(1)
         idx[m] = j
         dist[m] = dd[np.arange(len(m)), j]
+    return idx, dist
+
+
+def nearest_in_groups(
+    query: np.ndarray,
+    query_group: np.ndarray,
+    points: np.ndarray,
+    point_group: np.ndarray,
+    search_radius: float,
+) -> Tuple[np.ndarray, np.ndarray]:
+    """Index and distance of the nearest point of the same group for each query (exact; ties break
+    towards the lower point index).
+
+    A query first looks within ``search_radius``; the queries with no candidate there look again with
+    twice the radius, until the radius spans all the points. Queries of a group with no points get
+    index ``-1`` and distance ``inf``. The cost grows with the points near each query, so nearest
+    neighbours among long polylines stay linear in their length.
+
+    Args:
+        query (np.ndarray): ``[Q, 2]`` float64.
+        query_group (np.ndarray): ``[Q]`` non-negative int64.
+        points (np.ndarray): ``[P, 2]`` float64.
+        point_group (np.ndarray): ``[P]`` non-negative int64.
+        search_radius (float): First search radius, > 0.
+    """
+    query = np.asarray(query, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
+    query_group = np.asarray(query_group, dtype=np.int64)
+    point_group = np.asarray(point_group, dtype=np.int64)
+    idx = np.full(len(query), -1, dtype=np.int64)
+    dist = np.full(len(query), np.inf)
+    todo = np.flatnonzero(np.isin(query_group, point_group))
+    if len(todo) == 0:
+        return idx, dist
+    lo = np.minimum(query.min(0), points.min(0))
+    hi = np.maximum(query.max(0), points.max(0))
+    span = float(np.linalg.norm(hi - lo))
+    r = float(search_radius)
+    while len(todo):
+        # only the points of the groups still searched take part
+        cand = np.flatnonzero(np.isin(point_group, query_group[todo]))
+        qi, pi, d = radius_pairs(query[todo], points[cand], r, query_group[todo], point_group[cand])
+        if len(qi):
+            hit = first_minimum_per_group(qi, d)
+            idx[todo[qi[hit]]] = cand[pi[hit]]
+            dist[todo[qi[hit]]] = d[hit]
+        todo = todo[idx[todo] < 0]
+        if r > span:  # every point was within reach: nothing can be left
+            assert len(todo) == 0
+        r *= 2.0
     return idx, dist
