@@ -22,6 +22,7 @@ import difflib
 import json
 import os
 import os.path as osp
+import re
 import sys
 from typing import Any, Callable, Dict, List, Optional
 
@@ -34,6 +35,7 @@ __all__ = [
     "train_parser",
     "config_from_args",
     "UsageError",
+    "Stopped",
 ]
 
 
@@ -41,6 +43,17 @@ class UsageError(Exception):
     r"""A mistake in a ``gorela`` command line (a flag's value, a missing file or folder, an unknown
     command). :func:`main` prints its message as one line on stderr and returns 2; with ``--debug`` it is
     raised with its traceback."""
+
+
+class Stopped(BaseException):
+    r"""A command stopped by a signal (``gorela train`` on SIGTERM / SIGINT, after saving its checkpoint):
+    :func:`main` prints its one line on stderr (when ``report``: once, on the first process of a DDP run)
+    and returns ``status`` (128 + the signal's number)."""
+
+    def __init__(self, message: str, status: int, report: bool = True) -> None:
+        super().__init__(message)
+        self.status = status
+        self.report = report
 
 
 class _Parser(argparse.ArgumentParser):
@@ -83,6 +96,51 @@ def _number(
 
 
 _count = _number(int, low=1)
+
+
+def _devices(text: str) -> Any:
+    r"""``--devices``: ``auto``, a count >= 1, ``-1`` (every device), or device indices ``0,1``."""
+    value = text.strip()
+    if value == "auto" or re.fullmatch(r"-1|[1-9]\d*", value):
+        return int(value) if value != "auto" else value
+    if re.fullmatch(r"\d+(,\d+)*,?", value):
+        return value
+    raise argparse.ArgumentTypeError(
+        f"expected a number of devices >= 1, -1 (every device), auto, or device indices such as 0,1; got {text!r}"
+    )
+
+
+def _lightning_names(kind: str) -> List[str]:
+    if kind == "accelerator":
+        from lightning.pytorch.accelerators import AcceleratorRegistry
+
+        return ["auto", "gpu"] + sorted(AcceleratorRegistry.available_accelerators())
+    if kind == "strategy":
+        from lightning.pytorch.strategies import StrategyRegistry
+
+        return ["auto"] + sorted(StrategyRegistry.available_strategies())
+    from typing import get_args
+
+    from lightning.fabric.connector import _PRECISION_INPUT_STR, _PRECISION_INPUT_STR_ALIAS
+
+    return [str(v) for v in get_args(_PRECISION_INPUT_STR) + get_args(_PRECISION_INPUT_STR_ALIAS)]
+
+
+def _choice(kind: str) -> Callable[[str], str]:
+    r"""An argparse ``type``: one of Lightning's names of ``kind`` (accelerator, strategy, precision)."""
+
+    def parse(text: str) -> str:
+        names = _lightning_names(kind)
+        if text not in names:
+            close = difflib.get_close_matches(text, names, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise argparse.ArgumentTypeError(f"unknown {kind} {text!r}{hint}; the choices are {', '.join(names)}")
+        return text
+
+    return parse
+
+
+_accelerator, _strategy, _precision = _choice("accelerator"), _choice("strategy"), _choice("precision")
 _opt_count = _number(int, low=1, all_is_none=True)
 _positive = _number(float, low=0, low_open=True)
 
@@ -219,15 +277,22 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
         "--val-every", type=_count, help="validate every N epochs during training (default: only at the end)"
     )
     p.add_argument("--checkpoint-every-steps", type=_count, help="also checkpoint every N steps")
-    p.add_argument("--accelerator", help="cpu, gpu, auto (default: auto)")
-    p.add_argument("--devices", help="number of devices (processes) per node (default: 1)")
+    p.add_argument("--accelerator", type=_accelerator, help="cpu, gpu, auto (default: auto)")
+    p.add_argument(
+        "--devices",
+        type=_devices,
+        help="number of devices (processes) per node, -1 for all, or GPU indices such as 0,1 (default: 1)",
+    )
     p.add_argument("--num-nodes", type=_count, help="nodes (default: 1)")
-    p.add_argument("--strategy", help="Lightning strategy (default: auto; DDP when devices * nodes > 1)")
-    p.add_argument("--precision", help="Lightning precision, e.g. bf16-mixed")
+    p.add_argument(
+        "--strategy", type=_strategy, help="Lightning strategy (default: auto; DDP when devices * nodes > 1)"
+    )
+    p.add_argument("--precision", type=_precision, help="Lightning precision, e.g. bf16-mixed")
     p.add_argument("--num-workers", type=_number(int, low=0), help="DataLoader workers")
     p.add_argument("--threads", type=_count, help="torch CPU threads per process")
     p.add_argument("--out", help=f"run folder: logs, checkpoints, metrics.json (default: {d.out})")
     p.add_argument("--resume", help="checkpoint to resume from, or 'last' (OUT/checkpoints/last.ckpt)")
+    p.add_argument("--overwrite", action="store_true", help="replace the run --out holds (its checkpoints and logs)")
     p.add_argument("--seed", type=_number(int, low=0), help="default: 0")
     p.add_argument(
         "--val-seed", type=_number(int, low=0), help="seed of the HighwaySim validation split (default: --seed)"
@@ -269,28 +334,44 @@ def _check_train_args(args: argparse.Namespace) -> None:
         _check_av2_root(args.root, [args.train_split or "train", args.val_split or "val"])
     elif args.root is not None and osp.exists(args.root) and not osp.isdir(args.root):
         raise UsageError(f"--root '{args.root}' is a file: pass a folder (HighwaySim is generated there)")
+    from pyg_gorela.training.run import FULL, SMALL, SMOKE
+    from pyg_gorela.training.run_checks import RunConfigError, check_run_folder
+
+    out = args.out or (FULL if args.full else SMOKE if args.smoke else SMALL).out
     if args.resume is not None:
         if args.resume == "last":
-            from pyg_gorela.training.run import FULL, SMALL, SMOKE
-
-            out = args.out or (FULL if args.full else SMOKE if args.smoke else SMALL).out
             path = osp.join(out, "checkpoints", "last.ckpt")
             if not osp.isfile(path):
                 raise UsageError(
                     f"--resume last: no checkpoint at '{path}' (no earlier run in --out '{out}'); "
                     f"drop --resume to start a new run"
                 )
+            _check_checkpoint(path, "--resume last")
         else:
             _check_checkpoint(args.resume, "--resume")
+    try:
+        check_run_folder(out, args.resume, args.overwrite)
+    except RunConfigError as e:
+        raise UsageError(str(e)) from e
 
 
 def train_main(argv: Optional[List[str]] = None):
     _require_lightning()
     from pyg_gorela.training.run import train
 
+    from pyg_gorela.training.datamodule import EmptySplitError
+    from pyg_gorela.training.evaluate_checkpoint import CheckpointError
+    from pyg_gorela.training.interrupt import TrainingInterrupted
+    from pyg_gorela.training.run_checks import RunConfigError
+
     args = train_parser().parse_args(argv)
     _check_train_args(args)
-    return train(config_from_args(args))
+    try:
+        return train(config_from_args(args))
+    except (RunConfigError, EmptySplitError, CheckpointError) as e:  # found before training starts
+        raise UsageError(str(e)) from e
+    except TrainingInterrupted as e:
+        raise Stopped(str(e), e.exit_status, report=e.rank == 0) from e
 
 
 def evaluate_main(argv: Optional[List[str]] = None):
@@ -438,6 +519,25 @@ def export_main(argv: Optional[List[str]] = None):
     return out
 
 
+def _check_submission_protocol(path: str, ckpt: Dict[str, Any]) -> None:
+    r"""A :class:`UsageError` unless the checkpoint forecasts AV2's 60 steps of 0.1 s (before any processing)."""
+    from pyg_gorela.training.av2_submission import AV2_PRED_STEPS
+    from pyg_gorela.training.datamodule import ForecastingDataModule
+
+    steps = ckpt["hyper_parameters"].get("num_future_steps")
+    saved = dict(ckpt.get("datamodule_hyper_parameters", {}))
+    try:
+        dm = ForecastingDataModule(**saved)
+        dataset, dt = dm.dataset_name, dm.future_dt
+    except (TypeError, ValueError):  # data settings of another version: the horizon alone decides
+        dataset, dt = saved.get("dataset", "unknown"), 0.1
+    if steps != AV2_PRED_STEPS or abs(dt - 0.1) > 1e-9:
+        raise UsageError(
+            f"submit: '{path}' forecasts {steps} steps of {dt:g} s on {dataset} scenes, an Argoverse 2 submission "
+            f"needs {AV2_PRED_STEPS} steps of 0.1 s: pass a checkpoint trained with --dataset av2"
+        )
+
+
 def submit_main(argv: Optional[List[str]] = None):
     r"""``gorela submit CKPT --root AV2 --split test --output submission.parquet``."""
     _require_lightning()
@@ -460,7 +560,7 @@ def submit_main(argv: Optional[List[str]] = None):
     p.add_argument("--batch-size", type=_count, default=8)
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     args = p.parse_args(argv)
-    _check_checkpoint(args.checkpoint)
+    _check_submission_protocol(args.checkpoint, _check_checkpoint(args.checkpoint))
     _check_av2_root(args.root, [args.split])
     from pyg_gorela.training.av2_submission import submission_from_checkpoint
 
@@ -503,6 +603,10 @@ def main(argv: Optional[List[str]] = None) -> int:
             raise
         print(f"gorela: error: {e}", file=sys.stderr)
         return 2
+    except Stopped as e:
+        if e.report:
+            print(f"gorela: {e}", file=sys.stderr)
+        return e.status
     return 0
 
 

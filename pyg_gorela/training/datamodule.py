@@ -3,21 +3,53 @@ r"""The LightningDataModule over HighwaySim (generated on first use) or a proces
 from __future__ import annotations
 
 import os.path as osp
-from typing import Any, Callable, Dict, Optional
+import itertools
+import math
+from typing import Any, Callable, Dict, Iterator, Optional
 
 import lightning.pytorch as L
-from torch.utils.data import Dataset, DistributedSampler, Subset
+from torch.utils.data import Dataset, DistributedSampler, Sampler, Subset
 from torch_geometric.loader import DataLoader
 
 from pyg_gorela.data.batching import SceneLoader
 
-__all__ = ["ForecastingDataModule", "DATASETS", "DEFAULT_HIGHWAY_ROOT"]
+__all__ = ["ForecastingDataModule", "EmptySplitError", "DATASETS", "DEFAULT_HIGHWAY_ROOT"]
 
 DATASETS = ("highway", "av2")
 #: Where HighwaySim is generated when no ``root`` is given (relative to the working directory).
 DEFAULT_HIGHWAY_ROOT = osp.join("data", "highway_sim")
 # HighwaySim's recording protocol (its defaults: 0.5 s of history at 10 Hz, 6 s of future at 2 Hz).
 _HIGHWAY_PROTOCOL = {"history_dt": 0.1, "future_seconds": 6.0, "future_dt": 0.5}
+
+
+class EmptySplitError(ValueError):
+    r"""A split the run needs has no scene (every scenario of it was skipped, or it is empty)."""
+
+
+class _SkipDoneBatches(Sampler):
+    r"""The training sampler of a run resumed in the middle of an epoch (a checkpoint saved on a signal):
+    the batches that epoch has done are skipped, so the run continues with the scenes it would have seen.
+
+    The batches done are the optimiser steps past the epoch's start (one step a batch), so at the start of
+    every epoch of an uninterrupted run nothing is skipped."""
+
+    def __init__(self, sampler: DistributedSampler, batch_size: int, steps_done: Callable[[], int]) -> None:
+        self.sampler = sampler
+        self.batch_size = batch_size
+        self.steps_done = steps_done
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+        self.sampler.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.sampler)
+
+    def __iter__(self) -> Iterator[int]:
+        per_epoch = math.ceil(len(self.sampler) / self.batch_size)
+        done = min(max(0, self.steps_done() - self.epoch * per_epoch), per_epoch)
+        return itertools.islice(iter(self.sampler), done * self.batch_size, None)
 
 
 class ForecastingDataModule(L.LightningDataModule):
@@ -175,14 +207,31 @@ class ForecastingDataModule(L.LightningDataModule):
     def setup(self, stage: Optional[str] = None) -> None:
         sizes = self._sizes()
         if stage in (None, "fit") and self.train_set is None and sizes["train"] != 0:
-            ds = self.make_dataset("train", log=False)
+            ds = self._not_empty("train", self.make_dataset("train", log=False))
             if self.train_fraction < 1:
                 ds = Subset(ds, range(max(1, int(round(self.train_fraction * len(ds))))))
             self.train_set = ds
         if stage in (None, "fit", "validate") and self.val_set is None and sizes["val"] != 0:
-            self.val_set = self.make_dataset("val", log=False, transform=self.eval_transform)
+            self.val_set = self._not_empty("val", self.make_dataset("val", log=False, transform=self.eval_transform))
         if stage in (None, "test") and self.test_set is None and sizes["test"] != 0:
             self.test_set = self.make_dataset("test", log=False, transform=self.eval_transform)
+
+    def _not_empty(self, split: str, ds: Dataset) -> Dataset:
+        r"""``ds``, or :class:`EmptySplitError` naming the split, its folder and why it has no scene."""
+        if len(ds) > 0:
+            return ds
+        name = {"train": "training", "val": "validation", "test": "test"}[split]
+        full = ds.dataset if isinstance(ds, Subset) else ds
+        skipped = dict(getattr(full, "skipped", {}) or {})
+        where = osp.join(self.root, self.splits[split]) if self.dataset_name == "av2" else self.root
+        if skipped:
+            sid, reason = next(iter(sorted(skipped.items())))
+            report = osp.join(getattr(full, "processed_dir", where), "report.json")
+            raise EmptySplitError(
+                f"no {name} scenes: all {len(skipped)} scenarios of '{where}' were skipped (the first, '{sid}': "
+                f"{reason}); see {report}"
+            )
+        raise EmptySplitError(f"no {name} scenes: '{where}' holds none for the '{self.splits[split]}' split")
 
     # loaders -------------------------------------------------------------------------------------
     def _world(self):
@@ -191,6 +240,9 @@ class ForecastingDataModule(L.LightningDataModule):
             return 1, 0
         return trainer.world_size, trainer.global_rank
 
+    def _steps_done(self) -> int:
+        return int(self.trainer.global_step) if self.trainer is not None else 0
+
     def train_dataloader(self) -> DataLoader:
         if self.train_set is None:
             raise RuntimeError("no training split: call setup('fit') with num_train > 0")
@@ -198,6 +250,7 @@ class ForecastingDataModule(L.LightningDataModule):
         sampler = DistributedSampler(
             self.train_set, num_replicas=world, rank=rank, shuffle=True, seed=self.seed, drop_last=False
         )
+        sampler = _SkipDoneBatches(sampler, self.batch_size, self._steps_done)
         return SceneLoader(
             self.train_set,
             batch_size=self.batch_size,

@@ -19,8 +19,17 @@ from typing import Any, Dict, List, Optional
 import torch
 
 from pyg_gorela.training.datamodule import ForecastingDataModule
+from pyg_gorela.training.evaluate_checkpoint import read_checkpoint
 from pyg_gorela.training.evaluation import HIGHWAY_TABLE_COLUMNS, TABLE_COLUMNS, evaluate, metrics_table
+from pyg_gorela.training.interrupt import SignalCheckpoint
 from pyg_gorela.training.module import PAPER_DECAY_AT, PAPER_LR, ForecastingModule, build_model
+from pyg_gorela.training.run_checks import (
+    RunConfigError,
+    check_resume,
+    check_run_folder,
+    clear_run_folder,
+    remove_stray_checkpoints,
+)
 
 __all__ = ["TrainConfig", "SMALL", "FULL", "SMOKE", "train", "make_trainer", "TrainResult"]
 
@@ -45,7 +54,8 @@ class TrainConfig:
     checkpoints, ``metrics.json``), ``resume`` (a checkpoint path, or ``"last"`` for ``out/checkpoints/
     last.ckpt``), ``seed``, ``val_every`` (validate every that many epochs during training; ``None``: only
     once at the end), ``checkpoint_every_steps``, ``threads`` (torch CPU threads), ``progress`` (progress bars of
-    training and of the data generation).
+    training and of the data generation), ``overwrite`` (a new run may replace the run ``out`` holds; without it
+    :func:`train` refuses to start there, see :func:`~pyg_gorela.training.run_checks.check_run_folder`).
     """
 
     model: str = "gorela"
@@ -86,6 +96,7 @@ class TrainConfig:
     threads: Optional[int] = None
     compare_constant_velocity: bool = True
     progress: bool = True
+    overwrite: bool = False
     model_kwargs: Dict[str, Any] = field(default_factory=dict)
 
     def model_config(self) -> Dict[str, Any]:
@@ -222,6 +233,9 @@ def make_trainer(cfg: TrainConfig, **overrides: Any):
             every_n_train_steps=cfg.checkpoint_every_steps,
             # every epoch even when validation runs rarely (val_every), so an interrupted run resumes
             save_on_train_epoch_end=True,
+            # a save replaces the file of its name: last.ckpt is always the run's latest state, never
+            # last-v1.ckpt beside it
+            enable_version_counter=False,
         ),
         LearningRateMonitor(logging_interval="epoch"),
     ]
@@ -270,6 +284,7 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
     Returns the :class:`TrainResult` on the global-zero process (:obj:`None` on the others under DDP).
     """
     import lightning.pytorch as L
+    from lightning.pytorch.utilities import rank_zero_only
 
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
@@ -278,13 +293,46 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
     warnings.filterwarnings("ignore", message=".*smaller than the logging interval.*")
     warnings.filterwarnings("ignore", message=".*exists and is not empty.*")  # resuming into the same folder
     warnings.filterwarnings("ignore", message=".*litlogger.*")
+    # a run resumed mid-epoch (saved on a signal): its training sampler skips the batches done
+    warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before the epoch ended.*")
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     t0 = time.perf_counter()
+    ckpt_dir = osp.join(cfg.out, "checkpoints")
+    check_run_folder(cfg.out, cfg.resume, cfg.overwrite)
+    resume = _resume_path(cfg)
     dm = make_datamodule(cfg)
     module = make_module(cfg, dm)
-    trainer = make_trainer(cfg)
+    if resume is not None:
+        flag = "--resume last" if cfg.resume == "last" else "--resume"
+        check_resume(read_checkpoint(resume), flag, dict(module.hparams), dict(dm.hparams), cfg.max_epochs)
+    trainer = _checked_trainer(cfg)
+    if rank_zero_only.rank == 0:  # not again in the processes DDP starts (they run this function too)
+        if cfg.overwrite:
+            clear_run_folder(cfg.out)
+        remove_stray_checkpoints(ckpt_dir)
+    stop = SignalCheckpoint(osp.join(ckpt_dir, "last.ckpt"))
+    trainer.callbacks.insert(0, stop)
+    with stop:
+        return _fit_and_validate(cfg, dm, module, trainer, resume, t0, print_table)
+
+
+def _checked_trainer(cfg: TrainConfig):
+    r""":func:`make_trainer`, with Lightning's refusal of the trainer options as one :class:`RunConfigError`."""
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+    try:
+        return make_trainer(cfg)
+    except (MisconfigurationException, ValueError, TypeError) as e:
+        options = f"--accelerator {cfg.accelerator} --devices {cfg.devices} --strategy {cfg.strategy}"
+        if cfg.precision is not None:
+            options += f" --precision {cfg.precision}"
+        reason = " ".join(str(e).split())
+        raise RunConfigError(f"the trainer options ({options}) do not work here: {reason}") from e
+
+
+def _fit_and_validate(cfg, dm, module, trainer, resume, t0, print_table) -> Optional[TrainResult]:
     t_data = time.perf_counter()
-    trainer.fit(module, datamodule=dm, ckpt_path=_resume_path(cfg))
+    trainer.fit(module, datamodule=dm, ckpt_path=resume)
     t_fit = time.perf_counter()
     # Validation over all processes (the reduced metrics), then the table on one process.
     dist_metrics = trainer.validate(module, datamodule=dm, verbose=False)[0] if cfg.num_val else {}
@@ -292,6 +340,8 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
     if not trainer.is_global_zero:
         return None
     ckpt = trainer.checkpoint_callback.last_model_path if trainer.checkpoint_callback else None
+    if trainer.checkpoint_callback:
+        remove_stray_checkpoints(osp.dirname(ckpt or trainer.checkpoint_callback.dirpath))
     ks, act = (1, 6), dm.along_cross_track
     metrics = dict(dist_metrics)
     rows = {cfg.model: metrics}
