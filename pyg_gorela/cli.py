@@ -103,7 +103,7 @@ def _devices(text: str) -> Any:
     value = text.strip()
     if value == "auto" or re.fullmatch(r"-1|[1-9]\d*", value):
         return int(value) if value != "auto" else value
-    if re.fullmatch(r"\d+(,\d+)*,?", value):
+    if re.fullmatch(r"\d+(,\d+)+,?|\d+,", value):  # Lightning's GPU indices ("0," is GPU 0)
         return value
     raise argparse.ArgumentTypeError(
         f"expected a number of devices >= 1, -1 (every device), auto, or device indices such as 0,1; got {text!r}"
@@ -173,6 +173,15 @@ def _check_av2_root(root: Optional[str], splits: List[str], flag: str = "--root"
             )
         if not any(osp.isdir(osp.join(folder, d)) for d in os.listdir(folder)):
             raise UsageError(f"{flag}: '{folder}' holds no scenario folders: pass {layout}")
+
+
+def _check_output_file(path: str, flag: str) -> None:
+    r"""A :class:`UsageError` unless ``path`` can be written: its folder exists and it is not a folder."""
+    folder = osp.dirname(osp.abspath(path))
+    if not osp.isdir(folder):
+        raise UsageError(f"{flag} '{path}': the folder '{folder}' does not exist: create it or pass another path")
+    if osp.isdir(path):
+        raise UsageError(f"{flag} '{path}' is a folder: pass a file name")
 
 
 class MissingExtraError(ImportError):
@@ -406,6 +415,8 @@ def evaluate_main(argv: Optional[List[str]] = None):
     )
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     args = p.parse_args(argv)
+    if args.json:
+        _check_output_file(args.json, "--json")
     ckpt = _check_checkpoint(args.checkpoint)
     saved = dict(ckpt.get("datamodule_hyper_parameters", {}))
     same_data = args.dataset is None or args.dataset == saved.get("dataset")
@@ -499,6 +510,8 @@ def export_main(argv: Optional[List[str]] = None):
     )
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     args = p.parse_args(argv)
+    if osp.exists(args.out_dir) and not osp.isdir(args.out_dir):
+        raise UsageError(f"export: '{args.out_dir}' is a file: pass a folder for the XML files (OUT_DIR)")
     _require_commonroad()
 
     from pyg_gorela.datasets.commonroad_export import export_highway_sim

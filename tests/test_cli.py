@@ -73,6 +73,31 @@ MISTAKES = [
         ["train", "--resume", "last", "--out", "{t}/run"],
         "--resume last: no checkpoint at '{t}/run/checkpoints/last.ckpt'",
     ),
+    (["train", "--out", "{t}/notes.txt"], "--out '{t}/notes.txt' is a file: pass a folder"),
+    (
+        ["evaluate", "{t}/av2.ckpt", "--json", "{t}/gone/metrics.json"],
+        "--json '{t}/gone/metrics.json': the folder '{t}/gone' does not exist: create it or pass another path",
+    ),
+    (["evaluate", "{t}/av2.ckpt", "--json", "{t}/empty"], "--json '{t}/empty' is a folder: pass a file name"),
+    (["export", "{t}/notes.txt"], "export: '{t}/notes.txt' is a file: pass a folder for the XML files (OUT_DIR)"),
+    # Lightning's options: checked by the parser, or by building the trainer before any data is touched
+    (
+        ["train", "--devices", "0"],
+        "train: argument --devices: expected a number of devices >= 1, -1 (every device), auto, or device "
+        "indices such as 0,1; got '0'",
+    ),
+    (["train", "--devices", "abc"], "train: argument --devices: expected a number of devices >= 1"),
+    (
+        ["train", "--out", "{t}/run", "--root", "{t}/no_data", "--accelerator", "cpu", "--devices", "-1"],
+        "the trainer options (--accelerator cpu --devices -1 --strategy auto) do not work here: `devices` "
+        "selected with `CPUAccelerator` should be an int > 0.",
+    ),
+    (["train", "--strategy", "bogus"], "train: argument --strategy: unknown strategy 'bogus'; the choices are auto, "),
+    (
+        ["train", "--precision", "bf17"],
+        "train: argument --precision: unknown precision 'bf17' (did you mean 'bf16'?); the choices are ",
+    ),
+    (["train", "--accelerator", "gpux"], "train: argument --accelerator: unknown accelerator 'gpux' (did you mean"),
 ]
 
 
@@ -84,6 +109,18 @@ def test_mistake_is_one_line_and_exit_2(files, capsys, argv, message):
     assert err.endswith("\n") and err.count("\n") == 1, err
     assert err.startswith("gorela: error: ") and message.format(t=files) in err, err
     assert "Traceback" not in err and out == ""
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="the machine has CUDA")
+def test_gpu_without_cuda_before_any_work(files, capsys):
+    argv = ["train", "--out", str(files / "run"), "--root", str(files / "no_data"), "--accelerator", "gpu"]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err == (
+        "gorela: error: the trainer options (--accelerator gpu --devices 1 --strategy auto) do not work here: "
+        "No supported gpu backend found!\n"
+    )
+    assert not (files / "no_data").exists() and not (files / "run").exists()
 
 
 @pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root reads every file")

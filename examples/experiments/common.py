@@ -89,6 +89,8 @@ def train_or_load(cfg: TrainConfig, model: str, seed: int, out: str, need_model:
         cfg = dataclasses.replace(cfg, resume="last")
     else:  # the machine is probed once, when the run starts
         record = {"config": dataclasses.asdict(cfg), "earlier_seconds": 0.0, "machine": machine(torch_threads(cfg))}
+        # a run of another configuration in the folder is replaced, not continued
+        cfg = dataclasses.replace(cfg, overwrite=True)
     os.makedirs(out, exist_ok=True)
     with open(started, "w") as f:
         json.dump({**record, "start": time.time()}, f, indent=1, default=str)
@@ -320,7 +322,7 @@ def paper_verdict(paper_difference: float, low: float, high: float) -> str:
 
 
 #: Options that change how fast a run goes, not what it trains: a finished run is reused whatever they were.
-SPEED_ONLY_OPTIONS = ("threads", "progress", "resume")
+SPEED_ONLY_OPTIONS = ("threads", "progress", "resume", "overwrite")
 
 
 def _what_is_trained(config: dict) -> dict:

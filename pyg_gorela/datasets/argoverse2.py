@@ -181,7 +181,8 @@ def read_av2_tracks(
         ``(tracks, info)`` with ``info`` = ``{"scenario_id", "city", "focal_track_id"}``.
 
     Raises:
-        ScenarioReadError: the file is missing, truncated, or lacks AV2's columns.
+        ScenarioReadError: the file is missing, truncated, lacks AV2's columns, or has two rows of one
+            ``(track_id, timestep)``.
     """
     pq = _require_pyarrow()
     try:
@@ -208,6 +209,17 @@ def read_av2_tracks(
     keep = (t >= 0) & (t < total)
     a, t = a[keep], t[keep]
     num_agents = len(ids)
+    # one row per track and step: a second row would silently replace the first's state
+    key = a * total + t
+    by_key = np.argsort(key, kind="stable")
+    repeated = by_key[1:][key[by_key[1:]] == key[by_key[:-1]]]  # rows repeating an earlier row's key
+    if len(repeated):
+        row = int(repeated.min())  # the first in file order
+        raise ScenarioReadError(
+            f"'{path}' has {len(repeated)} duplicate (track_id, timestep) rows: track '{ids[order][a[row]]}' has "
+            f"{int((key == key[row]).sum())} rows at timestep {int(t[row])} (a scenario has one row per track "
+            f"and timestep)"
+        )
     pos = np.zeros((num_agents, total, 2))
     yaw = np.zeros((num_agents, total))
     vel = np.zeros((num_agents, total, 2))

@@ -94,3 +94,34 @@ def check_relations(given: Iterable, relations: Sequence[Tuple[str, str, str]], 
         raise ValueError(
             f"{name} has relations {unknown} that this layer has no weights for; its relations are {list(relations)}"
         )
+
+
+#: Largest magnitude a node feature may have: GoRela's features are metres, seconds and flags, so a value
+#: beyond this is a unit or data error (and overflows float32 in the layers' products before long).
+MAX_FEATURE_MAGNITUDE = 1e6
+
+
+def check_features(x: Tensor, name: str, scene_of_row: Optional[Tensor] = None, scene_ids=None) -> None:
+    r"""Raises a :class:`ValueError` naming ``name`` (``"data['agent'].x"``), the first bad row (and its
+    step and column) if ``x`` holds a NaN, an infinity or a value of magnitude above
+    :data:`MAX_FEATURE_MAGNITUDE`. ``scene_of_row`` (``[rows]``, e.g. ``data['agent'].batch``) and
+    ``scene_ids`` (one per scene) add the scene of that row to the message."""
+    if not x.is_floating_point() or x.numel() == 0:
+        return
+    bad = ~torch.isfinite(x) | (x.abs() > MAX_FEATURE_MAGNITUDE)
+    if not bool(bad.any()):
+        return
+    where = bad.nonzero()[0].tolist()  # the first bad element, rows first
+    value = float(x[tuple(where)])
+    what = "a non-finite value" if not torch.isfinite(torch.tensor(value)) else "a value of magnitude above 1e6"
+    place = f"row {where[0]}" + (f", step {where[1]}" if x.dim() == 3 else "") + f", column {where[-1]}"
+    if scene_ids is not None:
+        ids = [scene_ids] if isinstance(scene_ids, str) else list(scene_ids)
+        scene = int(scene_of_row[where[0]]) if scene_of_row is not None else 0
+        if scene < len(ids) and ids[scene] and (scene_of_row is not None or len(ids) == 1):
+            place += f" (scene {ids[scene]!r})"
+    rows = int(bad.reshape(x.size(0), -1).any(dim=1).sum())
+    raise ValueError(
+        f"{name} has {what} ({value:g}) at {place}; bad rows: {rows} of {x.size(0)}: check the scene's inputs "
+        f"(positions, headings, velocities and sizes of build_scene_graph, the map of build_lane_graph)"
+    )

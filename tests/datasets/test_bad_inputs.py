@@ -148,6 +148,12 @@ def _no_future(table):
     return table.filter(pc.less(table["timestep"], 50))
 
 
+def _duplicate_rows(table):
+    """The focal track's rows appended again, 25 m away (two states of one track at one step)."""
+    again = table.filter(pc.equal(table["track_id"], _focal(table)))
+    return pa.concat_tables([table, _set(again, "position_x", again.column("position_x").to_numpy() + 25.0)])
+
+
 # --- the matrix -----------------------------------------------------------------------------------
 @dataclass
 class Case:
@@ -217,6 +223,14 @@ CASES = [
         _edit_table(_other_unobserved),
         repaired=_one_more_dropped,
         doc="dropped, counted in `data.num_dropped_agents`",
+    ),
+    Case(
+        "duplicate (track_id, timestep) rows",
+        _edit_table(_duplicate_rows),
+        r"has 110 duplicate \(track_id, timestep\) rows: track '\d+' has 2 rows at timestep 0 \(a scenario has "
+        r"one row per track and timestep\)",
+        doc="duplicate (track_id, timestep) rows: track '<track>' has <k> rows at timestep <t> (a scenario has one row "
+        "per track and timestep)",
     ),
     Case(
         "NaN position",
@@ -359,13 +373,59 @@ def test_mixed_targets_in_one_batch(scene):
 
 
 # --- the table itself -----------------------------------------------------------------------------
+#: Rows tested elsewhere (or above, without a scenario folder): (input, a piece of its row).
 DOC_ONLY = [
-    "wrong agent feature width",
-    "wrong lane feature width",
-    "horizon other than the model's",
-    "scenes with and without `y` in one batch",
-    "relation typo",
+    ("wrong agent feature width", "this GoRela (num_freqs=16) expects [A, T_h, 77]"),
+    ("wrong lane feature width", "but this GoRela expects [N, 45]"),
+    ("horizon other than the model's", "but this GoRela forecasts num_future_steps=<n>"),
+    ("non-finite agent or lane features", "data['agent'].x has a non-finite value (nan) at row <i>, step <t>, column"),
+    ("feature of magnitude above 1e6", "has a value of magnitude above 1e6 (1e+30) at row <i>"),
+    ("scenes with and without `y` in one batch", "cannot batch scenes with targets and scenes without"),
+    ("relation typo", "that this layer has no weights for"),
+    # gorela: tests/training/test_run_safety.py and tests/test_cli.py
+    ("training split whose every scenario was skipped", "no training scenes: all <n> scenarios of '<root>/train' were"),
+    ("validation split whose every scenario was skipped", "no validation scenes: all <n> scenarios of"),
+    ("a new run into an `--out` holding a run", "holds another run (<out>/checkpoints/last.ckpt): continue it with"),
+    ("`--resume` with other options", "the checkpoint's run was trained with other options: --hidden-channels 16"),
+    ("`--resume` with `--max-epochs` below its epochs", "is below the <n> epochs the checkpoint has done"),
+    ("truncated `last.ckpt` with `--resume last`", "--resume last: '<out>/checkpoints/last.ckpt' is not a checkpoint"),
+    ("SIGTERM or SIGINT during training", "interrupted by SIGTERM at step <k>: saved the run to"),
+    ("`gorela submit` with a HighwaySim checkpoint", "forecasts 12 steps of 0.5 s on highway scenes, an Argoverse 2"),
+    ("Lightning option values", "unknown precision 'bf17' (did you mean 'bf16'?)"),
+    ("`evaluate --json` into a missing folder", "the folder '<folder>' does not exist: create it or pass another path"),
+    ("`gorela export` onto a file", "is a file: pass a folder for the XML files (OUT_DIR)"),
 ]
+
+
+@pytest.mark.parametrize("where", ["agent", "lane"])
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), 1e30])
+def test_bad_feature_value_named_by_the_model(model, scene, where, value):
+    bad = scene.clone()
+    row = 3 if where == "agent" else 17
+    if where == "agent":
+        bad["agent"].x[row, 5, 2] = value
+        place = f"row {row}, step 5, column 2"
+    else:
+        bad["lane"].x[row, 2] = value
+        place = f"row {row}, column 2"
+    what = "a non-finite value" if value != 1e30 else "a value of magnitude above 1e6"
+    message = f"data['{where}'].x has {what} ({value:g}) at {place}; bad rows: 1 of {bad[where].num_nodes}"
+    with pytest.raises(ValueError, match=re.escape(message)):
+        model(bad)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        model.loss(bad)
+
+
+def test_bad_feature_names_its_scene_in_a_batch(model, scene):
+    from torch_geometric.data import Batch
+
+    good, bad = scene.clone(), scene.clone()
+    good.scenario_id, bad.scenario_id = "good", "bad"
+    bad["agent"].x[1, 0, 0] = float("nan")
+    batch = Batch.from_data_list([good, bad])
+    row = good["agent"].num_nodes + 1
+    with pytest.raises(ValueError, match=re.escape(f"at row {row}, step 0, column 0 (scene 'bad')")):
+        model(batch)
 
 
 def test_every_case_is_a_row_of_the_docs_table():
@@ -374,12 +434,14 @@ def test_every_case_is_a_row_of_the_docs_table():
     table = table[: table.index("\n\n", table.index("|---"))]
     rows = [line for line in table.splitlines() if line.startswith("| ") and not line.startswith("| Input")]
     inputs = [r.split("|")[1].strip() for r in rows]
-    assert inputs == [c.id for c in CASES] + DOC_ONLY
+    assert inputs == [c.id for c in CASES] + [name for name, _ in DOC_ONLY]
     for row, case in zip(rows, CASES):
         what = row.split("|", 2)[2]  # the columns after "input"
         pieces = [case.doc] if case.doc else _plain_pieces(case.error)
         for piece in pieces:
             assert piece in what, (case.id, piece, what)
+    for row, (name, piece) in zip(rows[len(CASES) :], DOC_ONLY):
+        assert piece in row.split("|", 2)[2], (name, piece, row)
 
 
 def _plain_pieces(regex):
