@@ -282,6 +282,14 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
     the validation split, print the metrics table and write ``cfg.out/metrics.json``.
 
     Returns the :class:`TrainResult` on the global-zero process (:obj:`None` on the others under DDP).
+
+    Raises:
+        RunConfigError: before any data is touched: ``cfg.out`` holds another run (and not ``cfg.overwrite``),
+            the checkpoint of ``cfg.resume`` has other options or more epochs than ``cfg.max_epochs``, or
+            Lightning refuses the trainer options (:mod:`~pyg_gorela.training.run_checks`).
+        EmptySplitError: before training, the training or validation split has no scene.
+        TrainingInterrupted: SIGTERM or SIGINT; during training after saving ``out/checkpoints/last.ckpt``
+            (:mod:`~pyg_gorela.training.interrupt`).
     """
     import lightning.pytorch as L
     from lightning.pytorch.utilities import rank_zero_only
