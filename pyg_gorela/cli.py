@@ -3,10 +3,12 @@ r"""The ``gorela`` command: ``gorela train``, ``gorela evaluate``, ``gorela subm
     gorela train                                   # the main job: HighwaySim, 8 min on 2 CPU cores
     gorela train --full                            # the paper's configuration
     gorela train --dataset av2 --root /data/av2    # Argoverse 2 (root/train/<id>/, root/val/<id>/)
+    gorela train --dataset commonroad --root DIR   # recorded traffic: DIR/train/*.xml, DIR/val/*.xml
+    gorela train --dataset commonroad --root DIR --init-from CKPT   # fine-tune a checkpoint on recordings
     gorela train --devices 4 --accelerator gpu     # DDP, no code change
     gorela train --resume last                     # continue the run in --out from its last checkpoint
     gorela evaluate runs/gorela/checkpoints/last.ckpt [--split val]
-    gorela evaluate CKPT --dataset commonroad --root DIR --split test   # CommonRoad XML files in DIR/test/
+    gorela evaluate CKPT --dataset commonroad --root DIR --split test --stride 1   # CommonRoad XML files in DIR/test/
     gorela submit CKPT --root /data/av2 --split test --output submission.parquet
     gorela export OUT_DIR --maps 4                 # HighwaySim maps and traffic as CommonRoad XML
 
@@ -134,7 +136,7 @@ def _require_lightning() -> None:
 
 
 def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
-    from pyg_gorela.training.module import MODEL_NAMES
+    from pyg_gorela.training.module import BASELINE_NAMES, MODEL_NAMES
     from pyg_gorela.training.run import SMALL
 
     d = SMALL
@@ -151,19 +153,44 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
         help="the paper's configuration (hidden 128, 3 layers, all agents decoded, batch 64, 17 epochs, 60k/5k scenes)",
     )
     size.add_argument("--smoke", action="store_true", help="a 7-second run on 2 CPU cores, data included (CI)")
-    trainable = [m for m in MODEL_NAMES if m != "constant_velocity"]
+    trainable = [m for m in MODEL_NAMES if m not in BASELINE_NAMES]
     p.add_argument("--model", choices=trainable, help=f"variant (default: {d.model})")
-    p.add_argument("--dataset", choices=["highway", "av2"], help="default: highway")
+    p.add_argument("--dataset", choices=["highway", "av2", "commonroad"], help="default: highway")
     p.add_argument(
         "--root",
         help="data folder (highway: generated there, default data/highway_sim; av2: "
-        "the folder holding <split>/<scenario_id>/)",
+        "the folder holding <split>/<scenario_id>/; commonroad: the folder holding <split>/*.xml)",
     )
-    p.add_argument("--processed-root", help="av2: where processed files go (default: ROOT/processed)")
-    p.add_argument("--train-split", help="av2 training split folder (default: train)")
-    p.add_argument("--val-split", help="av2 validation split folder (default: val)")
-    p.add_argument("--num-train", type=_opt_count, help=f"training scenes (default: {d.num_train}; av2: 'all')")
-    p.add_argument("--num-val", type=_opt_count, help=f"validation scenes (default: {d.num_val})")
+    p.add_argument("--processed-root", help="av2, commonroad: where processed files go (default: ROOT/processed)")
+    p.add_argument("--train-split", help="av2, commonroad: training split folder (default: train)")
+    p.add_argument("--val-split", help="av2, commonroad: validation split folder (default: val)")
+    p.add_argument(
+        "--num-train", type=_opt_count, help=f"training scenes (default: {d.num_train}; commonroad: all windows)"
+    )
+    p.add_argument("--num-val", type=_opt_count, help=f"validation scenes (default: {d.num_val}; commonroad: all)")
+    p.add_argument(
+        "--init-from",
+        metavar="CKPT",
+        help="fine-tune: start from this checkpoint's weights, with its model and model hyper-parameters "
+        "(a new optimiser and schedule; with --dataset commonroad it also gives the windows, see --protocol-from)",
+    )
+    rec = p.add_argument_group(
+        "recorded traffic (--dataset commonroad)",
+        "The windows cut from each recording. Default: HighwaySim's (5 history steps at 0.1 s, 12 future steps "
+        "at 0.5 s, every agent present at t = 0 scored) on 10 m lane nodes; --protocol-from (or --init-from) "
+        "takes the steps, the scored rule, the lane spacing and the scene settings of a checkpoint; the options "
+        "below override them.",
+    )
+    rec.add_argument("--protocol-from", metavar="CKPT", help="cut the windows of this checkpoint's protocol")
+    rec.add_argument("--history-steps", type=_count, help="history steps, t = 0 included")
+    rec.add_argument("--history-dt", type=_positive, metavar="SECONDS", help="seconds between history steps")
+    rec.add_argument("--future-steps", type=_count, help="future steps")
+    rec.add_argument("--future-dt", type=_positive, metavar="SECONDS", help="seconds between future steps")
+    rec.add_argument(
+        "--stride", type=_positive, metavar="SECONDS", help="seconds between consecutive windows (default: 1)"
+    )
+    rec.add_argument("--scored", choices=["full_window", "present"], help="which agents of a window are scored")
+    rec.add_argument("--lane-spacing", type=_positive, metavar="METRES", help="lane node spacing (default: 10)")
     p.add_argument(
         "--train-fraction",
         type=_number(float, low=0, high=1, low_open=True),
@@ -255,6 +282,11 @@ def config_from_args(args: argparse.Namespace):
         changes["progress"] = False
     if "devices" in changes and str(changes["devices"]).isdigit():
         changes["devices"] = int(changes["devices"])
+    if args.dataset == "commonroad":
+        changes["commonroad_kwargs"] = commonroad_settings(args)
+        # every window of the folders unless capped
+        changes.setdefault("num_train", None)
+        changes.setdefault("num_val", None)
     cfg = dataclasses.replace(cfg, **changes)
     if args.full and "batch_size" not in changes:
         # the paper's 64 is the total batch: split it over the processes
@@ -263,8 +295,96 @@ def config_from_args(args: argparse.Namespace):
     return cfg
 
 
+#: ``gorela train`` options that describe the windows of --dataset commonroad.
+_WINDOW_OPTIONS = (
+    "protocol_from",
+    "history_steps",
+    "history_dt",
+    "future_steps",
+    "future_dt",
+    "stride",
+    "scored",
+    "lane_spacing",
+)
+#: ``gorela train`` options of the model's hyper-parameters, which --init-from takes from its checkpoint.
+_MODEL_OPTIONS = ("model", "hidden_channels", "num_layers", "decoder_radius", "decoder_reach")
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def commonroad_settings(args: argparse.Namespace) -> Dict[str, Any]:
+    r"""The ``commonroad_kwargs`` of ``gorela train --dataset commonroad``: the windows and lane graph of
+    --protocol-from (else --init-from, else HighwaySim's), overridden by the window options; the stride is
+    --stride (default: 1 s)."""
+    from pyg_gorela.datasets.protocol import ForecastProtocol
+    from pyg_gorela.training.datamodule import COMMONROAD_DEFAULTS
+    from pyg_gorela.training.evaluate_commonroad import scene_settings_from_checkpoint
+
+    source = args.protocol_from or args.init_from
+    if source is not None:
+        flag = "--protocol-from" if args.protocol_from else "--init-from"
+        protocol, spacing, scene_kwargs = scene_settings_from_checkpoint(_check_checkpoint(source, flag))
+        fields = protocol.to_dict()
+    else:
+        fields, spacing, scene_kwargs = dict(COMMONROAD_DEFAULTS["protocol"]), COMMONROAD_DEFAULTS["spacing"], {}
+    given = {
+        "num_history": args.history_steps,
+        "num_future": args.future_steps,
+        "history_dt": args.history_dt,
+        "future_dt": args.future_dt,
+        "scored": args.scored,
+    }
+    fields.update({k: v for k, v in given.items() if v is not None})
+    fields["stride"] = args.stride if args.stride is not None else 1.0
+    try:
+        protocol = ForecastProtocol(**fields)
+    except ValueError as e:
+        raise UsageError(f"train: the windows of --dataset commonroad: {e}") from e
+    spacing = args.lane_spacing if args.lane_spacing is not None else spacing
+    return {"protocol": protocol.to_dict(), "spacing": float(spacing), "scene_kwargs": scene_kwargs}
+
+
+def _check_commonroad_root(root: Optional[str], splits: List[str], flag: str = "--root") -> None:
+    r"""A :class:`UsageError` unless ``root/<split>/`` holds ``.xml`` files for every split."""
+    layout = "the folder holding <split>/*.xml (CommonRoad scenarios)"
+    if root is None:
+        raise UsageError(f"--dataset commonroad needs --root: {layout}, e.g. DIR with DIR/train/ and DIR/val/")
+    if not osp.isdir(root):
+        raise UsageError(
+            f"{flag} '{root}' {'is not a folder' if osp.exists(root) else 'does not exist'}: pass {layout}"
+        )
+    for split in splits:
+        folder = osp.join(root, split)
+        if not osp.isdir(folder):
+            raise UsageError(
+                f"{flag} '{root}' has no '{split}' folder: pass {layout}, or name the split folder with its "
+                f"flag (--train-split, --val-split)"
+            )
+        if not any(f.endswith(".xml") for f in os.listdir(folder)):
+            raise UsageError(f"{flag}: '{folder}' holds no .xml file: pass {layout}")
+
+
 def _check_train_args(args: argparse.Namespace) -> None:
     r"""The mistakes :func:`train_main` finds before any slow work (data generation, training)."""
+    if args.dataset != "commonroad":
+        given = [_flag(k) for k in _WINDOW_OPTIONS if getattr(args, k) is not None]
+        if given:
+            raise UsageError(f"train: {', '.join(given)} describe(s) the windows of --dataset commonroad")
+    if args.init_from is not None:
+        _check_checkpoint(args.init_from, "--init-from")
+        given = [_flag(k) for k in _MODEL_OPTIONS if getattr(args, k) is not None]
+        if given:
+            raise UsageError(
+                f"train: --init-from takes the model and its hyper-parameters from the checkpoint: drop "
+                f"{', '.join(given)}"
+            )
+    if args.dataset == "commonroad":
+        _require_commonroad()
+        _check_commonroad_root(args.root, [args.train_split or "train", args.val_split or "val"])
+        if args.protocol_from is not None:
+            _check_checkpoint(args.protocol_from, "--protocol-from")
     if args.dataset == "av2":
         _check_av2_root(args.root, [args.train_split or "train", args.val_split or "val"])
     elif args.root is not None and osp.exists(args.root) and not osp.isdir(args.root):
@@ -290,7 +410,23 @@ def train_main(argv: Optional[List[str]] = None):
 
     args = train_parser().parse_args(argv)
     _check_train_args(args)
-    return train(config_from_args(args))
+    cfg = config_from_args(args)
+    if cfg.init_from is not None:
+        from pyg_gorela.training.run import make_datamodule, with_init_checkpoint
+
+        steps = _check_checkpoint(cfg.init_from)["hyper_parameters"].get("num_future_steps")
+        data_steps = make_datamodule(with_init_checkpoint(cfg)).num_future_steps
+        if steps != data_steps:
+            raise UsageError(
+                f"--init-from: the checkpoint predicts {steps} future steps but the data has {data_steps}: "
+                f"fine-tune on windows of its protocol (drop --future-steps, or pass --future-steps {steps})"
+            )
+    from pyg_gorela.training.datamodule import CommonRoadFolderError
+
+    try:
+        return train(cfg)
+    except CommonRoadFolderError as e:  # no file of a folder gives a window of the protocol
+        raise UsageError(f"train: {e}") from e
 
 
 def evaluate_main(argv: Optional[List[str]] = None):
@@ -308,6 +444,13 @@ def evaluate_main(argv: Optional[List[str]] = None):
     p.add_argument("--processed-root")
     p.add_argument("--split-folder", help="av2: the folder name of the split (default: the checkpoint's)")
     p.add_argument("--num-scenes", type=_opt_count, help="scenes of the split (default: the checkpoint's)")
+    p.add_argument(
+        "--stride",
+        type=_positive,
+        metavar="SECONDS",
+        help="commonroad: seconds between consecutive windows (default: the checkpoint's protocol; overlapping "
+        "windows give many more scenes from short recordings)",
+    )
     p.add_argument("--batch-size", type=_count, default=8)
     p.add_argument("--json", help="also write the metrics to this JSON file")
     p.add_argument("--no-baseline", action="store_true")
@@ -338,6 +481,8 @@ def evaluate_main(argv: Optional[List[str]] = None):
 
     if args.dataset == "commonroad":
         return _evaluate_commonroad(args)
+    if args.stride is not None:
+        raise UsageError("evaluate: --stride cuts the windows of --dataset commonroad")
     from pyg_gorela.training.evaluate_checkpoint import CheckpointError, evaluate_checkpoint
 
     try:
@@ -387,6 +532,7 @@ def _evaluate_commonroad(args: argparse.Namespace):
             args.checkpoint,
             args.root,
             split=args.split_folder or args.split,
+            stride=args.stride,
             processed_root=args.processed_root,
             batch_size=args.batch_size,
             baseline=not args.no_baseline,

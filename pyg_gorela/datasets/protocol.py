@@ -87,8 +87,9 @@ HIGHWAY_SIM_PROTOCOL = ForecastProtocol(
 
 def protocol_from_checkpoint(path: str) -> ForecastProtocol:
     r"""The protocol a training checkpoint's data was cut with, from its saved datamodule hyper-parameters:
-    AV2's for ``dataset="av2"``, HighwaySim's (with the checkpoint's ``highway_kwargs`` overrides of
-    ``history_seconds``, ``history_dt``, ``future_seconds``, ``future_dt`` and ``scene_interval``) otherwise.
+    AV2's for ``dataset="av2"``, the saved one for ``dataset="commonroad"``, HighwaySim's (with the
+    checkpoint's ``highway_kwargs`` overrides of ``history_seconds``, ``history_dt``, ``future_seconds``,
+    ``future_dt`` and ``scene_interval``) otherwise.
 
     Raises:
         ValueError: the file holds no datamodule hyper-parameters (not a ``gorela train`` checkpoint).
@@ -107,6 +108,11 @@ def protocol_from_datamodule_config(hp: Dict[str, Any]) -> ForecastProtocol:
     hyper-parameters dict); see :func:`protocol_from_checkpoint`."""
     if hp.get("dataset", "highway") == "av2":
         return AV2_PROTOCOL
+    if hp.get("dataset") == "commonroad":
+        saved = (hp.get("commonroad_kwargs") or {}).get("protocol")
+        if saved is None:
+            raise ValueError("a dataset='commonroad' configuration without 'commonroad_kwargs' protocol")
+        return ForecastProtocol(**saved)
     kw = dict(hp.get("highway_kwargs") or {})
     history_dt = float(kw.get("history_dt", 0.1))
     future_dt = float(kw.get("future_dt", 0.5))

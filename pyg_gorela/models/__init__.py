@@ -3,6 +3,7 @@ r"""Forecasters, their output contract and the goal samplers."""
 from pyg_gorela.models.forecast import Forecast
 from pyg_gorela.models.goal_sampler import greedy_goal_sample, topk_goal_sample
 from pyg_gorela.models.constant_velocity import ConstantVelocity
+from pyg_gorela.models.lane_following import ConstantVelocityAlongLane
 from pyg_gorela.models.gorela import GoRela, GoRelaConfig
 from pyg_gorela.models.map_cache import MapCache
 from pyg_gorela.models.decoder_region import decoder_copy_mask
@@ -13,6 +14,7 @@ __all__ = [
     'greedy_goal_sample',
     'topk_goal_sample',
     'ConstantVelocity',
+    'ConstantVelocityAlongLane',
     'GoRela',
     'GoRelaConfig',
     'MapCache',

@@ -9,7 +9,7 @@ from torch_geometric.data import HeteroData
 from pyg_gorela.geometry import wrap_angle
 from pyg_gorela.models.forecast import Forecast
 
-__all__ = ['ConstantVelocity', 'last_two_observed']
+__all__ = ['ConstantVelocity', 'last_two_observed', 'finite_difference_velocity']
 
 
 def last_two_observed(observed: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -34,6 +34,26 @@ def last_two_observed(observed: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     last = torch.where(has_last, last, torch.full_like(last, T - 1))
     prev = torch.where(has_two, prev, last)
     return last, prev, has_two
+
+
+def finite_difference_velocity(hist: Tensor, observed: Tensor, history_dt: float) -> Tensor:
+    r"""The velocity of the last two observed history poses,
+    :math:`v = (c_{t_1} - c_{t_0}) / ((t_1 - t_0)\,\Delta t_h)` (zero where
+    fewer than two steps are observed).
+
+    Args:
+        hist (torch.Tensor): History poses ``[A, T_h, 3]``.
+        observed (torch.Tensor): ``[A, T_h]`` bool.
+        history_dt (float): :math:`\Delta t_h` in seconds.
+
+    Returns:
+        ``[A, 2]`` in the dtype of ``hist``.
+    """
+    last, prev, has_two = last_two_observed(observed)
+    arange = torch.arange(hist.size(0), device=hist.device)
+    gap = ((last - prev).clamp_min(1) * history_dt).to(hist.dtype)
+    vel = (hist[arange, last, :2] - hist[arange, prev, :2]) / gap[:, None]
+    return torch.where(has_two[:, None], vel, torch.zeros_like(vel))
 
 
 class ConstantVelocity(torch.nn.Module):
@@ -116,8 +136,7 @@ class ConstantVelocity(torch.nn.Module):
         arange = torch.arange(P, device=hist.device)
         gap = ((last - prev).clamp_min(1) * self.history_dt).to(hist.dtype)
         p1, p0 = hist[arange, last], hist[arange, prev]
-        vel = (p1[:, :2] - p0[:, :2]) / gap[:, None]
-        vel = torch.where(has_two[:, None], vel, torch.zeros_like(vel))
+        vel = finite_difference_velocity(hist, observed, self.history_dt)
 
         t = torch.arange(1, self.num_future_steps + 1, device=hist.device, dtype=hist.dtype) * self.future_dt  # [T_f]
         if not self.yaw_rate:

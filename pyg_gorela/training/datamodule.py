@@ -1,4 +1,5 @@
-r"""The LightningDataModule over HighwaySim (generated on first use) or a processed Argoverse 2 folder."""
+r"""The LightningDataModule over HighwaySim (generated on first use), a processed Argoverse 2 folder or folders of
+CommonRoad recordings."""
 
 from __future__ import annotations
 
@@ -11,13 +12,49 @@ from torch_geometric.loader import DataLoader
 
 from pyg_gorela.data.batching import SceneLoader
 
-__all__ = ["ForecastingDataModule", "DATASETS", "DEFAULT_HIGHWAY_ROOT"]
+__all__ = [
+    "ForecastingDataModule",
+    "DATASETS",
+    "DEFAULT_HIGHWAY_ROOT",
+    "COMMONROAD_DEFAULTS",
+    "CommonRoadFolderError",
+    "commonroad_dataset",
+]
 
-DATASETS = ("highway", "av2")
+DATASETS = ("highway", "av2", "commonroad")
 #: Where HighwaySim is generated when no ``root`` is given (relative to the working directory).
 DEFAULT_HIGHWAY_ROOT = osp.join("data", "highway_sim")
 # HighwaySim's recording protocol (its defaults: 0.5 s of history at 10 Hz, 6 s of future at 2 Hz).
 _HIGHWAY_PROTOCOL = {"history_dt": 0.1, "future_seconds": 6.0, "future_dt": 0.5}
+#: ``dataset="commonroad"`` defaults: HighwaySim's windows (0.5 s of history at 10 Hz, 6 s of future at 2 Hz, every
+#: agent present at t = 0 scored), one every second, on a lane graph of 10 m nodes (HighwaySim's), so that a model
+#: trained on recordings and one trained on HighwaySim read the same scenes.
+COMMONROAD_DEFAULTS: Dict[str, Any] = {
+    "protocol": dict(num_history=5, num_future=12, history_dt=0.1, future_dt=0.5, stride=1.0, scored="present"),
+    "spacing": 10.0,
+    "scene_kwargs": {},
+}
+
+
+class CommonRoadFolderError(ValueError):
+    r"""No CommonRoad file of a folder gives a window of the protocol (each file's reason in the message)."""
+
+
+def commonroad_dataset(root: str, split: str, protocol, spacing: float, scene_kwargs=None, **kwargs: Any) -> Dataset:
+    r"""The :class:`~pyg_gorela.datasets.CommonRoad` windows of ``root/<split>/*.xml`` (``kwargs``: its other
+    arguments).
+
+    Raises:
+        CommonRoadFolderError: no file gives a scene (too short for the protocol, unreadable: the reasons).
+        FileNotFoundError: ``root/<split>`` is missing or holds no ``.xml`` file.
+    """
+    from pyg_gorela.datasets import CommonRoad
+
+    ds = CommonRoad(root, split=split, protocol=protocol, spacing=spacing, scene_kwargs=scene_kwargs, **kwargs)
+    if len(ds) == 0:
+        reasons = "; ".join(f"{k}: {v}" for k, v in sorted(ds.skipped.items()))
+        raise CommonRoadFolderError(f"no CommonRoad scene under '{ds.raw_dir}' for this protocol ({reasons})")
+    return ds
 
 
 class ForecastingDataModule(L.LightningDataModule):
@@ -28,6 +65,9 @@ class ForecastingDataModule(L.LightningDataModule):
     machine; later runs load them). ``dataset="av2"`` reads :class:`~pyg_gorela.datasets.Argoverse2` from
     ``root/<split>/<scenario_id>/`` (processed files under ``processed_root/<split>``, default
     ``root/processed/<split>``); ``num_*`` then cap the split sizes (``None``: all).
+    ``dataset="commonroad"`` cuts the CommonRoad XML files of ``root/<split>/`` into the windows of
+    ``commonroad_kwargs["protocol"]`` (:class:`~pyg_gorela.datasets.CommonRoad`, processed under
+    ``processed_root``, default ``root/processed``; ``num_*`` cap the windows, ``None``: all).
 
     Under DDP every process gets a disjoint shard: training uses a
     :class:`~torch.utils.data.DistributedSampler` (shuffled per epoch from ``seed``, the same in a single
@@ -35,9 +75,9 @@ class ForecastingDataModule(L.LightningDataModule):
     evaluated exactly once and the metrics equal the single-process ones.
 
     Args:
-        dataset (str): ``"highway"`` or ``"av2"``. (default: ``"highway"``)
+        dataset (str): ``"highway"``, ``"av2"`` or ``"commonroad"``. (default: ``"highway"``)
         root (str, optional): Data folder. (default: :obj:`DEFAULT_HIGHWAY_ROOT` for highway; required for
-            av2)
+            av2 and commonroad)
         batch_size (int): Scenes per batch and process (the paper: 64 in total over 16 GPUs, i.e. 4 per
             GPU). (default: ``8``)
         eval_batch_size (int, optional): Scenes per evaluation batch. (default: ``batch_size``)
@@ -46,7 +86,8 @@ class ForecastingDataModule(L.LightningDataModule):
         num_test (int, optional): Test scenes. (default: ``0``)
         train_fraction (float): Use only the first ``train_fraction`` of the training split (sample
             efficiency experiments). (default: ``1.0``)
-        num_workers (int): DataLoader workers. (default: ``0``)
+        num_workers (int): DataLoader workers (commonroad: also the processes that read the files).
+            (default: ``0``)
         seed (int): Seed of HighwaySim and of the training shuffle. (default: ``0``)
         val_seed (int, optional): Seed of HighwaySim's validation and test splits, so that runs of
             several seeds are scored on the same scenes (the splits never share a map whatever the seeds).
@@ -56,6 +97,10 @@ class ForecastingDataModule(L.LightningDataModule):
         test_split (str): AV2 test split folder. (default: ``"test"``)
         processed_root (str, optional): AV2 processed files go to ``processed_root/<split>``.
         highway_kwargs (dict, optional): More :class:`~pyg_gorela.datasets.HighwaySim` arguments.
+        commonroad_kwargs (dict, optional): ``dataset="commonroad"``: ``protocol`` (the
+            :class:`~pyg_gorela.datasets.ForecastProtocol` fields as a dict), ``spacing`` (lane node
+            spacing, m) and ``scene_kwargs`` (of :func:`~pyg_gorela.data.build_scene_graph`); missing keys
+            take :obj:`COMMONROAD_DEFAULTS`.
         eval_transform (callable, optional): Transform of the val / test scenes (e.g. a rotation).
         progress (bool): Show the progress of generating / processing the splits in :meth:`prepare_data`
             (progress bars on stderr). (default: :obj:`True`)
@@ -79,6 +124,7 @@ class ForecastingDataModule(L.LightningDataModule):
         test_split: str = "test",
         processed_root: Optional[str] = None,
         highway_kwargs: Optional[Dict[str, Any]] = None,
+        commonroad_kwargs: Optional[Dict[str, Any]] = None,
         eval_transform: Optional[Callable] = None,
         progress: bool = True,
     ) -> None:
@@ -87,6 +133,12 @@ class ForecastingDataModule(L.LightningDataModule):
             raise ValueError(f"'dataset' must be one of {DATASETS}, got {dataset!r}")
         if dataset == "av2" and root is None:
             raise ValueError("dataset='av2' needs 'root': the folder holding '<split>/<scenario_id>/'")
+        if dataset == "commonroad":
+            if root is None:
+                raise ValueError("dataset='commonroad' needs 'root': the folder holding '<split>/*.xml'")
+            commonroad_kwargs = _commonroad_settings(commonroad_kwargs)  # saved resolved: the checkpoint's protocol
+        elif commonroad_kwargs:
+            raise ValueError(f"'commonroad_kwargs' is for dataset='commonroad', not {dataset!r}")
         if isinstance(batch_size, bool) or int(batch_size) < 1:
             raise ValueError(f"'batch_size' must be an integer >= 1, got {batch_size}")
         if not 0 < train_fraction <= 1:
@@ -109,6 +161,7 @@ class ForecastingDataModule(L.LightningDataModule):
         self.splits = {"train": train_split, "val": val_split, "test": test_split}
         self.processed_root = processed_root
         self.highway_kwargs = dict(highway_kwargs or {})
+        self.commonroad_kwargs = dict(commonroad_kwargs or {})
         self.eval_transform = eval_transform
         self.progress = bool(progress)
         self.train_set: Optional[Dataset] = None
@@ -117,15 +170,29 @@ class ForecastingDataModule(L.LightningDataModule):
 
     # protocol ------------------------------------------------------------------------------------
     @property
+    def protocol(self):
+        """The :class:`~pyg_gorela.datasets.ForecastProtocol` of the CommonRoad windows (``None`` for the
+        other datasets)."""
+        if self.dataset_name != "commonroad":
+            return None
+        from pyg_gorela.datasets.protocol import ForecastProtocol
+
+        return ForecastProtocol(**self.commonroad_kwargs["protocol"])
+
+    @property
     def num_future_steps(self) -> int:
         """:math:`T_f` of the scenes (known before any data is generated)."""
         if self.dataset_name == "av2":
             return 60
+        if self.dataset_name == "commonroad":
+            return self.protocol.num_future
         p = {**_HIGHWAY_PROTOCOL, **self.highway_kwargs}
         return int(round(p["future_seconds"] / p["future_dt"]))
 
     @property
     def future_dt(self) -> float:
+        if self.dataset_name == "commonroad":
+            return float(self.protocol.future_dt)
         return (
             0.1
             if self.dataset_name == "av2"
@@ -134,6 +201,8 @@ class ForecastingDataModule(L.LightningDataModule):
 
     @property
     def history_dt(self) -> float:
+        if self.dataset_name == "commonroad":
+            return float(self.protocol.history_dt)
         return (
             0.1
             if self.dataset_name == "av2"
@@ -142,8 +211,8 @@ class ForecastingDataModule(L.LightningDataModule):
 
     @property
     def along_cross_track(self) -> bool:
-        """ATE / CTE are reported on the highway, as in the paper."""
-        return self.dataset_name == "highway"
+        """ATE / CTE are reported on the highway, as in the paper (HighwaySim and recorded traffic)."""
+        return self.dataset_name in ("highway", "commonroad")
 
     # datasets ------------------------------------------------------------------------------------
     def _sizes(self) -> Dict[str, Optional[int]]:
@@ -157,11 +226,30 @@ class ForecastingDataModule(L.LightningDataModule):
 
             kwargs = {"seed": self.seed if split == "train" else self.val_seed, **self.highway_kwargs}
             return HighwaySim(self.root, split=split, num_scenes=int(n), log=log, transform=transform, **kwargs)
+        if self.dataset_name == "commonroad":
+            return self._commonroad(split, n, log, transform)
         from pyg_gorela.datasets import Argoverse2
 
         folder = self.splits[split]
         processed = None if self.processed_root is None else osp.join(self.processed_root, folder)
         ds = Argoverse2(self.root, split=folder, processed_dir=processed, log=log, transform=transform)
+        if n is not None and n < len(ds):
+            ds = Subset(ds, range(n))
+        return ds
+
+    def _commonroad(self, split: str, n: Optional[int], log: bool, transform: Optional[Callable]) -> Dataset:
+        kw = self.commonroad_kwargs
+        ds = commonroad_dataset(
+            self.root,
+            self.splits[split],
+            self.protocol,
+            kw["spacing"],
+            kw["scene_kwargs"],
+            processed_root=self.processed_root,
+            num_workers=self.num_workers,
+            transform=transform,
+            log=log,
+        )
         if n is not None and n < len(ds):
             ds = Subset(ds, range(n))
         return ds
@@ -225,3 +313,22 @@ class ForecastingDataModule(L.LightningDataModule):
         r"""A plain (single-process) loader over a split, for :func:`~pyg_gorela.training.evaluate`."""
         ds = self.make_dataset(split, log=False, transform=transform)
         return SceneLoader(ds, batch_size=self.eval_batch_size, shuffle=False, num_workers=self.num_workers)
+
+
+def _commonroad_settings(given: Optional[Dict[str, Any]]) -> Dict[str, Any]:
+    """``commonroad_kwargs`` with the defaults filled in and the protocol checked (as plain values)."""
+    from pyg_gorela.datasets.protocol import ForecastProtocol
+
+    given = dict(given or {})
+    unknown = sorted(set(given) - set(COMMONROAD_DEFAULTS))
+    if unknown:
+        raise ValueError(f"'commonroad_kwargs': unknown keys {unknown} (known: {sorted(COMMONROAD_DEFAULTS)})")
+    protocol = given.get("protocol", COMMONROAD_DEFAULTS["protocol"])
+    if isinstance(protocol, ForecastProtocol):
+        protocol = protocol.to_dict()
+    spacing = float(given.get("spacing", COMMONROAD_DEFAULTS["spacing"]))
+    return {
+        "protocol": ForecastProtocol(**protocol).to_dict(),
+        "spacing": spacing,
+        "scene_kwargs": dict(given.get("scene_kwargs") or {}),
+    }

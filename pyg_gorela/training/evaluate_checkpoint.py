@@ -113,7 +113,8 @@ def evaluate_checkpoint(
     dtype: Optional[torch.dtype] = None,
     invariance: bool = False,
 ) -> Tuple[Dict[str, Dict[str, float]], str]:
-    r"""Metrics of a checkpoint (and of constant velocity) on ``split``.
+    r"""Metrics of a checkpoint (and of the baselines: constant velocity, and constant velocity along the
+    lane) on ``split``.
 
     ``dtype`` (e.g. :obj:`torch.bfloat16`) casts the model's weights; the scenes, the geometry and the
     forecasts stay float32 (see docs/model.md, "Faster CPU inference"). ``invariance`` adds, per model, the
@@ -148,15 +149,15 @@ def evaluate_checkpoint(
     loader = dm.eval_loader(split, transform=transform)
     act = dm.along_cross_track
     rows = {module.hparams.model: evaluate(module.model, loader, along_cross_track=act)}
+    baselines = {}
     if baseline:
-        cv = build_model("constant_velocity", dm.num_future_steps, dm.future_dt, dm.history_dt)
-        rows["constant_velocity"] = evaluate(cv, loader, along_cross_track=act)
+        for name in ("constant_velocity", "constant_velocity_lane"):
+            baselines[name] = build_model(name, dm.num_future_steps, dm.future_dt, dm.history_dt)
+            rows[name] = evaluate(baselines[name], loader, along_cross_track=act)
     table = metrics_table(rows, HIGHWAY_TABLE_COLUMNS if act else TABLE_COLUMNS)
     if invariance:
         angle, shift = INVARIANCE_TRANSFORM
-        models = {module.hparams.model: module.model}
-        if baseline:
-            models["constant_velocity"] = cv
+        models = {module.hparams.model: module.model, **baselines}
         found = {name: invariance_summary(m, loader) for name, m in models.items()}
         for name, summary in found.items():
             rows[name].update(summary)

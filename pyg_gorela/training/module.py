@@ -11,7 +11,7 @@ import torch
 from torch_geometric.data import HeteroData
 
 from pyg_gorela.metrics import ForecastMetrics
-from pyg_gorela.models import ConstantVelocity, GoRela
+from pyg_gorela.models import ConstantVelocity, ConstantVelocityAlongLane, GoRela
 from pyg_gorela.models.gorela import VARIANTS
 from pyg_gorela.training.evaluation import update_metrics
 from pyg_gorela.transforms import RandomSceneScale, sample_predicted_agents
@@ -21,14 +21,18 @@ __all__ = [
     "build_model",
     "lr_factor",
     "MODEL_NAMES",
+    "BASELINE_NAMES",
     "PAPER_LR",
     "PAPER_APPENDIX_LR",
     "PAPER_DECAY_AT",
     "LR_SCHEDULES",
 ]
 
-#: Names accepted by :func:`build_model`: the GoRela variants and the constant-velocity baseline.
-MODEL_NAMES: Tuple[str, ...] = tuple(VARIANTS) + ("constant_velocity",)
+#: The kinematic baselines :func:`build_model` knows (nothing to train): constant velocity and constant
+#: velocity along the lane.
+BASELINE_NAMES: Tuple[str, ...] = ("constant_velocity", "constant_velocity_lane")
+#: Names accepted by :func:`build_model`: the GoRela variants and the baselines.
+MODEL_NAMES: Tuple[str, ...] = tuple(VARIANTS) + BASELINE_NAMES
 #: Learning rate of the paper's main text (Sec. IV "Training"); the default.
 PAPER_LR = 5e-4
 #: Learning rate written in the paper's appendix ("Implementation details"); see "Options that matter" in
@@ -44,10 +48,14 @@ def build_model(
     name: str, num_future_steps: int, future_dt: float = 0.1, history_dt: float = 0.1, **kwargs: Any
 ) -> torch.nn.Module:
     r"""A forecaster by name: a :meth:`GoRela.variant <pyg_gorela.models.GoRela.variant>` (``kwargs`` are
-    :class:`~pyg_gorela.models.GoRelaConfig` fields) or ``"constant_velocity"``
-    (:class:`~pyg_gorela.models.ConstantVelocity`, which needs the time steps)."""
+    :class:`~pyg_gorela.models.GoRelaConfig` fields) or a baseline of :obj:`BASELINE_NAMES`
+    (``"constant_velocity"``: :class:`~pyg_gorela.models.ConstantVelocity`; ``"constant_velocity_lane"``:
+    :class:`~pyg_gorela.models.ConstantVelocityAlongLane`, ``kwargs`` its options; both need the time
+    steps)."""
     if name == "constant_velocity":
         return ConstantVelocity(num_future_steps=num_future_steps, future_dt=future_dt, history_dt=history_dt)
+    if name == "constant_velocity_lane":
+        return ConstantVelocityAlongLane(num_future_steps, future_dt=future_dt, history_dt=history_dt, **kwargs)
     if name not in VARIANTS:
         raise ValueError(f"'model' must be one of {list(MODEL_NAMES)}, got {name!r}")
     return GoRela.variant(name, num_future_steps=num_future_steps, **kwargs)
@@ -93,7 +101,7 @@ class ForecastingModule(L.LightningModule):
     under DDP), logged as ``val/<metric>``.
 
     Args:
-        model (str): A name of :obj:`MODEL_NAMES` other than ``"constant_velocity"`` (which has nothing to
+        model (str): A name of :obj:`MODEL_NAMES` other than the baselines (which have nothing to
             train; evaluate it with :func:`~pyg_gorela.training.evaluate`). (default: ``"gorela"``)
         num_future_steps (int): :math:`T_f` of the data (60 on AV2, 12 on HighwaySim). (default: ``60``)
         model_kwargs (dict, optional): :class:`~pyg_gorela.models.GoRelaConfig` fields.
@@ -134,9 +142,9 @@ class ForecastingModule(L.LightningModule):
         seed: int = 0,
     ) -> None:
         super().__init__()
-        if model == "constant_velocity":
+        if model in BASELINE_NAMES:
             raise ValueError(
-                "'model'='constant_velocity' has no parameters to train; evaluate it with pyg_gorela.training.evaluate"
+                f"'model'={model!r} has no parameters to train; evaluate it with pyg_gorela.training.evaluate"
             )
         if not lr > 0:
             raise ValueError(f"'lr' must be > 0, got {lr}")

@@ -35,11 +35,15 @@ class TrainConfig:
     metres; ``None``: the whole map, the paper; HighwaySim goals lie at most ~220 m away), ``decoder_reach``
     (seconds: also restrict the copy to the lane nodes the agent can reach in that time, see
     :class:`~pyg_gorela.models.GoRelaConfig`; ``None``: off).
-    Data: ``dataset`` (``"highway"`` / ``"av2"``), ``root``, ``num_train`` / ``num_val``, ``train_fraction``,
-    ``batch_size`` (per process), ``num_workers``, ``val_seed`` (the seed of the validation split; ``None``:
-    ``seed``; fix it to compare runs of several seeds on the same scenes). Optimiser (the paper's): ``lr``
-    (5e-4), ``lr_schedule`` (by optimisation step: ``"step"`` decays by ``lr_gamma`` = 0.25 at ``lr_decay_at``
-    = 15/17 of the run, the paper's epoch 15 of 17; ``"cosine"``), ``lr_step_size`` (epochs: StepLR by epoch
+    Data: ``dataset`` (``"highway"`` / ``"av2"`` / ``"commonroad"``), ``root``, ``num_train`` / ``num_val``,
+    ``train_fraction``, ``batch_size`` (per process), ``num_workers``, ``val_seed`` (the seed of the
+    validation split; ``None``: ``seed``; fix it to compare runs of several seeds on the same scenes),
+    ``commonroad_kwargs`` (CommonRoad: the windows' ``protocol``, lane ``spacing`` and ``scene_kwargs``; see
+    :class:`~pyg_gorela.training.ForecastingDataModule`). Fine-tuning: ``init_from`` (a checkpoint whose
+    weights start the run: its model and model hyper-parameters replace ``model`` / ``model_kwargs``; the
+    optimiser, schedule and step count start afresh). Optimiser (the paper's): ``lr`` (5e-4),
+    ``lr_schedule`` (by optimisation step: ``"step"`` decays by ``lr_gamma`` = 0.25 at ``lr_decay_at`` =
+    15/17 of the run, the paper's epoch 15 of 17; ``"cosine"``), ``lr_step_size`` (epochs: StepLR by epoch
     instead), ``scale_augment`` (0.8, 1.2). Trainer: ``max_epochs``, ``max_steps``,
     ``accelerator``, ``devices``, ``num_nodes``, ``strategy``, ``precision``, ``out`` (run folder: logs,
     checkpoints, ``metrics.json``), ``resume`` (a checkpoint path, or ``"last"`` for ``out/checkpoints/
@@ -65,6 +69,8 @@ class TrainConfig:
     batch_size: int = 8
     num_workers: int = 0
     val_seed: Optional[int] = None
+    commonroad_kwargs: Dict[str, Any] = field(default_factory=dict)
+    init_from: Optional[str] = None
     lr: float = PAPER_LR
     lr_schedule: str = "step"
     lr_decay_at: float = PAPER_DECAY_AT
@@ -167,11 +173,47 @@ def make_datamodule(cfg: TrainConfig) -> ForecastingDataModule:
         train_split=cfg.train_split,
         val_split=cfg.val_split,
         processed_root=cfg.processed_root,
+        commonroad_kwargs=cfg.commonroad_kwargs if cfg.dataset == "commonroad" else None,
         progress=cfg.progress,
     )
 
 
+def with_init_checkpoint(cfg: TrainConfig) -> TrainConfig:
+    r"""``cfg`` with the model and model hyper-parameters of its ``init_from`` checkpoint (unchanged without
+    one): what a fine-tuning run trains."""
+    if cfg.init_from is None:
+        return cfg
+    from pyg_gorela.training.evaluate_checkpoint import read_checkpoint
+
+    hp = read_checkpoint(cfg.init_from)["hyper_parameters"]
+    kwargs = dict(hp.get("model_kwargs") or {})
+    return dataclasses.replace(
+        cfg,
+        model=hp["model"],
+        model_kwargs=kwargs,
+        hidden_channels=int(kwargs.get("hidden_channels", cfg.hidden_channels)),
+    )
+
+
 def make_module(cfg: TrainConfig, dm: ForecastingDataModule) -> ForecastingModule:
+    r"""The module of a run: built from ``cfg`` (see :func:`with_init_checkpoint` for ``init_from``), with
+    the weights of ``cfg.init_from`` when given."""
+    module = _new_module(cfg, dm)
+    if cfg.init_from is not None:
+        from pyg_gorela.training.evaluate_checkpoint import read_checkpoint
+
+        ckpt = read_checkpoint(cfg.init_from)
+        steps = ckpt["hyper_parameters"].get("num_future_steps")
+        if steps != dm.num_future_steps:
+            raise ValueError(
+                f"'init_from': the checkpoint '{cfg.init_from}' predicts {steps} future steps but the data has "
+                f"{dm.num_future_steps}: fine-tune on windows of its protocol"
+            )
+        module.load_state_dict(ckpt["state_dict"])  # the weights only: a new optimiser and schedule
+    return module
+
+
+def _new_module(cfg: TrainConfig, dm: ForecastingDataModule) -> ForecastingModule:
     return ForecastingModule(
         model=cfg.model,
         num_future_steps=dm.num_future_steps,
@@ -279,6 +321,7 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
     warnings.filterwarnings("ignore", message=".*exists and is not empty.*")  # resuming into the same folder
     warnings.filterwarnings("ignore", message=".*litlogger.*")
     L.seed_everything(cfg.seed, workers=True, verbose=False)
+    cfg = with_init_checkpoint(cfg)
     t0 = time.perf_counter()
     dm = make_datamodule(cfg)
     module = make_module(cfg, dm)
@@ -297,9 +340,12 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
     rows = {cfg.model: metrics}
     baseline = None
     if cfg.compare_constant_velocity:
+        loader = dm.eval_loader("val")
         cv = build_model("constant_velocity", dm.num_future_steps, dm.future_dt, dm.history_dt)
-        baseline = evaluate(cv, dm.eval_loader("val"), ks=ks, along_cross_track=act)
+        baseline = evaluate(cv, loader, ks=ks, along_cross_track=act)
         rows["constant_velocity"] = baseline
+        lane = build_model("constant_velocity_lane", dm.num_future_steps, dm.future_dt, dm.history_dt)
+        rows["constant_velocity_lane"] = evaluate(lane, loader, ks=ks, along_cross_track=act)
     t_eval = time.perf_counter()
     columns = HIGHWAY_TABLE_COLUMNS if act else TABLE_COLUMNS
     table = metrics_table(rows, columns)
