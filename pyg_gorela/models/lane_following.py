@@ -143,6 +143,12 @@ class ConstantVelocityAlongLane(torch.nn.Module):
             batch=batch,
         )
 
+    def __repr__(self) -> str:
+        return (
+            f"{self.__class__.__name__}(num_future_steps={self.num_future_steps}, future_dt={self.future_dt}, "
+            f"max_lane_distance={self.max_lane_distance}, keep_offset={self.keep_offset})"
+        )
+
     def _lane_node(self, xy: Tensor, direction: Tensor, agent_batch: Optional[Tensor], data: HeteroData) -> Tensor:
         """``[P]`` index of the lane node each agent is on, ``-1`` where none is near (step 1)."""
         lane = data['lane']

@@ -398,13 +398,14 @@ def bootstrap_difference(
     recordings = sorted(set(rec_of_window.tolist()))
     members = [np.flatnonzero(rec_of_window == r) for r in recordings]
     rng = np.random.default_rng(seed)
-    stats = np.empty(resamples)
-    for i in range(resamples):
-        weight = np.zeros(len(windows))
-        for r in rng.integers(0, len(recordings), len(recordings)):
-            drawn = members[r][rng.integers(0, len(members[r]), len(members[r]))]
-            np.add.at(weight, drawn, 1.0)
-        stats[i] = (weight @ sums) / (weight @ counts)
+    # [resamples, recordings]: how often each recording is drawn; a recording drawn c times then gets
+    # c * (its windows) window draws, uniform over its windows (the same law as c separate rounds)
+    drawn = rng.integers(0, len(recordings), (resamples, len(recordings)))
+    times = np.stack([np.bincount(row, minlength=len(recordings)) for row in drawn])
+    weight = np.zeros((resamples, len(windows)))
+    for r, m in enumerate(members):
+        weight[:, m] = rng.multinomial(times[:, r] * len(m), np.full(len(m), 1.0 / len(m)))
+    stats = (weight @ sums) / (weight @ counts)
     tail = (1 - level) / 2
     low, high = np.quantile(stats, [tail, 1 - tail])
     return float(diff.mean()), float(low), float(high)

@@ -330,7 +330,7 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
     trainer.fit(module, datamodule=dm, ckpt_path=_resume_path(cfg))
     t_fit = time.perf_counter()
     # Validation over all processes (the reduced metrics), then the table on one process.
-    dist_metrics = trainer.validate(module, datamodule=dm, verbose=False)[0] if cfg.num_val else {}
+    dist_metrics = trainer.validate(module, datamodule=dm, verbose=False)[0] if cfg.num_val != 0 else {}
     dist_metrics = {k.split("/", 1)[1]: float(v) for k, v in dist_metrics.items() if k.startswith("val/")}
     if not trainer.is_global_zero:
         return None
