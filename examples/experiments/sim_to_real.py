@@ -29,6 +29,7 @@ from common import REPO, run_minutes, train_or_load  # noqa: E402
 
 from pyg_gorela.training import SMALL, TrainConfig  # noqa: E402
 from pyg_gorela.training.evaluate_checkpoint import read_checkpoint  # noqa: E402
+from pyg_gorela.training.run import with_init_checkpoint  # noqa: E402
 from pyg_gorela.training.evaluate_commonroad import (  # noqa: E402
     DIFFERENCE_COLUMNS,
     commonroad_agent_errors,
@@ -66,7 +67,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--page", default=PAGE, help="the page --docs writes (default: %(default)s)")
     p.add_argument("--docs", action="store_true", help="write the page from the records (nothing is trained)")
     p.add_argument("--held-out", nargs="+", help="score only these files (default: every file, one fold each)")
-    p.add_argument("--steps", type=int, default=200, help="optimiser steps of each training run (default: 200)")
+    p.add_argument("--steps", type=int, default=150, help="optimiser steps of each training run (default: 150)")
     p.add_argument("--batch-size", type=int, default=4, help="windows per batch (default: 4)")
     p.add_argument("--lr", type=float, default=5e-4, help="Adam rate of the recordings-only runs (default: 5e-4)")
     p.add_argument("--finetune-lr", type=float, default=2e-4, help="Adam rate of fine-tuning (default: 2e-4)")
@@ -171,6 +172,7 @@ def highway_only(args, summary: dict, files: list) -> dict:
             "checkpoint": summary,
             "protocol": ds.protocol.to_dict(),
             "windows": {f: len(r["scenes"]) for f, r in ds.records.items()},
+            "durations": {f: r["duration"] for f, r in ds.records.items()},
             "skipped": ds.skipped,
             "errors": {"highway_only": rounded(errors[names[0]]), **{b: rounded(errors[b]) for b in BASELINES}},
         }
@@ -181,14 +183,11 @@ def highway_only(args, summary: dict, files: list) -> dict:
 def train_config(args, kind: str, root: str, summary: dict) -> TrainConfig:
     """The training run of ``kind`` on the fold ``root``: the HighwaySim checkpoint's model and windows (its
     protocol, lane spacing and scene settings; windows ``--train-stride`` apart), a budget of ``--steps``."""
-    ckpt = read_checkpoint(args.checkpoint)
-    protocol, spacing, scene_kwargs = scene_settings_from_checkpoint(ckpt)
-    hp = ckpt["hyper_parameters"]
+    protocol, spacing, scene_kwargs = scene_settings_from_checkpoint(read_checkpoint(args.checkpoint))
+    # the checkpoint's model for both kinds (as the fine-tuning run records it), its weights for one
+    model = with_init_checkpoint(dataclasses.replace(SMALL, init_from=osp.abspath(args.checkpoint)))
     return dataclasses.replace(
-        SMALL,
-        model=hp["model"],
-        model_kwargs=dict(hp.get("model_kwargs") or {}),
-        hidden_channels=int((hp.get("model_kwargs") or {}).get("hidden_channels", SMALL.hidden_channels)),
+        model,
         dataset="commonroad",
         root=root,
         processed_root=osp.join(args.out, "processed"),
@@ -307,7 +306,7 @@ def page(args, highway: dict, runs: dict) -> str:
         )
     folds = "every file" if len(held) == len(highway["config"]["files"]) else f"{len(held)} of the files"
     command = "python examples/experiments/sim_to_real.py --checkpoint runs/gorela/checkpoints/last.ckpt"
-    if (cfg["steps"], cfg["batch_size"], cfg["train_stride"]) != (200, 4, 0.5):
+    if (cfg["steps"], cfg["batch_size"], cfg["train_stride"]) != (150, 4, 0.5):
         command += f" --steps {cfg['steps']} --batch-size {cfg['batch_size']} --train-stride {cfg['train_stride']:g}"
     lines = [
         "# Sim to real: HighwaySim models on recorded traffic",
@@ -343,7 +342,7 @@ def page(args, highway: dict, runs: dict) -> str:
         "```bash",
         "gorela train --dataset commonroad --root DIR --protocol-from runs/gorela/checkpoints/last.ckpt --out runs/cr",
         "gorela train --dataset commonroad --root DIR --init-from runs/gorela/checkpoints/last.ckpt --lr 2e-4 \\",
-        "    --max-steps 200 --batch-size 4 --stride 0.5 --out runs/finetuned",
+        "    --max-steps 150 --batch-size 4 --stride 0.5 --out runs/finetuned",
         "```",
         "",
         "`--init-from` takes the weights, the model and its hyper-parameters from the checkpoint (the optimiser "

@@ -63,15 +63,16 @@ def commonroad_agent_errors(
     processed_root: Optional[str] = None,
     num_workers: Optional[int] = None,
     log: bool = False,
-):
+) -> Tuple[Dict[str, Any], Any]:
     r"""The per-agent errors (:class:`~pyg_gorela.training.evaluation.AgentErrors`) of a checkpoint and of
     ``baselines`` on the CommonRoad files ``root/<split>/*.xml``, cut into windows of the checkpoint's protocol
     (or ``protocol``; ``stride`` replaces its seconds between windows), with the checkpoint's lane spacing
     and scene settings.
 
+    The checkpoint's model comes first in ``errors``, then the baselines, all on the same agents.
+
     Returns:
-        ``(errors, dataset)``: ``errors[model_name]`` (the checkpoint's model first, then the baselines, all
-        on the same agents) and the :class:`~pyg_gorela.datasets.CommonRoad` dataset.
+        ``(errors, dataset)``: ``errors[model_name]`` and the :class:`~pyg_gorela.datasets.CommonRoad` dataset.
 
     Raises:
         ValueError: the protocol's future does not match the checkpoint.

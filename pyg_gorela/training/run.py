@@ -187,11 +187,13 @@ def with_init_checkpoint(cfg: TrainConfig) -> TrainConfig:
 
     hp = read_checkpoint(cfg.init_from)["hyper_parameters"]
     kwargs = dict(hp.get("model_kwargs") or {})
+    layers = {kwargs.get(f"num_{stack}_layers") for stack in ("lane", "scene", "decoder")}
     return dataclasses.replace(
         cfg,
         model=hp["model"],
-        model_kwargs=kwargs,
+        model_kwargs=kwargs,  # model_config() lets these override the fields below
         hidden_channels=int(kwargs.get("hidden_channels", cfg.hidden_channels)),
+        num_layers=int(layers.pop()) if len(layers) == 1 and None not in layers else cfg.num_layers,
     )
 
 

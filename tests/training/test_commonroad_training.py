@@ -161,9 +161,12 @@ def load_script():
 
 def test_sim_to_real_script_one_fold(highway, folders, tmp_path, capsys):
     script = load_script()
-    out, records, page = tmp_path / "out", tmp_path / "records", tmp_path / "page.md"
+    out, records, page, data = tmp_path / "out", tmp_path / "records", tmp_path / "page.md", tmp_path / "data"
+    data.mkdir()
+    for f in (TRAIN[0], VAL[0]):  # two recordings: the fold trains on one and scores the other
+        os.symlink(osp.join(US101, f), data / f)
     common = ["--records", str(records), "--page", str(page), "--held-out", VAL[0]]
-    argv = ["--checkpoint", highway, "--data", US101, "--out", str(out), "--steps", "2", "--batch-size", "8"]
+    argv = ["--checkpoint", highway, "--data", str(data), "--out", str(out), "--steps", "2", "--batch-size", "8"]
     rows = script.main(argv + common + ["--docs"])
     assert "training recordings_only without USA_US101-17_1_T-1.xml" in capsys.readouterr().out
     assert set(rows) == set(script.LABELS.values())
@@ -171,6 +174,7 @@ def test_sim_to_real_script_one_fold(highway, folders, tmp_path, capsys):
     text = page.read_text()
     assert "Placeholder numbers" in text and "| HighwaySim, then fine-tuned on recordings |" in text
     assert "| recordings only - constant velocity along the lane |" in text and "leave-one-recording-out" in text
+    assert "2 recordings of 8 to 10 s" in text
     # what is recorded is not trained again, and the page comes back from the records alone
     assert script.main(argv + common) == rows and "training" not in capsys.readouterr().out
     page.unlink()
