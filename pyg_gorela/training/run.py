@@ -46,11 +46,15 @@ class TrainConfig:
     metres; ``None``: the whole map, the paper; HighwaySim goals lie at most ~220 m away), ``decoder_reach``
     (seconds: also restrict the copy to the lane nodes the agent can reach in that time, see
     :class:`~pyg_gorela.models.GoRelaConfig`; ``None``: off).
-    Data: ``dataset`` (``"highway"`` / ``"av2"``), ``root``, ``num_train`` / ``num_val``, ``train_fraction``,
-    ``batch_size`` (per process), ``num_workers``, ``val_seed`` (the seed of the validation split; ``None``:
-    ``seed``; fix it to compare runs of several seeds on the same scenes). Optimiser (the paper's): ``lr``
-    (5e-4), ``lr_schedule`` (by optimisation step: ``"step"`` decays by ``lr_gamma`` = 0.25 at ``lr_decay_at``
-    = 15/17 of the run, the paper's epoch 15 of 17; ``"cosine"``), ``lr_step_size`` (epochs: StepLR by epoch
+    Data: ``dataset`` (``"highway"`` / ``"av2"`` / ``"commonroad"``), ``root``, ``num_train`` / ``num_val``,
+    ``train_fraction``, ``batch_size`` (per process), ``num_workers``, ``val_seed`` (the seed of the
+    validation split; ``None``: ``seed``; fix it to compare runs of several seeds on the same scenes),
+    ``commonroad_kwargs`` (CommonRoad: the windows' ``protocol``, lane ``spacing`` and ``scene_kwargs``; see
+    :class:`~pyg_gorela.training.ForecastingDataModule`). Fine-tuning: ``init_from`` (a checkpoint whose
+    weights start the run: its model and model hyper-parameters replace ``model`` / ``model_kwargs``; the
+    optimiser, schedule and step count start afresh). Optimiser (the paper's): ``lr`` (5e-4),
+    ``lr_schedule`` (by optimisation step: ``"step"`` decays by ``lr_gamma`` = 0.25 at ``lr_decay_at`` =
+    15/17 of the run, the paper's epoch 15 of 17; ``"cosine"``), ``lr_step_size`` (epochs: StepLR by epoch
     instead), ``scale_augment`` (0.8, 1.2). Trainer: ``max_epochs``, ``max_steps``,
     ``accelerator``, ``devices``, ``num_nodes``, ``strategy``, ``precision``, ``out`` (run folder: logs,
     checkpoints, ``metrics.json``), ``resume`` (a checkpoint path, or ``"last"`` for ``out/checkpoints/
@@ -77,6 +81,8 @@ class TrainConfig:
     batch_size: int = 8
     num_workers: int = 0
     val_seed: Optional[int] = None
+    commonroad_kwargs: Dict[str, Any] = field(default_factory=dict)
+    init_from: Optional[str] = None
     lr: float = PAPER_LR
     lr_schedule: str = "step"
     lr_decay_at: float = PAPER_DECAY_AT
@@ -180,11 +186,49 @@ def make_datamodule(cfg: TrainConfig) -> ForecastingDataModule:
         train_split=cfg.train_split,
         val_split=cfg.val_split,
         processed_root=cfg.processed_root,
+        commonroad_kwargs=cfg.commonroad_kwargs if cfg.dataset == "commonroad" else None,
         progress=cfg.progress,
     )
 
 
+def with_init_checkpoint(cfg: TrainConfig) -> TrainConfig:
+    r"""``cfg`` with the model and model hyper-parameters of its ``init_from`` checkpoint (unchanged without
+    one): what a fine-tuning run trains."""
+    if cfg.init_from is None:
+        return cfg
+    from pyg_gorela.training.evaluate_checkpoint import read_checkpoint
+
+    hp = read_checkpoint(cfg.init_from)["hyper_parameters"]
+    kwargs = dict(hp.get("model_kwargs") or {})
+    layers = {kwargs.get(f"num_{stack}_layers") for stack in ("lane", "scene", "decoder")}
+    return dataclasses.replace(
+        cfg,
+        model=hp["model"],
+        model_kwargs=kwargs,  # model_config() lets these override the fields below
+        hidden_channels=int(kwargs.get("hidden_channels", cfg.hidden_channels)),
+        num_layers=int(layers.pop()) if len(layers) == 1 and None not in layers else cfg.num_layers,
+    )
+
+
 def make_module(cfg: TrainConfig, dm: ForecastingDataModule) -> ForecastingModule:
+    r"""The module of a run: built from ``cfg`` (see :func:`with_init_checkpoint` for ``init_from``), with
+    the weights of ``cfg.init_from`` when given."""
+    module = _new_module(cfg, dm)
+    if cfg.init_from is not None:
+        from pyg_gorela.training.evaluate_checkpoint import read_checkpoint
+
+        ckpt = read_checkpoint(cfg.init_from)
+        steps = ckpt["hyper_parameters"].get("num_future_steps")
+        if steps != dm.num_future_steps:
+            raise ValueError(
+                f"'init_from': the checkpoint '{cfg.init_from}' predicts {steps} future steps but the data has "
+                f"{dm.num_future_steps}: fine-tune on windows of its protocol"
+            )
+        module.load_state_dict(ckpt["state_dict"])  # the weights only: a new optimiser and schedule
+    return module
+
+
+def _new_module(cfg: TrainConfig, dm: ForecastingDataModule) -> ForecastingModule:
     return ForecastingModule(
         model=cfg.model,
         num_future_steps=dm.num_future_steps,
@@ -319,6 +363,7 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
     # a run resumed mid-epoch (saved on a signal): its training sampler skips the batches done
     warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before the epoch ended.*")
     L.seed_everything(cfg.seed, workers=True, verbose=False)
+    cfg = with_init_checkpoint(cfg)
     t0 = time.perf_counter()
     ckpt_dir = osp.join(cfg.out, "checkpoints")
     check_run_folder(cfg.out, cfg.resume, cfg.overwrite)
@@ -358,7 +403,7 @@ def _fit_and_validate(cfg, dm, module, trainer, resume, t0, print_table) -> Opti
     _fit(trainer, module, dm, resume)
     t_fit = time.perf_counter()
     # Validation over all processes (the reduced metrics), then the table on one process.
-    dist_metrics = trainer.validate(module, datamodule=dm, verbose=False)[0] if cfg.num_val else {}
+    dist_metrics = trainer.validate(module, datamodule=dm, verbose=False)[0] if cfg.num_val != 0 else {}
     dist_metrics = {k.split("/", 1)[1]: float(v) for k, v in dist_metrics.items() if k.startswith("val/")}
     if not trainer.is_global_zero:
         return None
@@ -370,9 +415,12 @@ def _fit_and_validate(cfg, dm, module, trainer, resume, t0, print_table) -> Opti
     rows = {cfg.model: metrics}
     baseline = None
     if cfg.compare_constant_velocity:
+        loader = dm.eval_loader("val")
         cv = build_model("constant_velocity", dm.num_future_steps, dm.future_dt, dm.history_dt)
-        baseline = evaluate(cv, dm.eval_loader("val"), ks=ks, along_cross_track=act)
+        baseline = evaluate(cv, loader, ks=ks, along_cross_track=act)
         rows["constant_velocity"] = baseline
+        lane = build_model("constant_velocity_lane", dm.num_future_steps, dm.future_dt, dm.history_dt)
+        rows["constant_velocity_lane"] = evaluate(lane, loader, ks=ks, along_cross_track=act)
     t_eval = time.perf_counter()
     columns = HIGHWAY_TABLE_COLUMNS if act else TABLE_COLUMNS
     table = metrics_table(rows, columns)
