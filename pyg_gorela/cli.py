@@ -748,7 +748,7 @@ def submit_main(argv: Optional[List[str]] = None):
     return path
 
 
-def _stats_dataset(spec: str, num_scenes: int, stride: float):
+def _stats_dataset(spec: str, num_scenes: int, stride: float, processed_root: Optional[str] = None):
     r"""A dataset from ``KIND:ROOT[:SPLIT]`` (``highway``, ``commonroad``, ``av2``) for ``gorela stats``."""
     kind, _, rest = spec.partition(":")
     root, _, split = rest.rpartition(":") if rest.count(":") else (rest, "", "")
@@ -772,11 +772,13 @@ def _stats_dataset(spec: str, num_scenes: int, stride: float):
             raise UsageError(f"stats: {spec!r}: no folder '{split_dir}' of CommonRoad .xml files")
         # HighwaySim's protocol and lane spacing, so that the two are compared on the same windows
         protocol = replace(HIGHWAY_SIM_PROTOCOL, stride=stride)
-        return CommonRoad(root, split or "test", protocol=protocol, spacing=10.0, log=False)
+        return CommonRoad(
+            root, split or "test", protocol=protocol, spacing=10.0, processed_root=processed_root, log=False
+        )
     _check_av2_root(root, [split or "val"])
     from pyg_gorela.datasets import Argoverse2
 
-    return Argoverse2(root, split or "val", log=False)
+    return Argoverse2(root, split or "val", processed_root=processed_root, log=False)
 
 
 def stats_main(argv: Optional[List[str]] = None):
@@ -793,6 +795,9 @@ def stats_main(argv: Optional[List[str]] = None):
     p.add_argument(
         "--stride", type=_number(float, low=0.0, low_open=True), default=1.0, help="CommonRoad window stride, s"
     )
+    p.add_argument(
+        "--processed-root", help="CommonRoad / AV2: where their processed scenes go (default: ROOT/processed)"
+    )
     p.add_argument("--plot", help="also draw overlaid histograms into this image file (needs matplotlib)")
     p.add_argument("--json", help="also write both datasets' statistics and the distances to this JSON file")
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
@@ -805,7 +810,8 @@ def stats_main(argv: Optional[List[str]] = None):
     stats = []
     for spec in (args.first, args.reference):
         try:
-            stats.append(traffic_statistics(_stats_dataset(spec, args.num_scenes, args.stride)))
+            dataset = _stats_dataset(spec, args.num_scenes, args.stride, args.processed_root)
+            stats.append(traffic_statistics(dataset))
         except (ValueError, FileNotFoundError) as e:
             raise UsageError(f"stats: {spec}: {e}") from e
     comparison = compare_statistics(*stats)
