@@ -73,6 +73,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--finetune-lr", type=float, default=2e-4, help="Adam rate of fine-tuning (default: 2e-4)")
     p.add_argument("--train-stride", type=float, default=0.5, help="seconds between training windows (default: 0.5)")
     p.add_argument("--stride", type=float, default=1.0, help="seconds between scored windows (default: 1)")
+    p.add_argument("--smoke", action="store_true", help="2 steps per run, 200 resamples: seconds (CI)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default: 2000)")
@@ -304,7 +305,9 @@ def page(args, highway: dict, runs: dict) -> str:
             f"for {summary['global_step']} steps, not from the main job ({main_job_steps} steps): they show the "
             f"page's layout, not a result. Regenerate them with the main job's checkpoint (the command below).\n\n"
         )
-    folds = "every file" if len(held) == len(highway["config"]["files"]) else f"{len(held)} of the files"
+    num_files = len(highway["config"]["files"])
+    short, long = min(highway["durations"].values()), max(highway["durations"].values())
+    folds = "each file is" if len(held) == num_files else f"{', '.join(held)} {'is' if len(held) == 1 else 'are'}"
     command = "python examples/experiments/sim_to_real.py --checkpoint runs/gorela/checkpoints/last.ckpt"
     if (cfg["steps"], cfg["batch_size"], cfg["train_stride"]) != (150, 4, 0.5):
         command += f" --steps {cfg['steps']} --batch-size {cfg['batch_size']} --train-stride {cfg['train_stride']:g}"
@@ -353,15 +356,15 @@ def page(args, highway: dict, runs: dict) -> str:
         "",
         "## Results on the shared US-101 recordings",
         "",
-        banner + f"**The real set is small.** {len(highway['config']['files'])} recordings of 8 to 13 s "
-        f"({', '.join(f'{k}: {v} windows' for k, v in sorted(per_file.items()))} at {protocol['stride']:g} s), "
-        f"{windows} windows and {len(first)} scored vehicles in all. The split is by file, "
-        f"leave-one-recording-out: {folds} is held out once and scored by models trained on the other "
-        f"{len(highway['config']['files']) - 1} ({', '.join(str(n) for n in train_windows)} training windows "
-        f"{cfg['train_stride']:g} s apart, per fold), never on windows of the file itself; the held-out file "
+        banner + f"**The real set is small.** {num_files} recordings of {short:.0f} to {long:.0f} s "
+        f"({', '.join(f'{k}: {v} windows' for k, v in sorted(per_file.items()))} at {protocol['stride']:g} s); "
+        f"scored here: {windows} windows and {len(first)} vehicles. The split is by file, "
+        f"leave-one-recording-out: {folds} held out once and scored by models trained on the other "
+        f"{num_files - 1} recordings ({', '.join(str(n) for n in train_windows)} training windows "
+        f"{cfg['train_stride']:g} s apart, per fold), never on windows of the file itself. The held-out file "
         f"is also the run's validation folder, from which nothing is chosen (a fixed step budget, the last "
-        f"checkpoint). With four recordings, the intervals are wide and a difference whose interval holds 0 is "
-        f"not resolved.",
+        f"checkpoint). With so few recordings the intervals are wide, and a difference whose interval holds 0 "
+        f"is not resolved.",
         "",
         f"HighwaySim checkpoint: `{summary['file']}` ({summary['model']}, hidden {summary['hidden_channels']}, "
         f"{summary['global_step']} training steps on {summary['dataset']}, sha256 `{summary['sha256'][:12]}`). "
@@ -443,6 +446,8 @@ def collect(args, files: list, summary: dict, train: bool) -> tuple:
 
 def main(argv=None) -> dict:
     args = parser().parse_args(argv)
+    if args.smoke:
+        args.steps, args.resamples = 2, 200
     if args.docs and args.checkpoint is None:
         highway, runs = collect(args, [], {}, train=False)
     else:

@@ -166,7 +166,7 @@ def test_sim_to_real_script_one_fold(highway, folders, tmp_path, capsys):
     for f in (TRAIN[0], VAL[0]):  # two recordings: the fold trains on one and scores the other
         os.symlink(osp.join(US101, f), data / f)
     common = ["--records", str(records), "--page", str(page), "--held-out", VAL[0]]
-    argv = ["--checkpoint", highway, "--data", str(data), "--out", str(out), "--steps", "2", "--batch-size", "8"]
+    argv = ["--checkpoint", highway, "--data", str(data), "--out", str(out), "--smoke", "--batch-size", "8"]
     rows = script.main(argv + common + ["--docs"])
     assert "training recordings_only without USA_US101-17_1_T-1.xml" in capsys.readouterr().out
     assert set(rows) == set(script.LABELS.values())
