@@ -155,12 +155,12 @@ def evaluate_commonroad(
     root: str,
     split: str = "test",
     protocol: Optional[ForecastProtocol] = None,
-    stride: Optional[float] = None,
     batch_size: int = 8,
     baseline: bool = True,
     processed_root: Optional[str] = None,
     num_workers: Optional[int] = None,
     log: bool = False,
+    stride: Optional[float] = None,
 ) -> Tuple[Dict[str, Dict[str, float]], str, Dict[str, str]]:
     r"""Metrics of a checkpoint (and of both kinematic baselines: constant velocity and constant velocity
     along the lane) on the CommonRoad files ``root/<split>/*.xml``.
