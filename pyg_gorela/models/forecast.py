@@ -3,10 +3,11 @@ r"""The output contract of every forecaster in :mod:`pyg_gorela.models`."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import List, Optional
 
 import torch
 from torch import Tensor
+from torch_geometric.data import HeteroData
 
 __all__ = ['Forecast']
 
@@ -88,6 +89,48 @@ class Forecast:
         shift = origin.to(torch.float64)[batch.to(origin.device)]
         traj = self.trajectories.to(origin.device, torch.float64)
         return traj + shift[:, None, None, :]
+
+    def split(self, data: HeteroData) -> List['Forecast']:
+        r"""One forecast per scene of ``data``, the scene or batch this
+        forecast was computed on, in batch order: scene ``i``'s predicted
+        agents with :attr:`agent_index` counted within that scene (indices
+        into ``data.get_example(i)['agent']``, what
+        :func:`~pyg_gorela.viz.plot_scene` takes) and :attr:`batch`
+        :obj:`None`. A scene without predicted agents gets an empty forecast.
+
+        Raises a :class:`ValueError` when the forecast does not belong to
+        ``data`` (its :attr:`batch` is not ``data['agent'].batch`` at its
+        agents, or an agent index is out of range).
+        """
+        agent = data["agent"]
+        num_agents = agent.num_nodes
+        if self.num_agents and int(self.agent_index.max()) >= num_agents:
+            raise ValueError(
+                f"'agent_index' refers to agent {int(self.agent_index.max())} but 'data' has {num_agents} agents: "
+                f"pass the scene or batch the forecast was computed on"
+            )
+        if "batch" not in agent:
+            if self.batch is not None and self.num_agents and int(self.batch.max()) > 0:
+                raise ValueError(
+                    f"the forecast is of a batch (scenes up to {int(self.batch.max())}) but 'data' is one scene: "
+                    f"pass the batch it was computed on"
+                )
+            return [Forecast(self.trajectories, self.probabilities, self.agent_index, None)]
+        scene = agent.batch.to(self.agent_index.device)[self.agent_index]
+        if self.batch is None or not torch.equal(self.batch.to(scene.device), scene):
+            raise ValueError(
+                "the forecast's 'batch' is not data['agent'].batch at its agents: pass the batch it was computed on"
+            )
+        # index of the first agent of every scene
+        per_scene = torch.bincount(agent.batch, minlength=getattr(data, "num_graphs", 0) or 0)
+        num_scenes = per_scene.numel()
+        offset = (per_scene.cumsum(0) - per_scene).to(scene.device)
+        order = torch.argsort(scene, stable=True)
+        counts = torch.bincount(scene, minlength=num_scenes).tolist()
+        return [
+            Forecast(self.trajectories[rows], self.probabilities[rows], self.agent_index[rows] - offset[i], None)
+            for i, rows in enumerate(order.split(counts))
+        ]
 
     def to(self, device: torch.device | str) -> 'Forecast':
         r"""A copy with every tensor on ``device``."""

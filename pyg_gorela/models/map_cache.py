@@ -95,7 +95,11 @@ class MapCache:
             )
         num_lanes = data["lane"].num_nodes
         if self.embedding.size(0) != num_lanes:
-            raise ValueError(f"the map cache holds {self.embedding.size(0)} lane nodes but the scene has {num_lanes}")
+            raise ValueError(
+                f"the map cache holds {self.embedding.size(0)} lane nodes but the scene has {num_lanes}: a batch "
+                f"needs the caches of its scenes' maps joined in batch order, MapCache.cat([cache of scene 0, "
+                f"cache of scene 1, ...]) (data.map_index names each HighwaySim scene's map)"
+            )
         relations = {e for e in data.edge_types if e[0] == "lane" and e[2] == "lane"}
         if relations != set(self.edge_index_dict):
             raise ValueError(

@@ -5,7 +5,6 @@ from typing import Literal, Optional, Tuple, Union
 import torch
 from torch import Tensor
 from torch_geometric.nn import MLP
-from torch_geometric.nn.conv import MessagePassing
 
 from pyg_gorela.nn.validation import check_edge_index, check_poses
 
@@ -116,7 +115,7 @@ def _features_of_checked(pose_src: Tensor, pose_dst: Tensor, num_freqs: int, fre
     )
 
 
-class PairPose(MessagePassing):
+class PairPose(torch.nn.Module):
     r"""The learned pair-wise relative positional encoding (Eq. 1) from
     `"GoRela: Go Relative for Viewpoint-Invariant Motion Forecasting"
     <https://arxiv.org/abs/2211.02545>`_:
@@ -125,10 +124,22 @@ class PairPose(MessagePassing):
         \mathbf{e}_{i \to j} = \mathrm{MLP}(\mathbf{g}_{i \to j})
 
     where :math:`\mathbf{g}_{i \to j}` are the invariant features of
-    :func:`pair_pose_features`. The features are computed per edge through
-    :meth:`edge_updater`, so the layer works on homogeneous graphs and on
-    bipartite ``(pose_src, pose_dst)`` pairs alike. Its output is invariant to
-    any rotation and translation applied to all poses.
+    :func:`pair_pose_features`, computed per edge from the poses of its two
+    ends: the layer works on homogeneous graphs and on bipartite
+    ``(pose_src, pose_dst)`` pairs alike. Its output is invariant to any
+    rotation and translation applied to all poses.
+
+    The geometry is computed in the dtype of the poses (float64 poses, as
+    :func:`~pyg_gorela.data.build_lane_graph` gives in the map frame, keep
+    their precision; a float32 and a float64 side are promoted to float64)
+    and the MLP in the layer's own dtype, which is the output's.
+
+    The layer maps node poses to edge embeddings, so it is a plain module,
+    not a :class:`~torch_geometric.nn.conv.MessagePassing` layer:
+    :func:`torch_geometric.nn.to_hetero` then treats it as an edge-level
+    operation and gives each relation its own copy, whose output is that
+    relation's edge attributes (a message passing layer's outputs would be
+    combined per destination node type instead).
 
     Args:
         out_channels (int): Size of each output edge embedding.
@@ -141,8 +152,6 @@ class PairPose(MessagePassing):
             343 m) or the literal :obj:`"paper"` form, see
             :func:`pair_pose_frequencies`. (default: :obj:`"inverse"`)
         act (str, optional): MLP activation. (default: :obj:`"relu"`)
-        **kwargs (optional): Additional arguments of
-            :class:`torch_geometric.nn.conv.MessagePassing`.
 
     Shapes:
         - **input:**
@@ -160,9 +169,8 @@ class PairPose(MessagePassing):
         num_layers: int = 2,
         freq_mode: FreqMode = "inverse",
         act: str = "relu",
-        **kwargs,
     ):
-        super().__init__(**kwargs)
+        super().__init__()
         pair_pose_frequencies(num_freqs, freq_mode)  # validates both
         if num_layers < 1:
             raise ValueError(f"num_layers must be >= 1, got {num_layers}")
@@ -179,21 +187,24 @@ class PairPose(MessagePassing):
             self.mlp.act.inplace = True
 
     def reset_parameters(self):
-        super().reset_parameters()
         self.mlp.reset_parameters()
 
     def forward(self, pose: Union[Tensor, Tuple[Tensor, Tensor]], edge_index: Tensor) -> Tensor:
         if isinstance(pose, Tensor):
             pose = (pose, pose)
-        check_poses(pose[0], "pose_src")
-        check_poses(pose[1], "pose_dst")
-        check_edge_index(edge_index, pose[0].size(0), pose[1].size(0))
-        # edge_updater_type: (pose: PairTensor)
-        return self.edge_updater(edge_index, pose=pose, size=(pose[0].size(0), pose[1].size(0)))
-
-    def edge_update(self, pose_j: Tensor, pose_i: Tensor) -> Tensor:
-        # PyG's x_j is the source node i of the paper, x_i the target j.
-        return self.mlp(_features_of_checked(pose_j, pose_i, self.num_freqs, self.freq_mode))
+        pose_src, pose_dst = pose
+        check_poses(pose_src, "pose_src")
+        check_poses(pose_dst, "pose_dst")
+        check_edge_index(edge_index, pose_src.size(0), pose_dst.size(0))
+        dtype = torch.promote_types(pose_src.dtype, pose_dst.dtype)
+        # PyG's x_j (row 0) is the source node i of the paper, x_i the target j.
+        feats = _features_of_checked(
+            pose_src.to(dtype).index_select(0, edge_index[0]),
+            pose_dst.to(dtype).index_select(0, edge_index[1]),
+            self.num_freqs,
+            self.freq_mode,
+        )
+        return self.mlp(feats.to(self.mlp.lins[0].weight.dtype))
 
     def __repr__(self) -> str:
         return (

@@ -194,3 +194,17 @@ def test_graph_stack_edge_term_errors(scene):
     gat = GraphStack("gatv2", 8, LANE_EDGE_TYPES, 2, edge_dim=4)
     with pytest.raises(ValueError, match="this stack is kind='gatv2'"):
         gat.edge_terms(attr)
+
+
+def test_a_one_map_cache_with_a_batch_names_map_cache_cat(lane_graph, scene, other_scene, small):
+    # What the user did: the cache of the map passed with a batch of two scenes on it.
+    torch.manual_seed(0)
+    model = GoRela(**small).eval()
+    batch = Batch.from_data_list([scene, other_scene])
+    with torch.no_grad():
+        cache = model.cache_map(lane_graph)
+        with pytest.raises(ValueError, match=r"a batch needs the caches of its scenes' maps joined in batch order, "):
+            model(batch, cache=cache)
+        with pytest.raises(ValueError, match=r"MapCache.cat\(\[cache of scene 0, cache of scene 1, \.\.\.\]\)"):
+            model(batch, cache=cache)
+        assert_same_forecast(model(batch, cache=MapCache.cat([cache, cache])), model(batch))

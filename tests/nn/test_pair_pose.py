@@ -142,3 +142,51 @@ def test_runs_on_device(device):
     pose = random_poses(6).float().to(device)
     edge_index = get_random_edge_index(6, 6, 10).to(device)
     assert PairPose(8).to(device)(pose, edge_index).shape == (10, 8)
+
+
+def test_builder_float64_poses_feed_the_layer():
+    # What a user did: the lane graph builder's float64 map-frame poses straight into the layer.
+    from pyg_gorela.data import build_lane_graph
+    from pyg_gorela.data.synthetic import crossing_map
+    from pyg_gorela.nn import HeteroPairPose
+
+    torch.manual_seed(0)
+    lane_graph = build_lane_graph(crossing_map(), spacing=3.0)
+    pose = lane_graph["lane"].pose
+    rel = ("lane", "successor_1", "lane")
+    edge_index = lane_graph[rel].edge_index
+    assert pose.dtype == torch.float64
+    layer = PairPose(16)
+    out = layer((pose, pose), edge_index)
+    assert out.dtype == torch.float32 and out.shape == (edge_index.size(1), 16)
+    # the geometry in float64, the MLP in the layer's dtype: HeteroPairPose's rule
+    expected = layer.mlp(pair_pose_features(pose[edge_index[0]], pose[edge_index[1]]).float())
+    torch.testing.assert_close(out, expected, atol=0, rtol=0)
+    hetero = HeteroPairPose(16, [rel])
+    hetero.encoder.load_state_dict(layer.state_dict())
+    torch.testing.assert_close(hetero({"lane": pose}, {rel: edge_index})[rel], out, atol=0, rtol=0)
+    # a float64 layer returns float64
+    assert PairPose(16).double()(pose, edge_index).dtype == torch.float64
+
+
+def test_float64_geometry_keeps_map_frame_precision():
+    # Poses 5 km from the map origin: float64 geometry gives the local answer, float32 rounding would not.
+    torch.manual_seed(0)
+    pose = random_poses(30, scale=20.0)
+    edge_index = get_random_edge_index(30, 30, 90)
+    far = pose.clone()
+    far[:, :2] += torch.tensor([5000.0, -3000.0], dtype=torch.float64)
+    layer = PairPose(32, num_freqs=16, freq_mode="paper")  # the paper's frequencies amplify rounding
+    local = layer(pose, edge_index)
+    assert (layer(far, edge_index) - local).abs().max() < 1e-6
+    assert (layer(far.float(), edge_index) - local).abs().max() > 1e-3  # 4e-3 measured
+
+
+def test_bipartite_float32_and_float64_sides_are_promoted():
+    agent = random_poses(3, seed=1).float()
+    lane = random_poses(5, seed=2)  # float64
+    edge_index = torch.tensor([[0, 1, 2, 2], [0, 4, 1, 3]])
+    layer = PairPose(8)
+    out = layer((agent, lane), edge_index)
+    expected = layer.mlp(pair_pose_features(agent.double()[edge_index[0]], lane[edge_index[1]]).float())
+    torch.testing.assert_close(out, expected, atol=0, rtol=0)
