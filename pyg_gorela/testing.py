@@ -502,8 +502,13 @@ def graph_invariance_errors(
             default three random rotations with translations up to
             :obj:`GRAPH_TRANSLATION_SCALES` (0, 100 m, 1 km).
         seed (int, optional): Seed of the default transforms.
-        poses, points, vectors, fixed: What :func:`transform_graph` moves
-            (by default every attribute named like a pose or a position).
+        poses (list, optional): Poses to move, see :func:`transform_graph`.
+            (default: :obj:`None`: every attribute named like a pose)
+        points (list, optional): Positions to move. (default: :obj:`None`:
+            every attribute named like a position)
+        vectors (list, optional): Vectors to rotate. (default: :obj:`None`)
+        fixed (list, optional): Attributes named like poses or positions
+            that are left as they are. (default: :obj:`()`)
 
     Returns:
         ``{key: error}``, ``"output"`` the key of a single tensor.

@@ -152,10 +152,10 @@ def plot_scene(
     t = 0 coloured by type with their observed history, the ground truth future dashed, and forecasts with
     their probability (opacity and label).
 
-    The frame is the scene's extent (lanes, agents, futures and forecasts; with ``radius``, the part of it
-    around the highlighted agents) with a margin, widened along its short side only as far as an aspect of
-    :obj:`MAX_FRAME_ASPECT` (3:1): a straight road is drawn as a strip. A new figure gets the frame's
-    proportions (:func:`frame_figsize`).
+    The frame is the scene's extent (lanes, agents, futures and forecasts; with ``radius``, what of them lies
+    within ``radius`` of the highlighted agents, and the whole forecasts of the selected ``agents``) with a
+    margin, widened along its short side only as far as an aspect of :obj:`MAX_FRAME_ASPECT` (3:1): a straight
+    road is drawn as a strip. A new figure gets the frame's proportions (:func:`frame_figsize`).
 
     Probability labels are drawn where they can be read: ``"auto"`` labels every mode of each forecast agent
     when at most two are drawn (a selection), else only each agent's most probable mode; of labels that
@@ -175,8 +175,9 @@ def plot_scene(
         highlight (list[int], optional): Agents drawn in orange. (default: ``agents``)
         title (str, optional): Axes title. (default: :obj:`None`)
         legend (bool): Draw a legend of the agent types. (default: :obj:`True`)
-        radius (float, optional): Show only ``radius`` metres around the highlighted agents (all agents when
-            none is highlighted); the whole scene when :obj:`None`. (default: :obj:`None`)
+        radius (float, optional): Show only what lies within ``radius`` metres (a square) of the highlighted
+            agents' mean position (all agents' when none is highlighted), and the selected ``agents``' whole
+            forecasts; the whole scene when :obj:`None`. (default: :obj:`None`)
         forecast (Forecast, optional): The scene's :class:`~pyg_gorela.models.Forecast`, with agent indices
             within the scene: ``model(scene)``, or ``model(batch).split(batch)[i]`` for scene ``i`` of a batch.
             (default: :obj:`None`)
@@ -202,7 +203,7 @@ def plot_scene(
     has_agents = "agent" in data.node_types and data["agent"].num_nodes > 0
     num_agents = data["agent"].num_nodes if has_agents else 0
 
-    # What to forecast: rows of (trajectories [K, T, 2], probabilities [K] or None, agent)
+    # the forecasts to draw: fc [N, K, T, 2], prob [N, K] or None, who[n] the agent of row n
     fc, prob, who = None, None, []
     if forecast is not None:
         if forecasts is not None or probabilities is not None or forecast_agents is not None:
@@ -238,14 +239,17 @@ def plot_scene(
         y = _np(data["agent"].y)
         valid = _np(data["agent"].y_valid) if "y_valid" in data["agent"] else np.ones(y.shape[:2], bool)
         content += [y[valid]]
-    box = _extent(content)
     if radius is not None and has_agents:
         sel = sorted(highlight) if highlight else list(range(len(pose)))
         c = pose[sel, :2].mean(0)
         window = np.stack([c - radius, c + radius])
-        box = np.stack([np.maximum(box[0], window[0]), np.minimum(box[1], window[1])])
-        if (box[1] <= box[0]).any():  # nothing of the scene in the window
-            box = window
+        # what lies in the window, and the selected agents' whole forecasts
+        near = [xy[((xy >= window[0]) & (xy <= window[1])).all(-1)] for xy in (p.reshape(-1, 2) for p in content)]
+        near += [fc[rows].reshape(-1, 2)] if fc is not None and agents is not None else []
+        near += [pose[sel, :2]]
+        box = _extent(near)
+    else:
+        box = _extent(content)
     frame = _frame(box)
     if ax is None:
         _, ax = plt.subplots(

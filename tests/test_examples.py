@@ -26,3 +26,9 @@ def test_cache_maps_forecasts_match_without_the_cache():
     for row in rows:
         assert row["agents"] > 0
         assert row["difference"] < 1e-3  # metres, float32
+
+
+def test_plot_forecast_writes_a_small_png(tmp_path):
+    out = load("plot_forecast").main(["--steps", "1", "--out", str(tmp_path / "forecast.png")])
+    data = Path(out).read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) < 200_000

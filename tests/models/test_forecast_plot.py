@@ -92,6 +92,13 @@ def test_a_long_road_is_framed_as_a_strip():
     assert (x1 - x0) / (y1 - y0) == pytest.approx(MAX_FRAME_ASPECT)  # not 120 x 120 m
     width, height = ax.figure.get_size_inches()
     assert width / height == pytest.approx(MAX_FRAME_ASPECT)
+    # around one agent: its neighbourhood and its whole forecast, not the whole road
+    forecast = fan_forecast(scene)
+    ax = plot_scene(scene, forecast=forecast, agents=[0], radius=10.0)
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    ends = forecast.trajectories[0, :, -1].numpy()
+    assert (x0 < ends[:, 0]).all() and (ends[:, 0] < x1).all() and (y0 < ends[:, 1]).all() and (ends[:, 1] < y1).all()
+    assert x1 - x0 < 60 and (x1 - x0) / (y1 - y0) <= MAX_FRAME_ASPECT + 1e-9
     plt.close("all")
 
 
