@@ -106,7 +106,7 @@ def remove_stray_checkpoints(ckpt_dir: str, keep: Tuple[str, ...] = ()) -> List[
 
 # --- resume --------------------------------------------------------------------------------------
 #: Options a resumed run may change: where it runs and how, how long, not what it trains.
-_FREE_TO_CHANGE = {"root", "processed_root", "num_workers", "progress", "eval_batch_size"}
+_FREE_TO_CHANGE = {"root", "processed_root", "num_workers", "progress", "eval_batch_size", "along_cross_track"}
 
 _MODEL_FLAGS = {
     "hidden_channels": "--hidden-channels",
@@ -116,7 +116,7 @@ _MODEL_FLAGS = {
     "decoder_radius": "--decoder-radius",
     "decoder_reach": "--decoder-reach",
 }
-_FLAGS = {"scale_augment": "--no-scale-augment", "num_future_steps": "--dataset", "along_cross_track": "--dataset"}
+_FLAGS = {"scale_augment": "--no-scale-augment", "num_future_steps": "the horizon (steps)"}
 
 
 def _flag(name: str) -> str:
@@ -174,8 +174,9 @@ def check_resume(
     r"""A resume continues the checkpoint's run: the same model, data and optimisation options (the
     differing ones are named with both values), and ``max_epochs`` not below the epochs it has done.
     ``flag`` names the checkpoint in the message (``"--resume last"``)."""
-    diff = _differences(dict(ckpt.get("hyper_parameters", {})), module_hparams)
-    for key, value in _differences(dict(ckpt.get("datamodule_hyper_parameters", {})), datamodule_hparams).items():
+    # an option of both (--seed) is named once
+    diff = _differences(dict(ckpt.get("datamodule_hyper_parameters", {})), datamodule_hparams)
+    for key, value in _differences(dict(ckpt.get("hyper_parameters", {})), module_hparams).items():
         diff.setdefault(key, value)
     if diff:
         listed = ", ".join(f"{k} {a} (this command: {b})" for k, (a, b) in sorted(diff.items()))
