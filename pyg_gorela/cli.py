@@ -96,6 +96,8 @@ def _number(
 
 
 _count = _number(int, low=1)
+_opt_count = _number(int, low=1, all_is_none=True)
+_positive = _number(float, low=0, low_open=True)
 
 
 def _devices(text: str) -> Any:
@@ -110,7 +112,16 @@ def _devices(text: str) -> Any:
     )
 
 
-def _lightning_names(kind: str) -> List[str]:
+def _lightning_names(kind: str) -> Optional[List[str]]:
+    r"""Lightning's names of ``kind`` (accelerator, strategy, precision); None where this Lightning
+    version keeps them elsewhere (the trainer then checks the value)."""
+    try:
+        return _read_lightning_names(kind)
+    except (ImportError, AttributeError):
+        return None
+
+
+def _read_lightning_names(kind: str) -> List[str]:
     if kind == "accelerator":
         from lightning.pytorch.accelerators import AcceleratorRegistry
 
@@ -131,7 +142,7 @@ def _choice(kind: str) -> Callable[[str], str]:
 
     def parse(text: str) -> str:
         names = _lightning_names(kind)
-        if text not in names:
+        if names is not None and text not in names:
             close = difflib.get_close_matches(text, names, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise argparse.ArgumentTypeError(f"unknown {kind} {text!r}{hint}; the choices are {', '.join(names)}")
@@ -141,8 +152,6 @@ def _choice(kind: str) -> Callable[[str], str]:
 
 
 _accelerator, _strategy, _precision = _choice("accelerator"), _choice("strategy"), _choice("precision")
-_opt_count = _number(int, low=1, all_is_none=True)
-_positive = _number(float, low=0, low_open=True)
 
 
 def _check_checkpoint(path: str, flag: Optional[str] = None) -> Dict[str, Any]:
