@@ -307,7 +307,8 @@ def export_highway_sim(
     first history step of its first scene to the last future step of its last scene, as CommonRoad XML.
 
     Read with :obj:`~pyg_gorela.datasets.HIGHWAY_SIM_PROTOCOL` (its ``stride`` is the protocol's
-    ``scene_interval``), the file gives the ``scenes_per_map`` scenes HighwaySim cuts from that map.
+    ``scene_interval``), the file gives the ``scenes_per_map`` scenes HighwaySim cuts from that map with
+    ``scene_radius=None`` (every vehicle of the map: a recording of the whole map).
 
     Returns:
         ``{"path", "duration", "num_vehicles", "num_lanes"}``.

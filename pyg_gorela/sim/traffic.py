@@ -89,7 +89,8 @@ class TrafficConfig:
         position_noise (tuple[float, float]): Standard deviation (m) of the white noise on each recorded
             position, drawn per driver: the observation noise of a recording, not the vehicle's motion.
             (default: ``(0.0, 0.01)``)
-        heading_noise (tuple[float, float]): The same for the recorded heading (rad), drawn skewed toward
+        heading_noise (tuple[float, float]): The same for the recorded heading (rad; the recorded velocity
+            turns with it), drawn skewed toward
             its low end (``low + (high - low) * u^3``): most tracks are steady, a few are jittery.
             (default: ``(0.0, 0.02)``)
 
@@ -1038,14 +1039,18 @@ class Recording:
         # observation noise, a pure function of (map, vehicle, step) like every draw of the simulator
         key, uid = sim.keys[sim.map[on_map]], sim.uid[on_map]
         noise = normal(key[:, None], uid[:, None], sim.step_index, np.arange(3)[None, :], _S_NOISE)
-        yaw = pose["yaw"] + sim.n_yaw[on_map] * noise[:, 2]
+        # the heading's error turns the recorded velocity with it, as a tracker's estimates of both do
+        dyaw = sim.n_yaw[on_map] * noise[:, 2]
+        yaw = pose["yaw"] + dyaw
+        c, s = np.cos(dyaw), np.sin(dyaw)
+        vel = pose["velocity"]
         vals = dict(
             step=np.full(len(on_map), sim.step_index),
             x=pose["xy"][:, 0] + sim.n_xy[on_map] * noise[:, 0],
             y=pose["xy"][:, 1] + sim.n_xy[on_map] * noise[:, 1],
             yaw=np.arctan2(np.sin(yaw), np.cos(yaw)),
-            vx=pose["velocity"][:, 0],
-            vy=pose["velocity"][:, 1],
+            vx=c * vel[:, 0] - s * vel[:, 1],
+            vy=s * vel[:, 0] + c * vel[:, 1],
         )
         for k in self._FIELDS:
             self._rows[k].append(vals[k] if k in vals else getattr(sim, k)[on_map])

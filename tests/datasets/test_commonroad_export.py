@@ -67,7 +67,8 @@ def test_round_trip_map_and_tracks(exported):
     # lanelet 0 has a left neighbour of id 0 somewhere: the writer's gap is filled
     assert any(lane.left_neighbor == 0 or lane.right_neighbor == 0 for lane in sc.map.lanes)
     # the tracks of HighwaySim's four scenes, to 1e-6 m (track ids are CommonRoad obstacle ids)
-    ref = simulate_scenes([hmap], [key], SceneProtocol())
+    # the exported file holds every vehicle of the map: the scenes of the whole map, not of a scene radius
+    ref = simulate_scenes([hmap], [key], SceneProtocol(scene_radius=None))
     windows, empty = cut_windows(sc.recording, HIGHWAY_SIM_PROTOCOL)
     assert len(windows) == len(ref) == 4 and empty == 0
     for (t0, got), want in zip(windows, ref):
@@ -84,7 +85,7 @@ def test_round_trip_map_and_tracks(exported):
 
 def test_round_trip_scene_graphs(exported, tmp_path):
     root, _ = exported
-    hs = HighwaySim(str(tmp_path / "hs"), split="test", num_scenes=4, seed=0, log=False)
+    hs = HighwaySim(str(tmp_path / "hs"), split="test", num_scenes=4, seed=0, scene_radius=None, log=False)
     cr = CommonRoad(
         root,
         split="test",
@@ -142,17 +143,26 @@ def checkpoint(tmp_path_factory):
     return str(root / "run" / "checkpoints" / "last.ckpt")
 
 
-def test_evaluate_exported_scenes_equals_highway_sim(checkpoint, exported, capsys):
+def test_evaluate_exported_scenes_equals_highway_sim(checkpoint, exported, capsys, tmp_path):
+    from torch_geometric.loader import DataLoader
+
     from pyg_gorela import cli
-    from pyg_gorela.training.evaluate_checkpoint import evaluate_checkpoint
+    from pyg_gorela.training.evaluate_checkpoint import load_checkpoint
+    from pyg_gorela.training.evaluation import evaluate
+    from pyg_gorela.training.module import build_model
 
     root, _ = exported
     rows = cli.evaluate_main([checkpoint, "--dataset", "commonroad", "--root", root, "--split", "test"])
     printed = capsys.readouterr().out
     assert "| gorela |" in printed and "| constant_velocity |" in printed and "minCTE_6" in printed
     assert "4 scenes from 1 of 1 files (5 history steps at 0.1 s, 12 future steps at 0.5 s" in printed
-    # the same four scenes as HighwaySim's test split: the same metrics
-    ref, _ = evaluate_checkpoint(checkpoint, split="test", num_scenes=4)
+    # the same four scenes as HighwaySim's test split of whole-map scenes (what the file holds): the same metrics
+    hs = HighwaySim(str(tmp_path / "hs"), split="test", num_scenes=4, seed=0, scene_radius=None, log=False)
+    loader = DataLoader(hs, batch_size=8)
+    ref = {
+        "gorela": evaluate(load_checkpoint(checkpoint).model, loader, along_cross_track=True),
+        "constant_velocity": evaluate(build_model("constant_velocity", 12, 0.5, 0.1), loader, along_cross_track=True),
+    }
     for model in ("gorela", "constant_velocity"):
         assert rows[model]["num_agents"] == ref[model]["num_agents"]
         for metric in ("minADE_6", "minFDE_1", "MR_6", "brier_minFDE_6", "minATE_6", "minCTE_6"):
