@@ -386,7 +386,7 @@ HS_VARIANTS = {
     "scene_interval": dict(scene_interval=7.0),
     "lane_spacing": dict(lane_spacing=5.0),
     "map_config": dict(map_config=HighwayMapConfig(lane_km=1.2)),
-    "traffic_config": dict(traffic_config=TrafficConfig(lane_change_rate=0.9)),
+    "traffic_config": dict(traffic_config=TrafficConfig(lane_change_rate=0.3)),
     "scene_kwargs": dict(scene_kwargs={"agent_radius": 20.0}),
     "pre_transform": dict(pre_transform=Tag("a")),
 }
@@ -419,9 +419,9 @@ def test_highway_sim_a_changed_config_default_changes_the_folder(highway_baselin
     assert set(held["map_config"]) == {f.name for f in dataclasses.fields(HighwayMapConfig)}
     names = [f.name for f in dataclasses.fields(TrafficConfig)]
     defaults = list(TrafficConfig.__init__.__defaults__)
-    defaults[names.index("lane_change_rate")] = 0.9
+    defaults[names.index("lane_change_rate")] = 0.3
     monkeypatch.setattr(TrafficConfig.__init__, "__defaults__", tuple(defaults))
-    assert TrafficConfig().lane_change_rate == 0.9
+    assert TrafficConfig().lane_change_rate == 0.3
     changed = HighwaySim(root, "train", **HS_BASE)
     assert changed.processed_dir != base_dir and not _equal(_scenes(changed), base)
 
