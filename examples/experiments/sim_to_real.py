@@ -172,7 +172,7 @@ def highway_only(args, summary: dict, files: list) -> dict:
             "config": config,
             "checkpoint": summary,
             "protocol": ds.protocol.to_dict(),
-            "windows": {f: len(r["scenes"]) for f, r in ds.records.items()},
+            "windows": {f: int(r["scenes"]) for f, r in ds.records.items()},
             "durations": {f: r["duration"] for f, r in ds.records.items()},
             "skipped": ds.skipped,
             "errors": {"highway_only": rounded(errors[names[0]]), **{b: rounded(errors[b]) for b in BASELINES}},
