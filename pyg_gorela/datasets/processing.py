@@ -764,7 +764,7 @@ class ProcessedDataset(Dataset):
       ``weights_only=True`` (:func:`load_scenes`): a processed file that could run code is refused
       (:class:`~pyg_gorela.serialization.UnsafeFileError`), a truncated one raises
       :class:`ProcessedFileError`, each naming the file. PyG's own ``pre_transform.pt`` / ``pre_filter.pt``
-      (which PyG reads with ``weights_only=False``) are neither written nor read.
+      (which PyG reads with the full unpickler) are neither written nor read.
 
     A subclass sets its attributes, then calls ``super().__init__``. It implements :meth:`settings` and
     :meth:`item_job` (or :meth:`jobs`, for jobs of several items); its items are the entries of
@@ -940,7 +940,7 @@ class ProcessedDataset(Dataset):
         return dict(self._skipped)
 
     def _process(self) -> None:
-        # PyG's version unpickles `pre_transform.pt` with weights_only=False: never call it
+        # PyG's version unpickles `pre_transform.pt` with the full unpickler: never call it
         self.process()
 
     def process(self) -> None:
