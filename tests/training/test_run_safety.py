@@ -3,6 +3,7 @@ what cannot work before any work: each as a real `gorela train` process (or `cli
 happen before any data is touched)."""
 
 import dataclasses
+import glob
 import json
 import os
 import os.path as osp
@@ -309,5 +310,6 @@ def test_av2_split_whose_every_scenario_is_skipped(bad, av2_scenario_dir, tmp_pa
         f"gorela: error: no {name} scenes: all 1 scenarios of '{root / bad}' were skipped (the first, '{sid}': "
         f"ScenarioReadError: could not read AV2 scenario parquet"
     ), err
-    assert err.rstrip().endswith(f"see {root / 'processed' / bad / 'report.json'}") and err.count("\n") == 1
+    (report,) = glob.glob(str(root / "processed" / f"{bad}_*" / "report.json"))  # the settings-hash folder
+    assert err.rstrip().endswith(f"see {report}") and err.count("\n") == 1
     assert not osp.exists(out / "checkpoints") and not osp.exists(out / "metrics.json")  # no training
