@@ -1,8 +1,8 @@
 """CommonRoad scenarios: a reader into the containers and a PyG dataset of forecasting windows.
 
 `CommonRoad <https://commonroad.in.tum.de>`_ publishes recorded traffic (NGSIM US-101 and I-80, highD-derived
-scenarios, urban NGSIM, ...) with lanelet maps as XML (formats 2018b and 2020a). Files are read through
-the maintained ``commonroad-io`` package (the ``commonroad`` extra: ``pip install pyg-gorela[commonroad]``).
+scenarios, urban NGSIM, ...) with lanelet maps as XML (formats 2018b and 2020a). Files are read with the
+standard library's XML parser: reading needs no extra (writing does: :mod:`pyg_gorela.datasets.commonroad_export`).
 How lanelets, markings, obstacles and states map onto :class:`~pyg_gorela.data.MapElements` and
 :class:`~pyg_gorela.data.AgentTracks` is documented in ``docs/data.md`` ("CommonRoad").
 """
@@ -13,7 +13,7 @@ import logging
 import math
 import os.path as osp
 from dataclasses import dataclass, field
-from typing import Any, Callable, Dict, List, Optional, Tuple
+from typing import Any, Callable, Dict, List, Optional, Set, Tuple
 from xml.etree import ElementTree
 
 import numpy as np
@@ -26,7 +26,7 @@ from pyg_gorela.datasets.protocol import HIGHWAY_SIM_PROTOCOL, ForecastProtocol
 
 log = logging.getLogger(__name__)
 
-#: CommonRoad XML versions ``commonroad-io`` reads.
+#: CommonRoad XML versions the reader reads.
 SUPPORTED_VERSIONS = ("2018b", "2020a")
 
 #: CommonRoad ``LineMarking`` value -> pattern of :obj:`~pyg_gorela.data.MARK_TYPES` (colour added by
@@ -92,18 +92,6 @@ class RecordingTooShortError(CommonRoadReadError):
     """The recording is shorter than one window of the protocol, or no window has a scored agent."""
 
 
-def _require_commonroad():
-    try:
-        from commonroad.common.reader.file_reader_xml import XMLFileReader
-    except ImportError as e:
-        raise ImportError(
-            f"Reading CommonRoad scenarios needs commonroad-io, which is not installed ({e}). "
-            "Install the extra with `pip install pyg-gorela[commonroad]` (or `pip install "
-            "commonroad-io`)."
-        ) from e
-    return XMLFileReader
-
-
 # --- containers ----------------------------------------------------------------------------------
 @dataclass
 class TrackRecording:
@@ -157,8 +145,32 @@ class CommonRoadScenario:
 
 
 # --- reading -------------------------------------------------------------------------------------
+# The CommonRoad XML is read with the standard library's ElementTree. Python's expat parser does not fetch
+# external entities or DTDs (no file or network access), and each file is parsed once, in memory.
+# Only what the dataset uses is read: the time step size, lanelets, traffic signs of maximum speed,
+# intersections and dynamic obstacles; planning problems, traffic lights and static obstacles are ignored.
+
+#: The ``trafficSignID`` of the maximum speed sign in each country ``commonroad-io`` knows (the country is the
+#: benchmark ID's prefix; any other country reads German IDs). ``"274"`` (the German ID) means maximum speed
+#: everywhere: some scenarios store it whatever their country.
+MAX_SPEED_SIGN_IDS: Dict[str, str] = {
+    "DEU": "274",
+    "USA": "R2-1",
+    "CHN": "274",
+    "ESP": "r301",
+    "RUS": "3.24",
+    "ARG": "R15",
+    "BEL": "C43",
+    "FRA": "B14",
+    "GRC": "Ρ-32",
+    "HRV": "B31",
+    "ITA": "274",
+    "PRI": "R2-1",
+}
+
+
 def _parse_xml(path: str) -> Tuple[ElementTree.Element, List[str]]:
-    """Parse and check the XML before commonroad-io sees it; drop obstacles without states (repair)."""
+    """Parse and check the XML; drop obstacles without states (repair)."""
     try:
         with open(path, "rb") as f:
             raw = f.read()
@@ -188,54 +200,203 @@ def _parse_xml(path: str) -> Tuple[ElementTree.Element, List[str]]:
     return root, dropped
 
 
-def _float(value: Any) -> float:
-    """An exact value, or the middle of a CommonRoad interval."""
+def _text(el: ElementTree.Element, tag: str, where: str) -> str:
+    child = el.find(tag)
+    if child is None or child.text is None or not child.text.strip():
+        raise CommonRoadReadError(f"{where}: <{el.tag}> has no <{tag}> value")
+    return child.text.strip()
+
+
+def _number(text: str, where: str, kind: Callable = float) -> float:
+    try:
+        return kind(text)
+    except ValueError:
+        raise CommonRoadReadError(f"{where}: {text!r} is not a number") from None
+
+
+def _ref(el: ElementTree.Element, where: str, name: str = "ref") -> int:
+    value = el.get(name)
     if value is None:
+        raise CommonRoadReadError(f"{where}: <{el.tag}> has no '{name}' attribute")
+    return int(_number(value, where, int))
+
+
+def _point(el: ElementTree.Element, where: str) -> np.ndarray:
+    """``<x>``, ``<y>`` (a ``<z>`` is dropped: the map is planar)."""
+    return np.array([_number(_text(el, "x", where), where), _number(_text(el, "y", where), where)])
+
+
+def _polyline(el: ElementTree.Element, where: str) -> np.ndarray:
+    """The ``<point>`` children as ``[N, 2]``."""
+    points = [_point(p, where) for p in el.findall("point")]
+    return np.array(points, dtype=np.float64).reshape(-1, 2)
+
+
+def _interval(el: ElementTree.Element, where: str, kind: Callable = float) -> Tuple[float, float]:
+    """An ``<exact>`` value as ``(v, v)``, or ``(<intervalStart>, <intervalEnd>)``."""
+    if el.find("exact") is not None:
+        v = _number(_text(el, "exact", where), where, kind)
+        return v, v
+    if el.find("intervalStart") is None or el.find("intervalEnd") is None:
+        raise CommonRoadReadError(f"{where}: <{el.tag}> has neither <exact> nor <intervalStart> and <intervalEnd>")
+    lo = _number(_text(el, "intervalStart", where), where, kind)
+    hi = _number(_text(el, "intervalEnd", where), where, kind)
+    if lo > hi:
+        raise CommonRoadReadError(f"{where}: <{el.tag}> interval starts at {lo} after its end {hi}")
+    return lo, hi
+
+
+def _value(el: Optional[ElementTree.Element], where: str) -> float:
+    """An exact value, or the middle of an interval; NaN where the element is missing."""
+    if el is None:
         return float("nan")
-    if hasattr(value, "start") and hasattr(value, "end"):
-        return 0.5 * (float(value.start) + float(value.end))
-    return float(value)
+    lo, hi = _interval(el, where)
+    return lo if lo == hi else 0.5 * (lo + hi)
 
 
-def _position(value: Any) -> np.ndarray:
-    if value is None:
-        return np.full(2, np.nan)
-    if hasattr(value, "center"):  # a shape (uncertain position)
-        return np.asarray(value.center, dtype=np.float64)[:2]
-    return np.asarray(value, dtype=np.float64)[:2]
+def _angle(el: Optional[ElementTree.Element], where: str) -> float:
+    """An orientation: as :func:`_value`, but an interval is first shifted by whole turns into [-2 pi, 2 pi]
+    (as ``commonroad-io``'s ``AngleInterval``), so that its middle is the same angle value."""
+    if el is None:
+        return float("nan")
+    lo, hi = _interval(el, where)
+    if lo == hi:
+        return lo
+    while lo > 2 * math.pi or hi > 2 * math.pi:
+        lo, hi = lo - 2 * math.pi, hi - 2 * math.pi
+    while lo < -2 * math.pi:
+        lo, hi = lo + 2 * math.pi, hi + 2 * math.pi
+    return 0.5 * (lo + hi)
 
 
-def _speed_limits(network) -> Dict[int, float]:
-    """Lanelet id -> the lowest maximum speed (m/s) of the traffic signs it references."""
-    signs = {s.traffic_sign_id: s for s in network.traffic_signs}
-    out: Dict[int, float] = {}
-    for lanelet in network.lanelets:
-        for sid in lanelet.traffic_signs or ():
-            for el in getattr(signs.get(sid), "traffic_sign_elements", ()):
-                if el.traffic_sign_element_id.name == "MAX_SPEED" and el.additional_values:
-                    try:
-                        v = float(el.additional_values[0])
-                    except ValueError:
-                        continue
-                    if math.isfinite(v) and v >= 0:
-                        out[lanelet.lanelet_id] = min(v, out.get(lanelet.lanelet_id, math.inf))
+# --- reading: map --------------------------------------------------------------------------------
+@dataclass
+class _Lanelet:
+    """What the map takes from a ``<lanelet>``."""
+
+    id: int
+    left: np.ndarray
+    right: np.ndarray
+    left_marking: str
+    right_marking: str
+    predecessors: List[int]
+    successors: List[int]
+    left_neighbor: Optional[int]  # only a same-direction neighbour
+    right_neighbor: Optional[int]
+    types: Set[str]
+    traffic_signs: List[int]
+    speed_limit: Optional[float]  # 2018b's <speedLimit>
+
+
+def _marking(bound: ElementTree.Element) -> str:
+    child = bound.find("lineMarking")
+    return child.text.strip() if child is not None and child.text else "unknown"
+
+
+def _neighbor(el: ElementTree.Element, tag: str, where: str) -> Optional[int]:
+    """The ``ref`` of ``<adjacentLeft>`` / ``<adjacentRight>`` where it runs the same direction."""
+    adj = el.find(tag)
+    if adj is None:
+        return None
+    ref = _ref(adj, where)
+    return ref if adj.get("drivingDir") == "same" else None
+
+
+def _lanelet(el: ElementTree.Element, version: str, source: str) -> _Lanelet:
+    lid = _ref(el, f"{source}: a lanelet", "id")
+    where = f"{source}: lanelet {lid}"
+    bounds = []
+    for tag in ("leftBound", "rightBound"):
+        bound = el.find(tag)
+        if bound is None:
+            raise CommonRoadReadError(f"{where} has no <{tag}>")
+        points = _polyline(bound, where)
+        if len(points) < 2:
+            raise CommonRoadReadError(f"{where}: <{tag}> has {len(points)} point(s); a bound needs 2 or more")
+        bounds.append(points)
+    left, right = bounds
+    if len(left) != len(right):  # the centre line pairs them
+        raise CommonRoadReadError(f"{where}: <leftBound> has {len(left)} points but <rightBound> {len(right)}")
+    limit = el.find("speedLimit") if version == "2018b" else None  # 2020a states speed limits as signs
+    return _Lanelet(
+        id=lid,
+        left=left,
+        right=right,
+        left_marking=_marking(el.find("leftBound")),
+        right_marking=_marking(el.find("rightBound")),
+        predecessors=[_ref(p, where) for p in el.findall("predecessor")],
+        successors=[_ref(s, where) for s in el.findall("successor")],
+        left_neighbor=_neighbor(el, "adjacentLeft", where),
+        right_neighbor=_neighbor(el, "adjacentRight", where),
+        types={t.text.strip() for t in el.findall("laneletType") if t.text},
+        traffic_signs=[_ref(s, where) for s in el.findall("trafficSignRef")],
+        speed_limit=_number(_text(el, "speedLimit", where), where) if limit is not None else None,
+    )
+
+
+def _country(root: ElementTree.Element) -> str:
+    """The country of the benchmark ID (``USA_...``, ``C-USA_...`` for cooperative scenarios)."""
+    benchmark = root.get("benchmarkID") or ""
+    return benchmark[2:5] if benchmark.startswith("C-") else benchmark[:3]
+
+
+def _max_speeds(root: ElementTree.Element, source: str) -> Dict[int, List[float]]:
+    """Traffic sign id -> the maximum speeds (m/s) its ``MAX_SPEED`` elements give: the first additional value,
+    where it is a finite number >= 0."""
+    sign_id = MAX_SPEED_SIGN_IDS.get(_country(root), "274")
+    out: Dict[int, List[float]] = {}
+    for sign in root.findall("trafficSign"):
+        sid = _ref(sign, f"{source}: a trafficSign", "id")
+        speeds = out.setdefault(sid, [])
+        for element in sign.findall("trafficSignElement"):
+            kind = (element.findtext("trafficSignID") or "").strip()
+            values = element.findall("additionalValue")
+            if kind not in (sign_id, "274") or not values:
+                continue
+            try:
+                v = float(values[0].text or "")
+            except ValueError:
+                continue
+            if math.isfinite(v) and v >= 0:
+                speeds.append(v)
     return out
 
 
-def _mark(marking: Any, yellow: bool) -> str:
-    pattern = LINE_MARKING_PATTERNS.get(getattr(marking, "value", "unknown"), "UNKNOWN")
+def _intersection_lanelets(root: ElementTree.Element, source: str) -> Set[int]:
+    """The outgoing lanelets of every intersection's incomings (2020a's ``successors*`` and the later
+    ``outgoing*`` elements)."""
+    tags = (
+        "successorsRight",
+        "successorsStraight",
+        "successorsLeft",
+        "outgoingRight",
+        "outgoingStraight",
+        "outgoingLeft",
+    )
+    out = set()
+    for incoming in root.findall("intersection/incoming"):
+        for tag in tags:
+            out.update(_ref(el, f"{source}: an intersection") for el in incoming.findall(tag))
+    return out
+
+
+def _mark(marking: str, yellow: bool) -> str:
+    pattern = LINE_MARKING_PATTERNS.get(marking, "UNKNOWN")
     if pattern in ("NONE", "UNKNOWN"):
         return pattern
     return f"{pattern}_{'YELLOW' if yellow else 'WHITE'}"
 
 
-def commonroad_map(network, yellow_left_edge: bool = True) -> Tuple[MapElements, int]:
-    r"""Turn a ``commonroad-io`` ``LaneletNetwork`` into :class:`~pyg_gorela.data.MapElements`.
+def commonroad_map(
+    root: ElementTree.Element, yellow_left_edge: bool = True, source: str = "scenario"
+) -> Tuple[MapElements, int]:
+    r"""Turn the lanelets of a parsed CommonRoad XML (its ``<commonRoad>`` element) into
+    :class:`~pyg_gorela.data.MapElements`.
 
-    Each lanelet becomes a :class:`~pyg_gorela.data.Lane` of the same id: centre vertices (the mean of the
-    left and right vertices where the file has none), left / right vertices as boundaries, width the mean
-    distance between paired left and right vertices, successors and predecessors, left / right neighbours
-    only where the adjacent lanelet runs the same direction, speed limit from ``MAX_SPEED`` traffic signs.
+    Each lanelet becomes a :class:`~pyg_gorela.data.Lane` of the same id: centre vertices the mean of the
+    left and right vertices, left / right vertices as boundaries, width the mean distance between paired left
+    and right vertices, successors and predecessors, left / right neighbours only where the adjacent lanelet
+    runs the same direction, speed limit from ``MAX_SPEED`` traffic signs (2018b: the ``speedLimit``).
     Lanelet types: ``bicycleLane`` -> ``"BIKE"``, ``busLane`` / ``busStop`` -> ``"BUS"``, ``crosswalk``
     lanelets become :class:`~pyg_gorela.data.Crosswalk` polygons (left vertices + reversed right ones),
     ``sidewalk`` lanelets are left out, every other type is ``"VEHICLE"``; ``intersection`` lanelets and the
@@ -248,45 +409,50 @@ def commonroad_map(network, yellow_left_edge: bool = True) -> Tuple[MapElements,
 
     Returns:
         ``(map, num_dropped_references)``.
+
+    Raises:
+        CommonRoadReadError: a lanelet is malformed (a bound missing or of fewer than 2 points, bounds of
+            different lengths, an id that is no integer or appears twice); ``source`` names the file.
+        NoLaneletsError: no lanelet is drivable.
     """
-    limits = _speed_limits(network)
-    in_intersection = set()
-    for inter in network.intersections:
-        for inc in inter.incomings:
-            for name in ("outgoing_right", "outgoing_straight", "outgoing_left"):
-                in_intersection.update(getattr(inc, name, None) or ())
+    version = root.get("commonRoadVersion")
+    lanelets = [_lanelet(el, version, source) for el in root.findall("lanelet")]
+    ids = [ll.id for ll in lanelets]
+    if len(set(ids)) != len(ids):
+        twice = sorted({i for i in ids if ids.count(i) > 1})
+        raise CommonRoadReadError(f"{source}: lanelet id(s) {twice} appear more than once")
+    max_speeds = _max_speeds(root, source)
+    in_intersection = _intersection_lanelets(root, source)
     lanes, crosswalks = [], []
-    for ll in network.lanelets:
-        types = {t.value for t in (ll.lanelet_type or ())}
-        left = np.asarray(ll.left_vertices, dtype=np.float64)[:, :2]
-        right = np.asarray(ll.right_vertices, dtype=np.float64)[:, :2]
-        if "crosswalk" in types:
-            crosswalks.append(Crosswalk(id=ll.lanelet_id, polygon=np.concatenate([left, right[::-1]])))
+    for ll in lanelets:
+        if "crosswalk" in ll.types:
+            crosswalks.append(Crosswalk(id=ll.id, polygon=np.concatenate([ll.left, ll.right[::-1]])))
             continue
-        if "sidewalk" in types:
+        if "sidewalk" in ll.types:
             continue
-        center = ll.center_vertices
-        center = (
-            (left + right) / 2.0 if center is None or len(center) == 0 else np.asarray(center, dtype=np.float64)[:, :2]
-        )
-        width = float(np.linalg.norm(left - right, axis=1).mean()) if len(left) == len(right) else None
-        ln = ll.adj_left if ll.adj_left is not None and ll.adj_left_same_direction else None
-        rn = ll.adj_right if ll.adj_right is not None and ll.adj_right_same_direction else None
+        limits = [v for sid in ll.traffic_signs for v in max_speeds.get(sid, ())]
+        if ll.speed_limit is not None and math.isfinite(ll.speed_limit) and ll.speed_limit >= 0:
+            limits.append(ll.speed_limit)
+        width = float(np.linalg.norm(ll.left - ll.right, axis=1).mean())
         lanes.append(
             Lane(
-                id=ll.lanelet_id,
-                centerline=center,
-                left_boundary=left,
-                right_boundary=right,
-                successors=list(ll.successor or []),
-                predecessors=list(ll.predecessor or []),
-                left_neighbor=ln,
-                right_neighbor=rn,
-                lane_type="BIKE" if "bicycleLane" in types else "BUS" if types & {"busLane", "busStop"} else "VEHICLE",
-                left_mark=_mark(ll.line_marking_left_vertices, yellow_left_edge and ln is None),
-                right_mark=_mark(ll.line_marking_right_vertices, False),
-                is_intersection="intersection" in types or ll.lanelet_id in in_intersection,
-                speed_limit=limits.get(ll.lanelet_id),
+                id=ll.id,
+                centerline=0.5 * (ll.left + ll.right),
+                left_boundary=ll.left,
+                right_boundary=ll.right,
+                successors=list(ll.successors),
+                predecessors=list(ll.predecessors),
+                left_neighbor=ll.left_neighbor,
+                right_neighbor=ll.right_neighbor,
+                lane_type="BIKE"
+                if "bicycleLane" in ll.types
+                else "BUS"
+                if ll.types & {"busLane", "busStop"}
+                else "VEHICLE",
+                left_mark=_mark(ll.left_marking, yellow_left_edge and ll.left_neighbor is None),
+                right_mark=_mark(ll.right_marking, False),
+                is_intersection="intersection" in ll.types or ll.id in in_intersection,
+                speed_limit=min(limits) if limits else None,
                 width=width if width and math.isfinite(width) else None,
             )
         )
@@ -295,71 +461,166 @@ def commonroad_map(network, yellow_left_edge: bool = True) -> Tuple[MapElements,
     return MapElements(lanes=lanes, crosswalks=crosswalks).drop_dangling_references()
 
 
-def _box(shape: Any) -> Optional[Tuple[float, float]]:
-    if hasattr(shape, "length") and hasattr(shape, "width"):
-        return float(shape.length), float(shape.width)
-    if hasattr(shape, "radius"):
-        return 2.0 * float(shape.radius), 2.0 * float(shape.radius)
-    if hasattr(shape, "vertices"):
-        v = np.asarray(shape.vertices, dtype=np.float64)
+# --- reading: tracks -----------------------------------------------------------------------------
+def _shape_center(el: ElementTree.Element, where: str) -> np.ndarray:
+    """The centre of a ``<rectangle>`` / ``<circle>`` (``<center>``, default the origin) or a ``<polygon>``
+    (its area centroid)."""
+    if el.tag == "polygon":
+        v = _polyline(el, where)
+        x, y = v[:, 0], v[:, 1]
+        cross = x * np.roll(y, -1) - np.roll(x, -1) * y
+        area = cross.sum() / 2.0
+        if len(v) < 3 or area == 0:
+            return v.mean(0)
+        return np.array([((x + np.roll(x, -1)) * cross).sum(), ((y + np.roll(y, -1)) * cross).sum()]) / (6 * area)
+    center = el.find("center")
+    return _point(center, where) if center is not None else np.zeros(2)
+
+
+def _position(el: Optional[ElementTree.Element], where: str) -> Optional[np.ndarray]:
+    """A ``<point>``, or the centre of an uncertain position (a shape; several: the mean of their centres);
+    None where there is none (missing, or given as lanelets)."""
+    if el is None:
+        return None
+    if el.find("point") is not None:
+        return _point(el.find("point"), where)
+    shapes = [child for child in el if child.tag in ("rectangle", "circle", "polygon")]
+    if not shapes:
+        return None
+    return np.mean([_shape_center(s, where) for s in shapes], axis=0)
+
+
+@dataclass
+class _State:
+    """What the recording takes from an ``<initialState>`` or a trajectory ``<state>``."""
+
+    time: float  # the time step (an interval: its middle)
+    position: Optional[np.ndarray]
+    orientation: float  # NaN where missing
+    velocity: float  # NaN where missing
+    velocity_y: float  # a point-mass state's lateral velocity; NaN where missing
+
+
+def _state(el: ElementTree.Element, where: str) -> _State:
+    time = el.find("time")
+    if time is None:
+        raise CommonRoadReadError(f"{where}: a <{el.tag}> has no <time>")
+    lo, hi = _interval(time, where, int)
+    return _State(
+        time=lo if lo == hi else 0.5 * (lo + hi),
+        position=_position(el.find("position"), where),
+        orientation=_angle(el.find("orientation"), where),
+        velocity=_value(el.find("velocity"), where),
+        velocity_y=_value(el.find("velocityY"), where),
+    )
+
+
+def _box(shape: Optional[ElementTree.Element], where: str) -> Optional[Tuple[float, float]]:
+    """(length, width) of the first shape of ``<shape>``: a rectangle's, a circle's diameter, a polygon's
+    extent; None for other shapes (trucks) or none."""
+    first = next(iter(shape), None) if shape is not None else None
+    if first is None:
+        return None
+    if first.tag == "rectangle":
+        return _number(_text(first, "length", where), where), _number(_text(first, "width", where), where)
+    if first.tag == "circle":
+        d = 2.0 * _number(_text(first, "radius", where), where)
+        return d, d
+    if first.tag == "polygon":
+        v = _polyline(first, where)
+        if len(v) == 0:
+            return None
         ext = v.max(0) - v.min(0)
         return float(ext[0]), float(ext[1])
     return None
 
 
-def commonroad_recording(scenario) -> TrackRecording:
-    r"""The dynamic obstacles of a ``commonroad-io`` ``Scenario`` as a :class:`TrackRecording`, in obstacle
-    id order: position, orientation and speed (CommonRoad's ``velocity``, along the heading) of the initial
-    state and of every state of the trajectory prediction, at the scenario's ``dt``. Types map by
-    :obj:`OBSTACLE_TYPES`; sizes are the shape's length and width (a circle's diameter, a polygon's
-    extent; else the type's default). A missing orientation is taken from the direction of motion, a
-    missing speed from the motion along the heading."""
-    obstacles = sorted(scenario.dynamic_obstacles, key=lambda o: o.obstacle_id)
-    states_of = []
-    for o in obstacles:
-        states = [o.initial_state]
-        traj = getattr(o.prediction, "trajectory", None)
-        if traj is not None:
-            states += [s for s in traj.state_list if s.time_step > o.initial_state.time_step]
-        states_of.append(states)
-    t_max = max((int(_float(s.time_step)) for st in states_of for s in st), default=0)
+def _time_step_size(root: ElementTree.Element, source: str) -> float:
+    text = root.get("timeStepSize")
+    try:
+        dt = float(text)
+    except (TypeError, ValueError):
+        dt = text
+    if not (isinstance(dt, float) and math.isfinite(dt) and dt > 0):
+        raise ResampleError(f"{source}: time step size (timeStepSize) must be a finite number > 0, got {dt}")
+    return dt
+
+
+def _dynamic_obstacles(root: ElementTree.Element) -> List[ElementTree.Element]:
+    """2020a's ``<dynamicObstacle>``; 2018b's ``<obstacle>`` of role ``dynamic``."""
+    if root.get("commonRoadVersion") == "2018b":
+        return [o for o in root.findall("obstacle") if (o.findtext("role") or "").strip() == "dynamic"]
+    return root.findall("dynamicObstacle")
+
+
+def commonroad_recording(root: ElementTree.Element, source: str = "scenario") -> TrackRecording:
+    r"""The dynamic obstacles of a parsed CommonRoad XML (its ``<commonRoad>`` element) as a
+    :class:`TrackRecording`, in obstacle id order: position, orientation and speed (CommonRoad's ``velocity``,
+    along the heading) of the initial state and of every later state of the trajectory, at the scenario's
+    ``timeStepSize``. Intervals are read at their middle (a time step's middle rounded toward zero), an
+    uncertain position at its shape's centre. Types map by :obj:`OBSTACLE_TYPES`; sizes are the shape's length
+    and width (a circle's diameter, a polygon's extent; else the type's default). A missing orientation is
+    taken from the direction of motion (a point-mass state's: from its ``velocity`` and ``velocityY``), a
+    missing speed from the motion along the heading; a point-mass state's speed is its velocity along the
+    heading.
+
+    Raises:
+        CommonRoadReadError: an obstacle id is no integer or appears twice, or a state has no ``<time>`` or
+            a value that is no number; ``source`` names the file.
+    """
+    dt = _time_step_size(root, source)
+    obstacles = []
+    for el in _dynamic_obstacles(root):
+        oid = _ref(el, f"{source}: an obstacle", "id")
+        where = f"{source}: obstacle {oid}"
+        initial = _state(el.find("initialState"), where)
+        later = [_state(s, where) for s in el.findall("trajectory/state")]
+        obstacles.append((oid, el, [initial] + [s for s in later if s.time > initial.time]))
+    obstacles.sort(key=lambda o: o[0])
+    ids = [o[0] for o in obstacles]
+    if len(set(ids)) != len(ids):
+        raise CommonRoadReadError(f"{source}: obstacle id(s) {sorted({i for i in ids if ids.count(i) > 1})} repeat")
+    t_max = max((int(s.time) for _, _, states in obstacles for s in states), default=0)
     a, t = len(obstacles), t_max + 1
     pos, yaw, speed = np.zeros((a, t, 2)), np.zeros((a, t)), np.zeros((a, t))
     seen = np.zeros((a, t), dtype=bool)
     lookup = {name: i for i, name in enumerate(OBJECT_TYPES)}
-    otype = np.array([lookup[OBSTACLE_TYPES.get(o.obstacle_type.value, "unknown")] for o in obstacles], dtype=np.int64)
+    otype = np.array(
+        [lookup[OBSTACLE_TYPES.get((el.findtext("type") or "").strip(), "unknown")] for _, el, _ in obstacles],
+        dtype=np.int64,
+    )
     size = default_box_size(otype) if a else np.zeros((0, 2))
-    for i, (o, states) in enumerate(zip(obstacles, states_of)):
-        box = _box(o.obstacle_shape)
+    for i, (oid, el, states) in enumerate(obstacles):
+        box = _box(el.find("shape"), f"{source}: obstacle {oid}")
         if box is not None and all(math.isfinite(b) and b > 0 for b in box):
             size[i] = box
         for s in states:
-            k = int(_float(s.time_step))
-            if k < 0:
+            k = int(s.time)  # toward zero, as the middle of an interval of steps
+            if k < 0 or s.position is None or not np.isfinite(s.position).all():
                 continue
-            p = _position(getattr(s, "position", None))
-            if not np.isfinite(p).all():
-                continue
-            pos[i, k], seen[i, k] = p, True
-            yaw[i, k] = _float(getattr(s, "orientation", None))
-            speed[i, k] = _float(getattr(s, "velocity", None))
+            pos[i, k], seen[i, k] = s.position, True
+            yaw[i, k], speed[i, k] = s.orientation, s.velocity
+            if math.isfinite(s.velocity_y):  # point mass: (velocity, velocityY) is the map-frame velocity
+                if math.isnan(s.orientation):
+                    yaw[i, k] = math.atan2(s.velocity_y, s.velocity)
+                speed[i, k] = s.velocity * math.cos(yaw[i, k]) + s.velocity_y * math.sin(yaw[i, k])
         # fill missing orientations / speeds from the motion between consecutive observed steps
         ks = np.flatnonzero(seen[i])
         if len(ks) and (np.isnan(yaw[i, ks]).any() or np.isnan(speed[i, ks]).any()):
-            d = np.gradient(pos[i, ks], ks * scenario.dt, axis=0) if len(ks) > 1 else np.zeros((1, 2))
+            d = np.gradient(pos[i, ks], ks * dt, axis=0) if len(ks) > 1 else np.zeros((1, 2))
             heading = np.arctan2(d[:, 1], d[:, 0])
             yaw[i, ks] = np.where(np.isnan(yaw[i, ks]), heading, yaw[i, ks])
             along = (d * np.stack([np.cos(yaw[i, ks]), np.sin(yaw[i, ks])], -1)).sum(-1)
             speed[i, ks] = np.where(np.isnan(speed[i, ks]), along, speed[i, ks])
     return TrackRecording(
-        track_ids=[str(o.obstacle_id) for o in obstacles],
+        track_ids=[str(oid) for oid, _, _ in obstacles],
         object_type=otype,
         size=size,
         position=pos,
         yaw=yaw,
         speed=speed,
         observed=seen,
-        dt=float(scenario.dt),
+        dt=dt,
     )
 
 
@@ -370,23 +631,18 @@ def read_commonroad(path: str, yellow_left_edge: bool = True) -> CommonRoadScena
         NotCommonRoadError: the XML is not a CommonRoad scenario of a supported version.
         TruncatedXMLError: the file is not well-formed XML.
         NoLaneletsError: the scenario has no drivable lanelet.
-        CommonRoadReadError: ``commonroad-io`` rejects the file (its message is kept).
+        ResampleError: the time step size is not a finite number > 0.
+        CommonRoadReadError: an element the dataset reads is malformed (the message names it).
     """
-    reader_cls = _require_commonroad()
     root, dropped_obstacles = _parse_xml(path)
-    try:
-        scenario, _ = reader_cls(ElementTree.tostring(root)).open()
-    except Exception as e:  # noqa: BLE001 - commonroad-io asserts on invalid files
-        raise CommonRoadReadError(f"commonroad-io could not read '{path}': {type(e).__name__}: {e}") from e
-    dt = float(scenario.dt) if scenario.dt is not None else float("nan")
-    if not (math.isfinite(dt) and dt > 0):
-        raise ResampleError(f"'{path}': time step size (timeStepSize) must be a finite number > 0, got {dt}")
-    m, dropped_refs = commonroad_map(scenario.lanelet_network, yellow_left_edge=yellow_left_edge)
-    sid = str(scenario.scenario_id) or osp.splitext(osp.basename(path))[0]
+    source = f"'{path}'"
+    _time_step_size(root, source)
+    m, dropped_refs = commonroad_map(root, yellow_left_edge=yellow_left_edge, source=source)
+    sid = (root.get("benchmarkID") or "").strip() or osp.splitext(osp.basename(path))[0]
     return CommonRoadScenario(
         scenario_id=sid,
         map=m,
-        recording=commonroad_recording(scenario),
+        recording=commonroad_recording(root, source=source),
         repairs=dict(dropped_obstacles=dropped_obstacles, dropped_references=dropped_refs),
     )
 
@@ -550,9 +806,9 @@ class CommonRoad(ProcessedDataset):
     r"""`CommonRoad <https://commonroad.in.tum.de>`_ scenarios cut into forecasting windows, as scene graphs
     (:func:`pyg_gorela.data.build_scene_graph`), one processed file per window.
 
-    Reads ``root/<split>/*.xml`` (CommonRoad 2018b / 2020a through ``commonroad-io``, the ``commonroad``
-    extra). Each recording is cut into the windows of ``protocol`` (:func:`cut_windows`), so the same files
-    serve the AV2 protocol (:obj:`~pyg_gorela.datasets.AV2_PROTOCOL`), HighwaySim's
+    Reads ``root/<split>/*.xml`` (CommonRoad 2018b / 2020a, :func:`read_commonroad`). Each recording is cut
+    into the windows of ``protocol`` (:func:`cut_windows`), so the same files serve the AV2 protocol
+    (:obj:`~pyg_gorela.datasets.AV2_PROTOCOL`), HighwaySim's
     (:obj:`~pyg_gorela.datasets.HIGHWAY_SIM_PROTOCOL`) or a checkpoint's
     (:func:`~pyg_gorela.datasets.protocol_from_checkpoint`). The processed folder is
     ``processed_root/<split>_<hash of the settings>`` (the protocol, ``spacing``, ``yellow_left_edge``,
@@ -599,7 +855,6 @@ class CommonRoad(ProcessedDataset):
         scene_kwargs: Optional[Dict[str, Any]] = None,
         **kwargs: Any,
     ) -> None:
-        _require_commonroad()
         self.protocol = protocol if protocol is not None else HIGHWAY_SIM_PROTOCOL
         if not isinstance(self.protocol, ForecastProtocol):
             raise TypeError(f"'protocol' must be a ForecastProtocol, got {type(protocol).__name__}")
