@@ -15,6 +15,7 @@ import os.path as osp
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Set, Tuple
 from xml.etree import ElementTree
+from xml.parsers import expat
 
 import numpy as np
 from torch_geometric.data import HeteroData
@@ -145,8 +146,9 @@ class CommonRoadScenario:
 
 
 # --- reading -------------------------------------------------------------------------------------
-# The CommonRoad XML is read with the standard library's ElementTree. Python's expat parser does not fetch
-# external entities or DTDs (no file or network access), and each file is parsed once, in memory.
+# The CommonRoad XML is read with the standard library's ElementTree. Its expat parser never fetches external
+# entities or DTDs (no file or network access); a file that declares a DTD is refused before parsing, so no
+# internal entity can expand either (CommonRoad files have none: the format is an XML schema).
 # Only what the dataset uses is read: the time step size, lanelets, traffic signs of maximum speed,
 # intersections and dynamic obstacles; planning problems, traffic lights and static obstacles are ignored.
 
@@ -169,6 +171,30 @@ MAX_SPEED_SIGN_IDS: Dict[str, str] = {
 }
 
 
+class _RootReached(Exception):
+    pass
+
+
+def _refuse_dtd(raw: bytes, path: str) -> None:
+    """Raise :class:`NotCommonRoadError` where the prolog (before the root element) declares a DTD."""
+
+    def doctype(*_):
+        raise NotCommonRoadError(
+            f"'{path}' declares a DTD (<!DOCTYPE ...>): CommonRoad files have none, and its entities could "
+            "expand without bound"
+        )
+
+    def root(*_):
+        raise _RootReached  # the prolog is over: stop here, ElementTree parses the rest
+
+    parser = expat.ParserCreate()
+    parser.StartDoctypeDeclHandler, parser.StartElementHandler = doctype, root
+    try:
+        parser.Parse(raw, True)
+    except (_RootReached, expat.ExpatError):  # a malformed file: ElementTree names the problem next
+        pass
+
+
 def _parse_xml(path: str) -> Tuple[ElementTree.Element, List[str]]:
     """Parse and check the XML; drop obstacles without states (repair)."""
     try:
@@ -176,6 +202,7 @@ def _parse_xml(path: str) -> Tuple[ElementTree.Element, List[str]]:
             raw = f.read()
     except OSError as e:
         raise CommonRoadReadError(f"could not read '{path}': {e}") from e
+    _refuse_dtd(raw, path)
     try:
         root = ElementTree.fromstring(raw)
     except ElementTree.ParseError as e:

@@ -1,4 +1,5 @@
-"""CommonRoad reader, protocol windows and dataset: on the two real NGSIM scenarios and on broken copies."""
+"""CommonRoad reader, protocol windows and dataset: on the real NGSIM scenarios and on broken copies; the reader
+against the commonroad-io based reference (tests/commonroad_io_reference.py) where commonroad-io is installed."""
 
 import json
 import math
@@ -12,19 +13,16 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("commonroad")
-
-from commonroad.common.file_reader import CommonRoadFileReader  # noqa: E402
-
 from pyg_gorela.datasets import (
     AV2_PROTOCOL,
     HIGHWAY_SIM_PROTOCOL,
-    CommonRoad,  # noqa: E402
+    CommonRoad,
     ForecastProtocol,
 )
 from pyg_gorela.datasets.commonroad import (
+    CommonRoadReadError,
     NoLaneletsError,
-    NotCommonRoadError,  # noqa: E402
+    NotCommonRoadError,
     RecordingTooShortError,
     ResampleError,
     TrackRecording,
@@ -32,7 +30,9 @@ from pyg_gorela.datasets.commonroad import (
     cut_windows,
     read_commonroad,
 )
-from pyg_gorela.datasets.protocol import protocol_from_datamodule_config  # noqa: E402
+from pyg_gorela.datasets.protocol import protocol_from_datamodule_config
+
+NEEDS_COMMONROAD_IO = "commonroad-io (the commonroad extra) is the reference the reader is compared against"
 
 REPO = osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__))))
 SHARED = os.environ.get("PYG_GORELA_COMMONROAD_DIR", osp.join(REPO, "..", "shared", "data", "commonroad"))
@@ -56,6 +56,9 @@ def peach(real):
 
 @pytest.fixture(scope="module")
 def peach_cr(real):
+    pytest.importorskip("commonroad", reason=NEEDS_COMMONROAD_IO)
+    from commonroad.common.file_reader import CommonRoadFileReader
+
     return CommonRoadFileReader(real[PEACH]).open()[0]
 
 
@@ -78,24 +81,14 @@ def test_protocol_instances_and_checks():
 
 
 # --- map -----------------------------------------------------------------------------------------
-def test_real_map_lanes_neighbours_marks(peach, peach_cr):
+def test_real_map_lanes_neighbours_marks(peach):
     m = peach.map
     m.validate()
-    net = peach_cr.lanelet_network
-    assert len(m.lanes) == len(net.lanelets) == 79 and m.crosswalks == []
+    assert len(m.lanes) == 79 and m.crosswalks == []
     assert peach.repairs == {"dropped_obstacles": [], "dropped_references": 0}
-    by_id = {ll.lanelet_id: ll for ll in net.lanelets}
     for lane in m.lanes:
-        ll = by_id[lane.id]
-        np.testing.assert_array_equal(lane.centerline, ll.center_vertices)
-        np.testing.assert_array_equal(lane.left_boundary, ll.left_vertices)
-        assert lane.successors == list(ll.successor) and lane.predecessors == list(ll.predecessor)
-        # neighbours only where the adjacent lanelet runs the same direction
-        assert lane.left_neighbor == (ll.adj_left if ll.adj_left_same_direction else None)
-        assert lane.right_neighbor == (ll.adj_right if ll.adj_right_same_direction else None)
-        assert lane.width == pytest.approx(np.linalg.norm(ll.left_vertices - ll.right_vertices, axis=1).mean())
-    # oncoming lanelets exist and are not neighbours
-    assert any(ll.adj_left is not None and not ll.adj_left_same_direction for ll in net.lanelets)
+        np.testing.assert_array_equal(lane.centerline, 0.5 * (lane.left_boundary + lane.right_boundary))
+        assert lane.width == pytest.approx(np.linalg.norm(lane.left_boundary - lane.right_boundary, axis=1).mean())
     # broad_solid -> SOLID; left lines without a same-direction left neighbour are yellow (US convention)
     assert Counter(lane.left_mark for lane in m.lanes) == {
         "UNKNOWN": 37,
@@ -108,7 +101,23 @@ def test_real_map_lanes_neighbours_marks(peach, peach_cr):
     assert sum(lane.is_intersection for lane in m.lanes) == 16  # the outgoing lanelets of the intersection
     assert {lane.lane_type for lane in m.lanes} == {"VEHICLE"}
     g = m.to_networkx()
-    assert g.number_of_nodes() == 79 and g.number_of_edges() == sum(len(ll.successor) for ll in net.lanelets)
+    assert g.number_of_nodes() == 79 and g.number_of_edges() == sum(len(lane.successors) for lane in m.lanes)
+
+
+def test_real_map_against_commonroad_io_objects(peach, peach_cr):
+    net = peach_cr.lanelet_network
+    assert len(peach.map.lanes) == len(net.lanelets)
+    by_id = {ll.lanelet_id: ll for ll in net.lanelets}
+    for lane in peach.map.lanes:
+        ll = by_id[lane.id]
+        np.testing.assert_array_equal(lane.centerline, ll.center_vertices)
+        np.testing.assert_array_equal(lane.left_boundary, ll.left_vertices)
+        assert lane.successors == list(ll.successor) and lane.predecessors == list(ll.predecessor)
+        # neighbours only where the adjacent lanelet runs the same direction
+        assert lane.left_neighbor == (ll.adj_left if ll.adj_left_same_direction else None)
+        assert lane.right_neighbor == (ll.adj_right if ll.adj_right_same_direction else None)
+    # oncoming lanelets exist and are not neighbours
+    assert any(ll.adj_left is not None and not ll.adj_left_same_direction for ll in net.lanelets)
 
 
 def test_real_map_without_colour_rule(real):
@@ -323,3 +332,220 @@ def test_missing_folder_and_bad_arguments(tmp_path):
         CommonRoad(str(tmp_path), split="empty", protocol={"num_history": 5})
     with pytest.raises(ValueError, match="'spacing' must be a finite number > 0, got 0"):
         CommonRoad(str(tmp_path), split="empty", spacing=0)
+
+
+# --- the reader against commonroad-io ------------------------------------------------------------
+US101 = ["USA_US101-17_1_T-1.xml", "USA_US101-24_2_T-1.xml", "USA_US101-5_1_T-1.xml", "USA_US101-6_1_T-1.xml"]
+SHARED_FILES = [PEACH, LANKER] + [f"us101/{name}" for name in US101]  # 2020a and 2018b (Lanker)
+
+
+def _assert_same_scenario(ours, ref):
+    """Equal ids, repairs, recordings and map elements: arrays equal, not close."""
+    assert ours.scenario_id == ref.scenario_id and ours.repairs == ref.repairs
+    for name in ("track_ids", "object_type", "size", "position", "yaw", "speed", "observed"):
+        np.testing.assert_array_equal(getattr(ours.recording, name), getattr(ref.recording, name), err_msg=name)
+    assert ours.recording.dt == ref.recording.dt
+    assert [lane.id for lane in ours.map.lanes] == [lane.id for lane in ref.map.lanes]
+    for a, b in zip(ours.map.lanes, ref.map.lanes):
+        for name in ("centerline", "left_boundary", "right_boundary"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"lane {a.id} {name}")
+        for name in ("successors", "predecessors", "left_neighbor", "right_neighbor", "lane_type", "left_mark"):
+            assert getattr(a, name) == getattr(b, name), f"lane {a.id} {name}"
+        for name in ("right_mark", "is_intersection", "speed_limit", "width"):
+            assert getattr(a, name) == getattr(b, name), f"lane {a.id} {name}"
+    assert [c.id for c in ours.map.crosswalks] == [c.id for c in ref.map.crosswalks]
+    for a, b in zip(ours.map.crosswalks, ref.map.crosswalks):
+        np.testing.assert_array_equal(a.polygon, b.polygon)
+
+
+@pytest.fixture(scope="module")
+def reference():
+    pytest.importorskip("commonroad", reason=NEEDS_COMMONROAD_IO)
+    from commonroad_io_reference import read_with_commonroad_io
+
+    return read_with_commonroad_io
+
+
+@pytest.mark.parametrize("name", SHARED_FILES)
+def test_reader_equals_commonroad_io_on_the_shared_files(name, reference):
+    path = osp.join(SHARED, name)
+    if not osp.isfile(path):
+        pytest.skip(f"shared CommonRoad scenario {name!r} not found under {SHARED!r}")
+    for yellow in (True, False):
+        _assert_same_scenario(read_commonroad(path, yellow_left_edge=yellow), reference(path, yellow_left_edge=yellow))
+
+
+def test_reader_equals_commonroad_io_on_intervals_and_shapes(real, reference, tmp_path):
+    """What the shared files do not have: orientation and velocity intervals (one past 2 pi), circle and
+    polygon shapes, a bus lane, a crosswalk and a sidewalk lanelet."""
+    src = open(real[PEACH]).read()
+    # the first trajectory state of obstacle 507: intervals around its exact orientation and velocity
+    i = src.index("<trajectory>", src.index('<dynamicObstacle id="507">'))
+    j = src.index("</state>", i)
+    state = src[i:j]
+    state = state.replace(
+        "<exact>-2.5031</exact>", "<intervalStart>5.9</intervalStart><intervalEnd>6.5</intervalEnd>", 1
+    )
+    state = state.replace("<exact>6.9799</exact>", "<intervalStart>6.5</intervalStart><intervalEnd>7.5</intervalEnd>")
+    src = src[:i] + state + src[j:]
+    src = src.replace(
+        "<rectangle>\n        <length>4.572</length>\n        <width>2.0422</width>\n      </rectangle>",
+        "<circle><radius>1.1</radius></circle>",
+        1,
+    )
+    k = src.index("<rectangle>", src.index('<dynamicObstacle id="512">'))
+    m = src.index("</rectangle>", k) + len("</rectangle>")
+    corners = "".join(f"<point><x>{x}</x><y>{y}</y></point>" for x, y in ((0, 0), (4.5, 0.2), (4.4, 2.1), (0, 1.9)))
+    src = src[:k] + f"<polygon>{corners}</polygon>" + src[m:]
+    lanelets = [mm.start() for mm in re.finditer(r"<laneletType>", src)]
+    assert len(lanelets) >= 3
+    for kind, at in zip(("sidewalk", "crosswalk", "busLane"), lanelets[-3:][::-1]):  # from the end: offsets hold
+        end = src.index("</laneletType>", at)
+        src = src[: at + len("<laneletType>")] + kind + src[end:]
+    path = tmp_path / "variants.xml"
+    path.write_text(src)
+    ours = read_commonroad(str(path))
+    assert len(ours.map.crosswalks) == 1 and {lane.lane_type for lane in ours.map.lanes} == {"VEHICLE", "BUS"}
+    k507 = ours.recording.track_ids.index("507")
+    assert ours.recording.speed[k507, 1] == 7.0 and tuple(ours.recording.size[k507]) == (2.2, 2.2)
+    assert ours.recording.yaw[k507, 1] == pytest.approx(6.2 - 2 * math.pi)  # shifted into [-2 pi, 2 pi]
+    np.testing.assert_allclose(ours.recording.size[ours.recording.track_ids.index("512")], [4.5, 2.1])
+    _assert_same_scenario(ours, reference(str(path)))
+
+
+# --- the reader on what commonroad-io does not check the same way -------------------------------
+def _minimal(states: str, lanelet_extra: str = "", right_points=((0, -2), (10, -2)), root_extra="") -> str:
+    """A 2020a scenario of one lanelet and one car whose initial state and trajectory are ``states``."""
+
+    def points(ps):
+        return "".join(f"<point><x>{x}</x><y>{y}</y></point>" for x, y in ps)
+
+    return (
+        f'<?xml version="1.0"?><commonRoad commonRoadVersion="2020a" benchmarkID="ZAM_Test-1_1_T-1" '
+        f'timeStepSize="0.1"{root_extra}>'
+        f'<lanelet id="1"><leftBound>{points(((0, 2), (10, 2)))}</leftBound>'
+        f"<rightBound>{points(right_points)}</rightBound>{lanelet_extra}</lanelet>"
+        f'<dynamicObstacle id="3"><type>car</type><shape><rectangle><length>4</length><width>2</width>'
+        f"</rectangle></shape>{states}</dynamicObstacle></commonRoad>"
+    )
+
+
+def _state(tag, t, x, y, extra=""):
+    return (
+        f"<{tag}><position><point><x>{x}</x><y>{y}</y></point></position><time><exact>{t}</exact></time>{extra}</{tag}>"
+    )
+
+
+def test_missing_orientation_and_point_mass_velocity(tmp_path):
+    # initial state without orientation and velocity: both from the motion (commonroad-io would set 0)
+    motion = "".join(_state("state", t, 1.0 * t, 1.0 * t) for t in (1, 2))
+    path = tmp_path / "motion.xml"
+    path.write_text(_minimal(f"{_state('initialState', 0, 0, 0)}<trajectory>{motion}</trajectory>"))
+    rec = read_commonroad(str(path)).recording
+    np.testing.assert_allclose(rec.yaw[0], math.pi / 4)
+    np.testing.assert_allclose(rec.speed[0], math.sqrt(2) / 0.1)
+    # a point-mass state: (velocity, velocityY) is the map-frame velocity; the speed is along the heading
+    pm = "<velocity><exact>3.0</exact></velocity><velocityY><exact>4.0</exact></velocityY>"
+    path.write_text(_minimal(_state("initialState", 0, 0, 0, pm)))
+    rec = read_commonroad(str(path)).recording
+    assert rec.yaw[0, 0] == pytest.approx(math.atan2(4, 3)) and rec.speed[0, 0] == pytest.approx(5.0)
+    np.testing.assert_allclose(rec.velocity[0, 0], [3.0, 4.0])
+
+
+@pytest.mark.parametrize(
+    "text, error, message",
+    [
+        (
+            _minimal(_state("initialState", 0, 0, 0), right_points=((0, -2), (5, -2), (10, -2))),
+            CommonRoadReadError,
+            "lanelet 1: <leftBound> has 2 points but <rightBound> 3",
+        ),
+        (
+            _minimal(_state("initialState", 0, 0, 0), right_points=((0, -2),)),
+            CommonRoadReadError,
+            "lanelet 1: <rightBound> has 1 point(s); a bound needs 2 or more",
+        ),
+        (
+            _minimal(_state("initialState", 0, 0, 0)).replace("<y>-2</y>", "", 1),
+            CommonRoadReadError,
+            "lanelet 1: <point> has no <y> value",
+        ),
+        (
+            _minimal(_state("initialState", 0, 0, 0)).replace("<x>10</x>", "<x>ten</x>", 1),
+            CommonRoadReadError,
+            "lanelet 1: 'ten' is not a number",
+        ),
+        (
+            _minimal(_state("initialState", 0, 0, 0), '<successor ref="x"/>'),
+            CommonRoadReadError,
+            "lanelet 1: 'x' is not a number",
+        ),
+        (
+            _minimal("<initialState><time><exact>0</exact></time></initialState><trajectory><state/></trajectory>"),
+            CommonRoadReadError,
+            "obstacle 3: a <state> has no <time>",
+        ),
+        (
+            _minimal(_state("initialState", 0, 0, 0, "<velocity><intervalStart>2</intervalStart></velocity>")),
+            CommonRoadReadError,
+            "obstacle 3: <velocity> has neither <exact> nor <intervalStart> and <intervalEnd>",
+        ),
+        (
+            _minimal(
+                _state(
+                    "initialState",
+                    0,
+                    0,
+                    0,
+                    "<velocity><intervalStart>2</intervalStart><intervalEnd>1</intervalEnd></velocity>",
+                )
+            ),
+            CommonRoadReadError,
+            "obstacle 3: <velocity> interval starts at 2.0 after its end 1.0",
+        ),
+        (
+            _minimal(_state("initialState", 0, 0, 0)).replace(' timeStepSize="0.1"', ""),
+            ResampleError,
+            "time step size (timeStepSize) must be a finite number > 0, got None",
+        ),
+        (
+            _minimal(_state("initialState", 0, 0, 0)).replace("</commonRoad>", '<lanelet id="1"/></commonRoad>'),
+            CommonRoadReadError,
+            "lanelet 1 has no <leftBound>",
+        ),
+        (
+            _minimal(_state("initialState", 0, 0, 0)).replace(
+                '<?xml version="1.0"?>', '<?xml version="1.0"?><!DOCTYPE c [<!ENTITY a "aaaa">]>'
+            ),
+            NotCommonRoadError,
+            "declares a DTD (<!DOCTYPE ...>): CommonRoad files have none",
+        ),
+    ],
+    ids=[
+        "bound_lengths",
+        "short_bound",
+        "point_without_y",
+        "coordinate_not_a_number",
+        "ref_not_a_number",
+        "state_without_time",
+        "half_interval",
+        "reversed_interval",
+        "no_time_step_size",
+        "lanelet_without_bounds",
+        "dtd",
+    ],
+)
+def test_malformed_elements_are_named(tmp_path, text, error, message):
+    path = tmp_path / "bad.xml"
+    path.write_text(text)
+    with pytest.raises(error, match=re.escape(f"'{path}'") + ".*" + re.escape(message)):
+        read_commonroad(str(path))
+
+
+def test_duplicate_lanelet_ids_are_refused(tmp_path):
+    text = _minimal(_state("initialState", 0, 0, 0))
+    lanelet = text[text.index("<lanelet") : text.index("</lanelet>") + len("</lanelet>")]
+    path = tmp_path / "twice.xml"
+    path.write_text(text.replace(lanelet, lanelet * 2))
+    with pytest.raises(CommonRoadReadError, match=re.escape("lanelet id(s) [1] appear more than once")):
+        read_commonroad(str(path))
