@@ -466,7 +466,6 @@ def _check_train_args(args: argparse.Namespace) -> None:
                 f"{', '.join(given)}"
             )
     if args.dataset == "commonroad":
-        _require_commonroad()
         _check_commonroad_root(args.root, [args.train_split or "train", args.val_split or "val"])
         if args.protocol_from is not None:
             _check_checkpoint(args.protocol_from, "--protocol-from")
@@ -611,18 +610,18 @@ def evaluate_main(argv: Optional[List[str]] = None):
 
 
 def _require_commonroad() -> None:
-    r"""Raises :class:`MissingExtraError` without commonroad-io (the ``commonroad`` extra)."""
+    r"""Raises :class:`MissingExtraError` without commonroad-io (the ``commonroad`` extra): its writer writes
+    CommonRoad files (reading needs no extra)."""
     try:
         import commonroad  # noqa: F401
     except ImportError as e:
         raise MissingExtraError(
-            f"reading and writing CommonRoad files needs commonroad-io, which is not installed "
+            f"writing CommonRoad files needs commonroad-io, which is not installed "
             f"({e}): pip install 'pyg-gorela[commonroad]' (or pip install commonroad-io)"
         ) from e
 
 
 def _evaluate_commonroad(args: argparse.Namespace):
-    _require_commonroad()
     if args.root is None:
         raise UsageError("evaluate: --dataset commonroad needs --root, the folder holding <split>/*.xml")
     if args.bf16 or args.invariance or args.num_scenes is not None:
@@ -760,7 +759,6 @@ def _stats_dataset(spec: str, num_scenes: int, stride: float, processed_root: Op
 
         return HighwaySim(root, split or "val", num_scenes=num_scenes, log=False)
     if kind == "commonroad":
-        _require_commonroad()
         from dataclasses import replace
 
         from pyg_gorela.datasets import HIGHWAY_SIM_PROTOCOL, CommonRoad

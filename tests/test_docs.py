@@ -3,7 +3,9 @@
 The blocks of one page run in page order in one namespace, in an empty working
 directory, so a page reads (and runs) like a script. A block that is a fragment
 on purpose has the line ``<!-- skip-test: why -->`` right before its fence; it is
-reported as skipped with that reason. Bash and plain blocks are not run.
+reported as skipped with that reason. Bash and plain blocks are not run. A page
+whose block needs the module of an extra that ``all`` leaves out (:obj:`EXTRA_MODULES`)
+is skipped from that block on where the extra is not installed.
 """
 
 import glob
@@ -65,6 +67,8 @@ PAGES = sorted([osp.join(REPO, "README.md")] + glob.glob(osp.join(REPO, "docs", 
 BLOCKS = {osp.relpath(p, REPO): read_blocks(p) for p in PAGES}
 PAGES_WITH_CODE = [page for page, blocks in BLOCKS.items() if blocks]
 SKIPPED = [b for blocks in BLOCKS.values() for b in blocks if b.skip]
+#: Top-level modules of the extras that ``all`` leaves out -> what to install.
+EXTRA_MODULES = {"commonroad": "commonroad-io (the commonroad extra)"}
 
 
 def run_page(blocks: List[Block]) -> dict:
@@ -81,7 +85,26 @@ def run_page(blocks: List[Block]) -> dict:
 def test_code_blocks_run(page, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # blocks that write files write them here
     monkeypatch.setenv("MPLBACKEND", "Agg")
-    run_page(BLOCKS[page])
+    run_page_or_skip(page, BLOCKS[page])
+
+
+def run_page_or_skip(page: str, blocks: List[Block]) -> dict:
+    try:
+        return run_page(blocks)
+    except ModuleNotFoundError as e:
+        top = (e.name or "").split(".")[0]
+        if top not in EXTRA_MODULES:
+            raise
+        pytest.skip(f"{page}: a block needs {EXTRA_MODULES[top]}, which is not installed")
+
+
+def test_a_block_needing_a_left_out_extra_skips(monkeypatch):
+    monkeypatch.setitem(sys.modules, "commonroad", None)  # import fails as if not installed
+    blocks = [Block("page.md", 1, "x = 1", None), Block("page.md", 3, "import commonroad", None)]
+    with pytest.raises(pytest.skip.Exception, match=r"page.md: a block needs commonroad-io \(the commonroad extra\)"):
+        run_page_or_skip("page.md", blocks)
+    with pytest.raises(ModuleNotFoundError):  # any other missing module fails
+        run_page_or_skip("page.md", [Block("page.md", 1, "import no_such_module_here", None)])
 
 
 @pytest.mark.parametrize("block", SKIPPED, ids=[f"{b.page}:{b.line}" for b in SKIPPED])

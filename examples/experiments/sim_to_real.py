@@ -327,7 +327,7 @@ def page(args, highway: dict, runs: dict) -> str:
         "Evaluate a checkpoint on a folder of CommonRoad XML files (`DIR/test/*.xml`), its windows 1 s apart:",
         "",
         "```bash",
-        'pip install "pyg-gorela[train,commonroad]"',
+        'pip install "pyg-gorela[train]"',
         "gorela train                                            # the main job: runs/gorela/checkpoints/last.ckpt",
         "gorela evaluate runs/gorela/checkpoints/last.ckpt --dataset commonroad --root DIR --split test --stride 1",
         "```",

@@ -98,12 +98,9 @@ def real_maps():
     xml = sorted(
         glob.glob(osp.join(SHARED, "commonroad", "*.xml")) + glob.glob(osp.join(SHARED, "commonroad", "*", "*.xml"))
     )
-    try:
-        from pyg_gorela.datasets.commonroad import read_commonroad
+    from pyg_gorela.datasets.commonroad import read_commonroad
 
-        maps += [(osp.basename(p), read_commonroad(p).map) for p in xml]
-    except ImportError:
-        pass
+    maps += [(osp.basename(p), read_commonroad(p).map) for p in xml]
     from pyg_gorela.sim.highway_map import generate_highway_map
 
     maps += [(f"highway_sim_{seed}", generate_highway_map(seed).to_map_elements()) for seed in range(4)]

@@ -334,6 +334,23 @@ def test_missing_folder_and_bad_arguments(tmp_path):
         CommonRoad(str(tmp_path), split="empty", spacing=0)
 
 
+def test_reading_needs_no_commonroad_io(real, monkeypatch, tmp_path, capsys):
+    import sys
+
+    from pyg_gorela import cli
+
+    for name in ["commonroad"] + [m for m in sys.modules if m.startswith("commonroad.")]:
+        monkeypatch.setitem(sys.modules, name, None)  # import fails as if not installed
+    assert read_commonroad(real[PEACH]).recording.position.shape == (9, 61, 2)
+    (tmp_path / "real").mkdir()
+    os.symlink(real[PEACH], tmp_path / "real" / PEACH)
+    assert len(CommonRoad(str(tmp_path), split="real", protocol=SHORT, num_workers=0, log=False)) == 4
+    # writing does need it, and says so
+    assert cli.main(["export", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "writing CommonRoad files needs commonroad-io" in err and "pip install 'pyg-gorela[commonroad]'" in err
+
+
 # --- the reader against commonroad-io ------------------------------------------------------------
 US101 = ["USA_US101-17_1_T-1.xml", "USA_US101-24_2_T-1.xml", "USA_US101-5_1_T-1.xml", "USA_US101-6_1_T-1.xml"]
 SHARED_FILES = [PEACH, LANKER] + [f"us101/{name}" for name in US101]  # 2020a and 2018b (Lanker)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("commonroad")
+pytest.importorskip("commonroad", reason="the exporter writes with commonroad-io (the commonroad extra)")
 
 from commonroad.common.file_reader import CommonRoadFileReader  # noqa: E402
 
@@ -217,20 +217,6 @@ def test_cli_commonroad_argument_errors(checkpoint, exported, tmp_path, capsys):
     assert "CommonRoad: no folder" in capsys.readouterr().err
     assert cli.main(["export", str(tmp_path / "x"), "--maps", "0"]) == 2
     assert "argument --maps: must be at least 1, got 0" in capsys.readouterr().err
-
-
-def test_missing_extra_is_named(monkeypatch, tmp_path, capsys):
-    import sys
-
-    from pyg_gorela import cli
-
-    for name in ("commonroad", "commonroad.common.reader.file_reader_xml"):
-        monkeypatch.setitem(sys.modules, name, None)  # import fails as if not installed
-    (tmp_path / "test").mkdir()
-    with pytest.raises(ImportError, match=r"pip install pyg-gorela\[commonroad\]"):
-        CommonRoad(str(tmp_path), split="test")
-    assert cli.main(["export", str(tmp_path / "out")]) == 2
-    assert "pip install 'pyg-gorela[commonroad]'" in capsys.readouterr().err
 
 
 def test_cli_export(tmp_path, capsys):

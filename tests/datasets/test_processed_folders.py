@@ -290,7 +290,6 @@ def test_av2_scene_values_must_be_plain(av2_scenario_dir, tmp_path):
 # --- CommonRoad -----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def commonroad_files():
-    pytest.importorskip("commonroad")
     paths = {f: osp.join(COMMONROAD_DIR, f) for f in (PEACH, LANKER)}
     if not all(osp.isfile(p) for p in paths.values()):
         pytest.skip(f"real CommonRoad scenarios not found under {COMMONROAD_DIR!r}")

@@ -146,7 +146,6 @@ US101 = osp.join(osp.dirname(__file__), "..", "..", "..", "shared", "data", "com
 
 @pytest.mark.skipif(not osp.isdir(US101), reason="the recorded US-101 scenes are not in ../shared")
 def test_recorded_us101_statistics(tmp_path):
-    pytest.importorskip("commonroad")
     from dataclasses import replace
 
     from pyg_gorela.datasets import HIGHWAY_SIM_PROTOCOL, CommonRoad

@@ -10,7 +10,6 @@ import pytest
 import torch
 
 pytest.importorskip("lightning")
-pytest.importorskip("commonroad")
 
 from pyg_gorela import cli  # noqa: E402
 from pyg_gorela.datasets import ForecastProtocol, protocol_from_checkpoint  # noqa: E402
