@@ -598,6 +598,8 @@ def commonroad_recording(root: ElementTree.Element, source: str = "scenario") ->
     dt = _time_step_size(root, source)
     obstacles = []
     for el in _dynamic_obstacles(root):
+        if el.find("initialState") is None:  # no states (read_commonroad drops and lists these)
+            continue
         oid = _ref(el, f"{source}: an obstacle", "id")
         where = f"{source}: obstacle {oid}"
         initial = _state(el.find("initialState"), where)
