@@ -4,7 +4,7 @@ from typing import Dict, Iterator, Optional, Tuple, Union
 
 import torch
 from torch import Tensor
-from torch.nn import Module, Parameter
+from torch.nn import Module
 from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.scene_graph import global_goal_node
@@ -102,5 +102,5 @@ class GoalBasedDecoder(Module):
     def map_edge_terms(self, lane_pose: Tensor, lane_edge_index_dict) -> Optional[EdgeTerms]:
         return self.goal_decoder.map_edge_terms(lane_pose, lane_edge_index_dict)
 
-    def map_parameters(self) -> Iterator[Parameter]:
-        return self.goal_decoder.map_parameters()
+    def map_tensors(self) -> Iterator[Tensor]:
+        return self.goal_decoder.map_tensors()

@@ -1,6 +1,5 @@
 """GoRela (Sec. IV): the reference model assembled from its stages."""
 
-import hashlib
 import os
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Dict, List, Literal, Optional, Tuple, Union
@@ -31,7 +30,7 @@ from pyg_gorela.models.input_frame import (
     check_history_settings,
 )
 from pyg_gorela.models.lane_encoder import LANE_EDGE_TYPES, LaneGraphEncoder
-from pyg_gorela.models.map_cache import MapCache, optimizer_steps
+from pyg_gorela.models.map_cache import MapCache, WeightsState
 from pyg_gorela.models.mlp_decoder import MLPDecoder
 from pyg_gorela.models.scene_encoder import AGENT_EDGE_TYPES, SCENE_EDGE_TYPES, NoSceneEncoder, SceneEncoder
 from pyg_gorela.models.trajectory_completion import GOAL_SCALE, TrajectoryCompletion
@@ -92,8 +91,7 @@ def legacy_parameter_name(name: str) -> str:
 
 
 def _read_legacy_names(module, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors):
-    """load_state_dict pre-hook: the weights change, and a checkpoint with the legacy names is renamed."""
-    module.weights_changed()
+    """load_state_dict pre-hook: a checkpoint with the legacy names is renamed."""
     if prefix + "lane_input.weight" not in state_dict:
         return
     for key in [k for k in state_dict if k.startswith(prefix)]:
@@ -274,8 +272,7 @@ class GoRela(Module):
         super().__init__()
         config = replace(config or GoRelaConfig(), **kwargs)
         self.config = config
-        self._weights_version = 0  # raised by weights_changed(): the map weights digest is then recomputed
-        self._map_digest = (None, None)
+        self._weights_version = 0  # raised by weights_changed() and by casts: part of map_weights_state()
         c = config.hidden_channels
         # Each ablation is a stage chosen here, in the order the stages create their parameters.
         if config.relative:
@@ -414,7 +411,7 @@ class GoRela(Module):
         self, data: HeteroData, cache: Optional[MapCache], map_embedding: Optional[Tensor]
     ) -> Dict[str, Tensor]:
         if cache is not None:
-            cache.check(data, self.map_weights_digest() if cache.weights is not None else None)
+            cache.check(data, self.map_weights_state() if cache.weights_state is not None else None)
             map_embedding = cache.embedding
         if map_embedding is None:
             lane_x = self.encode_map(data)
@@ -472,40 +469,42 @@ class GoRela(Module):
 
     # Map cache #############################################################
 
-    def _map_parameters(self) -> List[Tensor]:
+    def _map_tensors(self) -> List[Tensor]:
         return [
             *self.lane_encoder.parameters(),
+            *self.lane_encoder.buffers(),
             *self.scene_encoder.parameters(),
-            *self.decoder.map_parameters(),
+            *self.scene_encoder.buffers(),
+            *self.decoder.map_tensors(),
         ]
 
     def weights_changed(self) -> None:
-        r"""Tells the model that its weights were written to by other means
-        than an optimizer step, :meth:`load_state_dict` or a move/cast, so
-        that :meth:`map_weights_digest` is recomputed (see :class:`MapCache`
-        for the staleness rule)."""
+        r"""Tells the model that its weights were written to by means that
+        bypass autograd's version counter (through ``p.data``, or a
+        ``fused=True`` optimizer step in torch 2.13), so that every
+        :class:`MapCache` computed before is stale (see :class:`MapCache` for
+        the staleness rule)."""
         self._weights_version += 1
 
     def _apply(self, fn, recurse=True):
-        self.weights_changed()  # to(), double(), cuda(), ...
-        return super()._apply(fn, recurse)
+        # A cast may end on the old data pointers (float -> bfloat16 -> float): count every change of data.
+        before = self.map_weights_state()
+        out = super()._apply(fn, recurse)
+        if self.map_weights_state() != before:
+            self.weights_changed()
+        return out
 
-    def map_weights_digest(self) -> str:
-        r"""A digest of the weights a :class:`MapCache` depends on (the lane
-        encoder's, and the PairPose and graph layers of the scene encoder
-        and the goal decoder), taken of their values rounded to bfloat16, so
-        that casting the model and its cache to another dtype keeps it while
-        training or loading other weights changes it. Recomputed only after
-        an optimizer step, :meth:`load_state_dict`, a move or cast, or
-        :meth:`weights_changed` (the rule of :class:`MapCache`)."""
-        key = (optimizer_steps(), self._weights_version)
-        if self._map_digest[0] != key:
-            digest = hashlib.blake2b(digest_size=16)
-            for p in self._map_parameters():
-                rounded = p.detach().to("cpu", torch.bfloat16)
-                digest.update(rounded.view(torch.int16).numpy().tobytes())
-            self._map_digest = (key, digest.hexdigest())
-        return self._map_digest[1]
+    def map_weights_state(self) -> WeightsState:
+        r"""The state of the weights and buffers a :class:`MapCache`
+        depends on (the lane encoder's, and the PairPose and graph layers of
+        the scene encoder and the goal decoder): per tensor its data
+        pointer, autograd version counter (``Tensor._version``), dtype and
+        device, with the count of :meth:`weights_changed` calls and of casts.
+        Any in-place write, :meth:`load_state_dict`, optimizer step, move or
+        cast changes it; it costs a walk over those tensors and reads no
+        values. Only comparable within one process."""
+        tensors = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in self._map_tensors())
+        return self._weights_version, tensors
 
     @torch.no_grad()
     def cache_map(self, lane_graph: HeteroData) -> MapCache:
@@ -519,7 +518,7 @@ class GoRela(Module):
         without it up to float rounding. Computed without autograd: for
         training, pass ``map_embedding=cache.embedding`` instead (a frozen
         lane encoder). The cache is valid while the model's map weights
-        keep its digest (see :class:`MapCache`)."""
+        keep their state (:meth:`map_weights_state`; see :class:`MapCache`)."""
         pose = lane_graph["lane"].pose
         ei = {e: lane_graph[e].edge_index for e in LANE_EDGE_TYPES if e in lane_graph.edge_types}
         edge_terms = {}
@@ -527,7 +526,7 @@ class GoRela(Module):
             terms = stage.map_edge_terms(pose, ei)
             if terms is not None:
                 edge_terms[name] = terms
-        return MapCache(self.encode_map(lane_graph), ei, edge_terms, self.map_weights_digest())
+        return MapCache(self.encode_map(lane_graph), ei, edge_terms, self.map_weights_state())
 
     # Forward and loss ######################################################
 

@@ -2,11 +2,10 @@
 
 import pickle
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Union
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import Tensor
-from torch.optim.optimizer import register_optimizer_step_post_hook
 from torch_geometric.data import HeteroData
 from torch_geometric.typing import EdgeType
 
@@ -15,24 +14,12 @@ from pyg_gorela.serialization import safe_load
 _KEY_SEP = "__"
 STALE_MESSAGE = (
     "the map cache was computed with other weights than the "
-    "model's (it was trained or loaded since): compute it "
-    "again with cache_map"
+    "model's (they were trained, loaded, written, moved or "
+    "cast since): compute it again with cache_map"
 )
-_optimizer_steps = 0
-
-
-def _count_optimizer_step(optimizer, args, kwargs) -> None:
-    global _optimizer_steps
-    _optimizer_steps += 1
-
-
-# Every optimizer step may change a model's map weights: GoRela recomputes their digest after one.
-register_optimizer_step_post_hook(_count_optimizer_step)
-
-
-def optimizer_steps() -> int:
-    r"""How many optimizer steps (of any :class:`torch.optim.Optimizer`) this process has taken."""
-    return _optimizer_steps
+#: What :meth:`GoRela.map_weights_state <pyg_gorela.models.GoRela.map_weights_state>` returns: a counter of the
+#: model's own and, per map weight, its data pointer, autograd version counter, dtype and device.
+WeightsState = Tuple[int, Tuple[Tuple[int, int, torch.dtype, torch.device], ...]]
 
 
 @dataclass
@@ -50,13 +37,17 @@ class MapCache:
     real AV2 scenario's 5,983 lane edges and six layers), against
     ``hidden x 4`` bytes per lane node for the embedding alone.
 
-    **Staleness.** A cache belongs to the weights it was computed with: it records a digest of the model's
-    map weights (``weights``) and the forward refuses it when the model's digest differs. The model
-    recomputes its digest only after something that may have changed its weights: an optimizer step (of any
-    :class:`torch.optim.Optimizer`), :meth:`~torch.nn.Module.load_state_dict`, a move or cast (``to``,
-    ``double``, ...) or a call to :meth:`~pyg_gorela.models.GoRela.weights_changed` (for weights written by
-    other means, e.g. by hand under :func:`torch.no_grad`). Compute the cache again after training or
-    loading other weights.
+    **Staleness.** A cache belongs to the weights it was computed with: it records the state of the model's
+    map weights (``weights_state``, :meth:`~pyg_gorela.models.GoRela.map_weights_state`: each tensor's data
+    pointer, dtype, device and autograd version counter) and the forward refuses it when the model's state
+    differs. Every in-place write to a weight raises its version counter (an optimizer step,
+    :meth:`~torch.nn.Module.load_state_dict`, ``p.add_(...)`` under :func:`torch.no_grad`), and a move or cast
+    (``to``, ``double``, ...) gives it new data, so any of them makes the cache stale; nothing is hashed and
+    nothing outside the model is watched. Writes that bypass the version counter (through ``p.data``, or the
+    ``fused=True`` optimizers of torch 2.13) are not seen: call
+    :meth:`~pyg_gorela.models.GoRela.weights_changed` after them. The state only has a meaning in the process
+    that computed it, so :meth:`save` does not store it and a loaded cache is not checked against the weights:
+    keep a saved cache with the checkpoint it was computed from.
 
     Attributes:
         embedding (Tensor): ``[N, hidden]`` lane-graph encoder output
@@ -66,15 +57,16 @@ class MapCache:
             same.
         edge_terms (dict): ``{"scene" | "decoder": [{rel: [E_rel, hidden]}
             per layer]}`` (empty for the baselines' layers and for M4).
-        weights (str, optional): Digest of the weights the cache was
-            computed with (:meth:`~pyg_gorela.models.GoRela.map_weights_digest`);
+        weights_state (tuple, optional): The state of the map weights the
+            cache was computed with
+            (:meth:`~pyg_gorela.models.GoRela.map_weights_state`);
             :obj:`None` skips that check.
     """
 
     embedding: Tensor
     edge_index_dict: Dict[EdgeType, Tensor]
     edge_terms: Dict[str, List[Dict[EdgeType, Tensor]]] = field(default_factory=dict)
-    weights: Optional[str] = None
+    weights_state: Optional[WeightsState] = None
 
     def __repr__(self) -> str:
         layers = {stack: len(v) for stack, v in self.edge_terms.items()}
@@ -85,11 +77,11 @@ class MapCache:
             f"dtype={self.embedding.dtype})"
         )
 
-    def check(self, data: HeteroData, weights: Optional[str] = None) -> None:
+    def check(self, data: HeteroData, weights_state: Optional[WeightsState] = None) -> None:
         r"""Raises a :class:`ValueError` unless ``data`` has the lane graph
         this cache was computed on (same node count, same lane relations
         with the same edges) on the same device and, where both are known,
-        the model's map weights digest ``weights`` is the cache's."""
+        the model's map weights state ``weights_state`` is the cache's."""
         device = data["lane"].pose.device
         if self.embedding.device != device:
             raise ValueError(
@@ -114,7 +106,7 @@ class MapCache:
                 raise ValueError(
                     f"the map cache was computed for another lane graph: the edges of relation {edge_type} differ"
                 )
-        if weights is not None and self.weights is not None and weights != self.weights:
+        if weights_state is not None and self.weights_state is not None and weights_state != self.weights_state:
             raise ValueError(STALE_MESSAGE)
 
     def to(self, device: Optional[Union[str, torch.device]] = None, dtype: Optional[torch.dtype] = None) -> "MapCache":
@@ -127,7 +119,7 @@ class MapCache:
                 stack: [{e: t.to(device, dtype) for e, t in layer.items()} for layer in layers]
                 for stack, layers in self.edge_terms.items()
             },
-            self.weights,
+            self.weights_state,
         )
 
     @staticmethod
@@ -143,7 +135,7 @@ class MapCache:
                 s: len(v) for s, v in cache.edge_terms.items()
             } != {s: len(v) for s, v in first.edge_terms.items()}:
                 raise ValueError("MapCache.cat needs caches of the same model: their relations or layers differ")
-            if cache.weights != first.weights:
+            if cache.weights_state != first.weights_state:
                 raise ValueError("MapCache.cat needs caches computed with the same weights")
         offsets = torch.tensor([0] + [c.embedding.size(0) for c in caches]).cumsum(0).tolist()
         edge_index = {
@@ -157,11 +149,12 @@ class MapCache:
             ]
             for stack, layers in first.edge_terms.items()
         }
-        return MapCache(torch.cat([c.embedding for c in caches]), edge_index, terms, first.weights)
+        return MapCache(torch.cat([c.embedding for c in caches]), edge_index, terms, first.weights_state)
 
     def save(self, path) -> None:
         r"""Saves the cache with :func:`torch.save` as plain tensors and
-        dicts, which :meth:`load` reads back with ``weights_only=True``."""
+        dicts, which :meth:`load` reads back with ``weights_only=True``
+        (without ``weights_state``, which has no meaning in another process)."""
         torch.save(
             {
                 "embedding": self.embedding,
@@ -170,7 +163,6 @@ class MapCache:
                     stack: [{_KEY_SEP.join(e): t for e, t in layer.items()} for layer in layers]
                     for stack, layers in self.edge_terms.items()
                 },
-                "weights": self.weights,
             },
             path,
         )
@@ -200,5 +192,4 @@ class MapCache:
                 stack: [{relation(k): t for k, t in layer.items()} for layer in layers]
                 for stack, layers in state["edge_terms"].items()
             },
-            state.get("weights"),
         )

@@ -5,7 +5,7 @@ from typing import Dict, Iterator, Optional, Tuple
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torch.nn import Module, Parameter
+from torch.nn import Module
 from torch_geometric.data import HeteroData
 from torch_geometric.nn import MLP
 
@@ -81,7 +81,7 @@ class MLPDecoder(Module):
     def map_edge_terms(self, lane_pose: Tensor, lane_edge_index_dict) -> None:
         return None
 
-    def map_parameters(self) -> Iterator[Parameter]:
+    def map_tensors(self) -> Iterator[Tensor]:
         return iter(())
 
     def extra_repr(self) -> str:

@@ -84,39 +84,101 @@ def test_map_cache_load_names_a_file_that_is_not_a_cache(tmp_path):
         MapCache.load(tmp_path / "missing.pt")
 
 
+STALE = "the map cache was computed with other weights"
+
+
 def test_map_cache_is_tied_to_the_weights(lane_graph, scene, small, tmp_path):
     torch.manual_seed(0)
     model = GoRela(**small).eval()
     cache = model.cache_map(lane_graph)
     path = tmp_path / "cache.pt"
     cache.save(path)
-    stale = "the map cache was computed with other weights"
-    # the same weights in another model object, in float64: still valid
-    twin = GoRela(**small).eval()
-    twin.load_state_dict(model.state_dict())
-    with torch.no_grad():
-        assert_same_forecast(
-            twin.double()(scene, map_embedding=MapCache.load(path).to(dtype=torch.float64)), model(scene), atol=1e-4
-        )
-    # other weights (another checkpoint, or training since): refused
+    # other weights (another model): refused
     other = GoRela(**small).eval()
-    with pytest.raises(ValueError, match=stale):
-        other(scene, map_embedding=cache)
+    with pytest.raises(ValueError, match=STALE):
+        other(scene, cache=cache)
+    # weights the cache does not depend on may change
+    with torch.no_grad():
+        for p in model.decoder.completion.parameters():
+            p.add_(1.0)
+        model(scene, cache=cache)
+    # the state has no meaning in another process: a saved cache is not checked, like one built by hand
+    loaded = MapCache.load(path)
+    assert loaded.weights_state is None and cache.weights_state == model.map_weights_state()
+    with torch.no_grad():
+        other(scene, cache=loaded)
+        model(scene, cache=MapCache(cache.embedding, cache.edge_index_dict, cache.edge_terms))
+    with pytest.raises(ValueError, match="computed with the same weights"):
+        MapCache.cat([cache, other.cache_map(lane_graph)])
+
+
+def _write_in_place(model):
+    with torch.no_grad():
+        model.lane_encoder.input.bias.add_(1.0)
+
+
+def _load_other_weights(model):
+    model.load_state_dict(GoRela(model.config).state_dict())
+
+
+def _optimizer_step(model, scene):
     optimizer = torch.optim.SGD(model.parameters(), lr=1e-3)
     model.loss(scene)["total"].backward()
     optimizer.step()
-    with pytest.raises(ValueError, match=stale):
-        model(scene, map_embedding=MapCache.load(path))
-    # weights the cache does not depend on may change
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        pytest.param(lambda model, scene: _write_in_place(model), id="in-place write"),
+        pytest.param(lambda model, scene: _load_other_weights(model), id="load_state_dict"),
+        pytest.param(lambda model, scene: model.load_state_dict(model.state_dict()), id="load_same_state_dict"),
+        pytest.param(_optimizer_step, id="optimizer step"),
+        pytest.param(lambda model, scene: model.to(torch.float64), id="to float64"),
+        pytest.param(lambda model, scene: model.to(torch.bfloat16).to(torch.float32), id="bfloat16 and back"),
+        pytest.param(lambda model, scene: model.weights_changed(), id="weights_changed"),
+    ],
+)
+def test_map_cache_goes_stale_when_the_map_weights_change(change, lane_graph, scene, small):
+    torch.manual_seed(0)
+    model = GoRela(**small).eval()
+    cache = model.cache_map(lane_graph)
+    change(model, scene)
+    with pytest.raises(ValueError, match=STALE):
+        model(scene, cache=cache)
+    with torch.no_grad():  # a cache computed again is valid
+        model(scene, cache=model.cache_map(lane_graph))
+
+
+def test_map_cache_stays_valid_while_nothing_changed(lane_graph, scene, small):
+    torch.manual_seed(0)
+    model = GoRela(**small).eval()
+    cache = model.cache_map(lane_graph)
+    state = model.map_weights_state()
     with torch.no_grad():
-        for p in twin.decoder.completion.parameters():
-            p.add_(1.0)
-    twin(scene, map_embedding=cache.to(dtype=torch.float64))
-    # a cache without a digest (built by hand) is not checked
-    unchecked = MapCache(cache.embedding, cache.edge_index_dict, cache.edge_terms)
-    model(scene, map_embedding=unchecked)
-    with pytest.raises(ValueError, match="computed with the same weights"):
-        MapCache.cat([cache, other.cache_map(lane_graph)])
+        model(scene)
+        model(scene, cache=cache)
+    model.loss(scene)["total"].backward()  # gradients are not weights
+    model.to("cpu").to(torch.float32).train().eval()  # moves and casts to what it is already
+    model.zero_grad()
+    assert model.map_weights_state() == state
+    with torch.no_grad():
+        model(scene, cache=cache)
+
+
+def test_a_fused_optimizer_step_is_announced_with_weights_changed(lane_graph, scene, small):
+    # torch 2.13's fused optimizers write the weights without raising their version counter (the documented gap)
+    torch.manual_seed(0)
+    model = GoRela(**small).eval()
+    cache = model.cache_map(lane_graph)
+    before = model.lane_encoder.input.weight.detach().clone()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3, fused=True)
+    model.loss(scene)["total"].backward()
+    optimizer.step()
+    assert not torch.equal(model.lane_encoder.input.weight, before)
+    model.weights_changed()
+    with pytest.raises(ValueError, match=STALE):
+        model(scene, cache=cache)
 
 
 def test_map_cache_of_a_batch(scene, other_scene, small):

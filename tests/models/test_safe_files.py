@@ -99,7 +99,7 @@ def test_crafted_map_cache_is_refused_and_never_runs(tmp_path, lane_graph):
         model.cache_map(lane_graph).save(tmp_path / "cache.pt")
     state = torch.load(tmp_path / "cache.pt", weights_only=True)
     marker = tmp_path / "PWNED"
-    state["weights"] = TouchMarker(marker)
+    state["embedding"] = TouchMarker(marker)
     torch.save(state, tmp_path / "evil.pt")
     with pytest.raises(
         UnsafeFileError,
@@ -107,8 +107,8 @@ def test_crafted_map_cache_is_refused_and_never_runs(tmp_path, lane_graph):
     ):
         MapCache.load(tmp_path / "evil.pt")
     assert not marker.exists()
-    # the normal cache still loads, with its digest
-    assert MapCache.load(tmp_path / "cache.pt").weights == model.map_weights_digest()
+    # the normal cache still loads
+    torch.testing.assert_close(MapCache.load(tmp_path / "cache.pt").embedding, model.cache_map(lane_graph).embedding)
 
 
 def test_safe_load_reasons_are_one_line(tmp_path):

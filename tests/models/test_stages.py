@@ -147,20 +147,27 @@ def test_cache_made_before_a_load_state_dict_is_refused(lane_graph, scene, small
     model.load_state_dict(GoRela(**small).state_dict())
     with pytest.raises(ValueError, match=STALE):
         model(scene, cache=cache)
-    # loading the same weights back keeps the cache valid
+    # a cache belongs to one model object: another one with the same weights computes its own, the same
     twin = GoRela(**small).eval()
     twin.load_state_dict(model.state_dict())
-    with torch.no_grad():
+    with pytest.raises(ValueError, match=STALE):
         twin(scene, cache=model.cache_map(lane_graph))
+    with torch.no_grad():
+        torch.testing.assert_close(
+            twin(scene, cache=twin.cache_map(lane_graph)).trajectories,
+            model(scene, cache=model.cache_map(lane_graph)).trajectories,
+            atol=0,
+            rtol=0,
+        )
 
 
-def test_weights_written_by_hand_count_once_announced(lane_graph, scene, small):
+def test_weights_written_through_data_count_once_announced(lane_graph, scene, small):
     torch.manual_seed(0)
     model = GoRela(**small).eval()
     cache = model.cache_map(lane_graph)
     with torch.no_grad():
-        model.lane_encoder.input.bias.add_(1.0)
-        model(scene, cache=cache)  # not announced: the digest is not recomputed (the documented rule)
+        model.lane_encoder.input.bias.data.add_(1.0)  # bypasses the version counter: not seen (the documented rule)
+        model(scene, cache=cache)
     model.weights_changed()
     with pytest.raises(ValueError, match=STALE):
         model(scene, cache=cache)
