@@ -349,19 +349,32 @@ def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainR
         TrainingInterrupted: SIGTERM or SIGINT; during training after saving ``out/checkpoints/last.ckpt``
             (:mod:`~pyg_gorela.training.interrupt`).
     """
+    with warnings.catch_warnings():  # the filters below hold for this call only
+        for message in _SILENCED_WARNINGS:
+            warnings.filterwarnings("ignore", message=message)
+        return _train(cfg, print_table)
+
+
+#: Lightning's warnings that :func:`train` silences (regular expressions of their messages): advice that does
+#: not apply to its runs.
+_SILENCED_WARNINGS = (
+    ".*does not have many workers.*",
+    ".*LeafSpec.*",
+    ".*smaller than the logging interval.*",
+    ".*exists and is not empty.*",  # resuming into the same folder
+    ".*litlogger.*",
+    # a run resumed mid-epoch (saved on a signal): its training sampler skips the batches done
+    ".*resuming from a checkpoint that ended before the epoch ended.*",
+)
+
+
+def _train(cfg: TrainConfig, print_table: bool) -> Optional[TrainResult]:
     import lightning.pytorch as L
     from lightning.pytorch.utilities import rank_zero_only
 
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
-    warnings.filterwarnings("ignore", message=".*does not have many workers.*")
-    warnings.filterwarnings("ignore", message=".*LeafSpec.*")
-    warnings.filterwarnings("ignore", message=".*smaller than the logging interval.*")
-    warnings.filterwarnings("ignore", message=".*exists and is not empty.*")  # resuming into the same folder
-    warnings.filterwarnings("ignore", message=".*litlogger.*")
     resume = _resume_path(cfg)  # refused before anything is built when it is not a safe checkpoint
-    # a run resumed mid-epoch (saved on a signal): its training sampler skips the batches done
-    warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended before the epoch ended.*")
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     cfg = with_init_checkpoint(cfg)
     t0 = time.perf_counter()
