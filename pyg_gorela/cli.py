@@ -213,8 +213,126 @@ def _require_lightning() -> None:
         ) from e
 
 
-def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
+@dataclasses.dataclass(frozen=True)
+class _TrainOption:
+    r"""How a :class:`~pyg_gorela.training.TrainConfig` field reads on the ``gorela train`` command line: the
+    flag is the field's name (``--max-epochs`` for ``max_epochs``) and the help ends with the field's default
+    (``note`` after it), so the two cannot disagree. A boolean field is a switch (``store_true``); a field whose
+    default is :obj:`None` shows ``unset`` (what :obj:`None` means there) or no default at all."""
+
+    help: str
+    type: Optional[Callable[[str], Any]] = None
+    choices: Optional[List[str]] = None
+    metavar: Optional[str] = None
+    note: Optional[str] = None
+    unset: Optional[str] = None
+
+
+def _train_options() -> Dict[str, _TrainOption]:
+    r"""The :class:`~pyg_gorela.training.TrainConfig` fields that are ``gorela train`` options, in the order of
+    ``--help``, by field name."""
+    from pyg_gorela.training.datamodule import DEFAULT_HIGHWAY_ROOT
     from pyg_gorela.training.module import BASELINE_NAMES, MODEL_NAMES
+
+    opt = _TrainOption
+    return {
+        "model": opt("variant", choices=[m for m in MODEL_NAMES if m not in BASELINE_NAMES]),
+        "dataset": opt("the training data", choices=["highway", "av2", "commonroad"]),
+        "root": opt(
+            "data folder (highway: generated there; av2: the folder holding <split>/<scenario_id>/; commonroad: "
+            "the folder holding <split>/*.xml)",
+            unset=f"{DEFAULT_HIGHWAY_ROOT} for highway",
+        ),
+        "processed_root": opt("av2, commonroad: where processed files go", unset="ROOT/processed"),
+        "train_split": opt("av2, commonroad: training split folder"),
+        "val_split": opt("av2, commonroad: validation split folder"),
+        "num_train": opt("training scenes, or all", type=_opt_count, note="commonroad: all windows"),
+        "num_val": opt("validation scenes, or all", type=_opt_count, note="commonroad: all"),
+        "init_from": opt(
+            "fine-tune: start from this checkpoint's weights, with its model and model hyper-parameters "
+            "(a new optimiser and schedule; with --dataset commonroad it also gives the windows, see --protocol-from)",
+            metavar="CKPT",
+        ),
+        "train_fraction": opt(
+            "use this fraction of the training split", type=_number(float, low=0, high=1, low_open=True)
+        ),
+        "hidden_channels": opt("width of the embeddings and layers", type=_count, note="paper: 128"),
+        "num_layers": opt("layers per graph stack", type=_count, note="paper: 3"),
+        "max_train_agents": opt("decoded agents per training scene, 'all' = paper", type=_opt_count, unset="all"),
+        "decoder_radius": opt(
+            "metres of map in each agent's decoder copy, 'all' = paper",
+            type=_number(float, low=0, low_open=True, all_is_none=True),
+            unset="all",
+        ),
+        "decoder_reach": opt(
+            "also keep only the lane nodes each agent can reach in this time (e.g. the horizon)",
+            type=_positive,
+            metavar="SECONDS",
+        ),
+        "batch_size": opt("scenes per batch and process", type=_count, note="paper: 64 in total"),
+        "lr": opt("Adam learning rate", type=_positive, note="the paper's main text; its appendix says 1e-5"),
+        "lr_schedule": opt(
+            "by optimisation step: 'step' decays by --lr-gamma at --lr-decay-at of the run, 'cosine' anneals to "
+            "--lr-gamma",
+            choices=["step", "cosine"],
+        ),
+        "lr_decay_at": opt(
+            "fraction of the run's steps where 'step' decays",
+            type=_number(float, low=0, low_open=True, high=1),
+            note="the paper's epoch 15 of 17",
+        ),
+        "lr_gamma": opt("decay factor", type=_positive),
+        "lr_step_size": opt("StepLR by epoch with this period instead (the paper read literally)", type=_count),
+        "max_epochs": opt("training epochs", type=_count, note="paper: 17"),
+        "max_steps": opt("stop after this many optimiser steps (-1: no limit)", type=_number(int, low=1, also=(-1,))),
+        "val_every": opt("validate every N epochs during training", type=_count, unset="only at the end"),
+        "checkpoint_every_steps": opt("also checkpoint every N steps", type=_count),
+        "accelerator": opt("cpu, gpu, auto", type=_accelerator),
+        "devices": opt("number of devices (processes) per node, -1 for all, or GPU indices such as 0,1", type=_devices),
+        "num_nodes": opt("nodes", type=_count),
+        "strategy": opt("Lightning strategy", type=_strategy, note="DDP when devices * nodes > 1"),
+        "precision": opt("Lightning precision, e.g. bf16-mixed", type=_precision),
+        "num_workers": opt("DataLoader workers", type=_number(int, low=0)),
+        "threads": opt("torch CPU threads per process", type=_count),
+        "out": opt("run folder: logs, checkpoints, metrics.json"),
+        "resume": opt("checkpoint to resume from, or 'last' (OUT/checkpoints/last.ckpt)"),
+        "overwrite": opt("replace the run --out holds (its checkpoints and logs)"),
+        "seed": opt("seed of the model, the training shuffle and HighwaySim", type=_number(int, low=0)),
+        "val_seed": opt("seed of the HighwaySim validation split", type=_number(int, low=0), unset="--seed"),
+    }
+
+
+#: :class:`~pyg_gorela.training.TrainConfig` fields that are not ``gorela train`` options of their own name:
+#: switched off by ``--no-scale-augment``, ``--no-baseline`` and ``--no-progress``, built from the window
+#: options of ``--dataset commonroad``, or not on the command line (``model_kwargs``).
+_NON_OPTION_FIELDS = ("scale_augment", "compare_constant_velocity", "progress", "commonroad_kwargs", "model_kwargs")
+
+
+def _shown_default(value: Any) -> str:
+    r"""A :class:`~pyg_gorela.training.TrainConfig` default as ``gorela train --help`` shows it (floats in
+    ``%g``: ``0.0005``, ``250``)."""
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def _add_train_option(group, name: str, option: _TrainOption, default: Any) -> None:
+    flag = _flag(name)
+    if isinstance(default, bool):
+        group.add_argument(flag, action="store_true", help=option.help)
+        return
+    shown = _shown_default(default) if default is not None else option.unset
+    help = (
+        option.help if shown is None else f"{option.help} (default: {shown}{'; ' + option.note if option.note else ''})"
+    )
+    kwargs = {k: v for k, v in (("type", option.type), ("choices", option.choices), ("metavar", option.metavar)) if v}
+    group.add_argument(flag, help=help, **kwargs)
+
+
+def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
+    r"""The parser of ``gorela train``: the presets (``--full``, ``--smoke``), every
+    :class:`~pyg_gorela.training.TrainConfig` field of :func:`_train_options` (its flag, type and, in the help,
+    the default of :data:`~pyg_gorela.training.SMALL`), the window options of ``--dataset commonroad`` and the
+    switches of ``--no-...``. Every option's parsed default is :obj:`None` (not given): the preset
+    gives the value (:func:`config_from_args`)."""
     from pyg_gorela.training.run import SMALL
 
     d = SMALL
@@ -231,27 +349,20 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
         help="the paper's configuration (hidden 128, 3 layers, all agents decoded, batch 64, 17 epochs, 60k/5k scenes)",
     )
     size.add_argument("--smoke", action="store_true", help="a 7-second run on 2 CPU cores, data included (CI)")
-    trainable = [m for m in MODEL_NAMES if m not in BASELINE_NAMES]
-    p.add_argument("--model", choices=trainable, help=f"variant (default: {d.model})")
-    p.add_argument("--dataset", choices=["highway", "av2", "commonroad"], help="default: highway")
-    p.add_argument(
-        "--root",
-        help="data folder (highway: generated there, default data/highway_sim; av2: "
-        "the folder holding <split>/<scenario_id>/; commonroad: the folder holding <split>/*.xml)",
-    )
-    p.add_argument("--processed-root", help="av2, commonroad: where processed files go (default: ROOT/processed)")
-    p.add_argument("--train-split", help="av2, commonroad: training split folder (default: train)")
-    p.add_argument("--val-split", help="av2, commonroad: validation split folder (default: val)")
-    p.add_argument(
-        "--num-train", type=_opt_count, help=f"training scenes (default: {d.num_train}; commonroad: all windows)"
-    )
-    p.add_argument("--num-val", type=_opt_count, help=f"validation scenes (default: {d.num_val}; commonroad: all)")
-    p.add_argument(
-        "--init-from",
-        metavar="CKPT",
-        help="fine-tune: start from this checkpoint's weights, with its model and model hyper-parameters "
-        "(a new optimiser and schedule; with --dataset commonroad it also gives the windows, see --protocol-from)",
-    )
+    options = _train_options()
+    for name, option in options.items():
+        _add_train_option(p, name, option, getattr(d, name))
+        if name == "init_from":  # the windows' options next to the fine-tuning source that also gives them
+            _add_window_options(p)
+    low, high = d.scale_augment
+    p.add_argument("--no-scale-augment", action="store_true", help=f"disable the {low:g}-{high:g} scale augmentation")
+    p.add_argument("--no-baseline", action="store_true", help="skip the constant-velocity row")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (training and data generation)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of errors")
+    return p
+
+
+def _add_window_options(p: argparse.ArgumentParser) -> None:
     rec = p.add_argument_group(
         "recorded traffic (--dataset commonroad)",
         "The windows cut from each recording. Default: HighwaySim's (5 history steps at 0.1 s, 12 future steps "
@@ -269,85 +380,6 @@ def train_parser(prog: str = "gorela train") -> argparse.ArgumentParser:
     )
     rec.add_argument("--scored", choices=["full_window", "present"], help="which agents of a window are scored")
     rec.add_argument("--lane-spacing", type=_positive, metavar="METRES", help="lane node spacing (default: 10)")
-    p.add_argument(
-        "--train-fraction",
-        type=_number(float, low=0, high=1, low_open=True),
-        help="use this fraction of the training split",
-    )
-    p.add_argument("--hidden-channels", type=_count, help=f"default: {d.hidden_channels} (paper: 128)")
-    p.add_argument("--num-layers", type=_count, help=f"layers per graph stack (default: {d.num_layers}; paper: 3)")
-    p.add_argument(
-        "--max-train-agents",
-        type=_opt_count,
-        help=f"decoded agents per training scene, 'all' = paper (default: {d.max_train_agents})",
-    )
-    p.add_argument(
-        "--decoder-radius",
-        type=_number(float, low=0, low_open=True, all_is_none=True),
-        help=f"metres of map in each agent's decoder copy, 'all' = paper (default: {d.decoder_radius})",
-    )
-    p.add_argument(
-        "--decoder-reach",
-        type=_positive,
-        metavar="SECONDS",
-        help="also keep only the lane nodes each agent can reach in this time (e.g. the horizon)",
-    )
-    p.add_argument(
-        "--batch-size", type=_count, help=f"scenes per batch and process (default: {d.batch_size}; paper: 64 in total)"
-    )
-    p.add_argument(
-        "--lr", type=_positive, help="Adam learning rate (default: 5e-4, the paper's main text; its appendix says 1e-5)"
-    )
-    p.add_argument(
-        "--lr-schedule",
-        choices=["step", "cosine"],
-        help="by optimisation step: 'step' decays by "
-        "--lr-gamma at --lr-decay-at of the run, 'cosine' anneals to --lr-gamma (default: step)",
-    )
-    p.add_argument(
-        "--lr-decay-at",
-        type=_number(float, low=0, low_open=True, high=1),
-        help="fraction of the run's steps where 'step' decays (default: 15/17, the paper's epoch 15 of 17)",
-    )
-    p.add_argument("--lr-gamma", type=_positive, help="decay factor (default: 0.25)")
-    p.add_argument(
-        "--lr-step-size", type=_count, help="StepLR by epoch with this period instead (the paper read literally)"
-    )
-    p.add_argument("--no-scale-augment", action="store_true", help="disable the 0.8-1.2 scale augmentation")
-    p.add_argument("--max-epochs", type=_count, help=f"default: {d.max_epochs} (paper: 17)")
-    p.add_argument(
-        "--max-steps",
-        type=_number(int, low=1, also=(-1,)),
-        help="stop after this many optimiser steps (default: -1, none)",
-    )
-    p.add_argument(
-        "--val-every", type=_count, help="validate every N epochs during training (default: only at the end)"
-    )
-    p.add_argument("--checkpoint-every-steps", type=_count, help="also checkpoint every N steps")
-    p.add_argument("--accelerator", type=_accelerator, help="cpu, gpu, auto (default: auto)")
-    p.add_argument(
-        "--devices",
-        type=_devices,
-        help="number of devices (processes) per node, -1 for all, or GPU indices such as 0,1 (default: 1)",
-    )
-    p.add_argument("--num-nodes", type=_count, help="nodes (default: 1)")
-    p.add_argument(
-        "--strategy", type=_strategy, help="Lightning strategy (default: auto; DDP when devices * nodes > 1)"
-    )
-    p.add_argument("--precision", type=_precision, help="Lightning precision, e.g. bf16-mixed")
-    p.add_argument("--num-workers", type=_number(int, low=0), help="DataLoader workers")
-    p.add_argument("--threads", type=_count, help="torch CPU threads per process")
-    p.add_argument("--out", help=f"run folder: logs, checkpoints, metrics.json (default: {d.out})")
-    p.add_argument("--resume", help="checkpoint to resume from, or 'last' (OUT/checkpoints/last.ckpt)")
-    p.add_argument("--overwrite", action="store_true", help="replace the run --out holds (its checkpoints and logs)")
-    p.add_argument("--seed", type=_number(int, low=0), help="default: 0")
-    p.add_argument(
-        "--val-seed", type=_number(int, low=0), help="seed of the HighwaySim validation split (default: --seed)"
-    )
-    p.add_argument("--no-baseline", action="store_true", help="skip the constant-velocity row")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars (training and data generation)")
-    p.add_argument("--debug", action="store_true", help="show the traceback of errors")
-    return p
 
 
 def config_from_args(args: argparse.Namespace):

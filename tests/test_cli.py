@@ -1,9 +1,14 @@
-"""Every ``gorela`` mistake prints one line on stderr naming the flag or file and exits with 2."""
+"""Every ``gorela`` mistake prints one line on stderr naming the flag or file and exits with 2; ``gorela train``'s
+options are the ``TrainConfig`` fields."""
 
+import argparse
+import dataclasses
 import os
 import os.path as osp
+import re
 import subprocess
 import sys
+import typing
 
 import pytest
 import torch
@@ -288,3 +293,56 @@ def test_refused_checkpoint_in_a_real_process(evil):
     )
     assert run.returncode == 2 and run.stdout == "" and run.stderr == "gorela: error: " + REFUSED.format(path)
     assert not marker.exists()
+
+
+def _shown_default(help_text):
+    found = re.search(r"\(default: ([^;)]*)", help_text)
+    return found and found.group(1)
+
+
+def test_train_options_are_the_train_config_fields():
+    from pyg_gorela.training import SMALL, TrainConfig
+
+    assert SMALL == TrainConfig()  # the defaults --help shows are the fields'
+    hints = typing.get_type_hints(TrainConfig)
+    options = {action.dest: action for action in cli.train_parser()._actions}
+    for field in dataclasses.fields(TrainConfig):
+        name, default = field.name, field.default if field.default is not dataclasses.MISSING else None
+        if name in cli._NON_OPTION_FIELDS:
+            assert name not in options, name
+            continue
+        action = options[name]
+        assert action.option_strings == ["--" + name.replace("_", "-")], name
+        if isinstance(default, bool):
+            assert isinstance(action, argparse._StoreTrueAction) and default is False, name
+            continue
+        assert action.default is None, name  # not given: the preset's value
+        shown = _shown_default(action.help)
+        if default is None:  # a default shown for None is what None means, e.g. 'all'
+            if shown is not None and action.type is not None:
+                try:
+                    assert action.type(shown) is None, name
+                except argparse.ArgumentTypeError:
+                    pass
+            continue
+        assert shown is not None, f"--help of {name} shows no default"
+        if action.choices is not None:
+            assert shown == default and default in action.choices, name
+            continue
+        value = action.type(shown) if action.type is not None else shown
+        kinds = tuple(k for k in typing.get_args(hints[name]) or (hints[name],) if k is not type(None))
+        if kinds != (typing.Any,):
+            assert isinstance(value, kinds) and not isinstance(value, bool), (name, value, kinds)
+        assert value == (pytest.approx(default, rel=1e-6) if isinstance(default, float) else default), (name, shown)
+    # the switches of the fields that are not options, and the defaults they switch off
+    assert {"no_scale_augment", "no_baseline", "no_progress"} <= set(options)
+    low, high = SMALL.scale_augment
+    assert f"disable the {low:g}-{high:g} scale augmentation" == options["no_scale_augment"].help
+    assert SMALL.compare_constant_velocity and SMALL.progress
+
+
+def test_train_help_shows_the_defaults_of_the_config():
+    help_text = " ".join(cli.train_parser().format_help().split())
+    for shown in ("Adam learning rate (default: 0.0005;", "(default: 0.882353; the paper's epoch 15 of 17)"):
+        assert shown in help_text
+    assert "decoded agents per training scene, 'all' = paper (default: all)" in help_text
