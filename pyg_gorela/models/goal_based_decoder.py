@@ -1,6 +1,6 @@
 """GoRela's decoder: goal decoder, goal sampler and trajectory completion in sequence."""
 
-from typing import Dict, Iterator, Optional, Tuple, Union
+from typing import Dict, List, Optional, Tuple, Union
 
 import torch
 from torch import Tensor
@@ -102,5 +102,5 @@ class GoalBasedDecoder(Module):
     def map_edge_terms(self, lane_pose: Tensor, lane_edge_index_dict) -> Optional[EdgeTerms]:
         return self.goal_decoder.map_edge_terms(lane_pose, lane_edge_index_dict)
 
-    def map_tensors(self) -> Iterator[Tensor]:
-        return self.goal_decoder.map_tensors()
+    def map_modules(self) -> List[Module]:
+        return self.goal_decoder.map_modules()

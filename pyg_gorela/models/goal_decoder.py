@@ -1,6 +1,6 @@
 """GoRela's goal decoder: a graph stack over one map copy per predicted agent, scoring goals."""
 
-from typing import Dict, Iterator, Optional, Union
+from typing import Dict, List, Optional, Union
 
 import torch
 from torch import Tensor
@@ -124,9 +124,6 @@ class GoalDecoder(Module):
         r""":func:`~pyg_gorela.models.scene_encoder.lane_edge_terms` of this stage's layers."""
         return lane_edge_terms(self.pair_pose, self.stack, lane_pose, lane_edge_index_dict)
 
-    def map_tensors(self) -> Iterator[Tensor]:
-        r"""The parameters and buffers the map cache's edge terms depend on (PairPose and the graph layers)."""
-        for module in (self.pair_pose, self.stack):
-            if module is not None:
-                yield from module.parameters()
-                yield from module.buffers()
+    def map_modules(self) -> List[Module]:
+        r"""The modules the map cache's edge terms depend on (PairPose and the graph layers)."""
+        return [module for module in (self.pair_pose, self.stack) if module is not None]

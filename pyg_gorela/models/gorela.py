@@ -469,22 +469,26 @@ class GoRela(Module):
 
     # Map cache #############################################################
 
-    def _map_tensors(self) -> List[Tensor]:
-        return [
-            *self.lane_encoder.parameters(),
-            *self.lane_encoder.buffers(),
-            *self.scene_encoder.parameters(),
-            *self.scene_encoder.buffers(),
-            *self.decoder.map_tensors(),
-        ]
+    def _map_modules(self) -> List[Module]:
+        # Walking the module tree costs more than reading the tensors: it is redone when a stage is replaced,
+        # after weights_changed() and after a move or cast.
+        stages = tuple(self._modules.values())
+        cached = self.__dict__.get("_map_modules_cache")
+        if cached is None or cached[0] != stages:
+            roots = (self.lane_encoder, self.scene_encoder, *self.decoder.map_modules())
+            modules = list({id(m): m for root in roots for m in root.modules()}.values())
+            self.__dict__["_map_modules_cache"] = cached = (stages, modules)
+        return cached[1]
 
     def weights_changed(self) -> None:
         r"""Tells the model that its weights were written to by means that
         bypass autograd's version counter (through ``p.data``, or a
-        ``fused=True`` optimizer step in torch 2.13), so that every
-        :class:`MapCache` computed before is stale (see :class:`MapCache` for
-        the staleness rule)."""
+        ``fused=True`` optimizer step in torch 2.13) or that a module inside
+        one of its stages was replaced, so that every :class:`MapCache`
+        computed before is stale (see :class:`MapCache` for the staleness
+        rule)."""
         self._weights_version += 1
+        self.__dict__.pop("_map_modules_cache", None)
 
     def _apply(self, fn, recurse=True):
         # A cast may end on the old data pointers (float -> bfloat16 -> float): count every change of data.
@@ -497,13 +501,20 @@ class GoRela(Module):
     def map_weights_state(self) -> WeightsState:
         r"""The state of the weights and buffers a :class:`MapCache`
         depends on (the lane encoder's, and the PairPose and graph layers of
-        the scene encoder and the goal decoder): per tensor its data
-        pointer, autograd version counter (``Tensor._version``), dtype and
-        device, with the count of :meth:`weights_changed` calls and of casts.
-        Any in-place write, :meth:`load_state_dict`, optimizer step, move or
-        cast changes it; it costs a walk over those tensors and reads no
-        values. Only comparable within one process."""
-        tensors = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in self._map_tensors())
+        the scene encoder and the goal decoder): per tensor its data pointer
+        and autograd version counter (``Tensor._version``), with the count of
+        :meth:`weights_changed` calls and of moves and casts (which give the
+        tensors new data, of another dtype or device). Any in-place write,
+        :meth:`load_state_dict`, optimizer step, move or cast changes it; it
+        reads no values (about 1 µs a tensor). Only comparable within one
+        process."""
+        tensors = tuple(
+            (t.data_ptr(), t._version)
+            for module in self._map_modules()
+            for group in (module._parameters, module._buffers)
+            for t in group.values()
+            if t is not None
+        )
         return self._weights_version, tensors
 
     @torch.no_grad()

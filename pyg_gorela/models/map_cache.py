@@ -17,9 +17,9 @@ STALE_MESSAGE = (
     "model's (they were trained, loaded, written, moved or "
     "cast since): compute it again with cache_map"
 )
-#: What :meth:`GoRela.map_weights_state <pyg_gorela.models.GoRela.map_weights_state>` returns: a counter of the
-#: model's own and, per map weight, its data pointer, autograd version counter, dtype and device.
-WeightsState = Tuple[int, Tuple[Tuple[int, int, torch.dtype, torch.device], ...]]
+#: What :meth:`GoRela.map_weights_state <pyg_gorela.models.GoRela.map_weights_state>` returns: the model's count of
+#: announced writes, moves and casts, and per map weight its data pointer and autograd version counter.
+WeightsState = Tuple[int, Tuple[Tuple[int, int], ...]]
 
 
 @dataclass
@@ -39,12 +39,12 @@ class MapCache:
 
     **Staleness.** A cache belongs to the weights it was computed with: it records the state of the model's
     map weights (``weights_state``, :meth:`~pyg_gorela.models.GoRela.map_weights_state`: each tensor's data
-    pointer, dtype, device and autograd version counter) and the forward refuses it when the model's state
-    differs. Every in-place write to a weight raises its version counter (an optimizer step,
+    pointer and autograd version counter, and the model's count of moves and casts) and the forward refuses it
+    when the model's state differs. Every in-place write to a weight raises its version counter (an optimizer step,
     :meth:`~torch.nn.Module.load_state_dict`, ``p.add_(...)`` under :func:`torch.no_grad`), and a move or cast
     (``to``, ``double``, ...) gives it new data, so any of them makes the cache stale; nothing is hashed and
     nothing outside the model is watched. Writes that bypass the version counter (through ``p.data``, or the
-    ``fused=True`` optimizers of torch 2.13) are not seen: call
+    ``fused=True`` optimizers of torch 2.13) and modules replaced inside a stage are not seen: call
     :meth:`~pyg_gorela.models.GoRela.weights_changed` after them. The state only has a meaning in the process
     that computed it, so :meth:`save` does not store it and a loaded cache is not checked against the weights:
     keep a saved cache with the checkpoint it was computed from.

@@ -1,6 +1,6 @@
 """Ablation M2's decoder: an MLP from each agent's embedding to its K trajectories."""
 
-from typing import Dict, Iterator, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -81,8 +81,8 @@ class MLPDecoder(Module):
     def map_edge_terms(self, lane_pose: Tensor, lane_edge_index_dict) -> None:
         return None
 
-    def map_tensors(self) -> Iterator[Tensor]:
-        return iter(())
+    def map_modules(self) -> List[Module]:
+        return []
 
     def extra_repr(self) -> str:
         return f"num_future_steps={self.num_future_steps}, num_modes={self.num_modes}"

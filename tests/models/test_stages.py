@@ -173,6 +173,20 @@ def test_weights_written_through_data_count_once_announced(lane_graph, scene, sm
         model(scene, cache=cache)
 
 
+def test_replaced_modules_and_the_map_cache(lane_graph, scene, small):
+    torch.manual_seed(0)
+    model = GoRela(**small).eval()
+    cache = model.cache_map(lane_graph)
+    model.lane_encoder = GoRela(**small).lane_encoder  # a stage replaced: seen
+    with pytest.raises(ValueError, match=STALE):
+        model(scene, cache=cache)
+    cache = model.cache_map(lane_graph)
+    model.lane_encoder.input = torch.nn.Linear(model.lane_encoder.input.in_features, 32)  # inside a stage: announced
+    model.weights_changed()
+    with pytest.raises(ValueError, match=STALE):
+        model(scene, cache=cache)
+
+
 def _legacy_state_dict(model):
     """A state dict with the names GoRela's parameters had before its stage modules."""
     return {legacy_parameter_name(k): v.clone() for k, v in model.state_dict().items()}
