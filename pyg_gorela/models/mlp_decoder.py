@@ -1,11 +1,11 @@
 """Ablation M2's decoder: an MLP from each agent's embedding to its K trajectories."""
 
-from typing import Dict, Iterator, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torch.nn import Module, Parameter
+from torch.nn import Module
 from torch_geometric.data import HeteroData
 from torch_geometric.nn import MLP
 
@@ -81,8 +81,8 @@ class MLPDecoder(Module):
     def map_edge_terms(self, lane_pose: Tensor, lane_edge_index_dict) -> None:
         return None
 
-    def map_parameters(self) -> Iterator[Parameter]:
-        return iter(())
+    def map_modules(self) -> List[Module]:
+        return []
 
     def extra_repr(self) -> str:
         return f"num_future_steps={self.num_future_steps}, num_modes={self.num_modes}"
