@@ -1,5 +1,6 @@
 """GoRela (Sec. IV): the reference model assembled from its stages."""
 
+import hashlib
 import os
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Dict, List, Literal, Optional, Tuple, Union
@@ -30,7 +31,7 @@ from pyg_gorela.models.input_frame import (
     check_history_settings,
 )
 from pyg_gorela.models.lane_encoder import LANE_EDGE_TYPES, LaneGraphEncoder
-from pyg_gorela.models.map_cache import MapCache, WeightsState
+from pyg_gorela.models.map_cache import STALE_MESSAGE, MapCache, WeightsState
 from pyg_gorela.models.mlp_decoder import MLPDecoder
 from pyg_gorela.models.scene_encoder import AGENT_EDGE_TYPES, SCENE_EDGE_TYPES, NoSceneEncoder, SceneEncoder
 from pyg_gorela.models.trajectory_completion import GOAL_SCALE, TrajectoryCompletion
@@ -411,6 +412,11 @@ class GoRela(Module):
         self, data: HeteroData, cache: Optional[MapCache], map_embedding: Optional[Tensor]
     ) -> Dict[str, Tensor]:
         if cache is not None:
+            if cache.weights_state is None and cache.weights_fingerprint is not None:
+                # a loaded cache: its weights' digest is checked once, then the model's state stands for it
+                if cache.weights_fingerprint != self.map_weights_fingerprint():
+                    raise ValueError(STALE_MESSAGE)
+                cache.weights_state = self.map_weights_state()
             cache.check(data, self.map_weights_state() if cache.weights_state is not None else None)
             map_embedding = cache.embedding
         if map_embedding is None:
@@ -517,6 +523,26 @@ class GoRela(Module):
         )
         return self._weights_version, tensors
 
+    def map_weights_fingerprint(self) -> str:
+        r"""A digest of the values of the weights and buffers a
+        :class:`MapCache` depends on, rounded to bfloat16 (so that a model
+        cast to another dtype keeps it), for checking a cache saved by
+        another process (:meth:`MapCache.save`). Hashes every map weight
+        (a few milliseconds): computed again only when
+        :meth:`map_weights_state` has changed."""
+        state = self.map_weights_state()
+        memo = self.__dict__.get("_fingerprint_memo")
+        if memo is None or memo[0] != state:
+            digest = hashlib.blake2b(digest_size=16)
+            for module in self._map_modules():
+                for group in (module._parameters, module._buffers):
+                    for t in group.values():
+                        if t is not None:
+                            value = t.detach().to("cpu", torch.bfloat16) if t.is_floating_point() else t.cpu()
+                            digest.update(value.contiguous().view(torch.uint8).numpy().tobytes())
+            memo = self.__dict__["_fingerprint_memo"] = (state, digest.hexdigest())
+        return memo[1]
+
     @torch.no_grad()
     def cache_map(self, lane_graph: HeteroData) -> MapCache:
         r"""Everything the forward computes from the map alone, for
@@ -529,7 +555,9 @@ class GoRela(Module):
         without it up to float rounding. Computed without autograd: for
         training, pass ``map_embedding=cache.embedding`` instead (a frozen
         lane encoder). The cache is valid while the model's map weights
-        keep their state (:meth:`map_weights_state`; see :class:`MapCache`)."""
+        keep their state (:meth:`map_weights_state`; see :class:`MapCache`);
+        it also records their digest (:meth:`map_weights_fingerprint`) for
+        :meth:`MapCache.save`."""
         pose = lane_graph["lane"].pose
         ei = {e: lane_graph[e].edge_index for e in LANE_EDGE_TYPES if e in lane_graph.edge_types}
         edge_terms = {}
@@ -537,7 +565,9 @@ class GoRela(Module):
             terms = stage.map_edge_terms(pose, ei)
             if terms is not None:
                 edge_terms[name] = terms
-        return MapCache(self.encode_map(lane_graph), ei, edge_terms, self.map_weights_state())
+        return MapCache(
+            self.encode_map(lane_graph), ei, edge_terms, self.map_weights_state(), self.map_weights_fingerprint()
+        )
 
     # Forward and loss ######################################################
 

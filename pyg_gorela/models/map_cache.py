@@ -46,8 +46,10 @@ class MapCache:
     nothing outside the model is watched. Writes that bypass the version counter (through ``p.data``, or the
     ``fused=True`` optimizers of torch 2.13) and modules replaced inside a stage are not seen: call
     :meth:`~pyg_gorela.models.GoRela.weights_changed` after them. The state only has a meaning in the process
-    that computed it, so :meth:`save` does not store it and a loaded cache is not checked against the weights:
-    keep a saved cache with the checkpoint it was computed from.
+    that computed it, so :meth:`save` stores a digest of the map weights' values instead
+    (``weights_fingerprint``, :meth:`~pyg_gorela.models.GoRela.map_weights_fingerprint`), and the first forward
+    that uses a loaded cache compares it with the model's and then records the model's state: a cache saved from
+    one checkpoint is refused by a model with other weights, and checked by hashing once, not on every use.
 
     Attributes:
         embedding (Tensor): ``[N, hidden]`` lane-graph encoder output
@@ -61,12 +63,17 @@ class MapCache:
             cache was computed with
             (:meth:`~pyg_gorela.models.GoRela.map_weights_state`);
             :obj:`None` skips that check.
+        weights_fingerprint (str, optional): A digest of the values of
+            those weights (:meth:`~pyg_gorela.models.GoRela.map_weights_fingerprint`),
+            written by :meth:`save` and checked when a loaded cache is
+            first used; :obj:`None` skips that check.
     """
 
     embedding: Tensor
     edge_index_dict: Dict[EdgeType, Tensor]
     edge_terms: Dict[str, List[Dict[EdgeType, Tensor]]] = field(default_factory=dict)
     weights_state: Optional[WeightsState] = None
+    weights_fingerprint: Optional[str] = None
 
     def __repr__(self) -> str:
         layers = {stack: len(v) for stack, v in self.edge_terms.items()}
@@ -120,6 +127,7 @@ class MapCache:
                 for stack, layers in self.edge_terms.items()
             },
             self.weights_state,
+            self.weights_fingerprint,
         )
 
     @staticmethod
@@ -135,7 +143,7 @@ class MapCache:
                 s: len(v) for s, v in cache.edge_terms.items()
             } != {s: len(v) for s, v in first.edge_terms.items()}:
                 raise ValueError("MapCache.cat needs caches of the same model: their relations or layers differ")
-            if cache.weights_state != first.weights_state:
+            if (cache.weights_state, cache.weights_fingerprint) != (first.weights_state, first.weights_fingerprint):
                 raise ValueError("MapCache.cat needs caches computed with the same weights")
         offsets = torch.tensor([0] + [c.embedding.size(0) for c in caches]).cumsum(0).tolist()
         edge_index = {
@@ -149,14 +157,20 @@ class MapCache:
             ]
             for stack, layers in first.edge_terms.items()
         }
-        return MapCache(torch.cat([c.embedding for c in caches]), edge_index, terms, first.weights_state)
+        return MapCache(
+            torch.cat([c.embedding for c in caches]), edge_index, terms, first.weights_state, first.weights_fingerprint
+        )
 
     def save(self, path) -> None:
-        r"""Saves the cache with :func:`torch.save` as plain tensors and
-        dicts, which :meth:`load` reads back with ``weights_only=True``
-        (without ``weights_state``, which has no meaning in another process)."""
+        r"""Saves the cache with :func:`torch.save` as plain tensors, dicts
+        and strings, which :meth:`load` reads back with ``weights_only=True``:
+        without ``weights_state``, which has no meaning in another process,
+        but with ``weights_fingerprint``."""
+        if self.weights_fingerprint is None:
+            raise ValueError("MapCache.save needs the cache's weights_fingerprint (cache_map records it)")
         torch.save(
             {
+                "weights_fingerprint": self.weights_fingerprint,
                 "embedding": self.embedding,
                 "edge_index_dict": {_KEY_SEP.join(e): v for e, v in self.edge_index_dict.items()},
                 "edge_terms": {
@@ -192,4 +206,5 @@ class MapCache:
                 stack: [{relation(k): t for k, t in layer.items()} for layer in layers]
                 for stack, layers in state["edge_terms"].items()
             },
+            weights_fingerprint=state.get("weights_fingerprint"),
         )

@@ -102,12 +102,25 @@ def test_map_cache_is_tied_to_the_weights(lane_graph, scene, small, tmp_path):
         for p in model.decoder.completion.parameters():
             p.add_(1.0)
         model(scene, cache=cache)
-    # the state has no meaning in another process: a saved cache is not checked, like one built by hand
+    # a saved cache keeps the digest of its weights' values: another model refuses it, the same weights
+    # (here a fresh copy, as in another process) take it and bind their state to it
     loaded = MapCache.load(path)
-    assert loaded.weights_state is None and cache.weights_state == model.map_weights_state()
+    assert loaded.weights_state is None and loaded.weights_fingerprint == cache.weights_fingerprint
+    with pytest.raises(ValueError, match=STALE):
+        other(scene, cache=MapCache.load(path))
+    twin = GoRela(**small).eval()
+    twin.load_state_dict(model.state_dict())
     with torch.no_grad():
-        other(scene, cache=loaded)
-        model(scene, cache=MapCache(cache.embedding, cache.edge_index_dict, cache.edge_terms))
+        assert torch.equal(twin(scene, cache=loaded).trajectories, model(scene, cache=cache).trajectories)
+    assert loaded.weights_state == twin.map_weights_state()
+    with torch.no_grad():
+        for p in twin.lane_encoder.parameters():
+            p.add_(1.0)
+    with pytest.raises(ValueError, match=STALE):
+        twin(scene, cache=loaded)
+    # a cache built by hand records nothing and is not checked
+    with torch.no_grad():
+        other(scene, cache=MapCache(cache.embedding, cache.edge_index_dict, cache.edge_terms))
     with pytest.raises(ValueError, match="computed with the same weights"):
         MapCache.cat([cache, other.cache_map(lane_graph)])
 
