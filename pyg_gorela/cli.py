@@ -27,7 +27,7 @@ import os
 import os.path as osp
 import re
 import sys
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 __all__ = [
     "main",
@@ -777,8 +777,10 @@ def submit_main(argv: Optional[List[str]] = None):
     return path
 
 
-def _stats_dataset(spec: str, num_scenes: int, stride: float, processed_root: Optional[str] = None):
-    r"""A dataset from ``KIND:ROOT[:SPLIT]`` (``highway``, ``commonroad``, ``av2``) for ``gorela stats``."""
+def _stats_source(spec: str) -> Tuple[str, str, str]:
+    r"""``(kind, root, split)`` of ``KIND:ROOT[:SPLIT]`` (``highway``, ``commonroad``, ``av2``) for ``gorela
+    stats``, its split defaulted and its folders checked, so that a mistake in the second source is found
+    before the first one is generated or processed."""
     kind, _, rest = spec.partition(":")
     root, _, split = rest.rpartition(":") if rest.count(":") else (rest, "", "")
     if kind not in ("highway", "commonroad", "av2") or not root:
@@ -786,27 +788,34 @@ def _stats_dataset(spec: str, num_scenes: int, stride: float, processed_root: Op
             f"stats: {spec!r} is not KIND:ROOT[:SPLIT] with KIND one of highway, commonroad, av2 "
             "(e.g. highway:data/highway_sim:val, commonroad:../shared/data/commonroad:us101)"
         )
+    split = split or {"highway": "val", "commonroad": "test", "av2": "val"}[kind]
+    if kind == "commonroad":
+        split_dir = osp.join(osp.expanduser(root), split)
+        if not osp.isdir(split_dir):
+            raise UsageError(f"stats: {spec!r}: no folder '{split_dir}' of CommonRoad .xml files")
+    elif kind == "av2":
+        _check_av2_root(root, [split])
+    return kind, root, split
+
+
+def _stats_dataset(source: Tuple[str, str, str], num_scenes: int, stride: float, processed_root: Optional[str]):
+    r"""The dataset of a checked ``gorela stats`` source (:func:`_stats_source`)."""
+    kind, root, split = source
     if kind == "highway":
         from pyg_gorela.datasets import HighwaySim
 
-        return HighwaySim(root, split or "val", num_scenes=num_scenes, log=False)
+        return HighwaySim(root, split, num_scenes=num_scenes, log=False)
     if kind == "commonroad":
         from dataclasses import replace
 
         from pyg_gorela.datasets import HIGHWAY_SIM_PROTOCOL, CommonRoad
 
-        split_dir = osp.join(osp.expanduser(root), split or "test")
-        if not osp.isdir(split_dir):
-            raise UsageError(f"stats: {spec!r}: no folder '{split_dir}' of CommonRoad .xml files")
         # HighwaySim's protocol and lane spacing, so that the two are compared on the same windows
         protocol = replace(HIGHWAY_SIM_PROTOCOL, stride=stride)
-        return CommonRoad(
-            root, split or "test", protocol=protocol, spacing=10.0, processed_root=processed_root, log=False
-        )
-    _check_av2_root(root, [split or "val"])
+        return CommonRoad(root, split, protocol=protocol, spacing=10.0, processed_root=processed_root, log=False)
     from pyg_gorela.datasets import Argoverse2
 
-    return Argoverse2(root, split or "val", processed_root=processed_root, log=False)
+    return Argoverse2(root, split, processed_root=processed_root, log=False)
 
 
 def stats_main(argv: Optional[List[str]] = None):
@@ -835,10 +844,11 @@ def stats_main(argv: Optional[List[str]] = None):
     for path in (args.plot, args.json):
         if path and not osp.isdir(osp.dirname(osp.abspath(path))):
             raise UsageError(f"stats: the folder of '{path}' does not exist")
+    sources = [_stats_source(spec) for spec in (args.first, args.reference)]
     stats = []
-    for spec in (args.first, args.reference):
+    for spec, source in zip((args.first, args.reference), sources):
         try:
-            dataset = _stats_dataset(spec, args.num_scenes, args.stride, args.processed_root)
+            dataset = _stats_dataset(source, args.num_scenes, args.stride, args.processed_root)
             stats.append(traffic_statistics(dataset))
         except (ValueError, FileNotFoundError) as e:
             raise UsageError(f"stats: {spec}: {e}") from e

@@ -226,10 +226,12 @@ def test_stats_two_datasets(tmp_path, capsys):
         (["stats", "highway:x", "highway:y", "--json", "/no/such/dir/s.json"], "the folder of '/no/such/dir/s.json'"),
     ],
 )
-def test_stats_mistakes(argv, message, capsys):
+def test_stats_mistakes(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
+    assert not os.listdir(tmp_path)  # refused before any data was generated
 
 
 class TouchMarker:
