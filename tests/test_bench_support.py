@@ -36,3 +36,37 @@ def test_interleaved_times_round_robin():
     times = interleaved_times_ms([lambda: calls.append("a"), lambda: calls.append("b")], warmup=1, repeats=3)
     assert calls == ["a", "b"] * 4
     assert [len(t) for t in times] == [3, 3] and all(t >= 0 for row in times for t in row)
+
+
+def test_step_profile_sums_self_times_by_category():
+    import torch
+    from step_profile import CATEGORIES, STEP, category_of_op, format_table, step_categories
+    from torch.profiler import profile, record_function
+
+    assert category_of_op("aten::addmm") == "matrix products"
+    assert category_of_op("aten::index_select") == "gathers (index_select, gather, index)"
+    assert category_of_op("aten::scatter_reduce_") == "scatters and segment reductions"
+    assert category_of_op("aten::sigmoid") == "elementwise and other kernels"
+    assert category_of_op("autograd::engine::evaluate_function: AddmmBackward0") == "autograd overhead"
+    assert category_of_op("aten::view") == "Python, dispatch and views"
+    a = torch.randn(64, 32, requires_grad=True)
+    w = torch.randn(32, 16)
+    index = torch.randint(0, 64, (200,))
+    with profile() as prof:
+        for _ in range(2):
+            with record_function(STEP):
+                out = torch.zeros(64, 16).index_add_(0, index, (a @ w).index_select(0, index))
+                with record_function("collation"):
+                    torch.randn(100).add_(1)  # a kernel inside a range goes to the range's row
+                out.sum().backward()
+        torch.randn(1000).mul_(2)  # outside any step: not counted
+    per_category, total, steps = step_categories(prof.events())
+    assert steps == 2 and set(per_category) == set(CATEGORIES)
+    assert per_category["matrix products"] > 0 and per_category["scatters and segment reductions"] > 0
+    assert per_category["gathers (index_select, gather, index)"] > 0
+    assert per_category["collation and augmentation"] > 0 and per_category["autograd overhead"] > 0
+    assert per_category["optimiser (Adam step, zero_grad)"] == 0
+    # every event's self time goes to one row: the rows add up to the steps
+    assert sum(per_category.values()) == pytest.approx(total, rel=1e-6)
+    table = format_table({k: v / steps for k, v in per_category.items()}, total / steps)
+    assert table.count("\n") == len(CATEGORIES) + 2 and "| **step** |" in table

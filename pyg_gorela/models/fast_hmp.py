@@ -27,17 +27,17 @@ layer's gradient; tests/models/test_fast_hmp.py checks values and gradients
 against :meth:`HeteroHMP.forward <pyg_gorela.nn.HeteroHMP.forward>`.
 """
 
-from typing import Dict, List, NamedTuple, Optional, Tuple
+from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torch.nn import GRUCell
 from torch_geometric.typing import EdgeType, NodeType
 
-from pyg_gorela.nn import HeteroHMP, HMPUpdate
+from pyg_gorela.nn import HeteroHMP, HeteroPairPose, HMPUpdate
+from pyg_gorela.nn.pair_pose import _features_of_checked
 from pyg_gorela.nn.scatter_max import max_with_argmax, scatter_max
-from pyg_gorela.nn.validation import check_edge_attr, check_edge_indices, check_index
+from pyg_gorela.nn.validation import check_edge_attr, check_edge_indices, check_index, check_relations
 
 
 class RelationMessages(NamedTuple):
@@ -57,8 +57,9 @@ class RelationMessages(NamedTuple):
         edge_index (Tensor, optional): ``[E]`` row of ``edge`` per edge.
         source_weight (Tensor, optional): ``[C, F]``: project the sending
             rows on the fly, for relations with fewer edges than source
-            rows. Without autograd the product is accumulated straight into
-            the message buffer (no ``[E, C]`` intermediate).
+            rows: the product is accumulated straight into the message
+            buffer (no ``[E, C]`` intermediate), and its backward is that
+            of the table ``source @ source_weight.T`` gathered by ``src``.
     """
 
     source: Tensor
@@ -78,89 +79,127 @@ def _grad_of_gathered(grad_out: Tensor, argmax: Tensor, rows: Tensor, num_rows: 
     return grad.scatter_add_(0, row, grad_out)[:-1]
 
 
-def _messages(plan: list, tables, channels: int, weights=None) -> Tuple[Tensor, Tensor]:
+class _Plan(NamedTuple):
+    """One relation of :func:`fused_message_max` with its tables as ids into the tables of the call."""
+
+    num: int
+    src: Tensor
+    source: int
+    edge: Optional[int]
+    edge_index: Optional[Tensor]
+    dst: Tensor
+    weight: Optional[int]
+
+
+def _messages(plan: List[_Plan], tables, channels: int) -> Tuple[Tensor, Tensor]:
     """All messages written once into one ``[E, channels]`` buffer, and
-    their destinations. ``weights[r]`` (inference only) is relation ``r``'s
-    ``source_weight``."""
-    weights = weights or [None] * len(plan)
-    total = sum(p[0] for p in plan)
+    their destinations. A relation with a ``weight`` projects its sending
+    rows straight into the buffer (the GEMM writes it; no ``[E, C]``
+    table of projected rows)."""
+    total = sum(p.num for p in plan)
     msgs = tables[0].new_empty(total, channels)
-    dst = torch.cat([p[5] for p in plan])
+    dst = torch.cat([p.dst for p in plan])
     offset = 0
-    for r, (num, src, source_id, edge_id, edge_index, _) in enumerate(plan):
-        view = msgs[offset : offset + num]
-        offset += num
-        edge = tables[edge_id] if edge_id is not None else None
-        weight = weights[r]
-        if weight is not None:
-            # The source product lands in the buffer by the GEMM itself.
-            rows = tables[source_id].index_select(0, src)
+    for p in plan:
+        view = msgs[offset : offset + p.num]
+        offset += p.num
+        edge = tables[p.edge] if p.edge is not None else None
+        if p.weight is not None:
+            rows = tables[p.source].index_select(0, p.src)
             if edge is None:
-                torch.mm(rows, weight.t(), out=view)
+                torch.mm(rows, tables[p.weight].t(), out=view)
                 continue
-            if edge_index is None:
+            if p.edge_index is None:
                 view.copy_(edge)
             else:
-                torch.index_select(edge, 0, edge_index, out=view)
-            view.addmm_(rows, weight.t())
+                torch.index_select(edge, 0, p.edge_index, out=view)
+            view.addmm_(rows, tables[p.weight].t())
             continue
-        torch.index_select(tables[source_id], 0, src, out=view)
+        torch.index_select(tables[p.source], 0, p.src, out=view)
         if edge is not None:
-            view.add_(edge if edge_index is None else edge.index_select(0, edge_index))
+            view.add_(edge if p.edge_index is None else edge.index_select(0, p.edge_index))
     return msgs, dst
+
+
+def _gathered_grads(grad_out: Tensor, argmax: Tensor, total: int, parts) -> List[Tensor]:
+    """Gradients of the tables that the messages gather rows from, one
+    ``[N, C]`` scatter-add over their virtual concatenation. ``parts``:
+    per relation ``(key, offset, num, index, rows)``, the messages
+    ``offset .. offset + num`` reading rows ``index`` (``None``: one row
+    per message) of the table ``key`` of ``rows`` rows; returns
+    ``{key: grad}``."""
+    starts: Dict[object, int] = {}
+    base = 0
+    lookup = torch.full((total + 1,), -1, dtype=torch.long, device=grad_out.device)
+    for key, offset, num, index, rows in parts:
+        if key not in starts:
+            starts[key] = base
+            base += rows
+        start = starts[key]
+        window = lookup[1 + offset : 1 + offset + num]
+        if index is None:
+            torch.arange(start, start + num, out=window)
+        else:
+            torch.add(index, start, out=window)
+    grad = _grad_of_gathered(grad_out, argmax, lookup, base)
+    sizes = {key: rows for key, _, _, _, rows in parts}
+    return {key: grad[start : start + sizes[key]] for key, start in starts.items()}
 
 
 class _FusedMax(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, dim_size: int, plan: list, *tables: Tensor) -> Tensor:
-        # plan[r] = (num_edges, src, source_table, edge_table, edge_index,
-        #            dst)
-        msgs, dst = _messages(plan, tables, tables[0].size(1))
+    def forward(ctx, dim_size: int, plan: List[_Plan], *tables: Tensor) -> Tensor:
+        channels = next((tables[p.weight].size(0) for p in plan if p.weight is not None), tables[0].size(1))
+        msgs, dst = _messages(plan, tables, channels)
         out, argmax = max_with_argmax(msgs, dst, dim_size)
-        ctx.save_for_backward(argmax)
-        ctx.plan, ctx.num_tables = plan, len(tables)
-        ctx.total = msgs.size(0)
-        ctx.table_rows = [t.size(0) for t in tables]
+        ctx.save_for_backward(argmax, *tables)
+        ctx.plan, ctx.total = plan, msgs.size(0)
         return out
 
     @staticmethod
     def backward(ctx, grad_out: Tensor):
-        (argmax,) = ctx.saved_tensors
-        plan, rows = ctx.plan, ctx.table_rows
-        grads: List[Optional[Tensor]] = [None] * ctx.num_tables
-        device = grad_out.device
-        # Gathered tables (source projections and shared edge terms): one
-        # [N, C] scatter-add over a virtual concatenation of each kind.
-        for slot in ("source", "shared"):
-            ids, starts = [], []
-            base, offset = 0, 0
-            lookup = torch.full((ctx.total + 1,), -1, dtype=torch.long, device=device)
-            for num, src, source_id, edge_id, edge_index, _ in plan:
-                table, index = (source_id, src) if slot == "source" else (edge_id, edge_index)
-                if table is not None and index is not None:
-                    if table not in ids:
-                        ids.append(table)
-                        starts.append(base)
-                        base += rows[table]
-                    start = starts[ids.index(table)]
-                    lookup[1 + offset : 1 + offset + num] = index + start
-                offset += num
-            if not ids:
+        argmax, *tables = ctx.saved_tensors
+        plan = ctx.plan
+        grads: List[Optional[Tensor]] = [None] * len(tables)
+
+        def accumulate(table: int, grad: Tensor) -> None:
+            grads[table] = grad if grads[table] is None else grads[table] + grad
+
+        # Every message reads one source row and at most one edge-term row:
+        # each kind is one [N, C] scatter-add into its tables. Relations
+        # projected on the fly from one source have the virtual table
+        # source @ [W_1; W_2; ...].T, laid out [N_src, R * C], so that its
+        # backward is one GEMM for the source and one for all the weights.
+        projected: Dict[int, List[int]] = {}
+        for p in plan:
+            if p.weight is not None and p.weight not in projected.setdefault(p.source, []):
+                projected[p.source].append(p.weight)
+        sources, edges, offset = [], [], 0
+        for p in plan:
+            rows = tables[p.source].size(0)
+            if p.weight is None:
+                sources.append((p.source, offset, p.num, p.src, rows))
+            else:
+                weights = projected[p.source]
+                index = p.src * len(weights) + weights.index(p.weight)
+                sources.append((("projected", p.source), offset, p.num, index, rows * len(weights)))
+            if p.edge is not None:
+                edges.append((p.edge, offset, p.num, p.edge_index, tables[p.edge].size(0)))
+            offset += p.num
+        for key, grad in _gathered_grads(grad_out, argmax, ctx.total, sources).items():
+            if not isinstance(key, tuple):
+                accumulate(key, grad)
                 continue
-            grad = _grad_of_gathered(grad_out, argmax, lookup, base)
-            for table, start in zip(ids, starts):
-                part = grad[start : start + rows[table]]
-                grads[table] = part if grads[table] is None else grads[table] + part
-        # Edge terms given per edge: the dense message gradient, sliced.
-        if any(p[3] is not None and p[4] is None for p in plan):
-            dense = grad_out.new_zeros(ctx.total + 1, grad_out.size(1))
-            dense.scatter_(0, argmax, grad_out)
-            offset = 1
-            for num, _, _, edge_id, edge_index, _ in plan:
-                if edge_id is not None and edge_index is None:
-                    part = dense[offset : offset + num]
-                    grads[edge_id] = part if grads[edge_id] is None else grads[edge_id] + part
-                offset += num
+            source, weights = key[1], projected[key[1]]
+            grad = grad.view(tables[source].size(0), -1)  # [N_src, R * C]
+            if ctx.needs_input_grad[2 + source]:
+                accumulate(source, grad @ torch.cat([tables[w] for w in weights]))
+            if any(ctx.needs_input_grad[2 + w] for w in weights):
+                for w, part in zip(weights, (grad.t() @ tables[source]).split(tables[weights[0]].size(0))):
+                    accumulate(w, part)
+        if edges:
+            for edge, grad in _gathered_grads(grad_out, argmax, ctx.total, edges).items():
+                accumulate(edge, grad)
         return (None, None, *grads)
 
 
@@ -188,14 +227,12 @@ def fused_message_max(relations: List[RelationMessages], dim_size: int) -> Tenso
             tables.append(t)
         return ids[key]
 
-    weights = [rel.source_weight for rel in relations]
     grad = torch.is_grad_enabled() and any(
         t is not None and t.requires_grad for rel in relations for t in (rel.source, rel.edge, rel.source_weight)
     )
-    autocast = torch.is_autocast_enabled(relations[0].source.device.type)
-    if (grad or autocast) and any(w is not None for w in weights):
-        # Under autograd the on-the-fly projections become ordinary tables;
-        # under autocast too, so that F.linear picks their precision.
+    if torch.is_autocast_enabled(relations[0].source.device.type):
+        # Under autocast the on-the-fly projections become ordinary tables,
+        # so that F.linear picks their precision.
         relations = [
             rel
             if rel.source_weight is None
@@ -206,17 +243,18 @@ def fused_message_max(relations: List[RelationMessages], dim_size: int) -> Tenso
             )
             for rel in relations
         ]
-        weights = [None] * len(relations)
     plan = []
     for rel in relations:
         edge_id = table_id(rel.edge) if rel.edge is not None else None
-        plan.append((rel.src.numel(), rel.src, table_id(rel.source), edge_id, rel.edge_index, rel.dst))
-    channels = next((w.size(0) for w in weights if w is not None), tables[0].size(1))
-    if sum(p[0] for p in plan) == 0:  # no message at all: the max is 0
+        weight_id = table_id(rel.source_weight) if rel.source_weight is not None else None
+        plan.append(_Plan(rel.src.numel(), rel.src, table_id(rel.source), edge_id, rel.edge_index, rel.dst, weight_id))
+    channels = next((rel.source_weight.size(0) for rel in relations if rel.source_weight is not None), None)
+    channels = channels or tables[plan[0].source].size(1)
+    if sum(p.num for p in plan) == 0:  # no message at all: the max is 0
         return tables[0].new_zeros(dim_size, channels)
     if not grad:
         # Inference: no winners to remember for a backward.
-        msgs, dst = _messages(plan, tables, channels, weights)
+        msgs, dst = _messages(plan, tables, channels)
         return scatter_max(msgs, dst, dim_size)
     return _FusedMax.apply(dim_size, plan, *tables)
 
@@ -236,26 +274,73 @@ def _update(update: HMPUpdate, aggr: Tensor, x: Tensor, index: Optional[Tensor] 
     else:
         x_term = F.linear(update.lin_dst(x), w_x, update.lin_fuse.bias)
     state = update.lin_state(x)
+    gru = update.gru
     if index is None:
         fused = torch.addmm(x_term, aggr, w_aggr.t())
-        return update.gru(torch.relu(update.norm(fused)), state)
-    fused = torch.addmm(x_term.index_select(0, index), aggr, w_aggr.t())
-    return _gru_cell_gathered_state(update.gru, torch.relu(update.norm(fused)), state, index)
+        gh, h = F.linear(state, gru.weight_hh, gru.bias_hh), state
+    else:
+        # the hidden side once per row of x, gathered to the copies
+        fused = torch.addmm(x_term.index_select(0, index), aggr, w_aggr.t())
+        gh = F.linear(state, gru.weight_hh, gru.bias_hh).index_select(0, index)
+        h = state.index_select(0, index)
+    gi = F.linear(torch.relu(update.norm(fused)), gru.weight_ih, gru.bias_ih)
+    return gru_gates(gi, gh, h)
 
 
-def _gru_cell_gathered_state(cell: GRUCell, input: Tensor, state: Tensor, index: Tensor) -> Tensor:
-    r"""``cell(input, state[index])`` with the hidden-side projection
-    computed once per row of ``state`` (PyTorch's GRUCell gate order r, z,
-    n)."""
-    gi = F.linear(input, cell.weight_ih, cell.bias_ih)
-    gh = F.linear(state, cell.weight_hh, cell.bias_hh).index_select(0, index)
-    i_r, i_z, i_n = gi.chunk(3, dim=1)
-    h_r, h_z, h_n = gh.chunk(3, dim=1)
-    r = torch.sigmoid(i_r + h_r)
-    z = torch.sigmoid(i_z + h_z)
-    n = torch.tanh(i_n + r * h_n)
-    h = state.index_select(0, index)
-    return n + z * (h - n)  # (1 - z) * n + z * h
+class _GRUGates(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, gi: Tensor, gh: Tensor, h: Tensor) -> Tensor:
+        c = h.size(1)
+        rz = torch.add(gi[:, : 2 * c], gh[:, : 2 * c]).sigmoid_()
+        r, z = rz[:, :c], rz[:, c:]
+        n = torch.addcmul(gi[:, 2 * c :], r, gh[:, 2 * c :]).tanh_()
+        ctx.save_for_backward(rz, n, gh, h)
+        return torch.sub(h, n).mul_(z).add_(n)  # (1 - z) * n + z * h
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        rz, n, gh, h = ctx.saved_tensors
+        c = h.size(1)
+        r, z = rz[:, :c], rz[:, c:]
+        d_gi = grad.new_empty(grad.size(0), 3 * c)
+        d_r, d_z, d_n = d_gi[:, :c], d_gi[:, c : 2 * c], d_gi[:, 2 * c :]
+        one_minus_z = torch.rsub(z, 1)
+        # n = tanh(a_n): d a_n = g (1 - z) (1 - n^2)
+        torch.mul(grad, one_minus_z, out=d_n).mul_(torch.addcmul(torch.ones_like(n), n, n, value=-1))
+        # r = sigmoid(a_r), a_n = i_n + r h_n: d a_r = d a_n h_n r (1 - r)
+        torch.mul(d_n, gh[:, 2 * c :], out=d_r).mul_(r).mul_(torch.rsub(r, 1))
+        # z = sigmoid(a_z): d a_z = g (h - n) z (1 - z)
+        torch.sub(h, n, out=d_z).mul_(grad).mul_(z).mul_(one_minus_z)
+        d_gh = None
+        if ctx.needs_input_grad[1]:
+            d_gh = torch.empty_like(d_gi)
+            d_gh[:, : 2 * c] = d_gi[:, : 2 * c]
+            torch.mul(d_n, r, out=d_gh[:, 2 * c :])
+        d_h = grad * z if ctx.needs_input_grad[2] else None
+        return d_gi, d_gh, d_h
+
+
+def gru_gates(gi: Tensor, gh: Tensor, h: Tensor) -> Tensor:
+    r"""The gates of a :class:`torch.nn.GRUCell` from its input and hidden
+    projections ``gi``, ``gh`` ``[M, 3C]`` (PyTorch's gate order r, z, n)
+    and the previous state ``h`` ``[M, C]``:
+
+    .. math::
+        \mathbf r = \sigma(\mathbf g^i_r + \mathbf g^h_r), \quad
+        \mathbf z = \sigma(\mathbf g^i_z + \mathbf g^h_z), \quad
+        \mathbf n = \tanh(\mathbf g^i_n + \mathbf r \odot \mathbf g^h_n),
+        \quad \mathbf h' = (1 - \mathbf z) \odot \mathbf n + \mathbf z
+        \odot \mathbf h
+
+    as one autograd node whose backward is written out (a few fused
+    elementwise passes instead of autograd's graph of a dozen
+    operations)."""
+    if gi.dim() != 2 or gi.shape != gh.shape or gi.size(1) != 3 * h.size(1) or gi.size(0) != h.size(0):
+        raise ValueError(
+            f"gru_gates needs gi and gh [M, 3C] and h [M, C], got {list(gi.shape)}, {list(gh.shape)} "
+            f"and {list(h.shape)}"
+        )
+    return _GRUGates.apply(gi, gh, h)
 
 
 def _received(relations: List[RelationMessages], num_nodes: int, device: torch.device) -> Tensor:
@@ -427,6 +512,73 @@ def edge_terms(layer: HeteroHMP, edge_attr_dict: Dict[EdgeType, Tensor]) -> Dict
     return out
 
 
+def _foldable(pair_pose: HeteroPairPose) -> bool:
+    """Whether PairPose's MLP ends in a plain linear layer after linear layers and activations only."""
+    if not pair_pose.shared:
+        return False
+    mlp = pair_pose.encoder.mlp
+    plain = all(isinstance(norm, torch.nn.Identity) for norm in mlp.norms)
+    return mlp.plain_last and plain and (not mlp.training or all(p == 0 for p in mlp.dropout))
+
+
+def pair_pose_edge_terms(
+    pair_pose: HeteroPairPose,
+    layers: Sequence[HeteroHMP],
+    pose_dict: Dict[NodeType, Tensor],
+    edge_index_dict: Dict[EdgeType, Tensor],
+) -> Optional[List[Dict[EdgeType, Tensor]]]:
+    r"""Per layer, :func:`edge_terms` of the PairPose embeddings
+    ``pair_pose(pose_dict, edge_index_dict)``, with PairPose's output layer
+    folded into each layer's edge projection:
+
+    .. math::
+        \mathbf W^r_e (\mathbf W_o \mathbf h + \mathbf b_o) + \mathbf b^r
+        = (\mathbf W^r_e \mathbf W_o) \mathbf h
+        + (\mathbf W^r_e \mathbf b_o + \mathbf b^r)
+
+    with :math:`\mathbf h` the MLP's last hidden layer: the embeddings are
+    never formed, which saves one ``[E, C] x [C, C]`` product per edge
+    forward and two backward. Equal to the plain route up to float
+    rounding; pass the result as ``edge_term_dicts``. :obj:`None` when
+    PairPose's MLP has other layers than linear ones and activations (a
+    norm, or dropout while training): then take the plain route.
+    """
+    if not _foldable(pair_pose):
+        return None
+    check_relations(edge_index_dict, pair_pose.edge_types, "edge_index_dict")
+    present = [e for e in pair_pose.edge_types if e in edge_index_dict]
+    if not present:
+        return [{} for _ in layers]
+    pair_pose._check(pose_dict, {e: edge_index_dict[e] for e in present})
+    mlp = pair_pose.encoder.mlp
+    ends = [pair_pose._endpoints(pose_dict, e, edge_index_dict[e]) for e in present]
+    hidden = _features_of_checked(
+        torch.cat([s for s, _ in ends]),
+        torch.cat([d for _, d in ends]),
+        pair_pose.encoder.num_freqs,
+        pair_pose.encoder.freq_mode,
+    ).to(mlp.lins[0].weight.dtype)
+    for lin in mlp.lins[:-1]:
+        hidden = mlp.act(lin(hidden))
+    hidden = dict(zip(present, hidden.split([s.size(0) for s, _ in ends])))
+    last = mlp.lins[-1]
+    out = []
+    for layer in layers:
+        terms = {}
+        for edge_type in present:
+            if layer.edge_dim[edge_type] is None:
+                continue
+            lin_edge = layer.lin_edge[_key(edge_type)]
+            # the product of the two weights at no less than float32
+            work = torch.promote_types(lin_edge.weight.dtype, torch.float32)
+            w_e = lin_edge.weight.to(work)
+            weight = (w_e @ last.weight.to(work)).to(lin_edge.weight.dtype)
+            bias = torch.addmv(lin_edge.bias.to(work), w_e, last.bias.to(work)).to(lin_edge.weight.dtype)
+            terms[edge_type] = F.linear(hidden[edge_type], weight, bias)
+        out.append(terms)
+    return out
+
+
 def _key(edge_type: EdgeType) -> str:
     return "__".join(edge_type)
 
@@ -479,10 +631,10 @@ def _relation(
     if src_index is not None:
         src = src_index.index_select(0, src)
     key = _key(edge_type)
-    if not torch.is_grad_enabled() and src.numel() < x_src.size(0) and layer.edge_dim[edge_type] is not None:
-        # Inference on a relation with fewer edges than source rows: the
-        # bias rides in the edge term and fused_message_max multiplies
-        # the sending rows straight into the message buffer.
+    if src.numel() < x_src.size(0) and layer.edge_dim[edge_type] is not None:
+        # A relation with fewer edges than source rows: the bias rides in
+        # the edge term and fused_message_max multiplies the sending rows
+        # straight into the message buffer.
         if edge_term is None:
             edge_term = _edge_term(layer, edge_type, edge_attr)
         return RelationMessages(x_src, src, edge_index[1], edge_term, edge_attr_index, layer.lin_src[key].weight)
