@@ -27,17 +27,16 @@ layer's gradient; tests/models/test_fast_hmp.py checks values and gradients
 against :meth:`HeteroHMP.forward <pyg_gorela.nn.HeteroHMP.forward>`.
 """
 
-from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
+from typing import Dict, List, NamedTuple, Optional, Tuple
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 from torch_geometric.typing import EdgeType, NodeType
 
-from pyg_gorela.nn import HeteroHMP, HeteroPairPose, HMPUpdate
-from pyg_gorela.nn.pair_pose import _features_of_checked
+from pyg_gorela.nn import HeteroHMP, HMPUpdate
 from pyg_gorela.nn.scatter_max import max_with_argmax, scatter_max
-from pyg_gorela.nn.validation import check_edge_attr, check_edge_indices, check_index, check_relations
+from pyg_gorela.nn.validation import check_edge_attr, check_edge_indices, check_index
 
 
 class RelationMessages(NamedTuple):
@@ -509,73 +508,6 @@ def edge_terms(layer: HeteroHMP, edge_attr_dict: Dict[EdgeType, Tensor]) -> Dict
             continue  # a relation without edge attributes
         check_edge_attr(edge_attr, -1, layer.edge_dim[edge_type], f"edge_attr_dict[{edge_type}]")
         out[edge_type] = _edge_term(layer, edge_type, edge_attr)
-    return out
-
-
-def _foldable(pair_pose: HeteroPairPose) -> bool:
-    """Whether PairPose's MLP ends in a plain linear layer after linear layers and activations only."""
-    if not pair_pose.shared:
-        return False
-    mlp = pair_pose.encoder.mlp
-    plain = all(isinstance(norm, torch.nn.Identity) for norm in mlp.norms)
-    return mlp.plain_last and plain and (not mlp.training or all(p == 0 for p in mlp.dropout))
-
-
-def pair_pose_edge_terms(
-    pair_pose: HeteroPairPose,
-    layers: Sequence[HeteroHMP],
-    pose_dict: Dict[NodeType, Tensor],
-    edge_index_dict: Dict[EdgeType, Tensor],
-) -> Optional[List[Dict[EdgeType, Tensor]]]:
-    r"""Per layer, :func:`edge_terms` of the PairPose embeddings
-    ``pair_pose(pose_dict, edge_index_dict)``, with PairPose's output layer
-    folded into each layer's edge projection:
-
-    .. math::
-        \mathbf W^r_e (\mathbf W_o \mathbf h + \mathbf b_o) + \mathbf b^r
-        = (\mathbf W^r_e \mathbf W_o) \mathbf h
-        + (\mathbf W^r_e \mathbf b_o + \mathbf b^r)
-
-    with :math:`\mathbf h` the MLP's last hidden layer: the embeddings are
-    never formed, which saves one ``[E, C] x [C, C]`` product per edge
-    forward and two backward. Equal to the plain route up to float
-    rounding; pass the result as ``edge_term_dicts``. :obj:`None` when
-    PairPose's MLP has other layers than linear ones and activations (a
-    norm, or dropout while training): then take the plain route.
-    """
-    if not _foldable(pair_pose):
-        return None
-    check_relations(edge_index_dict, pair_pose.edge_types, "edge_index_dict")
-    present = [e for e in pair_pose.edge_types if e in edge_index_dict]
-    if not present:
-        return [{} for _ in layers]
-    pair_pose._check(pose_dict, {e: edge_index_dict[e] for e in present})
-    mlp = pair_pose.encoder.mlp
-    ends = [pair_pose._endpoints(pose_dict, e, edge_index_dict[e]) for e in present]
-    hidden = _features_of_checked(
-        torch.cat([s for s, _ in ends]),
-        torch.cat([d for _, d in ends]),
-        pair_pose.encoder.num_freqs,
-        pair_pose.encoder.freq_mode,
-    ).to(mlp.lins[0].weight.dtype)
-    for lin in mlp.lins[:-1]:
-        hidden = mlp.act(lin(hidden))
-    hidden = dict(zip(present, hidden.split([s.size(0) for s, _ in ends])))
-    last = mlp.lins[-1]
-    out = []
-    for layer in layers:
-        terms = {}
-        for edge_type in present:
-            if layer.edge_dim[edge_type] is None:
-                continue
-            lin_edge = layer.lin_edge[_key(edge_type)]
-            # the product of the two weights at no less than float32
-            work = torch.promote_types(lin_edge.weight.dtype, torch.float32)
-            w_e = lin_edge.weight.to(work)
-            weight = (w_e @ last.weight.to(work)).to(lin_edge.weight.dtype)
-            bias = torch.addmv(lin_edge.bias.to(work), w_e, last.bias.to(work)).to(lin_edge.weight.dtype)
-            terms[edge_type] = F.linear(hidden[edge_type], weight, bias)
-        out.append(terms)
     return out
 
 

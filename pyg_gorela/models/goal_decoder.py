@@ -11,7 +11,6 @@ from torch_geometric.nn import MLP
 from pyg_gorela.geometry import to_global
 from pyg_gorela.models.decoder_graph import DecoderGraph, build_decoder_graph
 from pyg_gorela.models.decoder_region import DecoderRegion
-from pyg_gorela.models.fast_hmp import pair_pose_edge_terms
 from pyg_gorela.models.graph_stack import GraphStack
 from pyg_gorela.models.input_frame import GlobalFrameInputs, RelativeInputs
 from pyg_gorela.models.lane_encoder import LANE_EDGE_TYPES
@@ -87,20 +86,10 @@ class GoalDecoder(Module):
         if self.pair_pose is not None:
             # Map-map geometry is the same in every copy: encode the scene's
             # edges once and let the layers gather it (edge_attr_index).
+            edge_attr = self.pair_pose({"lane": lane_pose}, without_cached(lane_ei, edge_terms))
             cross = {e: graph.edge_index_dict[e] for e in DECODER_EDGE_TYPES[len(LANE_EDGE_TYPES) :]}
+            edge_attr.update(self.pair_pose({"agent": pred_pose, "lane": lane_pose[graph.lane]}, cross))
             attr_index = graph.edge_id_dict
-            parts = (
-                ({"lane": lane_pose}, without_cached(lane_ei, edge_terms)),
-                (
-                    {"agent": pred_pose, "lane": lane_pose[graph.lane]},
-                    cross,
-                ),
-            )
-            folded = self._folded_edge_terms(parts, edge_terms)
-            if folded is not None:
-                edge_terms = folded
-            else:
-                edge_attr = {k: v for pose, ei in parts for k, v in self.pair_pose(pose, ei).items()}
         # Every copy node starts as its lane node's scene embedding: the first
         # layer works on the scene's rows and gathers (x_index_dict). Full
         # copies hold all edges of their lane nodes, so its lane-lane
@@ -130,21 +119,6 @@ class GoalDecoder(Module):
             "lane": graph.lane,
             "agent": out["agent"],
         }
-
-    def _folded_edge_terms(self, parts, cached: Optional[EdgeTerms]) -> Optional[EdgeTerms]:
-        """HMP: per layer, the edge terms of every relation with PairPose's output layer folded into the
-        layer's edge projection (:func:`~pyg_gorela.models.fast_hmp.pair_pose_edge_terms`), joined to the
-        ``cached`` ones; :obj:`None` where the layers or PairPose do not allow it."""
-        if self.stack.kind != "hmp":
-            return None
-        terms = [dict(layer) for layer in cached] if cached is not None else [{} for _ in self.stack.layers]
-        for pose, edge_index_dict in parts:
-            folded = pair_pose_edge_terms(self.pair_pose, self.stack.layers, pose, edge_index_dict)
-            if folded is None:
-                return None
-            for layer, part in zip(terms, folded):
-                layer.update(part)
-        return terms
 
     def map_edge_terms(self, lane_pose: Tensor, lane_edge_index_dict) -> Optional[EdgeTerms]:
         r""":func:`~pyg_gorela.models.scene_encoder.lane_edge_terms` of this stage's layers."""

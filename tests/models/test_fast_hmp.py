@@ -342,45 +342,6 @@ def test_edge_term_errors():
         fast_hmp(plain, data.x_dict, data.edge_index_dict, edge_term_dict=terms)
 
 
-def test_pair_pose_edge_terms_fold_the_output_layer_with_gradients():
-    # PairPose's output layer folded into every layer's edge projection: the
-    # terms (and the gradients of everything they depend on) of the plain
-    # route, edge_terms(layer, pair_pose(...)), per layer.
-    from pyg_gorela.models.fast_hmp import pair_pose_edge_terms
-    from pyg_gorela.nn import HeteroPairPose
-
-    torch.manual_seed(0)
-    data = make_scene(torch.float64)
-    edge_types = EDGE_TYPES[:4]
-    pair_pose = HeteroPairPose(7, edge_types, num_freqs=3).double()
-    layers = [HeteroHMP({"lane": 8, "agent": 6}, 5, edge_types, edge_dim=7).double() for _ in range(2)]
-    edge_index = {e: data[e].edge_index for e in edge_types[1:]}  # one relation absent
-    params = [*pair_pose.parameters(), *(p for layer in layers for p in layer.parameters())]
-
-    def run(terms_of):
-        pose = {t: data[t].pose.clone().requires_grad_() for t in ("lane", "agent")}
-        terms = terms_of(pose)
-        loss = sum((v * v.detach().cos()).sum() for layer in terms for v in layer.values())
-        return terms, torch.autograd.grad(loss, [*pose.values(), *params], allow_unused=True)
-
-    folded, folded_grads = run(lambda pose: pair_pose_edge_terms(pair_pose, layers, pose, edge_index))
-    plain, plain_grads = run(lambda pose: [edge_terms(layer, pair_pose(pose, edge_index)) for layer in layers])
-    assert [sorted(t) for t in folded] == [sorted(t) for t in plain] == [sorted(edge_index)] * 2
-    for f, p in zip(folded, plain):
-        for e in p:
-            torch.testing.assert_close(f[e], p[e], atol=1e-12, rtol=0)
-    for f, p in zip(folded_grads, plain_grads):
-        assert (f is None) == (p is None)
-        if p is not None:
-            torch.testing.assert_close(f, p, atol=1e-12, rtol=0)
-    assert pair_pose_edge_terms(pair_pose, layers, data.pose_dict, {}) == [{}, {}]
-    # an MLP that is not linear layers and activations only: the plain route
-    unshared = HeteroPairPose(7, edge_types, num_freqs=3, shared=False).double()
-    assert pair_pose_edge_terms(unshared, layers, data.pose_dict, edge_index) is None
-    with pytest.raises(ValueError, match="edge_index_dict has relations"):
-        pair_pose_edge_terms(pair_pose, layers, data.pose_dict, {EDGE_TYPES[4]: data[EDGE_TYPES[4]].edge_index})
-
-
 def test_gru_gates_equal_the_gru_cell_with_gradients():
     # The written-out gates: torch.nn.GRUCell's values and gradients.
     from pyg_gorela.models.fast_hmp import gru_gates
