@@ -249,17 +249,21 @@ def compare_trees(args) -> None:
         f"torch {torch.__version__}, {args.threads} threads; the main job's step (batch {SMALL.batch_size}, "
         f"{args.scenes} scenes cycled), median of {args.repeats} interleaved steps per tree\n"
     )
-    print("| tree | step (ms) | quartiles (ms) | speed-up over the first | CPU time (ms) | CPU speed-up |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print(
+        "| tree | step (ms) | quartiles (ms) | speed-up over the first | over the previous row | CPU time (ms) | "
+        "CPU speed-up over the first | over the previous row |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for i, (spec, bucket, cpu) in enumerate(zip(args.trees, times, cpu_times)):
         q1, _, q3 = statistics.quantiles(bucket, n=4) if len(bucket) > 1 else (bucket[0],) * 3
         speedups = []
-        for mine, first in ((bucket, times[0]), (cpu, cpu_times[0])):
-            median, low, high = paired_ratio_interval(first, mine)
-            speedups.append(f"{median:.2f}x ({low:.2f}-{high:.2f}x)" if i else "1.00x")
+        for mine, first, previous in ((bucket, times[0], times[i - 1]), (cpu, cpu_times[0], cpu_times[i - 1])):
+            for base in (first, previous):
+                median, low, high = paired_ratio_interval(base, mine)
+                speedups.append(f"{median:.2f}x ({low:.2f}-{high:.2f}x)" if i else "1.00x")
         print(
-            f"| {spec} | {statistics.median(bucket):.0f} | {q1:.0f}-{q3:.0f} | {speedups[0]} | "
-            f"{statistics.median(cpu):.0f} | {speedups[1]} |"
+            f"| {spec} | {statistics.median(bucket):.0f} | {q1:.0f}-{q3:.0f} | {speedups[0]} | {speedups[1]} | "
+            f"{statistics.median(cpu):.0f} | {speedups[2]} | {speedups[3]} |"
         )
     print(
         "\n(speed-up: median of the per-round ratios, 90% bootstrap interval; CPU time: the process's, all "
