@@ -32,6 +32,7 @@ from typing import Dict, List, NamedTuple, Optional, Tuple
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+from torch.nn import GRUCell
 from torch_geometric.typing import EdgeType, NodeType
 
 from pyg_gorela.nn import HeteroHMP, HMPUpdate
@@ -273,73 +274,26 @@ def _update(update: HMPUpdate, aggr: Tensor, x: Tensor, index: Optional[Tensor] 
     else:
         x_term = F.linear(update.lin_dst(x), w_x, update.lin_fuse.bias)
     state = update.lin_state(x)
-    gru = update.gru
     if index is None:
         fused = torch.addmm(x_term, aggr, w_aggr.t())
-        gh, h = F.linear(state, gru.weight_hh, gru.bias_hh), state
-    else:
-        # the hidden side once per row of x, gathered to the copies
-        fused = torch.addmm(x_term.index_select(0, index), aggr, w_aggr.t())
-        gh = F.linear(state, gru.weight_hh, gru.bias_hh).index_select(0, index)
-        h = state.index_select(0, index)
-    gi = F.linear(torch.relu(update.norm(fused)), gru.weight_ih, gru.bias_ih)
-    return gru_gates(gi, gh, h)
+        return update.gru(torch.relu(update.norm(fused)), state)
+    fused = torch.addmm(x_term.index_select(0, index), aggr, w_aggr.t())
+    return _gru_cell_gathered_state(update.gru, torch.relu(update.norm(fused)), state, index)
 
 
-class _GRUGates(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, gi: Tensor, gh: Tensor, h: Tensor) -> Tensor:
-        c = h.size(1)
-        rz = torch.add(gi[:, : 2 * c], gh[:, : 2 * c]).sigmoid_()
-        r, z = rz[:, :c], rz[:, c:]
-        n = torch.addcmul(gi[:, 2 * c :], r, gh[:, 2 * c :]).tanh_()
-        ctx.save_for_backward(rz, n, gh, h)
-        return torch.sub(h, n).mul_(z).add_(n)  # (1 - z) * n + z * h
-
-    @staticmethod
-    def backward(ctx, grad: Tensor):
-        rz, n, gh, h = ctx.saved_tensors
-        c = h.size(1)
-        r, z = rz[:, :c], rz[:, c:]
-        d_gi = grad.new_empty(grad.size(0), 3 * c)
-        d_r, d_z, d_n = d_gi[:, :c], d_gi[:, c : 2 * c], d_gi[:, 2 * c :]
-        one_minus_z = torch.rsub(z, 1)
-        # n = tanh(a_n): d a_n = g (1 - z) (1 - n^2)
-        torch.mul(grad, one_minus_z, out=d_n).mul_(torch.addcmul(torch.ones_like(n), n, n, value=-1))
-        # r = sigmoid(a_r), a_n = i_n + r h_n: d a_r = d a_n h_n r (1 - r)
-        torch.mul(d_n, gh[:, 2 * c :], out=d_r).mul_(r).mul_(torch.rsub(r, 1))
-        # z = sigmoid(a_z): d a_z = g (h - n) z (1 - z)
-        torch.sub(h, n, out=d_z).mul_(grad).mul_(z).mul_(one_minus_z)
-        d_gh = None
-        if ctx.needs_input_grad[1]:
-            d_gh = torch.empty_like(d_gi)
-            d_gh[:, : 2 * c] = d_gi[:, : 2 * c]
-            torch.mul(d_n, r, out=d_gh[:, 2 * c :])
-        d_h = grad * z if ctx.needs_input_grad[2] else None
-        return d_gi, d_gh, d_h
-
-
-def gru_gates(gi: Tensor, gh: Tensor, h: Tensor) -> Tensor:
-    r"""The gates of a :class:`torch.nn.GRUCell` from its input and hidden
-    projections ``gi``, ``gh`` ``[M, 3C]`` (PyTorch's gate order r, z, n)
-    and the previous state ``h`` ``[M, C]``:
-
-    .. math::
-        \mathbf r = \sigma(\mathbf g^i_r + \mathbf g^h_r), \quad
-        \mathbf z = \sigma(\mathbf g^i_z + \mathbf g^h_z), \quad
-        \mathbf n = \tanh(\mathbf g^i_n + \mathbf r \odot \mathbf g^h_n),
-        \quad \mathbf h' = (1 - \mathbf z) \odot \mathbf n + \mathbf z
-        \odot \mathbf h
-
-    as one autograd node whose backward is written out (a few fused
-    elementwise passes instead of autograd's graph of a dozen
-    operations)."""
-    if gi.dim() != 2 or gi.shape != gh.shape or gi.size(1) != 3 * h.size(1) or gi.size(0) != h.size(0):
-        raise ValueError(
-            f"gru_gates needs gi and gh [M, 3C] and h [M, C], got {list(gi.shape)}, {list(gh.shape)} "
-            f"and {list(h.shape)}"
-        )
-    return _GRUGates.apply(gi, gh, h)
+def _gru_cell_gathered_state(cell: GRUCell, input: Tensor, state: Tensor, index: Tensor) -> Tensor:
+    r"""``cell(input, state[index])`` with the hidden-side projection
+    computed once per row of ``state`` (PyTorch's GRUCell gate order r, z,
+    n)."""
+    gi = F.linear(input, cell.weight_ih, cell.bias_ih)
+    gh = F.linear(state, cell.weight_hh, cell.bias_hh).index_select(0, index)
+    i_r, i_z, i_n = gi.chunk(3, dim=1)
+    h_r, h_z, h_n = gh.chunk(3, dim=1)
+    r = torch.sigmoid(i_r + h_r)
+    z = torch.sigmoid(i_z + h_z)
+    n = torch.tanh(i_n + r * h_n)
+    h = state.index_select(0, index)
+    return n + z * (h - n)  # (1 - z) * n + z * h
 
 
 def _received(relations: List[RelationMessages], num_nodes: int, device: torch.device) -> Tensor:

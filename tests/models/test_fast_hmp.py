@@ -340,27 +340,3 @@ def test_edge_term_errors():
     assert edge_terms(plain, data.edge_attr_dict) == {}
     with pytest.raises(ValueError, match="relation has no edge attributes"):
         fast_hmp(plain, data.x_dict, data.edge_index_dict, edge_term_dict=terms)
-
-
-def test_gru_gates_equal_the_gru_cell_with_gradients():
-    # The written-out gates: torch.nn.GRUCell's values and gradients.
-    from pyg_gorela.models.fast_hmp import gru_gates
-
-    torch.manual_seed(0)
-    cell = torch.nn.GRUCell(5, 4).double()
-    inputs, state = torch.randn(7, 5).double().requires_grad_(), torch.randn(7, 4).double().requires_grad_()
-
-    def gates(inputs, state):
-        gi = F.linear(inputs, cell.weight_ih, cell.bias_ih)
-        return gru_gates(gi, F.linear(state, cell.weight_hh, cell.bias_hh), state)
-
-    torch.testing.assert_close(gates(inputs, state), cell(inputs, state), atol=1e-14, rtol=0)
-    params = [inputs, state, *cell.parameters()]
-    probe = torch.randn(7, 4).double()
-    expected = torch.autograd.grad((cell(inputs, state) * probe).sum(), params)
-    for g, e in zip(torch.autograd.grad((gates(inputs, state) * probe).sum(), params), expected):
-        torch.testing.assert_close(g, e, atol=1e-14, rtol=0)
-    gi, gh = torch.randn(3, 12).double().requires_grad_(), torch.randn(3, 12).double().requires_grad_()
-    assert torch.autograd.gradcheck(gru_gates, (gi, gh, torch.randn(3, 4).double().requires_grad_()))
-    with pytest.raises(ValueError, match=r"gru_gates needs gi and gh \[M, 3C\] and h \[M, C\]"):
-        gru_gates(gi, gh, torch.randn(3, 5))
