@@ -168,6 +168,8 @@ def profile_step(step, steps: int):
 
 def worker(args) -> None:
     """One tree's side of ``--trees``: reads commands on stdin, answers ``@@ <json>`` lines on stdout."""
+    if args.cpus:
+        os.sched_setaffinity(0, {int(c) for c in args.cpus.split(",")})
     torch.set_num_threads(args.threads)
     overrides, options = parse_options(args.options)
     step = main_job_step(args.root, args.scenes, overrides, options)
@@ -203,7 +205,7 @@ class Peer:
         env.update(o[4:].split("=", 1) for o in options if o.startswith("env."))
         self.options = ",".join(o for o in options if not o.startswith("env."))
         cmd = [sys.executable, osp.abspath(__file__), "--worker", "--threads", str(args.threads)]
-        cmd += ["--root", args.root, "--scenes", str(args.scenes), "--options", self.options]
+        cmd += ["--root", args.root, "--scenes", str(args.scenes), "--options", self.options, "--cpus", args.cpus]
         self.proc = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         self.read()
 
@@ -303,6 +305,12 @@ def main(argv=None):
     p.add_argument("--profile-steps", type=int, default=4, help="steps profiled")
     p.add_argument("--trees", nargs="+", default=None, help="time the main job's step of these source trees")
     p.add_argument("--options", default="", help="key=value,... of this tree's step (as in --trees)")
+    p.add_argument(
+        "--cpus",
+        default="",
+        help="--trees: pin every tree's process to these CPUs (e.g. 0), so that none runs on a core another job "
+        "keeps busy while the other gets a free one",
+    )
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
