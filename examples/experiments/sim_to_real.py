@@ -38,6 +38,7 @@ from pyg_gorela.training.evaluate_commonroad import (  # noqa: E402
 from pyg_gorela.training.evaluation import (  # noqa: E402
     HIGHWAY_TABLE_COLUMNS,
     AgentErrors,
+    bootstrap_difference,
     difference_table,
     metrics_table,
     speed_table,
@@ -283,11 +284,35 @@ def tables(highway: dict, runs: dict, resamples: int) -> tuple:
     pairs += [(LABELS["finetuned"], LABELS["highway_only"]), (LABELS["finetuned"], LABELS["recordings_only"])]
     diff = difference_table(named, pairs, DIFFERENCE_COLUMNS, resamples=resamples)
     speed = speed_table(named, metrics=("minFDE_1",))
-    return main, diff, speed, rows, errors
+    return main, diff, speed, rows, errors, verdict_table(errors, resamples)
+
+
+#: The columns of the highway target: the single most likely mode, six modes with their probabilities, and the
+#: cross-track error that decides the lane.
+VERDICT_COLUMNS = ("minFDE_1", "brier_minFDE_6", "minCTE_6")
+
+
+def verdict_table(errors: dict, resamples: int) -> str:
+    """Each model's error as a multiple of constant velocity's, and whether the 95 % interval of the
+    difference resolves which one is smaller."""
+    cv = errors["constant_velocity"]
+    lines = [
+        "| model | " + " | ".join(f"{c} / constant velocity" for c in VERDICT_COLUMNS) + " |",
+        "|---|" + "---|" * len(VERDICT_COLUMNS),
+    ]
+    for kind in ("highway_only", *TRAINED, "constant_velocity_lane"):
+        cells = []
+        for column in VERDICT_COLUMNS:
+            _, low, high = bootstrap_difference(errors[kind], cv, column, resamples=resamples)
+            ratio = errors[kind].means()[column] / cv.means()[column]
+            word = "smaller" if high < 0 else "larger" if low > 0 else "not resolved"
+            cells.append(f"{ratio:.2f}x ({word})")
+        lines.append(f"| {LABELS[kind]} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def page(args, highway: dict, runs: dict) -> str:
-    main, diff, speed, rows, errors = tables(highway, runs, args.resamples)
+    main, diff, speed, rows, errors, verdict = tables(highway, runs, args.resamples)
     summary, protocol = highway["checkpoint"], highway["protocol"]
     held = sorted(runs["recordings_only"])
     first = errors["highway_only"]
@@ -377,6 +402,11 @@ def page(args, highway: dict, runs: dict) -> str:
         "",
         main,
         "",
+        "Against constant velocity, on the columns of the highway target (in brackets: whether the 95 % interval "
+        "below resolves the difference):",
+        "",
+        verdict,
+        "",
         "Differences on the same vehicles (negative: the first model has the smaller error), 95 % intervals of a "
         f"bootstrap over the {len(set(first.recording.tolist()))} recordings and the windows within them:",
         "",
@@ -460,7 +490,7 @@ def main(argv=None) -> dict:
         if unknown:
             raise SystemExit(f"--held-out: {unknown} not in {args.data}")
         highway, runs = collect(args, files, checkpoint_summary(args.checkpoint), train=True)
-    main_table, diff, speed, rows, _ = tables(highway, runs, args.resamples)
+    main_table, diff, speed, rows, _, _ = tables(highway, runs, args.resamples)
     print(main_table + "\n\n" + diff + "\n\n" + speed)
     if args.docs:
         os.makedirs(osp.dirname(osp.abspath(args.page)), exist_ok=True)
