@@ -43,8 +43,6 @@ __all__ = [
     "GoRelaConfig",
     "VARIANTS",
     "INFERENCE_OPTIONS",
-    "LEGACY_PARAMETER_PREFIXES",
-    "legacy_parameter_name",
     "LANE_EDGE_TYPES",
     "AGENT_EDGE_TYPES",
     "SCENE_EDGE_TYPES",
@@ -64,43 +62,6 @@ VARIANTS = {
     "m3": {"sampler": "topk"},
     "m4": {"relative": False},
 }
-
-#: Parameter (and buffer) name prefixes of checkpoints saved before GoRela was assembled from its stage
-#: modules, and today's: :meth:`GoRela.load_state_dict` reads either.
-LEGACY_PARAMETER_PREFIXES = {
-    "lane_input.": "lane_encoder.input.",
-    "lane_pair_pose.": "lane_encoder.pair_pose.",
-    "lane_encoder.": "lane_encoder.stack.",
-    "history_encoder.": "history_encoder.",
-    "scene_pair_pose.": "scene_encoder.pair_pose.",
-    "scene_encoder.": "scene_encoder.stack.",
-    "decoder_pair_pose.": "decoder.goal_decoder.pair_pose.",
-    "decoder.": "decoder.goal_decoder.stack.",
-    "goal_head.": "decoder.goal_decoder.head.",
-    "completion.": "decoder.completion.mlp.",
-    "mlp_decoder.": "decoder.mlp.",
-}
-
-
-def legacy_parameter_name(name: str) -> str:
-    r"""The name a parameter or buffer of :class:`GoRela` had in checkpoints saved before it was assembled
-    from its stage modules (:data:`LEGACY_PARAMETER_PREFIXES`)."""
-    for old, new in LEGACY_PARAMETER_PREFIXES.items():
-        if name.startswith(new):
-            return old + name[len(new) :]
-    raise ValueError(f"{name!r} is not a GoRela parameter name")
-
-
-def _read_legacy_names(module, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors):
-    """load_state_dict pre-hook: a checkpoint with the legacy names is renamed."""
-    if prefix + "lane_input.weight" not in state_dict:
-        return
-    for key in [k for k in state_dict if k.startswith(prefix)]:
-        name = key[len(prefix) :]
-        for old, new in LEGACY_PARAMETER_PREFIXES.items():
-            if name.startswith(old):
-                state_dict[prefix + new + name[len(old) :]] = state_dict.pop(key)
-                break
 
 
 @dataclass
@@ -293,7 +254,6 @@ class GoRela(Module):
         else:
             self.decoder = MLPDecoder(c, config.num_future_steps, config.num_modes)
         self.criterion = GoRelaLoss()
-        self.register_load_state_dict_pre_hook(_read_legacy_names)
 
     @property
     def config(self) -> GoRelaConfig:

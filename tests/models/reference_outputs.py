@@ -19,7 +19,6 @@ from torch_geometric.data import Batch
 from pyg_gorela.data import build_lane_graph, build_scene_graph
 from pyg_gorela.data.synthetic import crossing_map, crossing_tracks
 from pyg_gorela.models import GoRela
-from pyg_gorela.models.gorela import legacy_parameter_name
 
 PATH = osp.join(osp.dirname(osp.abspath(__file__)), "reference_outputs.pt")
 SMALL = dict(hidden_channels=16, num_future_steps=30, num_lane_layers=2, num_scene_layers=2, num_decoder_layers=2)
@@ -64,8 +63,7 @@ def reference_outputs(name: str, batch: Batch) -> Dict[str, object]:
     for param_name, param in model.named_parameters():
         direction = torch.randn(param.shape, generator=generator, dtype=param.dtype)
         grad = param.grad if param.grad is not None else torch.zeros_like(param)
-        # the names checkpoints had when the reference was made (LEGACY_PARAMETER_PREFIXES)
-        names.append(legacy_parameter_name(param_name))
+        names.append(param_name)
         probes.append((grad * direction).sum().detach())
     return {
         "trajectories": forecast.trajectories.detach().clone(),

@@ -10,7 +10,7 @@ import torch
 import pyg_gorela.models.goal_decoder as goal_decoder_module
 import pyg_gorela.models.input_frame as input_frame_module
 from pyg_gorela.models import GoRela
-from pyg_gorela.models.gorela import INFERENCE_OPTIONS, LEGACY_PARAMETER_PREFIXES, legacy_parameter_name
+from pyg_gorela.models.gorela import INFERENCE_OPTIONS
 from pyg_gorela.models.goal_based_decoder import GoalBasedDecoder
 from pyg_gorela.models.goal_sampler import GreedyGoalSampler, TopKGoalSampler
 from pyg_gorela.models.input_frame import GlobalFrameInputs, RelativeInputs
@@ -185,63 +185,3 @@ def test_replaced_modules_and_the_map_cache(lane_graph, scene, small):
     model.weights_changed()
     with pytest.raises(ValueError, match=STALE):
         model(scene, cache=cache)
-
-
-def _legacy_state_dict(model):
-    """A state dict with the names GoRela's parameters had before its stage modules."""
-    return {legacy_parameter_name(k): v.clone() for k, v in model.state_dict().items()}
-
-
-@pytest.mark.parametrize("variant", ["gorela", "gatv2", "heat", "m1", "m2", "m3", "m4"])
-def test_state_dict_with_the_former_names_loads(variant, scene, small):
-    torch.manual_seed(0)
-    trained = GoRela.variant(variant, **small).eval()
-    legacy = _legacy_state_dict(trained)
-    assert "lane_input.weight" in legacy and not any(k.startswith("lane_encoder.input.") for k in legacy)
-    model = GoRela.variant(variant, **small).eval()
-    model.load_state_dict(legacy)  # strict
-    for name, value in trained.state_dict().items():
-        assert torch.equal(model.state_dict()[name], value), name
-    with torch.no_grad():
-        torch.testing.assert_close(model(scene).trajectories, trained(scene).trajectories, atol=0, rtol=0)
-
-
-def test_former_names_are_the_legacy_table():
-    assert legacy_parameter_name("lane_encoder.input.weight") == "lane_input.weight"
-    assert legacy_parameter_name("decoder.goal_decoder.stack.layers.0.x") == "decoder.layers.0.x"
-    assert legacy_parameter_name("decoder.completion.mlp.lins.0.bias") == "completion.lins.0.bias"
-    assert len(set(LEGACY_PARAMETER_PREFIXES.values())) == len(LEGACY_PARAMETER_PREFIXES)
-    with pytest.raises(ValueError, match="'criterion.x' is not a GoRela parameter name"):
-        legacy_parameter_name("criterion.x")
-
-
-def test_lightning_checkpoint_with_the_former_names_loads(scene, tmp_path):
-    import lightning
-
-    from pyg_gorela.training import ForecastingModule
-    from pyg_gorela.training.evaluate_checkpoint import load_checkpoint, read_checkpoint
-
-    torch.manual_seed(0)
-    module = ForecastingModule(num_future_steps=30, model_kwargs={"hidden_channels": 16})
-    state = {
-        ("model." + legacy_parameter_name(k[len("model.") :]) if k.startswith("model.") else k): v
-        for k, v in module.state_dict().items()
-    }
-    assert "model.lane_input.weight" in state
-    path = tmp_path / "legacy.ckpt"
-    torch.save(
-        {
-            "state_dict": state,
-            "hyper_parameters": dict(module.hparams),
-            "pytorch-lightning_version": lightning.__version__,
-        },
-        path,
-    )
-    loaded = load_checkpoint(str(path))
-    # ... also from the dictionary read_checkpoint returned, so a caller reads the file once
-    from_dict = load_checkpoint(read_checkpoint(str(path)))
-    with torch.no_grad():
-        expected = module.eval().model(scene).trajectories
-        torch.testing.assert_close(loaded.model(scene).trajectories, expected, atol=0, rtol=0)
-        torch.testing.assert_close(from_dict.model(scene).trajectories, expected, atol=0, rtol=0)
-    assert not from_dict.training
