@@ -572,8 +572,7 @@ class GoRela(Module):
                 computed for another lane graph or with other map weights.
             map_embedding (Tensor, optional): The scene's lane-graph
                 encoding from :meth:`encode_map` (the lane encoder is
-                skipped). A :class:`MapCache` passed here is taken as
-                ``cache`` (the former spelling).
+                skipped).
 
         Raises a :class:`ValueError` when the scene's targets ``y`` have
         another number of steps than ``num_future_steps``."""
@@ -613,11 +612,12 @@ class GoRela(Module):
 
 
 def _map_inputs(cache, map_embedding) -> Tuple[Optional[MapCache], Optional[Tensor]]:
-    """The one map input: a MapCache passed as ``map_embedding`` (the former spelling) is the cache."""
-    if isinstance(map_embedding, MapCache):
-        if cache is not None:
-            raise TypeError("pass the map cache once, as cache=")
-        cache, map_embedding = map_embedding, None
+    """The one map input of forward and encode_scene, type-checked."""
+    if map_embedding is not None and not isinstance(map_embedding, Tensor):
+        raise TypeError(
+            f"map_embedding= takes a lane embedding tensor from encode_map, got {type(map_embedding).__name__}: "
+            f"pass a MapCache from cache_map as cache="
+        )
     if cache is not None:
         if not isinstance(cache, MapCache):
             raise TypeError(

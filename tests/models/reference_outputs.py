@@ -53,7 +53,7 @@ def reference_outputs(name: str, batch: Batch) -> Dict[str, object]:
     model = GoRela.variant(variant, **SMALL, **overrides).double()
     with torch.no_grad():
         cache = model.cache_map(batch) if cached else None
-        forecast = model.eval()(batch, map_embedding=cache)
+        forecast = model.eval()(batch, cache=cache)
     model.train()
     losses = model.loss(batch)
     model.zero_grad()

@@ -47,7 +47,7 @@ def test_every_variant_on_device(device, scene, small):
     model = GoRela(decoder_reach=6.0, **small).to(device).eval()
     cache = model.cache_map(scene)
     with torch.no_grad():
-        assert torch.allclose(model(scene, map_embedding=cache).trajectories, model(scene).trajectories, atol=1e-3)
+        assert torch.allclose(model(scene, cache=cache).trajectories, model(scene).trajectories, atol=1e-3)
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"decoder_reach": 6.0}])

@@ -21,7 +21,7 @@ def test_map_cache_gives_the_forecast_without_it(lane_graph, scene, kwargs, smal
         # scene in its own frame.
         cache = model.cache_map(lane_graph)
         expected = model(scene)
-        out = model(scene, map_embedding=cache)
+        out = model(scene, cache=cache)
     assert_same_forecast(out, expected)
     assert sorted(cache.edge_terms) == ["decoder", "scene"]
     assert repr(cache) == (
@@ -43,7 +43,7 @@ def test_map_cache_terms_are_the_forward_terms(scene, small):
     model = GoRela(**small).double().eval()
     with torch.no_grad():
         cache = model.cache_map(scene)
-        assert_same_forecast(model(scene, map_embedding=cache), model(scene), atol=1e-9)
+        assert_same_forecast(model(scene, cache=cache), model(scene), atol=1e-9)
 
 
 def test_map_cache_save_load_and_to(lane_graph, scene, small):
@@ -55,7 +55,7 @@ def test_map_cache_save_load_and_to(lane_graph, scene, small):
         cache.save(buffer)
         buffer.seek(0)
         loaded = MapCache.load(buffer)  # weights_only
-        assert_same_forecast(model(scene, map_embedding=loaded), model(scene, map_embedding=cache), atol=0)
+        assert_same_forecast(model(scene, cache=loaded), model(scene, cache=cache), atol=0)
         double = cache.to(dtype=torch.float64)
         assert double.embedding.dtype == torch.float64
         assert double.edge_terms["decoder"][1][("lane", "left", "lane")].dtype == torch.float64
@@ -200,7 +200,7 @@ def test_map_cache_of_a_batch(scene, other_scene, small):
     batch = Batch.from_data_list([scene, other_scene])
     with torch.no_grad():
         cache = MapCache.cat([model.cache_map(scene), model.cache_map(other_scene)])
-        assert_same_forecast(model(batch, map_embedding=cache), model(batch))
+        assert_same_forecast(model(batch, cache=cache), model(batch))
 
 
 @pytest.mark.parametrize("name", ["gatv2", "m4"])
@@ -212,7 +212,7 @@ def test_map_cache_of_models_without_hmp_edge_terms(name, scene, small):
     with torch.no_grad():
         cache = model.cache_map(scene)
         assert cache.edge_terms == {}
-        assert_same_forecast(model(scene, map_embedding=cache), model(scene))
+        assert_same_forecast(model(scene, cache=cache), model(scene))
 
 
 def test_map_cache_rejects_another_lane_graph(lane_graph, scene, small):
@@ -228,11 +228,11 @@ def test_map_cache_rejects_another_lane_graph(lane_graph, scene, small):
         r"the edges of relation \('lane', 'successor_1', "
         r"'lane'\) differ",
     ):
-        model(moved, map_embedding=cache)
+        model(moved, cache=cache)
     missing = scene.clone()
     del missing[rel]
     with pytest.raises(ValueError, match="computed for the lane relations"):
-        model(missing, map_embedding=cache)
+        model(missing, cache=cache)
     fewer = MapCache(cache.embedding[:-1], cache.edge_index_dict, cache.edge_terms)
     with pytest.raises(
         ValueError,
@@ -240,10 +240,10 @@ def test_map_cache_rejects_another_lane_graph(lane_graph, scene, small):
         f"{scene['lane'].num_nodes - 1} lane nodes but the "
         f"scene has {scene['lane'].num_nodes}",
     ):
-        model(scene, map_embedding=fewer)
+        model(scene, cache=fewer)
     elsewhere = MapCache(cache.embedding.to("meta"), cache.edge_index_dict, cache.edge_terms)
     with pytest.raises(ValueError, match="the map cache is on meta but the scene on cpu: use cache.to\\('cpu'\\)"):
-        model(scene, map_embedding=elsewhere)
+        model(scene, cache=elsewhere)
     with pytest.raises(TypeError, match="pass cache.embedding"):
         model.loss(scene, map_embedding=cache)
     with pytest.raises(ValueError, match="at least one cache"):

@@ -102,24 +102,25 @@ def test_history_settings_of_a_batch_are_read_once(scene, other_scene, small, mo
     assert len(calls) == 2
 
 
-def test_cache_keyword_and_the_former_spelling(lane_graph, scene, small):
+def test_cache_and_map_embedding_keywords(lane_graph, scene, small):
     torch.manual_seed(0)
     model = GoRela(**small).eval()
     cache = model.cache_map(lane_graph)
     with torch.no_grad():
-        new = model(scene, cache=cache)
-        old = model(scene, map_embedding=cache)
+        cached = model(scene, cache=cache)
         plain = model(scene)
         embedded = model(scene, map_embedding=cache.embedding)
-    torch.testing.assert_close(new.trajectories, old.trajectories, atol=0, rtol=0)
-    torch.testing.assert_close(new.trajectories, plain.trajectories, atol=1e-4, rtol=0)
+    torch.testing.assert_close(cached.trajectories, plain.trajectories, atol=1e-4, rtol=0)
     torch.testing.assert_close(embedded.trajectories, plain.trajectories, atol=1e-4, rtol=0)
     with pytest.raises(TypeError, match="^cache= takes a MapCache from cache_map, got Tensor: pass a lane embedding"):
         model(scene, cache=cache.embedding)
     with pytest.raises(ValueError, match=re.escape("pass either cache= or map_embedding=, not both")):
         model(scene, cache=cache, map_embedding=cache.embedding)
-    with pytest.raises(TypeError, match="pass the map cache once, as cache="):
-        model(scene, cache=cache, map_embedding=cache)
+    message = "^map_embedding= takes a lane embedding tensor from encode_map, got MapCache: pass a MapCache from"
+    with pytest.raises(TypeError, match=message):
+        model(scene, map_embedding=cache)
+    with pytest.raises(TypeError, match=message):
+        model.encode_scene(scene, map_embedding=cache)
 
 
 STALE = "the map cache was computed with other weights"
