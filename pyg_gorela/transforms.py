@@ -41,24 +41,9 @@ LANE_SPEED_FEATURES: Tuple[str, ...] = ("speed_limit",)
 _COL = {name: i for i, name in enumerate(LANE_FEATURE_NAMES)}
 
 
-def _legacy_num_freqs(width: int) -> int:
-    # scenes built before build_scene_graph recorded its settings: invert history_feature_dim
-    n = ((width - 5) / 2 - 4) / 2
-    if n < 0 or n != int(n):
-        raise ValueError(
-            f"data['agent'].x has {width} features per step, which is not 2 * (4 + 2 n) + 5 "
-            f"for any number of PairPose frequencies n"
-        )
-    return int(n)
-
-
 def _history_settings(data: HeteroData, freq_mode: Optional[str]) -> Tuple[int, str]:
-    """``(num_freqs, freq_mode)`` of the scene's history inputs: the ones it records, else (a scene
-    built before they were recorded) the width of ``agent.x`` and ``freq_mode`` (``"inverse"`` if
-    :obj:`None`)."""
+    """``(num_freqs, freq_mode)`` the scene records for its history inputs, checked against ``freq_mode``."""
     recorded = history_pair_pose_settings(data)
-    if recorded is None:
-        return _legacy_num_freqs(data["agent"].x.size(-1)), freq_mode or "inverse"
     if freq_mode is not None and freq_mode != recorded[1]:
         raise ValueError(
             f"freq_mode={freq_mode!r} was given but the scene's history features were built with "
@@ -96,8 +81,7 @@ def scale_scene(data: HeteroData, factor: Union[float, Tensor], freq_mode: Optio
         factor (float or torch.Tensor): One factor, or ``[num_graphs]`` factors (one per scene of a batch).
             Must be finite and > 0.
         freq_mode (str, optional): PairPose frequency mode the history inputs were built with, checked
-            against the one the scene records; needed only for a scene that records none (built by an
-            older version), where it defaults to ``"inverse"``. (default: :obj:`None`)
+            against the one the scene records (:obj:`None`: not checked). (default: :obj:`None`)
 
     Returns:
         A new :class:`~torch_geometric.data.HeteroData` (``data`` is not modified).

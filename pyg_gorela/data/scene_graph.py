@@ -42,16 +42,20 @@ def history_feature_dim(num_freqs: int = 16) -> int:
     return history_feature_columns(num_freqs)["observed"].stop
 
 
-def history_pair_pose_settings(data: HeteroData) -> Optional[Tuple[int, str]]:
+def history_pair_pose_settings(data: HeteroData) -> Tuple[int, str]:
     """``(num_freqs, freq_mode)`` of the PairPose in ``data['agent'].x``, as recorded by
     :func:`build_scene_graph` in ``data.history_num_freqs`` and ``data.history_freq_mode``; works on a
-    scene and on a batch of scenes. :obj:`None` for a scene built before these were recorded.
+    scene and on a batch of scenes.
 
     Raises:
-        ValueError: the scenes of a batch were built with different settings.
+        ValueError: the scene records no settings (it was not built by :func:`build_scene_graph`), or the
+            scenes of a batch were built with different settings.
     """
     if "history_num_freqs" not in data or "history_freq_mode" not in data:
-        return None
+        raise ValueError(
+            "the scene does not record the PairPose settings of data['agent'].x (data.history_num_freqs, "
+            "data.history_freq_mode): build it with build_scene_graph"
+        )
     num_freqs, freq_mode = data.history_num_freqs, data.history_freq_mode
     freqs = sorted({int(n) for n in num_freqs.reshape(-1).tolist()}) if torch.is_tensor(num_freqs) else [num_freqs]
     modes = sorted(set(freq_mode)) if isinstance(freq_mode, (list, tuple)) else [freq_mode]

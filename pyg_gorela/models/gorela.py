@@ -427,9 +427,8 @@ class GoRela(Module):
         Raises:
             ValueError: the scene records history PairPose settings
                 (``data.history_num_freqs``, ``data.history_freq_mode``)
-                other than the model's (the message names both), or ``x`` is
-                not ``[A, T_h, history_feature_dim(num_freqs)]`` (all a scene
-                that records no settings is checked for).
+                other than the model's (the message names both) or none, or
+                ``x`` is not ``[A, T_h, history_feature_dim(num_freqs)]``.
         """
         check_history_settings(data, self.config.num_freqs, self.config.freq_mode)
 

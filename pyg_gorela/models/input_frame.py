@@ -37,8 +37,8 @@ def check_history_settings(
 
     Raises:
         ValueError: the scene records history PairPose settings (``data.history_num_freqs``,
-            ``data.history_freq_mode``) other than the model's (the message names both), or ``x`` is not
-            ``[A, T_h, history_feature_dim(num_freqs)]`` (all a scene that records no settings is checked for).
+            ``data.history_freq_mode``) other than the model's (the message names both) or none, or ``x`` is
+            not ``[A, T_h, history_feature_dim(num_freqs)]``.
     """
     if recorded is None:
         recorded = history_pair_pose_settings(data)
@@ -50,7 +50,7 @@ def check_history_settings(
             f"this GoRela (num_freqs={num_freqs}) expects "
             f"[A, T_h, {history_feature_dim(num_freqs)}]"
         )
-    if recorded is not None and recorded != (num_freqs, freq_mode):
+    if recorded != (num_freqs, freq_mode):
         detail = f" ({shape_error})" if shape_error else ""
         raise ValueError(
             f"the scene's history features were built with "
@@ -99,7 +99,7 @@ class RelativeInputs:
         """Prediction frames: the poses themselves."""
         return pose
 
-    def _recorded_settings(self, data: HeteroData) -> Optional[Tuple[int, str]]:
+    def _recorded_settings(self, data: HeteroData) -> Tuple[int, str]:
         value = data["history_num_freqs"] if "history_num_freqs" in data else None
         if not torch.is_tensor(value):
             return history_pair_pose_settings(data)

@@ -72,23 +72,16 @@ def test_batch_of_scenes_built_differently(scene, lane_graph, small):
         GoRela(**small).eval()(batch)
 
 
-def test_scene_without_recorded_settings_runs_as_before(scene, small):
-    torch.manual_seed(0)
-    model = GoRela(**small).eval()
-    legacy = copy.copy(scene)
-    del legacy.history_num_freqs, legacy.history_freq_mode
-    del legacy["agent"].velocity
-    assert history_pair_pose_settings(legacy) is None
-    with torch.no_grad():
-        torch.testing.assert_close(model(legacy).trajectories, model(scene).trajectories, atol=0, rtol=0)
-
-
-def test_scene_without_recorded_settings_is_checked_for_its_width(paper_scene, small):
-    legacy = copy.copy(paper_scene)
-    del legacy.history_num_freqs, legacy.history_freq_mode
+def test_scene_without_recorded_settings_is_refused(scene, small):
+    unrecorded = copy.copy(scene)
+    del unrecorded.history_num_freqs, unrecorded.history_freq_mode
     message = (
-        "data['agent'].x has shape [4, 20, 45] but this GoRela (num_freqs=16) expects [A, T_h, 77]: build the "
-        "scenes with the model's num_freqs"
+        "the scene does not record the PairPose settings of data['agent'].x (data.history_num_freqs, "
+        "data.history_freq_mode): build it with build_scene_graph"
     )
     with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
-        GoRela(**small).eval()(legacy)
+        history_pair_pose_settings(unrecorded)
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        GoRela(**small).eval()(unrecorded)
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        GoRela(**small).check_history_settings(unrecorded)

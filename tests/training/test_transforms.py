@@ -118,17 +118,11 @@ def test_scale_checks_a_given_freq_mode_against_the_scene():
     assert torch.equal(scale_scene(data, 1.2, freq_mode="paper")["agent"].x, scale_scene(data, 1.2)["agent"].x)
 
 
-def test_scale_of_a_scene_without_recorded_settings_falls_back_to_the_width():
-    data = _scene(num_freqs=4, freq_mode="paper")
-    legacy = copy.copy(data)
-    del legacy.history_num_freqs, legacy.history_freq_mode
-    assert torch.equal(scale_scene(legacy, 1.2, freq_mode="paper")["agent"].x, scale_scene(data, 1.2)["agent"].x)
-    # without freq_mode: today's default, "inverse"
-    inverse = scale_scene(legacy, 1.2)["agent"].x
-    assert not torch.allclose(inverse, scale_scene(data, 1.2)["agent"].x, atol=1e-3)
-    legacy["agent"].x = data["agent"].x[..., :-1]
-    with pytest.raises(ValueError, match=r"has 28 features per step, which is not 2 \* \(4 \+ 2 n\) \+ 5"):
-        scale_scene(legacy, 1.2)
+def test_scale_of_a_scene_without_recorded_settings_is_refused():
+    unrecorded = copy.copy(_scene(num_freqs=4, freq_mode="paper"))
+    del unrecorded.history_num_freqs, unrecorded.history_freq_mode
+    with pytest.raises(ValueError, match=r"^the scene does not record the PairPose settings of data\['agent'\]\.x"):
+        scale_scene(unrecorded, 1.2, freq_mode="paper")
 
 
 def test_scale_does_not_modify_input():
