@@ -8,9 +8,7 @@ from torch import Tensor
 from torch_geometric.data import HeteroData
 from torch_geometric.typing import EdgeType
 
-from pyg_gorela.data.scene_graph import history_feature_columns, history_feature_dim
 from pyg_gorela.models.decoder_graph import copy_lane_edges, full_copy_nodes
-from pyg_gorela.models.input_frame import history_width_matches
 
 #: Relations a vehicle can travel along: downstream (the dilated successors
 #: make the search take few rounds) and lane changes.
@@ -25,21 +23,14 @@ def current_speed(velocity: Tensor) -> Tensor:
     return velocity.norm(dim=-1)
 
 
-def current_velocity(data: HeteroData, num_freqs: int) -> Tensor:
-    r"""``[A, 2]`` current velocity of every agent: ``data['agent'].velocity``, or, for scenes built before
-    it was stored, the current step's velocity columns of the history inputs ``data['agent'].x`` (built
-    with ``num_freqs``)."""
+def current_velocity(data: HeteroData) -> Tensor:
+    r"""``[A, 2]`` current velocity of every agent, ``data['agent'].velocity``."""
     agent = data["agent"]
-    if "velocity" in agent:
-        return agent.velocity
-    if not history_width_matches(agent.x, num_freqs):
+    if "velocity" not in agent:
         raise ValueError(
-            f"data['agent'] has no 'velocity' and its x "
-            f"{list(agent.x.shape)} is not [A, T_h, {history_feature_dim(num_freqs)}] "
-            f"(num_freqs={num_freqs}): build the scenes "
-            f"again with build_scene_graph"
+            "data['agent'] has no 'velocity' (decoder_reach needs it): build the scenes with build_scene_graph"
         )
-    return agent.x[:, -1, history_feature_columns(num_freqs)["velocity"]]
+    return agent.velocity
 
 
 class DecoderRegion:
@@ -53,8 +44,6 @@ class DecoderRegion:
         reach (float, optional): Horizon :math:`T` in seconds.
         accel (float): :math:`a` in m/s². (default: 3)
         margin (float): Metres around the agent always kept and where its travel starts. (default: 10)
-        num_freqs (int): PairPose frequencies of ``data['agent'].x``, read for the speed of scenes that
-            store no ``data['agent'].velocity``. (default: 16)
     """
 
     def __init__(
@@ -63,10 +52,8 @@ class DecoderRegion:
         reach: Optional[float] = None,
         accel: float = 3.0,
         margin: float = 10.0,
-        num_freqs: int = 16,
     ):
         self.radius, self.reach, self.accel, self.margin = radius, reach, accel, margin
-        self.num_freqs = num_freqs
 
     @property
     def full_copies(self) -> bool:
@@ -87,7 +74,7 @@ class DecoderRegion:
         budget = None
         if self.reach is not None:
             t = self.reach
-            speed = current_speed(current_velocity(data, self.num_freqs)[agent_index])
+            speed = current_speed(current_velocity(data)[agent_index])
             budget = speed * t + 0.5 * self.accel * t * t + self.margin
         agent_xy = data["agent"].pose[agent_index, :2]
         return decoder_copy_mask(

@@ -183,7 +183,6 @@ def _region(config: "GoRelaConfig") -> DecoderRegion:
         config.decoder_reach,
         config.decoder_reach_accel,
         config.decoder_reach_margin,
-        config.num_freqs,
     )
 
 

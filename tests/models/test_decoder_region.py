@@ -1,4 +1,5 @@
 import copy
+import re
 
 import pytest
 import torch
@@ -141,15 +142,14 @@ def test_reach_region_reads_agent_velocity_not_history_columns(scene, small):
     assert model.build_decoder_graph(standing, agents).num_copies < copies.numel()
 
 
-def test_reach_region_of_a_scene_without_velocity_reads_the_history(scene, small):
+def test_reach_region_of_a_scene_without_velocity_is_refused(scene, small):
     model = GoRela(**small, decoder_reach=3.0).eval()
     agents = model.predicted_agents(scene)
-    legacy = copy.copy(scene)
-    del legacy["agent"].velocity
-    assert torch.equal(model.build_decoder_graph(legacy, agents).lane, model.build_decoder_graph(scene, agents).lane)
-    legacy["agent"].x = scene["agent"].x[..., :40]
-    with pytest.raises(
-        ValueError,
-        match=r"data\['agent'\] has no 'velocity' and its x \[\d+, 20, 40\] is not \[A, T_h, 77\] \(num_freqs=16\)",
-    ):
-        model.build_decoder_graph(legacy, agents)
+    without = copy.copy(scene)
+    del without["agent"].velocity
+    message = "data['agent'] has no 'velocity' (decoder_reach needs it): build the scenes with build_scene_graph"
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        model.build_decoder_graph(without, agents)
+    # full copies and a radius do not read it
+    for kwargs in ({}, {"decoder_radius": 12.0}):
+        GoRela(**small, **kwargs).eval().build_decoder_graph(without, agents)
