@@ -152,9 +152,9 @@ class SkipReport:
     """The skipped items of a processed folder, stored as JSON at ``path``:
     ``{"skipped": {key: reason}, "fingerprints": {key: fingerprint}}``.
 
-    An item counts as skipped only while its files still have the fingerprint recorded with it; an entry
-    without a fingerprint (a report of an older version) is never current, so that item is retried. A
-    report that cannot be read is treated as empty (every item is retried) with a warning.
+    An item counts as skipped only while its files still have the fingerprint recorded with it (an entry
+    without one is never current). A report that cannot be read is treated as empty (every item is
+    retried) with a warning.
 
     Args:
         path (str): The JSON file (read now if it exists; written by :meth:`save`).
