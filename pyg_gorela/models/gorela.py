@@ -394,8 +394,10 @@ class GoRela(Module):
 
     def build_decoder_graph(self, data: HeteroData, agent_index: Tensor) -> DecoderGraph:
         r"""The goal decoder's graph of the predicted agents ``agent_index``
-        (:meth:`GoalDecoder.build_graph <pyg_gorela.models.goal_decoder.GoalDecoder.build_graph>`)."""
-        return self.decoder.goal_decoder.build_graph(data, agent_index)
+        (:meth:`GoalDecoder.build_graph <pyg_gorela.models.goal_decoder.GoalDecoder.build_graph>`).
+        Raises a :class:`ValueError` for a model without a goal decoder
+        (ablation M2)."""
+        return self._goal_decoder("build_decoder_graph").build_graph(data, agent_index)
 
     def decode_goals(
         self, data: HeteroData, x_dict: Dict[str, Tensor], agent_index: Tensor, map_cache: Optional[MapCache] = None
@@ -404,19 +406,19 @@ class GoRela(Module):
         ``map_cache`` where given). Returns per candidate (copy node)
         ``logits [M]``, ``offset [M, 2]`` (node frame), ``position [M, 2]``
         (scene frame), ``owner [M]``, ``lane [M]``, and the decoder's agent
-        embeddings ``agent [P, hidden]``."""
-        return self.decoder.goal_decoder(data, x_dict, agent_index, _edge_terms(map_cache, "decoder"))
+        embeddings ``agent [P, hidden]``. Raises a :class:`ValueError` for a
+        model without a goal decoder (ablation M2)."""
+        return self._goal_decoder("decode_goals")(data, x_dict, agent_index, _edge_terms(map_cache, "decoder"))
 
-    def sample_goals(self, goals: Dict[str, Tensor], num_agents: int) -> Tuple[Tensor, Tensor]:
-        r"""Greedy (or top-k) goal sampling: ``[P, K, 2]`` scene-frame goals
-        and their ``[P, K]`` probabilities."""
-        return self.decoder.sample(goals, num_agents)
-
-    def complete(self, agent: Tensor, goal_local: Tensor) -> Tensor:
-        r"""Trajectory completion: ``[P, hidden]`` agent embeddings and
-        ``[P, K, 2]`` goals in the agent's frame -> ``[P, K, T_f, 2]``
-        waypoints in the agent's frame, all goals in parallel."""
-        return self.decoder.completion(agent, goal_local)
+    def _goal_decoder(self, method: str) -> GoalDecoder:
+        goal_decoder = getattr(self.decoder, "goal_decoder", None)
+        if goal_decoder is None:
+            m2 = " (ablation M2: decoder='mlp' forecasts without goals)" if isinstance(self.decoder, MLPDecoder) else ""
+            raise ValueError(
+                f"GoRela.{method}() needs a goal decoder (decoder.goal_decoder) but this model's decoder is "
+                f"{type(self.decoder).__name__}{m2}"
+            )
+        return goal_decoder
 
     def check_history_settings(self, data: HeteroData) -> None:
         r"""Checks the history inputs ``data['agent'].x`` against this

@@ -186,3 +186,24 @@ def test_replaced_modules_and_the_map_cache(lane_graph, scene, small):
     model.weights_changed()
     with pytest.raises(ValueError, match=STALE):
         model(scene, cache=cache)
+
+
+def test_goal_decoder_methods_of_m2_name_the_missing_decoder(scene, small):
+    model = GoRela.variant("m2", **small).eval()
+    agents = model.predicted_agents(scene)
+    with torch.no_grad():
+        x_dict = model.encode_scene(scene)
+    for method, call in (
+        ("build_decoder_graph", lambda: model.build_decoder_graph(scene, agents)),
+        ("decode_goals", lambda: model.decode_goals(scene, x_dict, agents)),
+    ):
+        message = (
+            f"GoRela.{method}() needs a goal decoder (decoder.goal_decoder) but this model's decoder is "
+            f"MLPDecoder (ablation M2: decoder='mlp' forecasts without goals)"
+        )
+        with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+            call()
+    goal = GoRela(**small).eval()
+    with torch.no_grad():
+        goals = goal.decode_goals(scene, goal.encode_scene(scene), agents)
+    assert goals["logits"].shape == (goal.build_decoder_graph(scene, agents).num_copies,)
