@@ -43,8 +43,6 @@ __all__ = [
     "GoRelaConfig",
     "VARIANTS",
     "INFERENCE_OPTIONS",
-    "LEGACY_PARAMETER_PREFIXES",
-    "legacy_parameter_name",
     "LANE_EDGE_TYPES",
     "AGENT_EDGE_TYPES",
     "SCENE_EDGE_TYPES",
@@ -64,43 +62,6 @@ VARIANTS = {
     "m3": {"sampler": "topk"},
     "m4": {"relative": False},
 }
-
-#: Parameter (and buffer) name prefixes of checkpoints saved before GoRela was assembled from its stage
-#: modules, and today's: :meth:`GoRela.load_state_dict` reads either.
-LEGACY_PARAMETER_PREFIXES = {
-    "lane_input.": "lane_encoder.input.",
-    "lane_pair_pose.": "lane_encoder.pair_pose.",
-    "lane_encoder.": "lane_encoder.stack.",
-    "history_encoder.": "history_encoder.",
-    "scene_pair_pose.": "scene_encoder.pair_pose.",
-    "scene_encoder.": "scene_encoder.stack.",
-    "decoder_pair_pose.": "decoder.goal_decoder.pair_pose.",
-    "decoder.": "decoder.goal_decoder.stack.",
-    "goal_head.": "decoder.goal_decoder.head.",
-    "completion.": "decoder.completion.mlp.",
-    "mlp_decoder.": "decoder.mlp.",
-}
-
-
-def legacy_parameter_name(name: str) -> str:
-    r"""The name a parameter or buffer of :class:`GoRela` had in checkpoints saved before it was assembled
-    from its stage modules (:data:`LEGACY_PARAMETER_PREFIXES`)."""
-    for old, new in LEGACY_PARAMETER_PREFIXES.items():
-        if name.startswith(new):
-            return old + name[len(new) :]
-    raise ValueError(f"{name!r} is not a GoRela parameter name")
-
-
-def _read_legacy_names(module, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, errors):
-    """load_state_dict pre-hook: a checkpoint with the legacy names is renamed."""
-    if prefix + "lane_input.weight" not in state_dict:
-        return
-    for key in [k for k in state_dict if k.startswith(prefix)]:
-        name = key[len(prefix) :]
-        for old, new in LEGACY_PARAMETER_PREFIXES.items():
-            if name.startswith(old):
-                state_dict[prefix + new + name[len(old) :]] = state_dict.pop(key)
-                break
 
 
 @dataclass
@@ -222,7 +183,6 @@ def _region(config: "GoRelaConfig") -> DecoderRegion:
         config.decoder_reach,
         config.decoder_reach_accel,
         config.decoder_reach_margin,
-        config.num_freqs,
     )
 
 
@@ -293,7 +253,6 @@ class GoRela(Module):
         else:
             self.decoder = MLPDecoder(c, config.num_future_steps, config.num_modes)
         self.criterion = GoRelaLoss()
-        self.register_load_state_dict_pre_hook(_read_legacy_names)
 
     @property
     def config(self) -> GoRelaConfig:
@@ -435,8 +394,10 @@ class GoRela(Module):
 
     def build_decoder_graph(self, data: HeteroData, agent_index: Tensor) -> DecoderGraph:
         r"""The goal decoder's graph of the predicted agents ``agent_index``
-        (:meth:`GoalDecoder.build_graph <pyg_gorela.models.goal_decoder.GoalDecoder.build_graph>`)."""
-        return self.decoder.goal_decoder.build_graph(data, agent_index)
+        (:meth:`GoalDecoder.build_graph <pyg_gorela.models.goal_decoder.GoalDecoder.build_graph>`).
+        Raises a :class:`ValueError` for a model without a goal decoder
+        (ablation M2)."""
+        return self._goal_decoder("build_decoder_graph").build_graph(data, agent_index)
 
     def decode_goals(
         self, data: HeteroData, x_dict: Dict[str, Tensor], agent_index: Tensor, map_cache: Optional[MapCache] = None
@@ -445,19 +406,19 @@ class GoRela(Module):
         ``map_cache`` where given). Returns per candidate (copy node)
         ``logits [M]``, ``offset [M, 2]`` (node frame), ``position [M, 2]``
         (scene frame), ``owner [M]``, ``lane [M]``, and the decoder's agent
-        embeddings ``agent [P, hidden]``."""
-        return self.decoder.goal_decoder(data, x_dict, agent_index, _edge_terms(map_cache, "decoder"))
+        embeddings ``agent [P, hidden]``. Raises a :class:`ValueError` for a
+        model without a goal decoder (ablation M2)."""
+        return self._goal_decoder("decode_goals")(data, x_dict, agent_index, _edge_terms(map_cache, "decoder"))
 
-    def sample_goals(self, goals: Dict[str, Tensor], num_agents: int) -> Tuple[Tensor, Tensor]:
-        r"""Greedy (or top-k) goal sampling: ``[P, K, 2]`` scene-frame goals
-        and their ``[P, K]`` probabilities."""
-        return self.decoder.sample(goals, num_agents)
-
-    def complete(self, agent: Tensor, goal_local: Tensor) -> Tensor:
-        r"""Trajectory completion: ``[P, hidden]`` agent embeddings and
-        ``[P, K, 2]`` goals in the agent's frame -> ``[P, K, T_f, 2]``
-        waypoints in the agent's frame, all goals in parallel."""
-        return self.decoder.completion(agent, goal_local)
+    def _goal_decoder(self, method: str) -> GoalDecoder:
+        goal_decoder = getattr(self.decoder, "goal_decoder", None)
+        if goal_decoder is None:
+            m2 = " (ablation M2: decoder='mlp' forecasts without goals)" if isinstance(self.decoder, MLPDecoder) else ""
+            raise ValueError(
+                f"GoRela.{method}() needs a goal decoder (decoder.goal_decoder) but this model's decoder is "
+                f"{type(self.decoder).__name__}{m2}"
+            )
+        return goal_decoder
 
     def check_history_settings(self, data: HeteroData) -> None:
         r"""Checks the history inputs ``data['agent'].x`` against this
@@ -467,9 +428,8 @@ class GoRela(Module):
         Raises:
             ValueError: the scene records history PairPose settings
                 (``data.history_num_freqs``, ``data.history_freq_mode``)
-                other than the model's (the message names both), or ``x`` is
-                not ``[A, T_h, history_feature_dim(num_freqs)]`` (all a scene
-                that records no settings is checked for).
+                other than the model's (the message names both) or none, or
+                ``x`` is not ``[A, T_h, history_feature_dim(num_freqs)]``.
         """
         check_history_settings(data, self.config.num_freqs, self.config.freq_mode)
 
@@ -612,8 +572,7 @@ class GoRela(Module):
                 computed for another lane graph or with other map weights.
             map_embedding (Tensor, optional): The scene's lane-graph
                 encoding from :meth:`encode_map` (the lane encoder is
-                skipped). A :class:`MapCache` passed here is taken as
-                ``cache`` (the former spelling).
+                skipped).
 
         Raises a :class:`ValueError` when the scene's targets ``y`` have
         another number of steps than ``num_future_steps``."""
@@ -653,11 +612,12 @@ class GoRela(Module):
 
 
 def _map_inputs(cache, map_embedding) -> Tuple[Optional[MapCache], Optional[Tensor]]:
-    """The one map input: a MapCache passed as ``map_embedding`` (the former spelling) is the cache."""
-    if isinstance(map_embedding, MapCache):
-        if cache is not None:
-            raise TypeError("pass the map cache once, as cache=")
-        cache, map_embedding = map_embedding, None
+    """The one map input of forward and encode_scene, type-checked."""
+    if map_embedding is not None and not isinstance(map_embedding, Tensor):
+        raise TypeError(
+            f"map_embedding= takes a lane embedding tensor from encode_map, got {type(map_embedding).__name__}: "
+            f"pass a MapCache from cache_map as cache="
+        )
     if cache is not None:
         if not isinstance(cache, MapCache):
             raise TypeError(
