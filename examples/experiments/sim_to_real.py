@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 
 from common import REPO, run_minutes, train_or_load  # noqa: E402
 
+from pyg_gorela.datasets.highway_sim import SIMULATOR_VERSION  # noqa: E402
 from pyg_gorela.training import SMALL, TrainConfig  # noqa: E402
 from pyg_gorela.training.evaluate_checkpoint import read_checkpoint  # noqa: E402
 from pyg_gorela.training.run import with_init_checkpoint  # noqa: E402
@@ -154,6 +155,8 @@ def checkpoint_summary(path: str) -> dict:
         "hidden_channels": (hp.get("model_kwargs") or {}).get("hidden_channels"),
         "dataset": dm.get("dataset", "highway"),
         "num_train": dm.get("num_train"),
+        # the checkpoint does not record it: the version of the code that scores it, which trained it
+        "simulator_version": SIMULATOR_VERSION,
     }
 
 
@@ -392,7 +395,8 @@ def page(args, highway: dict, runs: dict) -> str:
         f"is not resolved.",
         "",
         f"HighwaySim checkpoint: `{summary['file']}` ({summary['model']}, hidden {summary['hidden_channels']}, "
-        f"{summary['global_step']} training steps on {summary['dataset']}, sha256 `{summary['sha256'][:12]}`). "
+        f"{summary['global_step']} training steps on {summary['dataset']}, HighwaySim version "
+        f"{summary.get('simulator_version', SIMULATOR_VERSION)}, sha256 `{summary['sha256'][:12]}`). "
         f"Recordings only: the same model from scratch, {cfg['steps']} steps, batch {cfg['batch_size']}, Adam "
         f"{runs['recordings_only'][held[0]]['config']['lr']:g}; fine-tuned: from the checkpoint's weights, "
         f"{cfg['steps']} steps, batch {cfg['batch_size']}, Adam {runs['finetuned'][held[0]]['config']['lr']:g} "
