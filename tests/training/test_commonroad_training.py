@@ -174,6 +174,12 @@ def test_sim_to_real_script_one_fold(highway, folders, tmp_path, capsys):
     assert "Placeholder numbers" in text and "| HighwaySim, then fine-tuned on recordings |" in text
     assert "| recordings only - constant velocity along the lane |" in text and "leave-one-recording-out" in text
     assert "2 recordings of 8 to 10 s" in text
+    verdict = (
+        "| model | minFDE_1 / constant velocity | brier_minFDE_6 / constant velocity | minCTE_6 / constant velocity |"
+    )
+    assert (
+        verdict in text and text.count("x (not resolved)") + text.count("x (smaller)") + text.count("x (larger)") == 12
+    )
     # what is recorded is not trained again, and the page comes back from the records alone
     assert script.main(argv + common) == rows and "training" not in capsys.readouterr().out
     page.unlink()
