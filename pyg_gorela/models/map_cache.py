@@ -165,9 +165,8 @@ class MapCache:
         r"""Saves the cache with :func:`torch.save` as plain tensors, dicts
         and strings, which :meth:`load` reads back with ``weights_only=True``:
         without ``weights_state``, which has no meaning in another process,
-        but with ``weights_fingerprint``."""
-        if self.weights_fingerprint is None:
-            raise ValueError("MapCache.save needs the cache's weights_fingerprint (cache_map records it)")
+        but with ``weights_fingerprint`` (:obj:`None` for a cache built by
+        hand, which is not checked once loaded either)."""
         torch.save(
             {
                 "weights_fingerprint": self.weights_fingerprint,

@@ -118,9 +118,12 @@ def test_map_cache_is_tied_to_the_weights(lane_graph, scene, small, tmp_path):
             p.add_(1.0)
     with pytest.raises(ValueError, match=STALE):
         twin(scene, cache=loaded)
-    # a cache built by hand records nothing and is not checked
+    # a cache built by hand records nothing and is not checked, saved and loaded neither
+    by_hand = MapCache(cache.embedding, cache.edge_index_dict, cache.edge_terms)
+    by_hand.save(tmp_path / "by_hand.pt")
     with torch.no_grad():
-        other(scene, cache=MapCache(cache.embedding, cache.edge_index_dict, cache.edge_terms))
+        other(scene, cache=by_hand)
+        other(scene, cache=MapCache.load(tmp_path / "by_hand.pt"))
     with pytest.raises(ValueError, match="computed with the same weights"):
         MapCache.cat([cache, other.cache_map(lane_graph)])
 
