@@ -312,14 +312,12 @@ def agent_errors(
             for k, v in vals.items():
                 values.setdefault(k, []).append(v.cpu().numpy())
             idx = idx[evaluated]
-            if "velocity" in agent:
-                v = agent.velocity[idx].norm(dim=-1)
-            else:  # scenes without the recorded velocity: the last history displacement
-                from pyg_gorela.models.constant_velocity import finite_difference_velocity
-
-                v = finite_difference_velocity(
-                    agent.history_pose[idx], agent.history_observed[idx].bool(), _history_dt(model)
-                ).norm(dim=-1)
+            if "velocity" not in agent:
+                raise ValueError(
+                    "the scenes have no data['agent'].velocity (each agent's current speed): build them with "
+                    "build_scene_graph"
+                )
+            v = agent.velocity[idx].norm(dim=-1)
             speed.append(v.double().cpu().numpy())
             scene = (agent.batch[idx] if "batch" in agent else torch.zeros_like(idx)).cpu().numpy()
             num_scenes = int(batch.num_graphs) if hasattr(batch, "num_graphs") else 1
@@ -341,15 +339,6 @@ def agent_errors(
         np.concatenate(window),
         np.concatenate(index).astype(np.int64),
     )
-
-
-def _history_dt(model) -> float:
-    dt = getattr(model, "history_dt", None)
-    if dt is None:
-        raise ValueError(
-            "the scenes have no data['agent'].velocity and the model no history_dt: the current speed is unknown"
-        )
-    return float(dt)
 
 
 def _check_paired(a: AgentErrors, b: AgentErrors) -> None:

@@ -123,3 +123,10 @@ def test_agent_errors_needs_ground_truth(loader):
     with pytest.raises(ValueError, match="the batch has no ground truth"):
         agent_errors(ConstantVelocity(30), [data])
     assert torch.is_tensor(loader.dataset[0]["agent"].y)
+
+
+def test_agent_errors_needs_the_current_velocity(loader):
+    data = loader.dataset[0].clone()
+    del data["agent"].velocity
+    with pytest.raises(ValueError, match=r"the scenes have no data\['agent'\].velocity \(each agent's current speed\)"):
+        agent_errors(ConstantVelocity(30), [data])
