@@ -49,7 +49,7 @@ def _check_int(name: str, value: Any, low: int) -> int:
 
 
 #: Version of the simulator's traffic (see docs/highway_sim.md); part of the settings of the processed folder.
-SIMULATOR_VERSION = 3
+SIMULATOR_VERSION = 4
 
 
 class HighwaySim(ProcessedDataset):

@@ -19,7 +19,9 @@ Every statistic is taken over the *scored* agents (``agent.predict``) and is one
 * a distribution (one value per agent, or per agent and future step), compared by the 1-D Wasserstein
   distance divided by the interquartile range of the second ("reference") dataset;
 * a rate (lane changes per vehicle-km, the share of slow vehicles), compared by the absolute difference
-  divided by the reference's value.
+  divided by the reference's value;
+* a share of the map's inputs (lane nodes with a known speed limit), compared by the absolute difference: a
+  model that has always seen an input meets its absence as input it never learned.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple
 
 import numpy as np
 from torch_geometric.data import HeteroData
+
+from pyg_gorela.data.lane_graph import LANE_FEATURE_NAMES
 
 __all__ = [
     "STATISTICS",
@@ -42,7 +46,7 @@ __all__ = [
     "dataset_rates",
 ]
 
-#: name -> (description, unit, kind): ``kind`` is ``"distribution"`` or ``"rate"``.
+#: name -> (description, unit, kind): ``kind`` is ``"distribution"``, ``"rate"`` or ``"share"``.
 STATISTICS: Dict[str, Tuple[str, str, str]] = {
     "speed": ("speed at t = 0", "m/s", "distribution"),
     "acceleration": ("longitudinal acceleration over the future", "m/s^2", "distribution"),
@@ -53,10 +57,12 @@ STATISTICS: Dict[str, Tuple[str, str, str]] = {
     "history_noise": ("history residual from a quadratic fit (RMS)", "m", "distribution"),
     "lane_changes_per_km": ("lane changes per vehicle-km in the future", "1/km", "rate"),
     "slow_share": ("share of vehicles below 5 m/s at t = 0", "", "rate"),
+    "speed_limit_known": ("share of lane nodes with a known speed limit", "", "share"),
 }
 
 #: Scored agents slower than this (m/s) count in ``slow_share``.
 SLOW_SPEED = 5.0
+_SPEED_LIMIT_KNOWN = LANE_FEATURE_NAMES.index("speed_limit_known")
 #: Leaders further ahead than this (m, bumper to bumper) do not count for ``headway``: free flow.
 MAX_LEADER_GAP = 150.0
 #: An agent counts as the leader of another when it is ahead within this lateral offset (m) and heading.
@@ -123,9 +129,9 @@ def _lateral_entity_pairs(scene: HeteroData, entity: np.ndarray) -> set:
 def scene_statistics(scene: HeteroData, history_dt: float, future_dt: float) -> Dict[str, np.ndarray]:
     r"""The raw samples of every statistic of :obj:`STATISTICS` in one scene, over its scored agents.
 
-    Distributions are float arrays of samples; the two rates are returned as their parts:
+    Distributions are float arrays of samples; the rates and shares are returned as their parts:
     ``lane_changes`` and ``distance_km`` (summed over agents with a whole future), ``slow`` and ``scored``
-    (counts).
+    (counts), ``speed_limit_known`` and ``lane_nodes`` (counts).
 
     Args:
         scene (HeteroData): A scene of :func:`~pyg_gorela.data.build_scene_graph` with ``agent.y``.
@@ -219,6 +225,9 @@ def scene_statistics(scene: HeteroData, history_dt: float, future_dt: float) -> 
         out["history_noise"] = np.sqrt((resid**2).sum(-1).mean(1))
     else:
         out["history_noise"] = np.zeros(0)
+    known = scene["lane"].x[:, _SPEED_LIMIT_KNOWN].double().numpy() if "x" in scene["lane"] else np.zeros(0)
+    out["speed_limit_known"] = np.array([known.sum()])
+    out["lane_nodes"] = np.array([float(len(known))])
     out["slow"] = np.array([float((speed < SLOW_SPEED).sum())])
     out["scored"] = np.array([float(len(speed))])
     return out
@@ -231,7 +240,7 @@ class TrafficStatistics:
 
     Attributes:
         samples (dict[str, numpy.ndarray]): the pooled samples of each distribution.
-        rates (dict[str, float]): ``lane_changes_per_km`` and ``slow_share``.
+        rates (dict[str, float]): ``lane_changes_per_km``, ``slow_share`` and ``speed_limit_known``.
         num_scenes (int), num_agents (int): what they were computed from.
     """
 
@@ -249,7 +258,7 @@ class TrafficStatistics:
         """Plain types, for JSON: quantiles (5/25/50/75/95 %), means and counts of each statistic."""
         out: Dict[str, object] = {"num_scenes": self.num_scenes, "num_agents": self.num_agents}
         for name, (_, _, kind) in STATISTICS.items():
-            if kind == "rate":
+            if kind != "distribution":
                 out[name] = self.rates[name]
             else:
                 v = self.samples[name]
@@ -304,6 +313,8 @@ def traffic_statistics(
         "lane_changes_per_km": float(joined.pop("lane_changes").sum()) / km if km > 0 else float("nan"),
         "slow_share": float(joined.pop("slow").sum()) / scored,
     }
+    nodes = float(joined.pop("lane_nodes").sum())
+    rates["speed_limit_known"] = float(joined.pop("speed_limit_known").sum()) / nodes if nodes else float("nan")
     return TrafficStatistics(samples=joined, rates=rates, num_scenes=num_scenes, num_agents=int(scored))
 
 
@@ -344,7 +355,7 @@ class StatisticsComparison:
         ]
         for name, (desc, unit, kind) in STATISTICS.items():
             label = f"{desc} ({unit})" if unit else desc
-            if kind == "rate":
+            if kind != "distribution":
                 cells = [_fmt(s.rates[name]) for s in (self.first, self.reference)]
             else:
                 cells = [" / ".join(_fmt(x) for x in s.quantiles(name)) for s in (self.first, self.reference)]
@@ -354,7 +365,8 @@ class StatisticsComparison:
             f"Quantiles 5 / 25 / 50 / 75 / 95 %. {names[0]}: {self.first.num_scenes} scenes, "
             f"{self.first.num_agents} scored agents; {names[1]}: {self.reference.num_scenes} scenes, "
             f"{self.reference.num_agents} scored agents. Distance: the 1-D Wasserstein distance over the "
-            f"interquartile range of {names[1]} (rates: the difference over {names[1]}'s value)."
+            f"interquartile range of {names[1]} (rates: the difference over {names[1]}'s value; shares: the "
+            "difference)."
         )
         return "\n".join(lines)
 
@@ -406,9 +418,12 @@ def compare_statistics(first: TrafficStatistics, reference: TrafficStatistics) -
     difference divided by the reference's value. NaN where either side has no sample."""
     distance: Dict[str, float] = {}
     for name, (_, _, kind) in STATISTICS.items():
-        if kind == "rate":
+        if kind != "distribution":
             a, b = first.rates[name], reference.rates[name]
-            distance[name] = abs(a - b) / abs(b) if b != 0 and math.isfinite(a) and math.isfinite(b) else float("nan")
+            if not (math.isfinite(a) and math.isfinite(b)) or (kind == "rate" and b == 0):
+                distance[name] = float("nan")
+            else:
+                distance[name] = abs(a - b) / (abs(b) if kind == "rate" else 1.0)
             continue
         a, b = first.samples[name], reference.samples[name]
         if len(a) == 0 or len(b) == 0:

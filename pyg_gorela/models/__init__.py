@@ -8,7 +8,10 @@ from pyg_gorela.models.gorela import GoRela, GoRelaConfig
 from pyg_gorela.models.checkpoint import CheckpointError, UnsafeCheckpointError
 from pyg_gorela.models.map_cache import MapCache
 from pyg_gorela.models.decoder_region import decoder_copy_mask
-from pyg_gorela.models.baselines import GATv2Stack, HEATStack, register_graph_layer
+from pyg_gorela.models.baselines import GATv2Stack, HEATStack
+from pyg_gorela.models.hmp_stack import HMPStack
+from pyg_gorela.models.shared_inputs import SharedInputs
+from pyg_gorela.models.graph_layers import graph_stack, register_graph_layer
 
 __all__ = [
     'Forecast',
@@ -22,7 +25,10 @@ __all__ = [
     'UnsafeCheckpointError',
     'MapCache',
     'decoder_copy_mask',
+    'HMPStack',
     'GATv2Stack',
     'HEATStack',
+    'SharedInputs',
+    'graph_stack',
     'register_graph_layer',
 ]

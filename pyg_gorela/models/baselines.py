@@ -19,7 +19,7 @@ about as many parameters as the HMP stack over the same relations
 (``tests/models/test_baselines.py`` holds it within 25 %).
 """
 
-from typing import Callable, Dict, List, Optional
+from typing import Dict, List, Optional
 
 import torch
 import torch.nn.functional as F
@@ -29,14 +29,14 @@ from torch_geometric.nn import MLP, GATv2Conv, HEATConv
 from torch_geometric.typing import EdgeType, NodeType
 from torch_geometric.utils import softmax
 
+from pyg_gorela.models.shared_inputs import SharedInputs
+
 __all__ = [
     "HomogeneousGraph",
     "to_homogeneous",
     "AttentionStack",
     "GATv2Stack",
     "HEATStack",
-    "GRAPH_LAYERS",
-    "register_graph_layer",
     "parameter_count",
 ]
 
@@ -192,9 +192,15 @@ class AttentionStack(Module):
         x_dict: Dict[NodeType, Tensor],
         edge_index_dict: Dict[EdgeType, Tensor],
         edge_attr_dict: Optional[Dict[EdgeType, Tensor]] = None,
+        shared: Optional[SharedInputs] = None,
     ) -> Dict[NodeType, Tensor]:
         r"""Node features of every node type of ``node_types`` present in
-        ``x_dict`` after the stack (other types are returned unchanged)."""
+        ``x_dict`` after the stack (other types are returned unchanged).
+        Attention has no shortcut for shared rows: ``shared`` is expanded
+        (:meth:`SharedInputs.expand
+        <pyg_gorela.models.shared_inputs.SharedInputs.expand>`)."""
+        if shared is not None:
+            x_dict, edge_attr_dict = shared.expand(x_dict, edge_attr_dict)
         graph = to_homogeneous(x_dict, edge_index_dict, edge_attr_dict, self.node_types, self.edge_types)
         x, edge = graph.x, self.edge_features(graph)
         for conv, norms, ffns, ffn_norms in zip(self.convs, self.norms, self.ffns, self.ffn_norms):
@@ -375,30 +381,6 @@ class _FactoredHEATConv(HEATConv):
         alpha = F.dropout(alpha, p=self.dropout, training=self.training)
         message = src_message_j + F.linear(edge, lin_edge, self.lin.bias)
         return message * alpha.mean(dim=-1, keepdim=True)
-
-
-#: Graph-layer stacks by name (besides ``"hmp"``): a factory
-#: ``(channels, edge_types, num_layers, edge_dim, node_types) -> Module``
-#: whose module maps ``(x_dict, edge_index_dict, edge_attr_dict)`` to the
-#: updated ``x_dict``.
-GRAPH_LAYERS: Dict[str, Callable[..., Module]] = {
-    "gatv2": GATv2Stack,
-    "heat": HEATStack,
-}
-
-
-def register_graph_layer(name: str, factory: Callable[..., Module]) -> None:
-    r"""Makes ``GoRelaConfig(layer=name)`` build its scene encoder and goal
-    decoder from ``factory(channels, edge_types, num_layers, edge_dim,
-    node_types)``: a module called as ``stack(x_dict, edge_index_dict,
-    edge_attr_dict)`` (``edge_attr_dict`` holds the PairPose embeddings, or
-    is :obj:`None` in the M4 ablation) that returns the updated ``x_dict``.
-    The lane-graph encoder stays HMP, as in the paper's ablation."""
-    if not isinstance(name, str) or not name or name == "hmp":
-        raise ValueError(f"a graph layer needs a new name other than 'hmp', got {name!r}")
-    if not callable(factory):
-        raise TypeError(f"factory must be callable, got {type(factory).__name__}")
-    GRAPH_LAYERS[name] = factory
 
 
 def parameter_count(module: Module) -> int:

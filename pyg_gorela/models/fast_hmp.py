@@ -2,7 +2,7 @@ r"""GoRela's fast path through :class:`~pyg_gorela.nn.HeteroHMP`: the same
 numbers as the layer's forward, computed with less work on GoRela's graphs.
 
 The one entry point is :func:`fast_hmp` (and :func:`edge_terms` for the map
-cache); :class:`~pyg_gorela.models.graph_stack.GraphStack` calls it for
+cache); :class:`~pyg_gorela.models.hmp_stack.HMPStack` calls it for
 every HMP layer. Four properties of GoRela's graphs are used, each
 optional:
 

@@ -11,10 +11,11 @@ from torch_geometric.nn import MLP
 from pyg_gorela.geometry import to_global
 from pyg_gorela.models.decoder_graph import DecoderGraph, build_decoder_graph
 from pyg_gorela.models.decoder_region import DecoderRegion
-from pyg_gorela.models.graph_stack import GraphStack
+from pyg_gorela.models.graph_layers import graph_stack
 from pyg_gorela.models.input_frame import GlobalFrameInputs, RelativeInputs
 from pyg_gorela.models.lane_encoder import LANE_EDGE_TYPES
 from pyg_gorela.models.scene_encoder import AGENT_EDGE_TYPES, EdgeTerms, lane_edge_terms, without_cached
+from pyg_gorela.models.shared_inputs import SharedInputs
 
 DECODER_EDGE_TYPES = LANE_EDGE_TYPES + AGENT_EDGE_TYPES[1:]
 
@@ -31,7 +32,7 @@ class GoalDecoder(Module):
     Args:
         inputs (RelativeInputs or GlobalFrameInputs): The frame of the inputs (ablation M4: no edge
             attributes, axis-aligned node frames).
-        layer (str): The graph layer (:class:`~pyg_gorela.models.graph_stack.GraphStack` kind).
+        layer (str): The graph layer (a name of :data:`~pyg_gorela.models.graph_layers.GRAPH_LAYERS`).
         channels (int): Node width.
         num_layers (int): Depth.
         region (DecoderRegion, optional): The lane nodes each copy holds. (default: full copies)
@@ -53,7 +54,7 @@ class GoalDecoder(Module):
         self.inputs = inputs
         self.region = region or DecoderRegion()
         self.pair_pose = inputs.pair_pose(channels, DECODER_EDGE_TYPES)
-        self.stack = GraphStack(layer, channels, DECODER_EDGE_TYPES, num_layers, inputs.edge_dim(channels))
+        self.stack = graph_stack(layer, channels, DECODER_EDGE_TYPES, num_layers, inputs.edge_dim(channels))
         self.head = MLP([channels, channels, 3], norm=None)
 
     def reset_parameters(self):
@@ -96,15 +97,10 @@ class GoalDecoder(Module):
         # messages and their max are the scene's, once per lane node.
         x = {"agent": x_dict["agent"][agent_index], "lane": x_dict["lane"]}
         rows = lane_ei if graph.full_copies else None
-        out = self.stack(
-            x,
-            graph.edge_index_dict,
-            edge_attr,
-            attr_index,
-            x_index_dict={"lane": graph.lane},
-            edge_term_dicts=edge_terms,
-            row_edge_index_dict=rows,
+        shared = SharedInputs(
+            x_index={"lane": graph.lane}, edge_attr_index=attr_index or {}, row_edge_index=rows, edge_terms=edge_terms
         )
+        out = self.stack(x, graph.edge_index_dict, edge_attr, shared)
         # Goal probabilities, offsets and the sampler at the geometry's
         # precision, also when the layers run in bfloat16 (cast weights or
         # autocast).

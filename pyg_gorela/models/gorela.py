@@ -13,7 +13,7 @@ from torch_geometric.data import HeteroData
 from pyg_gorela import __version__
 from pyg_gorela.geometry import to_global, to_local
 from pyg_gorela.losses import GoRelaLoss
-from pyg_gorela.models.baselines import GRAPH_LAYERS
+from pyg_gorela.models.graph_layers import GRAPH_LAYERS
 from pyg_gorela.models.checkpoint import CheckpointError, checkpoint_source, load_model_state
 from pyg_gorela.models.decoder_graph import DecoderGraph
 from pyg_gorela.models.decoder_region import DecoderRegion
@@ -144,7 +144,7 @@ class GoRelaConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name, allowed in (
-            ("layer", ("hmp", *GRAPH_LAYERS)),
+            ("layer", tuple(GRAPH_LAYERS)),
             ("decoder", ("goal", "mlp")),
             ("sampler", ("greedy", "topk")),
             ("freq_mode", ("inverse", "paper")),

@@ -7,7 +7,7 @@ from torch.nn import Linear, Module
 from torch_geometric.data import HeteroData
 
 from pyg_gorela.data.lane_graph import LANE_FEATURE_DIM, LANE_RELATIONS
-from pyg_gorela.models.graph_stack import GraphStack
+from pyg_gorela.models.hmp_stack import HMPStack
 from pyg_gorela.models.input_frame import GlobalFrameInputs, RelativeInputs
 from pyg_gorela.nn.validation import check_features
 
@@ -40,7 +40,7 @@ class LaneGraphEncoder(Module):
         self.input = Linear(inputs.lane_channels, channels)
         self.pair_pose = inputs.pair_pose(channels, LANE_EDGE_TYPES)
         edge_dim = inputs.edge_dim(channels)
-        self.stack = GraphStack("hmp", channels, LANE_EDGE_TYPES, num_layers, edge_dim, node_types=["lane"])
+        self.stack = HMPStack(channels, LANE_EDGE_TYPES, num_layers, edge_dim, node_types=["lane"])
 
     def reset_parameters(self):
         for module in (self.input, self.pair_pose, self.stack):

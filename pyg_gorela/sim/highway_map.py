@@ -168,11 +168,14 @@ class HighwayMap:
         seed (int): The seed it was generated from.
         junctions (list[dict]): One record per junction: ``type`` (``"on"``, ``"off"``, ``"fork"``),
             ``road`` (the road ending at the junction) and the roads it connects.
+        speed_limit_known (bool): Whether :meth:`to_map_elements` records the roads' speed limits (the
+            traffic always obeys them). (default: :obj:`True`)
     """
 
     roads: List[Road]
     seed: int
     junctions: List[Dict] = field(default_factory=list)
+    speed_limit_known: bool = True
 
     @property
     def num_lanes(self) -> int:
@@ -200,7 +203,8 @@ class HighwayMap:
 
     def to_map_elements(self, point_spacing: float = 5.0) -> MapElements:
         """Export the lanes as lane segments (ids ``0..``), with boundaries, marks (dashed between lanes,
-        solid at the edges), neighbours, successors/predecessors, width and speed limit."""
+        solid at the edges), neighbours, successors/predecessors, width and speed limit (``None`` unless
+        :attr:`speed_limit_known`)."""
         segs = self.slot_segments()
         index = {(r, k, round(s0, 6)): i for i, (r, k, s0, _) in enumerate(segs)}
         lanes = []
@@ -232,7 +236,7 @@ class HighwayMap:
                     right_neighbor=right,
                     left_mark="DASHED_WHITE" if left is not None else "SOLID_YELLOW",
                     right_mark="DASHED_WHITE" if right is not None else "SOLID_WHITE",
-                    speed_limit=road.speed_limit,
+                    speed_limit=road.speed_limit if self.speed_limit_known else None,
                     width=road.width,
                 )
             )
@@ -267,6 +271,11 @@ class HighwayMapConfig:
             it cannot loop onto itself. (default: ``1.2``)
         max_offset (float): The map is translated uniformly within ``[-max_offset, max_offset]^2`` metres
             and rotated uniformly, so that models cannot rely on the frame. (default: ``3000.0``)
+        speed_limit_known_share (float): Probability that a map records its speed limits in its lanes
+            (:attr:`HighwayMap.speed_limit_known`). Many recorded maps carry none (Argoverse 2, the NGSIM
+            freeways in CommonRoad), and a model that has always seen one treats a map without it as
+            unknown input; half the maps without one teach it to forecast from the traffic instead.
+            (default: ``0.5``)
     """
 
     num_lanes: Tuple[int, int] = (2, 5)
@@ -280,6 +289,7 @@ class HighwayMapConfig:
     min_radius: float = 600.0
     max_heading_change: float = 1.2
     max_offset: float = 3000.0
+    speed_limit_known_share: float = 0.5
 
     def validate(self) -> None:
         """Raise :class:`ValueError` naming the first invalid parameter."""
@@ -304,6 +314,8 @@ class HighwayMapConfig:
                 raise ValueError(f"'{name}' must be finite and > 0, got {v}")
         if not (math.isfinite(self.max_offset) and self.max_offset >= 0):
             raise ValueError(f"'max_offset' must be finite and >= 0, got {self.max_offset}")
+        if not (math.isfinite(self.speed_limit_known_share) and 0.0 <= self.speed_limit_known_share <= 1.0):
+            raise ValueError(f"'speed_limit_known_share' must be in [0, 1], got {self.speed_limit_known_share}")
 
 
 def _random_segments(
@@ -365,6 +377,8 @@ def generate_highway_map(seed: int, config: Optional[HighwayMapConfig] = None, m
             t = rng.uniform(-cfg.max_offset, cfg.max_offset, size=2)
             for road in hmap.roads:
                 road.ref = road.ref.transformed(yaw, t)
+            # drawn last: the share changes no other draw of the map or of its traffic
+            hmap.speed_limit_known = bool(rng.random() < cfg.speed_limit_known_share)
             return hmap
     raise RuntimeError(
         f"could not draw a valid highway layout for seed {seed} in {max_tries} tries; "

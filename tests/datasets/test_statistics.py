@@ -108,6 +108,22 @@ def test_acceleration_noise_and_rates(lane_graph):
     assert all_stats.rates["lane_changes_per_km"] == 0.0
 
 
+def test_speed_limit_share():
+    """The share of lane nodes with a known speed limit, compared by the absolute difference."""
+    road = two_lane_road()
+    road.lanes[0].speed_limit = 30.0  # lane 1 known, lane 2 not
+    half = build_lane_graph(road, spacing=10.0)
+    none = build_lane_graph(two_lane_road(), spacing=10.0)
+    t = tracks([100.0], [0.0], [15.0])
+    a = traffic_statistics([build_scene_graph(half, t)], H_DT, F_DT)
+    b = traffic_statistics([build_scene_graph(none, t)], H_DT, F_DT)
+    assert a.rates["speed_limit_known"] == pytest.approx(0.5) and b.rates["speed_limit_known"] == 0.0
+    # a reference without any known limit still gives a distance (a rate's relative one would be NaN)
+    assert compare_statistics(a, b).distance["speed_limit_known"] == pytest.approx(0.5)
+    assert compare_statistics(b, a).distance["speed_limit_known"] == pytest.approx(0.5)
+    assert a.to_dict()["speed_limit_known"] == pytest.approx(0.5)
+
+
 def test_wasserstein_and_distance():
     assert wasserstein_1d([0.0, 0.0], [1.0, 1.0]) == pytest.approx(1.0)
     assert wasserstein_1d([0.0, 1.0], [0.0, 2.0]) == pytest.approx(0.5)

@@ -7,7 +7,9 @@ from torch.nn import LayerNorm, Module, ModuleDict, ModuleList
 from torch_geometric.nn import GATv2Conv, HeteroConv, TransformerConv
 
 from pyg_gorela.models import GoRela
-from pyg_gorela.models.baselines import GRAPH_LAYERS, HEATStack, parameter_count, register_graph_layer, to_homogeneous
+from pyg_gorela.models.baselines import HEATStack, parameter_count, to_homogeneous
+from pyg_gorela.models.graph_layers import GRAPH_LAYERS, PlainStack, register_graph_layer
+from pyg_gorela.models.hmp_stack import HMPStack
 from pyg_gorela.models.gorela import LANE_EDGE_TYPES, SCENE_EDGE_TYPES
 from pyg_gorela.testing import assert_geometry_reaches_output, goal_logit_change
 
@@ -80,6 +82,21 @@ def test_geometry_reaches_the_goal_logits(layer, registered, scene, small):
     assert change > 1e-4
 
 
+def test_every_layer_is_built_through_the_registry(registered, small):
+    # a user's stack without ``shared`` is wrapped and sees the expanded graph; the built-in ones take it
+    model = GoRela(layer="user_transformer", **small)
+    for stage in ("scene_encoder", "decoder"):
+        stack = graph_stack(model, stage)
+        assert isinstance(stack, PlainStack) and isinstance(stack.module, UserTransformer)
+    for layer in ("hmp", "gatv2", "heat"):
+        model = GoRela(layer=layer, **small)
+        assert type(graph_stack(model, "decoder")) is GRAPH_LAYERS[layer]
+    with pytest.raises(ValueError, match=r"kind must be one of \['hmp', 'gatv2', 'heat'"):
+        from pyg_gorela.models import graph_stack as build
+
+        build("gat", 8, [("lane", "to", "lane")], 1)
+
+
 def test_per_relation_gatv2_is_blind_to_the_agent_map_geometry(registered, scene, small):
     # Every copy of the goal decoder has exactly one incoming agent edge: the
     # attention weight is 1 and the copy's relative pose never reaches the
@@ -92,7 +109,7 @@ def test_per_relation_gatv2_is_blind_to_the_agent_map_geometry(registered, scene
 
 
 def graph_stack(model, stage):
-    """The GraphStack of GoRela's scene encoder or goal decoder."""
+    """The graph-layer stack of GoRela's scene encoder or goal decoder."""
     return model.scene_encoder.stack if stage == "scene_encoder" else model.decoder.goal_decoder.stack
 
 
@@ -121,7 +138,7 @@ def test_parameter_counts_within_a_quarter_of_hmp(layer, channels, num_layers):
         assert 0.75 <= ratio <= 1.25, (stack, ratio)
     # The lane-graph encoder stays HMP (the paper swaps the scene encoder
     # and goal decoder only).
-    assert other.lane_encoder.stack.kind == "hmp"
+    assert isinstance(other.lane_encoder.stack, HMPStack)
     assert parameter_count(other.lane_encoder.stack) == parameter_count(hmp.lane_encoder.stack)
 
 
@@ -171,8 +188,9 @@ def test_baselines_train_every_parameter_and_reset(layer, scene, small):
 def test_unknown_layer_and_registration_errors(small):
     with pytest.raises(ValueError, match="layer must be one of"):
         GoRela(layer="gat", **small)
-    with pytest.raises(ValueError, match="other than 'hmp'"):
-        register_graph_layer("hmp", PerRelationGATv2)
+    for name in ("hmp", "gatv2", ""):
+        with pytest.raises(ValueError, match=r"needs a new name other than \['gatv2', 'heat', 'hmp'\]"):
+            register_graph_layer(name, PerRelationGATv2)
     with pytest.raises(TypeError, match="factory must be callable"):
         register_graph_layer("x", 3)
     with pytest.raises(ValueError, match="needs edge attributes"):

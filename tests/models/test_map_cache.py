@@ -256,22 +256,41 @@ def test_map_cache_rejects_another_lane_graph(lane_graph, scene, small):
         MapCache.cat([cache, m1])
 
 
-def test_graph_stack_edge_term_errors(scene):
+def test_stack_edge_terms_and_shared_inputs(scene):
+    from pyg_gorela.models import SharedInputs, graph_stack
     from pyg_gorela.models.gorela import LANE_EDGE_TYPES
-    from pyg_gorela.models.graph_stack import GraphStack
 
-    hmp = GraphStack("hmp", 8, LANE_EDGE_TYPES, 2, edge_dim=4)
+    torch.manual_seed(0)
+    hmp = graph_stack("hmp", 8, LANE_EDGE_TYPES, 2, edge_dim=4)
     attr = {e: torch.randn(scene[e].num_edges, 4) for e in LANE_EDGE_TYPES}
     terms = hmp.edge_terms(attr)
     assert len(terms) == 2 and terms[1][LANE_EDGE_TYPES[0]].shape == (scene[LANE_EDGE_TYPES[0]].num_edges, 8)
     x = {"lane": torch.randn(scene["lane"].num_nodes, 8)}
     ei = {e: scene[e].edge_index for e in LANE_EDGE_TYPES}
-    torch.testing.assert_close(hmp(x, ei, edge_term_dicts=terms)["lane"], hmp(x, ei, attr)["lane"], atol=1e-5, rtol=0)
-    with pytest.raises(ValueError, match="edge_term_dicts has 1 entries for 2 layers"):
-        hmp(x, ei, edge_term_dicts=terms[:1])
-    gat = GraphStack("gatv2", 8, LANE_EDGE_TYPES, 2, edge_dim=4)
-    with pytest.raises(ValueError, match="this stack is kind='gatv2'"):
-        gat.edge_terms(attr)
+    cached = hmp(x, ei, shared=SharedInputs(edge_terms=terms))["lane"]
+    torch.testing.assert_close(cached, hmp(x, ei, attr)["lane"], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="the edge terms have 1 entries for 2 layers"):
+        hmp(x, ei, shared=SharedInputs(edge_terms=terms[:1]))
+    # attention has no edge terms: no map cache of them, and given some it says why
+    gat = graph_stack("gatv2", 8, LANE_EDGE_TYPES, 2, edge_dim=4)
+    assert not hasattr(gat, "edge_terms")
+    with pytest.raises(ValueError, match="edge terms are HMP's message terms"):
+        gat(x, ei, attr, SharedInputs(edge_terms=terms))
+    # copies and shared geometry: the same numbers as the expanded graph, for HMP and attention alike
+    rows = torch.tensor([2, 0, 2, 1])
+    first = LANE_EDGE_TYPES[0]
+    copy_ei = {first: torch.tensor([[0, 1, 3], [1, 2, 0]])}
+    attr_rows = {first: torch.tensor([0, 3, 3])}
+    shared = SharedInputs(x_index={"lane": rows}, edge_attr_index=attr_rows)
+    for stack in (hmp, gat):
+        plain_x, plain_attr = shared.expand(x, {first: attr[first]})
+        assert plain_x["lane"].shape == (4, 8) and plain_attr[first].shape == (3, 4)
+        torch.testing.assert_close(
+            stack(x, copy_ei, {first: attr[first]}, shared)["lane"],
+            stack(plain_x, copy_ei, plain_attr)["lane"],
+            atol=1e-5,
+            rtol=0,
+        )
 
 
 def test_a_one_map_cache_with_a_batch_names_map_cache_cat(lane_graph, scene, other_scene, small):

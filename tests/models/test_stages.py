@@ -9,7 +9,7 @@ import torch
 
 import pyg_gorela.models.goal_decoder as goal_decoder_module
 import pyg_gorela.models.input_frame as input_frame_module
-from pyg_gorela.models import GoRela
+from pyg_gorela.models import GATv2Stack, GoRela, HMPStack
 from pyg_gorela.models.gorela import INFERENCE_OPTIONS
 from pyg_gorela.models.goal_based_decoder import GoalBasedDecoder
 from pyg_gorela.models.goal_sampler import GreedyGoalSampler, TopKGoalSampler
@@ -25,9 +25,10 @@ def test_each_ablation_is_a_stage_swapped_in(small):
     assert isinstance(gorela.scene_encoder, SceneEncoder)
     assert isinstance(gorela.decoder, GoalBasedDecoder)
     assert isinstance(gorela.decoder.sampler, GreedyGoalSampler)
-    assert gorela.scene_encoder.stack.kind == "hmp" and stages["gatv2"].scene_encoder.stack.kind == "gatv2"
-    assert stages["gatv2"].decoder.goal_decoder.stack.kind == "gatv2"
-    assert stages["gatv2"].lane_encoder.stack.kind == "hmp"
+    assert isinstance(gorela.scene_encoder.stack, HMPStack)
+    assert isinstance(stages["gatv2"].scene_encoder.stack, GATv2Stack)
+    assert isinstance(stages["gatv2"].decoder.goal_decoder.stack, GATv2Stack)
+    assert isinstance(stages["gatv2"].lane_encoder.stack, HMPStack)
     assert isinstance(stages["m1"].scene_encoder, NoSceneEncoder)
     assert list(stages["m1"].scene_encoder.parameters()) == []
     assert isinstance(stages["m2"].decoder, MLPDecoder)

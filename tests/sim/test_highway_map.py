@@ -98,6 +98,24 @@ def test_deterministic_and_placed_anywhere():
     assert np.ptp(np.mod(yaws, 2 * np.pi)) > 1.0  # random rotations
 
 
+def test_speed_limit_known_share():
+    """A share of the maps exports no speed limit (as many recorded maps); the share changes nothing else."""
+    known = [generate_highway_map(s).speed_limit_known for s in range(40)]
+    assert 8 <= sum(known) <= 32  # the default 0.5: both kinds, in about equal numbers
+    for share, expected in ((0.0, None), (1.0, True)):
+        cfg = HighwayMapConfig(speed_limit_known_share=share)
+        for seed in range(4):
+            m, ref = generate_highway_map(seed, cfg), generate_highway_map(seed)
+            assert np.array_equal(
+                np.concatenate([r.ref.xy for r in m.roads]), np.concatenate([r.ref.xy for r in ref.roads])
+            )
+            limits = {lane.speed_limit for lane in m.to_map_elements().lanes}
+            if expected is None:
+                assert limits == {None}
+            else:
+                assert None not in limits and min(limits) > 10
+
+
 @pytest.mark.parametrize(
     "kwargs, name",
     [
@@ -108,6 +126,8 @@ def test_deterministic_and_placed_anywhere():
         (dict(main_length=(100.0, 200.0)), "main_length"),
         (dict(min_radius=0.0), "min_radius"),
         (dict(junction_weights=(0.0, 0.0, 0.0)), "junction_weights"),
+        (dict(speed_limit_known_share=1.5), "speed_limit_known_share"),
+        (dict(speed_limit_known_share=float("nan")), "speed_limit_known_share"),
     ],
 )
 def test_bad_config(kwargs, name):
