@@ -9,6 +9,7 @@ r"""The ``gorela`` command: ``gorela train``, ``gorela evaluate``, ``gorela subm
     gorela train --resume last                     # continue the run in --out from its last checkpoint
     gorela evaluate runs/gorela/checkpoints/last.ckpt [--split val]
     gorela evaluate CKPT --dataset commonroad --root DIR --split test --stride 1   # CommonRoad XML files in DIR/test/
+    gorela evaluate --pretrained highway             # the shipped HighwaySim model
     gorela submit CKPT --root /data/av2 --split test --output submission.parquet
     gorela export OUT_DIR --maps 4                 # HighwaySim maps and traffic as CommonRoad XML
     gorela stats highway:data/highway_sim:val commonroad:DIR:test   # traffic statistics side by side
@@ -564,7 +565,8 @@ def evaluate_main(argv: Optional[List[str]] = None):
     r"""``gorela evaluate CKPT``: the metrics table of a checkpoint (and constant velocity) on a split."""
     _require_lightning()
     p = _Parser(prog="gorela evaluate", description="Metrics of a checkpoint on a split.")
-    p.add_argument("checkpoint")
+    p.add_argument("checkpoint", nargs="?", help="a checkpoint file (or --pretrained NAME)")
+    p.add_argument("--pretrained", help="the pretrained weights shipped with the package: highway")
     p.add_argument("--split", default="val", choices=["train", "val", "test"])
     p.add_argument(
         "--dataset",
@@ -599,6 +601,15 @@ def evaluate_main(argv: Optional[List[str]] = None):
     )
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     args = p.parse_args(argv)
+    if (args.checkpoint is None) == (args.pretrained is None):
+        raise UsageError("evaluate: give a checkpoint file or --pretrained NAME (one of the two)")
+    if args.pretrained is not None:
+        from pyg_gorela.pretrained import pretrained_path
+
+        try:
+            args.checkpoint = pretrained_path(args.pretrained)
+        except (ValueError, FileNotFoundError) as e:
+            raise UsageError(f"evaluate: {e}") from e
     if args.json:
         _check_output_file(args.json, "--json")
     ckpt = _check_checkpoint(args.checkpoint)

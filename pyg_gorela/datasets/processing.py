@@ -748,8 +748,10 @@ class ProcessedDataset(Dataset):
 
     * **Settings.** The folder is ``processed_root/<split>_<hash>``, the hash of :meth:`processed_settings`
       (the subclass's :meth:`settings`, the processed-format version, ``pre_transform`` and
-      ``pre_filter``), which ``settings.json`` holds. A folder given as ``processed_dir`` that holds scenes
-      of other settings is processed again, with a warning naming the differences.
+      ``pre_filter``), which ``settings.json`` holds; with a ``processed_root`` given for a dataset of raw
+      files, the hash covers the raw folder's real path too, so that several raw folders (folds, copies)
+      share one processed root without dropping each other's scenes. A folder given as ``processed_dir``
+      that holds scenes of other settings is processed again, with a warning naming the differences.
     * **Raw files.** Each processed item is recorded in ``records.jsonl`` with the fingerprint of its raw
       files (names, sizes, modification times and content hashes). An item whose files changed is
       processed again (:attr:`redone`); an item no longer among the raw files is dropped with its scenes
@@ -832,6 +834,10 @@ class ProcessedDataset(Dataset):
         self.num_workers = int(num_workers)
         self.cache_size = int(cache_size)
         root = osp.expanduser(root)
+        # A processed root given apart from the dataset's may serve several raw folders of one split and
+        # settings (folds, copies): their folders are then told apart by the raw folder too, so that one
+        # never drops the other's scenes as gone from its raw files.
+        self._raw_folder_in_key = processed_root is not None and self.raw_hint is not None
         self.processed_root = osp.join(root, "processed") if processed_root is None else osp.expanduser(processed_root)
         self._given_processed_dir = None if processed_dir is None else osp.expanduser(processed_dir)
         #: Keys of the items processed again on opening because their raw files changed.
@@ -921,7 +927,10 @@ class ProcessedDataset(Dataset):
         if self._given_processed_dir is not None:
             return self._given_processed_dir
         if self._folder is None:
-            self._folder = osp.join(self.processed_root, f"{self.split}_{settings_hash(self.processed_settings())}")
+            key = self.processed_settings()
+            if self._raw_folder_in_key:
+                key = {**key, "raw_folder": osp.realpath(self.raw_dir)}
+            self._folder = osp.join(self.processed_root, f"{self.split}_{settings_hash(key)}")
         return self._folder
 
     @property

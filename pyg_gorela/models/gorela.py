@@ -288,6 +288,18 @@ class GoRela(Module):
         return cls(GoRelaConfig(**{**VARIANTS[name], **kwargs}))
 
     @classmethod
+    def from_pretrained(cls, name: str = "highway", map_location="cpu") -> "GoRela":
+        r"""The pretrained weights ``name`` shipped with the package (see :mod:`pyg_gorela.pretrained`:
+        ``"highway"``, the main job's model on HighwaySim), in eval mode, through :meth:`from_checkpoint`.
+
+        Raises:
+            ValueError: no weights of that name.
+        """
+        from pyg_gorela.pretrained import pretrained_path
+
+        return cls.from_checkpoint(pretrained_path(name), map_location=map_location)
+
+    @classmethod
     def from_checkpoint(cls, checkpoint: Union[str, "os.PathLike[str]", Dict], map_location="cpu") -> "GoRela":
         r"""The trained model of a checkpoint, in eval mode: any variant (``"gorela"``, ``"heat"``,
         ``"gatv2"``, ``"m1"``-``"m4"``) trained by ``gorela train`` (its ``.ckpt``), or written by

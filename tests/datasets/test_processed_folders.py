@@ -371,6 +371,24 @@ def test_commonroad_file_replaced_under_the_same_name_and_removed(commonroad_fil
     assert ds.dropped == [LANKER] and list(ds.records) == [PEACH] and len(ds) == 2
 
 
+def test_commonroad_folds_share_one_processed_root(commonroad_files, tmp_path, caplog):
+    """Two raw folders of one split and settings (leave-one-out folds) with one processed root: each keeps
+    its own scenes; before, each opening dropped the other's as gone from its raw files."""
+    from pyg_gorela.datasets import CommonRoad
+
+    kwargs = dict(split="real", protocol=_short(), num_workers=0, log=False, processed_root=str(tmp_path / "p"))
+    a_root = _commonroad_root(commonroad_files, tmp_path / "a", names=(PEACH,))
+    b_root = _commonroad_root(commonroad_files, tmp_path / "b", names=(LANKER,))
+    with caplog.at_level(logging.WARNING, logger=WARNINGS):
+        a = CommonRoad(a_root, **kwargs)
+        b = CommonRoad(b_root, **kwargs)
+        a_again = CommonRoad(a_root, **kwargs)
+    assert a.processed_dir != b.processed_dir and a_again.processed_dir == a.processed_dir
+    assert list(a_again.records) == [PEACH] and list(b.records) == [LANKER]
+    assert a_again.dropped == [] and a_again.redone == [] and "were dropped" not in caplog.text
+    assert len(a_again) == 4 and len(b) == 2
+
+
 # --- HighwaySim -----------------------------------------------------------------------------------
 HS_BASE = dict(num_scenes=2, warmup_seconds=8.0, scenes_per_map=2, log=False)
 HS_VARIANTS = {
