@@ -11,10 +11,9 @@ from __future__ import annotations
 
 import os
 import os.path as osp
-import pathlib
 import pickle
 import zipfile
-from typing import Any, Dict, List, Tuple, Union
+from typing import Any, Dict, Tuple, Union
 
 import torch
 
@@ -24,7 +23,6 @@ __all__ = [
     "CheckpointError",
     "UnsafeCheckpointError",
     "CHECKPOINT_HINT",
-    "checkpoint_globals",
     "open_checkpoint",
     "read_checkpoint",
     "model_state_dict",
@@ -50,20 +48,9 @@ class UnsafeCheckpointError(CheckpointError, UnsafeFileError):
     :class:`~pyg_gorela.serialization.UnsafeFileError`."""
 
 
-def checkpoint_globals() -> List[Any]:
-    r"""The types a checkpoint may hold besides tensors and plain containers: ``pathlib.PosixPath`` and
-    HighwaySim's :class:`~pyg_gorela.sim.HighwayMapConfig` and :class:`~pyg_gorela.sim.TrafficConfig`,
-    which older data settings stored as given. Unpickling them builds a path from strings or sets a
-    data class's fields; no code of the file runs."""
-    from pyg_gorela.sim import HighwayMapConfig, TrafficConfig
-
-    # a path pickled by Python <= 3.12 names "pathlib.PosixPath", whatever module defines it here
-    return [HighwayMapConfig, TrafficConfig, pathlib.PosixPath, (pathlib.PosixPath, "pathlib.PosixPath")]
-
-
 def open_checkpoint(path: Union[str, "os.PathLike[str]"]) -> Any:
-    r"""The object in the file ``path`` (on the CPU), loaded with ``weights_only=True`` and
-    :func:`checkpoint_globals`; no check of what it holds (:func:`read_checkpoint` checks).
+    r"""The object in the file ``path`` (on the CPU), loaded with ``weights_only=True``; no check of what it
+    holds (:func:`read_checkpoint` checks).
 
     Raises:
         UnsafeCheckpointError: the file holds another object (nothing of it ran).
@@ -71,7 +58,7 @@ def open_checkpoint(path: Union[str, "os.PathLike[str]"]) -> Any:
     The other errors of :func:`~pyg_gorela.serialization.safe_load` (a missing or unreadable file) pass through.
     """
     try:
-        return safe_load(os.fspath(path), map_location="cpu", what="checkpoint", allow=checkpoint_globals())
+        return safe_load(os.fspath(path), map_location="cpu", what="checkpoint")
     except UnsafeFileError as e:
         raise UnsafeCheckpointError(
             f"{e} (a checkpoint you trust can be converted: see 'Opening files safely' in docs/model.md)"
@@ -83,8 +70,8 @@ def read_checkpoint(path: Union[str, "os.PathLike[str]"]) -> Dict[str, Any]:
     hold a GoRela model's ``state_dict`` and ``hyper_parameters``.
 
     Raises:
-        UnsafeCheckpointError: the file holds an object other than tensors, plain settings and
-            :func:`checkpoint_globals` (nothing of it ran).
+        UnsafeCheckpointError: the file holds an object other than tensors and plain settings (nothing of
+            it ran).
         CheckpointError: ``path`` is missing, a folder, unreadable, not a PyTorch file, or a PyTorch file
             without a ``state_dict`` and ``hyper_parameters`` naming a model.
     """

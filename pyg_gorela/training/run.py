@@ -19,8 +19,7 @@ from typing import Any, Dict, List, Optional
 
 import torch
 
-from pyg_gorela.models.checkpoint import checkpoint_globals, read_checkpoint
-from pyg_gorela.serialization import allow_globals
+from pyg_gorela.models.checkpoint import read_checkpoint
 from pyg_gorela.training.datamodule import ForecastingDataModule
 from pyg_gorela.training.evaluation import HIGHWAY_TABLE_COLUMNS, TABLE_COLUMNS, evaluate, metrics_table
 from pyg_gorela.training.interrupt import SignalCheckpoint
@@ -331,8 +330,7 @@ def _fit(trainer, module, dm, ckpt_path: Optional[str]) -> None:
     kwargs: Dict[str, Any] = {}
     if ckpt_path is not None and "weights_only" in inspect.signature(trainer.fit).parameters:
         kwargs["weights_only"] = True
-    with allow_globals(checkpoint_globals()):
-        trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path, **kwargs)
+    trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path, **kwargs)
 
 
 def train(cfg: TrainConfig = SMALL, print_table: bool = True) -> Optional[TrainResult]:
