@@ -49,7 +49,7 @@ MISTAKES = [
     (["evaluate", "{t}/tensor.pt"], "'{t}/tensor.pt' is a PyTorch file but not a gorela checkpoint"),
     (["evaluate", "{t}/empty"], "checkpoint '{t}/empty' is a folder, not a file"),
     (["evaluate", "{t}/av2.ckpt"], "--root '{t}/gone' does not exist"),
-    (["evaluate"], "evaluate: the following arguments are required: checkpoint"),
+    (["evaluate"], "evaluate: give a checkpoint file or --pretrained NAME (one of the two)"),
     (["evaluate", "x.ckpt", "--num-scenes", "0"], "evaluate: argument --num-scenes: must be at least 1, got 0"),
     (["evaluate", "x.ckpt", "--split", "tset"], "evaluate: argument --split: invalid choice: 'tset'"),
     (["submit", "{t}/missing.ckpt", "--root", "{t}"], "checkpoint '{t}/missing.ckpt' does not exist"),

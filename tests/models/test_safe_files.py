@@ -119,22 +119,19 @@ def test_safe_load_reasons_are_one_line(tmp_path):
     assert safe_load(str(tmp_path / "plain.pt"))["t"] == (1.0, None)
 
 
-def test_allow_listed_types_of_older_checkpoints(checkpoint, tmp_path):
-    # data settings as older versions saved them: a pathlib root and HighwaySim's config data classes
-    from pyg_gorela.sim import HighwayMapConfig, TrafficConfig
+def test_checkpoints_of_older_code_are_refused_by_name(checkpoint, tmp_path):
+    # data settings as older code saved them (a pathlib root, HighwaySim's config data classes): the current
+    # code saves plain values, and no allow-list lets anything else be built
+    from pyg_gorela.sim import HighwayMapConfig
 
     ckpt = torch.load(checkpoint, weights_only=True)
-    ckpt["datamodule_hyper_parameters"] = {
-        "dataset": "highway",
-        "root": pathlib.Path(tmp_path / "hs"),
-        "highway_kwargs": {"map_config": HighwayMapConfig(lane_km=1.0), "traffic_config": TrafficConfig()},
-    }
-    torch.save(ckpt, tmp_path / "old.ckpt")
-    with pytest.raises(UnsafeFileError, match="pathlib.PosixPath"):
-        safe_load(str(tmp_path / "old.ckpt"))  # without the checkpoint's allow-list
-    hp = read_checkpoint(tmp_path / "old.ckpt")["datamodule_hyper_parameters"]
-    assert hp["root"] == pathlib.Path(tmp_path / "hs") and hp["highway_kwargs"]["map_config"].lane_km == 1.0
-    GoRela.from_checkpoint(tmp_path / "old.ckpt")
+    for name, value in (("PosixPath", pathlib.Path(tmp_path / "hs")), ("HighwayMapConfig", HighwayMapConfig())):
+        ckpt["datamodule_hyper_parameters"] = {"dataset": "highway", "root": value}
+        torch.save(ckpt, tmp_path / "old.ckpt")
+        with pytest.raises(UnsafeCheckpointError, match=name):
+            read_checkpoint(tmp_path / "old.ckpt")
+        with pytest.raises(UnsafeCheckpointError, match=name):
+            GoRela.from_checkpoint(tmp_path / "old.ckpt")
 
 
 def test_plain_value():
