@@ -415,7 +415,8 @@ def compare_statistics(first: TrafficStatistics, reference: TrafficStatistics) -
     r"""One distance per statistic between ``first`` (e.g. a simulator) and ``reference`` (e.g. recorded
     traffic): for a distribution, the 1-D Wasserstein distance divided by the reference's interquartile
     range (so 0.5 means half an interquartile range apart, whatever the unit); for a rate, the absolute
-    difference divided by the reference's value. NaN where either side has no sample."""
+    difference divided by the reference's value; for a share, the absolute difference. NaN where either side
+    has no sample (or a rate's reference is 0)."""
     distance: Dict[str, float] = {}
     for name, (_, _, kind) in STATISTICS.items():
         if kind != "distribution":

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 import os.path as osp
-from typing import Any, Dict, List
+from typing import Any, Dict
 
 __all__ = ["PRETRAINED", "pretrained_path", "pretrained_metrics"]
 
@@ -52,8 +52,3 @@ def pretrained_metrics(name: str) -> Dict[str, Any]:
     _check(name)
     with open(osp.join(_HERE, f"{name}.json")) as f:
         return json.load(f)
-
-
-def available() -> List[str]:
-    """The names of the pretrained weights this installation holds."""
-    return [n for n in PRETRAINED if osp.isfile(osp.join(_HERE, f"{n}.pt"))]

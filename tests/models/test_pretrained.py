@@ -1,11 +1,19 @@
 """The shipped pretrained weights load in one line and reproduce their documented table."""
 
+import os
+import os.path as osp
+import shutil
+from dataclasses import replace
+
 import pytest
 import torch
 
 from pyg_gorela.models import GoRela
 from pyg_gorela.pretrained import PRETRAINED, pretrained_metrics, pretrained_path
 from pyg_gorela.serialization import safe_load
+
+REPO = osp.dirname(osp.dirname(osp.dirname(osp.abspath(__file__))))
+SHARED = os.environ.get("PYG_GORELA_COMMONROAD_DIR", osp.join(REPO, "..", "shared", "data", "commonroad"))
 
 
 def test_from_pretrained_is_safe_and_ready():
@@ -31,17 +39,13 @@ def test_shipped_weights_reproduce_their_table(which, tmp_path):
 
         rows, _ = evaluate_checkpoint(path, split="test", root=str(tmp_path), num_scenes=meta["num_scenes"])
     else:
-        import os.path as osp
-        from dataclasses import replace
-
-        shared = osp.join(osp.dirname(__file__), "..", "..", "..", "shared", "data", "commonroad")
-        if not osp.isdir(osp.join(shared, "us101")):
+        if not osp.isdir(osp.join(SHARED, "us101")):
             pytest.skip("the recorded US-101 scenes are not in ../shared")
         from pyg_gorela.datasets.protocol import protocol_from_checkpoint
         from pyg_gorela.training.evaluate_commonroad import evaluate_commonroad
 
         protocol = replace(protocol_from_checkpoint(path), stride=1.0)
-        rows, _, _ = evaluate_commonroad(path, shared, "us101", protocol=protocol, processed_root=str(tmp_path))
+        rows, _, _ = evaluate_commonroad(path, SHARED, "us101", protocol=protocol, processed_root=str(tmp_path))
     expected = meta["sets"][which]["rows"]
     assert set(rows) == set(expected)
     for model, metrics in expected.items():
@@ -54,25 +58,19 @@ def test_shipped_weights_reproduce_their_table(which, tmp_path):
 def test_gorela_evaluate_pretrained(tmp_path, capsys):
     """``gorela evaluate --pretrained highway`` on the recordings prints the documented numbers."""
     pytest.importorskip("lightning")
-    import os
-    import os.path as osp
-
     from pyg_gorela import cli
 
     assert cli.main(["evaluate"]) == 2
     assert "give a checkpoint file or --pretrained NAME (one of the two)" in capsys.readouterr().err
     assert cli.main(["evaluate", "--pretrained", "city"]) == 2
     assert "no pretrained weights named 'city'; the package ships ['highway']" in capsys.readouterr().err
-    shared = osp.join(osp.dirname(__file__), "..", "..", "..", "shared", "data", "commonroad")
     meta = pretrained_metrics("highway")
-    if "us101" not in meta["sets"] or not osp.isdir(osp.join(shared, "us101")):
+    if "us101" not in meta["sets"] or not osp.isdir(osp.join(SHARED, "us101")):
         pytest.skip("the recorded US-101 scenes are not in ../shared")
-    import shutil
-
     (tmp_path / "test").mkdir()  # the command's split folders are train / val / test
-    for name in os.listdir(osp.join(shared, "us101")):
+    for name in os.listdir(osp.join(SHARED, "us101")):
         if name.endswith(".xml"):
-            shutil.copy(osp.join(shared, "us101", name), tmp_path / "test" / name)
+            shutil.copy(osp.join(SHARED, "us101", name), tmp_path / "test" / name)
     argv = ["evaluate", "--pretrained", "highway", "--dataset", "commonroad", "--root", str(tmp_path)]
     assert cli.main([*argv, "--split", "test", "--stride", "1", "--processed-root", str(tmp_path / "p")]) == 0
     row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| gorela |"))
