@@ -42,6 +42,7 @@ nav:
   - Model, baselines, ablations: model.md
   - HighwaySim: highway_sim.md
   - Metrics and losses: metrics.md
+  - Deploy: deploy.md
   - Experiments:
       - Overview: experiments.md
       - Model comparison: experiments/compare_models.md

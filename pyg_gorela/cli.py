@@ -12,6 +12,7 @@ r"""The ``gorela`` command: ``gorela train``, ``gorela evaluate``, ``gorela subm
     gorela evaluate --pretrained highway             # the shipped HighwaySim model
     gorela submit CKPT --root /data/av2 --split test --output submission.parquet
     gorela export OUT_DIR --maps 4                 # HighwaySim maps and traffic as CommonRoad XML
+    gorela export-model --pretrained highway gorela.pt2   # a torch.export inference program (docs/deploy.md)
     gorela stats highway:data/highway_sim:val commonroad:DIR:test   # traffic statistics side by side
 
 A mistake on the command line (a missing file, a value out of range, an unknown command) prints one line
@@ -36,6 +37,7 @@ __all__ = [
     "evaluate_main",
     "submit_main",
     "export_main",
+    "export_model_main",
     "stats_main",
     "train_parser",
     "config_from_args",
@@ -878,11 +880,65 @@ def stats_main(argv: Optional[List[str]] = None):
     return comparison
 
 
+def export_model_main(argv: Optional[List[str]] = None):
+    r"""``gorela export-model (CKPT | --pretrained NAME) OUT.pt2``: the checkpoint's inference as a
+    ``torch.export`` program (:func:`~pyg_gorela.models.export.export_gorela`), traced on a scene of its own
+    data (the fullest of the first few of ``--split``)."""
+    p = _Parser(
+        prog="gorela export-model",
+        description="Export a checkpoint's inference as a torch.export program that runs with torch alone "
+        "(docs/deploy.md). Not to be confused with `gorela export`, which writes HighwaySim as CommonRoad XML.",
+    )
+    p.add_argument("checkpoint", nargs="?", help="a checkpoint file (or --pretrained NAME)")
+    p.add_argument("output", help="the program file to write (.pt2)")
+    p.add_argument("--pretrained", help="the pretrained weights shipped with the package: highway")
+    p.add_argument("--root", help="the data root of an av2 or commonroad checkpoint (default: the checkpoint's)")
+    p.add_argument("--processed-root", help="where processed scenes are cached")
+    p.add_argument("--split", default="val", help="the split the example scene comes from (default: val)")
+    p.add_argument("--debug", action="store_true", help="show the traceback of errors")
+    args = p.parse_args(argv)
+    if (args.checkpoint is None) == (args.pretrained is None):
+        raise UsageError("export-model: give a checkpoint file or --pretrained NAME (one of the two)")
+    if args.pretrained is not None:
+        from pyg_gorela.pretrained import pretrained_path
+
+        try:
+            args.checkpoint = pretrained_path(args.pretrained)
+        except (ValueError, FileNotFoundError) as e:
+            raise UsageError(f"export-model: {e}") from e
+    _check_output_file(args.output, "OUT.pt2")
+    ckpt = _check_checkpoint(args.checkpoint)
+    import time
+
+    import torch
+
+    from pyg_gorela.models.export import export_gorela
+    from pyg_gorela.training.evaluate_checkpoint import datamodule_from_checkpoint, load_checkpoint
+
+    model = load_checkpoint(ckpt).model
+    highway = ckpt.get("datamodule_hyper_parameters", {}).get("dataset") == "highway"
+    sizes = {f"num_{args.split}": 4} if highway else {}  # a few scenes are enough
+    dm = datamodule_from_checkpoint(ckpt, root=args.root, processed_root=args.processed_root, **sizes)
+    scenes = dm.eval_loader(args.split).dataset
+    # the fullest scene: sizes of 0 or 1 in the example are fixed in the program
+    example = max((scenes[i] for i in range(min(len(scenes), 8))), key=lambda d: int(d["agent"].predict.sum()))
+    start = time.perf_counter()
+    program = export_gorela(model, example)
+    torch.export.save(program, args.output)
+    print(
+        f"wrote {args.output}: exported in {time.perf_counter() - start:.0f} s on a scene of "
+        f"{example['agent'].num_nodes} agents and {example['lane'].num_nodes} lane nodes; run it with "
+        f"torch.export.load(path).module()(pyg_gorela.models.export.program_inputs(model, scene))"
+    )
+    return program
+
+
 COMMANDS = {
     "train": train_main,
     "evaluate": evaluate_main,
     "submit": submit_main,
     "export": export_main,
+    "export-model": export_model_main,
     "stats": stats_main,
 }
 

@@ -121,6 +121,25 @@ def _messages(plan: List[_Plan], tables, channels: int) -> Tuple[Tensor, Tensor]
     return msgs, dst
 
 
+def _messages_functional(plan: List[_Plan], tables) -> Tensor:
+    """The messages of :func:`_messages` for ``torch.export``: one tensor per relation, then one
+    concatenation, instead of ``out=`` writes into slices of one buffer (``out=`` kernels refuse to run
+    where an exported program's weights require gradients)."""
+    parts = []
+    for p in plan:
+        edge = tables[p.edge] if p.edge is not None else None
+        if edge is not None and p.edge_index is not None:
+            edge = edge.index_select(0, p.edge_index)
+        if p.weight is not None:
+            rows = tables[p.source].index_select(0, p.src)
+            weight = tables[p.weight].t()
+            parts.append(torch.mm(rows, weight) if edge is None else torch.addmm(edge, rows, weight))
+        else:
+            rows = tables[p.source].index_select(0, p.src)
+            parts.append(rows if edge is None else rows + edge)
+    return torch.cat(parts)
+
+
 def _gathered_grads(grad_out: Tensor, argmax: Tensor, total: int, parts) -> List[Tensor]:
     """Gradients of the tables that the messages gather rows from, one
     ``[N, C]`` scatter-add over their virtual concatenation. ``parts``:
@@ -218,14 +237,15 @@ def fused_message_max(relations: List[RelationMessages], dim_size: int) -> Tenso
     if not relations:
         raise ValueError("fused_message_max needs at least one relation")
     tables: List[Tensor] = []
-    ids = {}
 
     def table_id(t: Tensor) -> int:
-        key = id(t)
-        if key not in ids:
-            ids[key] = len(tables)
-            tables.append(t)
-        return ids[key]
+        # identity by `is`, not id(): torch.compile guards an id() on the
+        # tensor object and recompiles for every new batch
+        for i, known in enumerate(tables):
+            if known is t:
+                return i
+        tables.append(t)
+        return len(tables) - 1
 
     grad = torch.is_grad_enabled() and any(
         t is not None and t.requires_grad for rel in relations for t in (rel.source, rel.edge, rel.source_weight)
@@ -254,7 +274,10 @@ def fused_message_max(relations: List[RelationMessages], dim_size: int) -> Tenso
         return tables[0].new_zeros(dim_size, channels)
     if not grad:
         # Inference: no winners to remember for a backward.
-        msgs, dst = _messages(plan, tables, channels)
+        if torch.compiler.is_exporting():
+            msgs, dst = _messages_functional(plan, tables), torch.cat([p.dst for p in plan])
+        else:
+            msgs, dst = _messages(plan, tables, channels)
         return scatter_max(msgs, dst, dim_size)
     return _FusedMax.apply(dim_size, plan, *tables)
 
@@ -269,7 +292,7 @@ def _update(update: HMPUpdate, aggr: Tensor, x: Tensor, index: Optional[Tensor] 
     # W_f [m || W_d x + b_d] + b_f = W_f,m m + (W_f,x W_d) x + const: the
     # destination projection folds into the fuse layer (one GEMM of the
     # nodes less) wherever the nodes outnumber the input width.
-    if x.size(0) > x.size(1):
+    if torch.compiler.is_exporting() or x.size(0) > x.size(1):  # one branch in an exported program
         x_term = F.linear(x, w_x @ update.lin_dst.weight, torch.addmv(update.lin_fuse.bias, w_x, update.lin_dst.bias))
     else:
         x_term = F.linear(update.lin_dst(x), w_x, update.lin_fuse.bias)
@@ -517,7 +540,9 @@ def _relation(
     if src_index is not None:
         src = src_index.index_select(0, src)
     key = _key(edge_type)
-    if src.numel() < x_src.size(0) and layer.edge_dim[edge_type] is not None:
+    # (size-dependent choices between exact equivalents take one branch under torch.export: a program
+    # must not be specialised to the example's sizes)
+    if not torch.compiler.is_exporting() and src.numel() < x_src.size(0) and layer.edge_dim[edge_type] is not None:
         # A relation with fewer edges than source rows: the bias rides in
         # the edge term and fused_message_max multiplies the sending rows
         # straight into the message buffer.
@@ -552,7 +577,7 @@ def _projections(
         if edge_term is None
         else None
     )
-    if src.numel() < x_src.size(0):
+    if not torch.compiler.is_exporting() and src.numel() < x_src.size(0):
         # Fewer edges than source rows (lateral, cross-type relations):
         # project only the rows that send.
         source = F.linear(x_src.index_select(0, src), layer.lin_src[key].weight, bias)

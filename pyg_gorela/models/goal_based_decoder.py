@@ -49,7 +49,7 @@ class GoalBasedDecoder(Module):
     def sample(self, goals: Dict[str, Tensor], num_agents: int) -> Tuple[Tensor, Tensor]:
         r"""``[P, K, 2]`` scene-frame goals and their ``[P, K]`` probabilities from the goal decoder's
         candidates."""
-        prob = goal_softmax(goals["logits"], goals["owner"])
+        prob = goal_softmax(goals["logits"], goals["owner"], num_agents)
         return self.sampler(prob, goals["position"], goals["owner"], self.num_modes, num_agents)
 
     def forecast(
@@ -89,7 +89,7 @@ class GoalBasedDecoder(Module):
         # Teacher forcing with the ground-truth goal; where it is missing,
         # the most likely predicted goal is a weak teacher.
         has_goal = valid[:, -1]
-        prob = goal_softmax(goals["logits"], goals["owner"]).detach()
+        prob = goal_softmax(goals["logits"], goals["owner"], agent_index.numel()).detach()
         _, best, _ = topk_goal_sample(
             prob, goals["position"].detach(), goals["owner"], 1, num_agents=agent_index.numel()
         )

@@ -62,6 +62,8 @@ class GoalDecoder(Module):
             if module is not None:
                 module.reset_parameters()
 
+    # Its sizes depend on the scene's values (regions, copies): compiled code calls it eagerly.
+    @torch.compiler.disable
     def build_graph(self, data: HeteroData, agent_index: Tensor) -> DecoderGraph:
         r"""The decoder graph of the predicted agents ``agent_index`` of ``data``."""
         lane = data["lane"]
@@ -77,8 +79,10 @@ class GoalDecoder(Module):
         x_dict: Dict[str, Tensor],
         agent_index: Tensor,
         edge_terms: Optional[EdgeTerms] = None,
+        graph: Optional[DecoderGraph] = None,
     ) -> Dict[str, Tensor]:
-        graph = self.build_graph(data, agent_index)
+        # graph: built beforehand (an exported program takes it as an input)
+        graph = self.build_graph(data, agent_index) if graph is None else graph
         lane_pose, agent_pose = data["lane"].pose, data["agent"].pose
         pred_pose = agent_pose[agent_index]
         edge_attr, attr_index = None, None

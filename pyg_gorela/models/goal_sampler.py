@@ -22,9 +22,18 @@ from torch import Tensor
 from torch.nn import Module
 from torch_geometric.utils import to_dense_batch
 
-__all__ = ['greedy_goal_sample', 'topk_goal_sample', 'GreedyGoalSampler', 'TopKGoalSampler']
+__all__ = [
+    'greedy_goal_sample',
+    'topk_goal_sample',
+    'dense_layout',
+    'greedy_goal_sample_on_layout',
+    'GreedyGoalSampler',
+    'TopKGoalSampler',
+]
 
 
+# Validation and the padded width read values back: compiled code calls this eagerly.
+@torch.compiler.disable
 def _dense(prob: Tensor, pos: Tensor, agent_index: Tensor, num_agents: Optional[int], num_goals: int):
     """Validates and pads the candidates to ``[P, N_max]``."""
     if prob.dim() != 1:
@@ -144,10 +153,25 @@ def greedy_goal_sample(
     if downweight_factor < 1:
         raise ValueError(f"'downweight_factor' must be >= 1 (got {downweight_factor})")
     dense_prob, dense_pos, dense_idx, mask = _dense(prob, pos, agent_index, num_agents, num_goals)
+    rule = (remove_radius, downweight_radius, downweight_factor)
+    picks, real = _greedy_picks(dense_prob, dense_pos, mask, num_goals, *rule)
+    return _finish(dense_prob, dense_pos, dense_idx, picks, real)
+
+
+def _greedy_picks(
+    dense_prob: Tensor,
+    dense_pos: Tensor,
+    mask: Tensor,
+    num_goals: int,
+    remove_radius: float,
+    downweight_radius: float,
+    downweight_factor: float,
+) -> Tuple[Tensor, Tensor]:
+    """The greedy sampler's ``[P, K]`` picks (slots of the padded layout) and which of them are real."""
     P = dense_prob.size(0)
     weight = dense_prob.detach().clone()
     alive = mask.clone()
-    arange = torch.arange(P, device=prob.device)
+    arange = torch.arange(P, device=dense_prob.device)
     picks, real = [], []
     for _ in range(num_goals):
         any_alive = alive.any(dim=1)
@@ -162,7 +186,35 @@ def greedy_goal_sample(
         alive[arange, pick] = False  # the pick itself, even when gamma = 0
         near = (dist < downweight_radius) & alive & any_alive[:, None]
         weight = torch.where(near, weight / downweight_factor, weight)
-    return _finish(dense_prob, dense_pos, dense_idx, torch.stack(picks, 1), torch.stack(real, 1))
+    return torch.stack(picks, 1), torch.stack(real, 1)
+
+
+def dense_layout(agent_index: Tensor, num_agents: int) -> Tensor:
+    r"""The samplers' padded layout of candidates owned by ``agent_index`` ``[M]``: ``[P, N_max]`` candidate
+    index of each slot, ``-1`` for padding (each agent's candidates in input order). It depends on the
+    candidates' owners only, so an exported program (:mod:`pyg_gorela.models.export`) takes it as an input."""
+    order = torch.sort(agent_index, stable=True).indices
+    return to_dense_batch(order, agent_index[order], fill_value=-1, batch_size=num_agents)[0]
+
+
+def greedy_goal_sample_on_layout(
+    prob: Tensor,
+    pos: Tensor,
+    layout: Tensor,
+    num_goals: int = 6,
+    remove_radius: float = 2.0,
+    downweight_radius: float = 4.0,
+    downweight_factor: float = 10.0,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    r""":func:`greedy_goal_sample` on a :func:`dense_layout` computed beforehand: no value is read back,
+    so it traces into one graph (``torch.export``). Inputs are not checked."""
+    mask = layout >= 0
+    slot = layout.clamp_min(0)
+    dense_prob = torch.where(mask, prob.index_select(0, slot.view(-1)).view(slot.shape), 0.0)
+    dense_pos = torch.where(mask[..., None], pos.index_select(0, slot.view(-1)).view(*slot.shape, 2), 0.0)
+    rule = (remove_radius, downweight_radius, downweight_factor)
+    picks, real = _greedy_picks(dense_prob, dense_pos, mask, num_goals, *rule)
+    return _finish(dense_prob, dense_pos, layout, picks, real)
 
 
 def topk_goal_sample(

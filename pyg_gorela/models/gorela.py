@@ -36,7 +36,7 @@ from pyg_gorela.models.mlp_decoder import MLPDecoder
 from pyg_gorela.models.scene_encoder import AGENT_EDGE_TYPES, SCENE_EDGE_TYPES, NoSceneEncoder, SceneEncoder
 from pyg_gorela.models.trajectory_completion import GOAL_SCALE, TrajectoryCompletion
 from pyg_gorela.serialization import plain_value
-from pyg_gorela.nn.validation import check_features
+from pyg_gorela.nn.validation import check_features, checking_values
 
 __all__ = [
     "GoRela",
@@ -564,7 +564,8 @@ class GoRela(Module):
         encoder's embeddings and the prediction frames."""
         self._check_horizon(data)
         agent = data["agent"]
-        check_features(agent.x, "data['agent'].x", agent.get("batch"), getattr(data, "scenario_id", None))
+        if checking_values():  # its scene ids would be guarded by torch.compile
+            check_features(agent.x, "data['agent'].x", agent.get("batch"), getattr(data, "scenario_id", None))
         agent_index = self.predicted_agents(data)
         x_dict = self._encode_scene(data, cache, map_embedding)
         frame = self.inputs.frames(data["agent"].pose[agent_index])

@@ -92,8 +92,13 @@ class RelativeInputs:
         return lane.x.to(dtype)
 
     def history_features(self, data: HeteroData) -> Tensor:
-        check_history_settings(data, self.num_freqs, self.freq_mode, self._recorded_settings(data))
+        self._check_history(data)
         return data["agent"].x
+
+    # reads the scene's recorded settings back: compiled code calls it eagerly
+    @torch.compiler.disable
+    def _check_history(self, data: HeteroData) -> None:
+        check_history_settings(data, self.num_freqs, self.freq_mode, self._recorded_settings(data))
 
     def frames(self, pose: Tensor) -> Tensor:
         """Prediction frames: the poses themselves."""

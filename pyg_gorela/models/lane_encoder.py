@@ -9,7 +9,7 @@ from torch_geometric.data import HeteroData
 from pyg_gorela.data.lane_graph import LANE_FEATURE_DIM, LANE_RELATIONS
 from pyg_gorela.models.hmp_stack import HMPStack
 from pyg_gorela.models.input_frame import GlobalFrameInputs, RelativeInputs
-from pyg_gorela.nn.validation import check_features
+from pyg_gorela.nn.validation import check_features, checking_values
 
 LANE_EDGE_TYPES = [("lane", r, "lane") for r in LANE_RELATIONS]
 
@@ -56,7 +56,8 @@ class LaneGraphEncoder(Module):
                 f"GoRela expects [N, {LANE_FEATURE_DIM}] (LANE_FEATURE_DIM lane features "
                 f"of build_lane_graph)"
             )
-        check_features(lane.x, "data['lane'].x", lane.get("batch"), getattr(lane_graph, "scenario_id", None))
+        if checking_values():  # its scene ids would be guarded by torch.compile
+            check_features(lane.x, "data['lane'].x", lane.get("batch"), getattr(lane_graph, "scenario_id", None))
         x = self.inputs.lane_features(lane, self.input.weight.dtype)
         edge_attr = self.pair_pose({"lane": lane.pose}, ei) if self.pair_pose is not None else None
         return self.stack({"lane": self.input(x)}, ei, edge_attr)["lane"]

@@ -6,6 +6,13 @@ import torch
 from torch import Tensor
 
 
+def checking_values() -> bool:
+    r"""Whether the checks that read tensor values back run: not while ``torch.compile`` or
+    ``torch.export`` traces (a read-back would split the compiled graph); shapes and types are checked
+    either way, and an eager call checks everything."""
+    return not torch.compiler.is_compiling()
+
+
 def check_poses(pose: Tensor, name: str = "pose") -> None:
     r"""Raises if ``pose`` is not a finite floating ``[N, 3]`` tensor."""
     if not isinstance(pose, Tensor):
@@ -14,7 +21,7 @@ def check_poses(pose: Tensor, name: str = "pose") -> None:
         raise ValueError(f"{name} must have shape [N, 3] (x, y, yaw), got {list(pose.shape)}")
     if not pose.is_floating_point():
         raise TypeError(f"{name} must be a floating tensor, got {pose.dtype}")
-    if not bool(torch.isfinite(pose).all()):
+    if checking_values() and not bool(torch.isfinite(pose).all()):
         bad = int((~torch.isfinite(pose)).any(dim=-1).sum())
         raise ValueError(f"{name} holds {bad} non-finite (NaN or inf) poses")
 
@@ -26,7 +33,7 @@ def check_index(index: Tensor, size: int, name: str) -> None:
         raise TypeError(f"{name} must be a tensor, got {type(index).__name__}")
     if index.dim() != 1 or index.dtype not in (torch.long, torch.int32):
         raise ValueError(f"{name} must be a 1-D int64 or int32 tensor, got shape {list(index.shape)} and {index.dtype}")
-    if index.numel() and (int(index.min()) < 0 or int(index.max()) >= size):
+    if checking_values() and index.numel() and (int(index.min()) < 0 or int(index.max()) >= size):
         raise IndexError(f"{name} holds indices outside [0, {size})")
 
 
@@ -49,7 +56,7 @@ def check_edge_indices(checks: Sequence[Tuple[Tensor, int, int, str]]) -> None:
             raise ValueError(f"{name} must have shape [2, E], got {list(edge_index.shape)}")
         if edge_index.dtype not in (torch.long, torch.int32):
             raise TypeError(f"{name} must be int64 or int32, got {edge_index.dtype}")
-        if edge_index.numel():
+        if edge_index.numel() and checking_values():
             # [smallest index, largest source, largest target]
             ranges.append(torch.cat([edge_index.min().view(1), edge_index.amax(dim=1)]).long())
     if not ranges:
@@ -106,7 +113,7 @@ def check_features(x: Tensor, name: str, scene_of_row: Optional[Tensor] = None, 
     step and column) if ``x`` holds a NaN, an infinity or a value of magnitude above
     :data:`MAX_FEATURE_MAGNITUDE`. ``scene_of_row`` (``[rows]``, e.g. ``data['agent'].batch``) and
     ``scene_ids`` (one per scene) add the scene of that row to the message."""
-    if not x.is_floating_point() or x.numel() == 0:
+    if not x.is_floating_point() or x.numel() == 0 or not checking_values():
         return
     bad = ~torch.isfinite(x) | (x.abs() > MAX_FEATURE_MAGNITUDE)
     if not bool(bad.any()):
