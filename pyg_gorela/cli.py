@@ -191,6 +191,20 @@ def _check_av2_root(root: Optional[str], splits: List[str], flag: str = "--root"
             raise UsageError(f"{flag}: '{folder}' holds no scenario folders: pass {layout}")
 
 
+def _resolve_pretrained(args: argparse.Namespace, command: str) -> None:
+    r"""Sets ``args.checkpoint`` to the shipped weights of ``--pretrained NAME``; a :class:`UsageError` unless
+    exactly one of the two was given or for an unknown name."""
+    if (args.checkpoint is None) == (args.pretrained is None):
+        raise UsageError(f"{command}: give a checkpoint file or --pretrained NAME (one of the two)")
+    if args.pretrained is not None:
+        from pyg_gorela.pretrained import pretrained_path
+
+        try:
+            args.checkpoint = pretrained_path(args.pretrained)
+        except (ValueError, FileNotFoundError) as e:
+            raise UsageError(f"{command}: {e}") from e
+
+
 def _check_output_file(path: str, flag: str) -> None:
     r"""A :class:`UsageError` unless ``path`` can be written: its folder exists and it is not a folder."""
     folder = osp.dirname(osp.abspath(path))
@@ -603,15 +617,7 @@ def evaluate_main(argv: Optional[List[str]] = None):
     )
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     args = p.parse_args(argv)
-    if (args.checkpoint is None) == (args.pretrained is None):
-        raise UsageError("evaluate: give a checkpoint file or --pretrained NAME (one of the two)")
-    if args.pretrained is not None:
-        from pyg_gorela.pretrained import pretrained_path
-
-        try:
-            args.checkpoint = pretrained_path(args.pretrained)
-        except (ValueError, FileNotFoundError) as e:
-            raise UsageError(f"evaluate: {e}") from e
+    _resolve_pretrained(args, "evaluate")
     if args.json:
         _check_output_file(args.json, "--json")
     ckpt = _check_checkpoint(args.checkpoint)
@@ -897,15 +903,7 @@ def export_model_main(argv: Optional[List[str]] = None):
     p.add_argument("--split", default="val", help="the split the example scene comes from (default: val)")
     p.add_argument("--debug", action="store_true", help="show the traceback of errors")
     args = p.parse_args(argv)
-    if (args.checkpoint is None) == (args.pretrained is None):
-        raise UsageError("export-model: give a checkpoint file or --pretrained NAME (one of the two)")
-    if args.pretrained is not None:
-        from pyg_gorela.pretrained import pretrained_path
-
-        try:
-            args.checkpoint = pretrained_path(args.pretrained)
-        except (ValueError, FileNotFoundError) as e:
-            raise UsageError(f"export-model: {e}") from e
+    _resolve_pretrained(args, "export-model")
     _check_output_file(args.output, "OUT.pt2")
     ckpt = _check_checkpoint(args.checkpoint)
     import time
