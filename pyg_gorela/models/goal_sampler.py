@@ -68,14 +68,17 @@ def _dense(prob: Tensor, pos: Tensor, agent_index: Tensor, num_agents: Optional[
             agent_index.new_zeros(0, 1),
             torch.zeros(0, 1, dtype=torch.bool, device=prob.device),
         )
-    # Stable sort: within an agent, candidates keep their input order, so
-    # ties are broken towards the lower input index.
-    order = torch.sort(agent_index, stable=True).indices
-    batch = agent_index[order]
-    dense_prob, mask = to_dense_batch(prob[order], batch, fill_value=0.0, batch_size=num_agents)
-    dense_pos, _ = to_dense_batch(pos[order], batch, batch_size=num_agents)
-    dense_idx, _ = to_dense_batch(order, batch, fill_value=-1, batch_size=num_agents)
-    return dense_prob, dense_pos, dense_idx, mask
+    layout = dense_layout(agent_index, num_agents)
+    return (*_on_layout(prob, pos, layout), layout, layout >= 0)
+
+
+def _on_layout(prob: Tensor, pos: Tensor, layout: Tensor) -> Tuple[Tensor, Tensor]:
+    """The candidates' probabilities ``[P, N_max]`` and positions ``[P, N_max, 2]`` in ``layout``, 0 in padding."""
+    mask = layout >= 0
+    slot = layout.clamp_min(0)
+    dense_prob = torch.where(mask, prob.index_select(0, slot.view(-1)).view(slot.shape), 0.0)
+    dense_pos = torch.where(mask[..., None], pos.index_select(0, slot.view(-1)).view(*slot.shape, 2), 0.0)
+    return dense_prob, dense_pos
 
 
 def _finish(
@@ -193,6 +196,7 @@ def dense_layout(agent_index: Tensor, num_agents: int) -> Tensor:
     r"""The samplers' padded layout of candidates owned by ``agent_index`` ``[M]``: ``[P, N_max]`` candidate
     index of each slot, ``-1`` for padding (each agent's candidates in input order). It depends on the
     candidates' owners only, so an exported program (:mod:`pyg_gorela.models.export`) takes it as an input."""
+    # a stable sort: an agent's candidates keep their input order, so ties go to the lower input index
     order = torch.sort(agent_index, stable=True).indices
     return to_dense_batch(order, agent_index[order], fill_value=-1, batch_size=num_agents)[0]
 
@@ -208,12 +212,9 @@ def greedy_goal_sample_on_layout(
 ) -> Tuple[Tensor, Tensor, Tensor]:
     r""":func:`greedy_goal_sample` on a :func:`dense_layout` computed beforehand: no value is read back,
     so it traces into one graph (``torch.export``). Inputs are not checked."""
-    mask = layout >= 0
-    slot = layout.clamp_min(0)
-    dense_prob = torch.where(mask, prob.index_select(0, slot.view(-1)).view(slot.shape), 0.0)
-    dense_pos = torch.where(mask[..., None], pos.index_select(0, slot.view(-1)).view(*slot.shape, 2), 0.0)
+    dense_prob, dense_pos = _on_layout(prob, pos, layout)
     rule = (remove_radius, downweight_radius, downweight_factor)
-    picks, real = _greedy_picks(dense_prob, dense_pos, mask, num_goals, *rule)
+    picks, real = _greedy_picks(dense_prob, dense_pos, layout >= 0, num_goals, *rule)
     return _finish(dense_prob, dense_pos, layout, picks, real)
 
 

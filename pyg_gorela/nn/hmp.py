@@ -166,7 +166,8 @@ class HMPConv(MessagePassing):
         return f"{self.__class__.__name__}({self.in_channels}, {self.out_channels}, edge_dim={self.edge_dim})"
 
 
-def _key(edge_type: EdgeType) -> str:
+def relation_key(edge_type: EdgeType) -> str:
+    r"""The :class:`~torch.nn.ModuleDict` key of a relation: its three names joined by ``__``."""
     return "__".join(edge_type)
 
 
@@ -243,12 +244,22 @@ class HeteroHMP(Module):
         self.out_channels = out_channels
         self.edge_types = edge_types
         self.edge_dim = {e: edge_dim.get(e) for e in edge_types}
-        self.lin_src = ModuleDict({_key(e): Linear(in_channels[e[0]], out_channels, bias=False) for e in edge_types})
+        self.lin_src = ModuleDict(
+            {relation_key(e): Linear(in_channels[e[0]], out_channels, bias=False) for e in edge_types}
+        )
         self.lin_edge = ModuleDict(
-            {_key(e): Linear(self.edge_dim[e], out_channels) for e in edge_types if self.edge_dim[e] is not None}
+            {
+                relation_key(e): Linear(self.edge_dim[e], out_channels)
+                for e in edge_types
+                if self.edge_dim[e] is not None
+            }
         )
         self.bias = torch.nn.ParameterDict(
-            {_key(e): torch.nn.Parameter(torch.zeros(out_channels)) for e in edge_types if self.edge_dim[e] is None}
+            {
+                relation_key(e): torch.nn.Parameter(torch.zeros(out_channels))
+                for e in edge_types
+                if self.edge_dim[e] is None
+            }
         )
         self.update_fn = ModuleDict({t: HMPUpdate(c, out_channels, norm) for t, c in in_channels.items()})
         self.reset_parameters()
@@ -264,7 +275,7 @@ class HeteroHMP(Module):
         nodes ``src`` ``[E_r]``: :math:`\mathbf{W}^{r}_x \mathbf{x}_i +
         \mathbf{W}^{r}_e \mathbf{e}_{i \to j} + \mathbf{b}^r`, the sources
         projected once per node (or per edge, where that is fewer)."""
-        key = _key(edge_type)
+        key = relation_key(edge_type)
         if src.numel() < x_src.size(0):  # project only the rows that send
             out = self.lin_src[key](x_src.index_select(0, src))
         else:
