@@ -48,10 +48,13 @@ def _require_pyarrow():
     try:
         import pyarrow.parquet as pq
     except ImportError as e:  # pragma: no cover - exercised only without pyarrow
-        raise ImportError(
-            "Reading Argoverse 2 scenarios needs pyarrow, which is not installed. Install the "
-            "extra with `pip install pyg-gorela[av2]` (or `pip install pyarrow`)."
-        ) from e
+        if getattr(e, "name", None) in ("pyarrow", "pyarrow.parquet"):
+            raise ImportError(
+                "Reading Argoverse 2 scenarios needs pyarrow, which is not installed. Install the "
+                "extra with `pip install pyg-gorela[av2]` (or `pip install pyarrow`)."
+            ) from e
+        # installed but broken (for example a pyarrow built for another NumPy): say what it said
+        raise ImportError(f"Reading Argoverse 2 scenarios needs pyarrow, which failed to import: {e}") from e
     return pq
 
 

@@ -29,7 +29,10 @@ from torch import Tensor
 from torch.nn import Module
 from torch_geometric.data import HeteroData
 
+from pyg_gorela.compat import EXPORT_TORCH, require_torch
+
 from pyg_gorela.geometry import to_global, to_local
+from pyg_gorela.nn.hmp import relation_key
 from pyg_gorela.losses import goal_softmax
 from pyg_gorela.models.decoder_graph import DecoderGraph
 from pyg_gorela.models.goal_sampler import GreedyGoalSampler, dense_layout, greedy_goal_sample_on_layout
@@ -39,10 +42,6 @@ __all__ = ["GoRelaProgram", "program_inputs", "export_gorela"]
 #: Node attributes of a scene that are targets or batching, never inputs of the program.
 _NOT_INPUTS = {"y", "y_valid", "goal_node", "goal_offset", "supervise", "batch", "ptr"}
 _NODE_TYPES = ("agent", "lane")
-
-
-def _key(edge_type) -> str:
-    return "__".join(edge_type)
 
 
 def _edge_type(key: str) -> Tuple[str, str, str]:
@@ -69,7 +68,7 @@ def program_inputs(model: Module, data: HeteroData) -> Dict[str, Tensor]:
             if torch.is_tensor(value) and name not in _NOT_INPUTS:
                 inputs[f"{node_type}.{name}"] = value
     for edge_type in data.edge_types:
-        inputs["edge." + _key(edge_type)] = data[edge_type].edge_index
+        inputs["edge." + relation_key(edge_type)] = data[edge_type].edge_index
     agent_index = model.predicted_agents(data)
     decoder = model.decoder.goal_decoder
     # the one-scene graph: no batch vector, lane_ptr [0, N]
@@ -77,9 +76,9 @@ def program_inputs(model: Module, data: HeteroData) -> Dict[str, Tensor]:
     inputs["agent_index"] = agent_index
     inputs["copy.lane"], inputs["copy.owner"] = graph.lane, graph.owner
     for edge_type, edge_index in graph.edge_index_dict.items():
-        inputs["copy_edge." + _key(edge_type)] = edge_index
+        inputs["copy_edge." + relation_key(edge_type)] = edge_index
     for edge_type, edge_id in graph.edge_id_dict.items():
-        inputs["copy_id." + _key(edge_type)] = edge_id
+        inputs["copy_id." + relation_key(edge_type)] = edge_id
     inputs["layout"] = dense_layout(graph.owner, agent_index.numel())
     # copies, not views (the decoder graph's relations are slices of one tensor): the program would
     # otherwise be traced with guards on the views' bases, which inputs from elsewhere do not have
@@ -151,7 +150,8 @@ def export_gorela(
 ) -> torch.export.ExportedProgram:
     r"""``torch.export`` of ``model``'s inference (:class:`GoRelaProgram`, in eval mode, without gradients)
     on the scene ``example`` (or its :func:`program_inputs` ``inputs``), every dimension dynamic (but the
-    sizes 0 and 1 of the example, see the module docstring)."""
+    sizes 0 and 1 of the example, see the module docstring). Needs torch 2.7 or later."""
+    require_torch(EXPORT_TORCH, "export_gorela")
     model = model.eval()
     program = GoRelaProgram(model, example)
     inputs = program_inputs(model, example) if inputs is None else inputs

@@ -35,7 +35,9 @@ from torch import Tensor
 from torch.nn import GRUCell
 from torch_geometric.typing import EdgeType, NodeType
 
+from pyg_gorela.compat import is_exporting
 from pyg_gorela.nn import HeteroHMP, HMPUpdate
+from pyg_gorela.nn.hmp import relation_key
 from pyg_gorela.nn.scatter_max import max_with_argmax, scatter_max
 from pyg_gorela.nn.validation import check_edge_attr, check_edge_indices, check_index
 
@@ -274,7 +276,7 @@ def fused_message_max(relations: List[RelationMessages], dim_size: int) -> Tenso
         return tables[0].new_zeros(dim_size, channels)
     if not grad:
         # Inference: no winners to remember for a backward.
-        if torch.compiler.is_exporting():
+        if is_exporting():
             msgs, dst = _messages_functional(plan, tables), torch.cat([p.dst for p in plan])
         else:
             msgs, dst = _messages(plan, tables, channels)
@@ -292,7 +294,7 @@ def _update(update: HMPUpdate, aggr: Tensor, x: Tensor, index: Optional[Tensor] 
     # W_f [m || W_d x + b_d] + b_f = W_f,m m + (W_f,x W_d) x + const: the
     # destination projection folds into the fuse layer (one GEMM of the
     # nodes less) wherever the nodes outnumber the input width.
-    if torch.compiler.is_exporting() or x.size(0) > x.size(1):  # one branch in an exported program
+    if is_exporting() or x.size(0) > x.size(1):  # one branch in an exported program
         x_term = F.linear(x, w_x @ update.lin_dst.weight, torch.addmv(update.lin_fuse.bias, w_x, update.lin_dst.bias))
     else:
         x_term = F.linear(update.lin_dst(x), w_x, update.lin_fuse.bias)
@@ -488,13 +490,9 @@ def edge_terms(layer: HeteroHMP, edge_attr_dict: Dict[EdgeType, Tensor]) -> Dict
     return out
 
 
-def _key(edge_type: EdgeType) -> str:
-    return "__".join(edge_type)
-
-
 def _edge_term(layer: HeteroHMP, edge_type: EdgeType, edge_attr: Tensor) -> Tensor:
     """``W_e e + b`` of one relation (unchecked)."""
-    lin_edge = layer.lin_edge[_key(edge_type)]
+    lin_edge = layer.lin_edge[relation_key(edge_type)]
     return F.linear(edge_attr, lin_edge.weight, lin_edge.bias)
 
 
@@ -539,10 +537,10 @@ def _relation(
     src = edge_index[0]
     if src_index is not None:
         src = src_index.index_select(0, src)
-    key = _key(edge_type)
+    key = relation_key(edge_type)
     # (size-dependent choices between exact equivalents take one branch under torch.export: a program
     # must not be specialised to the example's sizes)
-    if not torch.compiler.is_exporting() and src.numel() < x_src.size(0) and layer.edge_dim[edge_type] is not None:
+    if not is_exporting() and src.numel() < x_src.size(0) and layer.edge_dim[edge_type] is not None:
         # A relation with fewer edges than source rows: the bias rides in
         # the edge term and fused_message_max multiplies the sending rows
         # straight into the message buffer.
@@ -569,7 +567,7 @@ def _projections(
     it), edges once per attribute row; neither
     :math:`[\mathbf x_i \oplus \mathbf e_{ij}]` nor a per-edge product
     is built here."""
-    key = _key(edge_type)
+    key = relation_key(edge_type)
     bias = (
         layer.bias[key]
         if layer.edge_dim[edge_type] is None
@@ -577,7 +575,7 @@ def _projections(
         if edge_term is None
         else None
     )
-    if not torch.compiler.is_exporting() and src.numel() < x_src.size(0):
+    if not is_exporting() and src.numel() < x_src.size(0):
         # Fewer edges than source rows (lateral, cross-type relations):
         # project only the rows that send.
         source = F.linear(x_src.index_select(0, src), layer.lin_src[key].weight, bias)

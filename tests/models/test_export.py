@@ -8,9 +8,13 @@ import pytest
 import torch
 from torch_geometric.data import Batch
 
+from pyg_gorela.compat import EXPORT_TORCH, TORCH_VERSION
 from pyg_gorela.datasets import HighwaySim
 from pyg_gorela.models import GoRela
 from pyg_gorela.models.export import export_gorela, program_inputs
+
+
+pytestmark = pytest.mark.skipif(TORCH_VERSION < EXPORT_TORCH, reason="export_gorela needs torch>=2.7")
 
 
 @pytest.fixture(scope="module")
