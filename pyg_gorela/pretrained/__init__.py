@@ -5,9 +5,9 @@ Each ``NAME.pt`` holds what :meth:`~pyg_gorela.models.GoRela.from_checkpoint` re
 that ``gorela evaluate --pretrained NAME`` knows its protocol; ``NAME.json`` holds the metrics the weights
 give on a fixed set of scenes (the table of their documentation, checked by the test suite).
 
-==========  ==========================================================================================
-``highway`` GoRela of ``gorela train`` (the main job: HighwaySim 4, 768 steps), weights in bfloat16
-==========  ==========================================================================================
+===========  ==========================================================================================
+``highway``  GoRela of ``gorela train`` (the main job: HighwaySim 4, 768 steps), weights in bfloat16
+===========  ==========================================================================================
 """
 
 from __future__ import annotations
