@@ -329,9 +329,10 @@ def page(args, highway: dict, runs: dict) -> str:
     banner = ""
     if summary["global_step"] < main_job_steps:
         banner = (
-            f"!!! warning \"Placeholder numbers\"\n    The tables below come from a HighwaySim checkpoint trained "
-            f"for {summary['global_step']} steps, not from the main job ({main_job_steps} steps): they show the "
-            f"page's layout, not a result. Regenerate them with the main job's checkpoint (the command below).\n\n"
+            f"```{{admonition}} Placeholder numbers\n:class: warning\n\nThe tables below come from a HighwaySim "
+            f"checkpoint trained for {summary['global_step']} steps, not from the main job ({main_job_steps} steps): "
+            f"they show the page's layout, not a result. Regenerate them with the main job's checkpoint (the command "
+            f"below).\n```\n\n"
         )
     num_files = len(highway["config"]["files"])
     short, long = min(highway["durations"].values()), max(highway["durations"].values())
@@ -347,7 +348,7 @@ def page(args, highway: dict, runs: dict) -> str:
         "[CommonRoad](https://commonroad.in.tum.de) format), beside a model trained on those recordings only and "
         "beside the HighwaySim model fine-tuned on them, each against two kinematic baselines: constant velocity "
         "and constant velocity along the lane "
-        "([`ConstantVelocityAlongLane`](../api/models.md#pyg_gorela.models.ConstantVelocityAlongLane): the "
+        "([`ConstantVelocityAlongLane`](#pyg_gorela.models.lane_following.ConstantVelocityAlongLane): the "
         "current speed kept, the path on the centreline of the lane the vehicle is on).",
         "",
         "## The commands",
