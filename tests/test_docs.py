@@ -9,8 +9,6 @@ is skipped from that block on where the extra is not installed.
 """
 
 import glob
-import importlib.util
-import os
 import os.path as osp
 import re
 import subprocess
@@ -139,97 +137,27 @@ def test_a_failing_block_names_its_page_and_line(tmp_path):
     assert info.traceback[-1].lineno + 1 == 5  # pytest's line numbers are 0-based
 
 
-def _rst_markup():
-    pytest.importorskip("griffe")
-    spec = importlib.util.spec_from_file_location("rst_markup", osp.join(REPO, "docs", "_ext", "rst_markup.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_rst_markup_becomes_markdown():
-    convert = _rst_markup().convert
-    text = (
-        "From `\"GoRela\"\n<https://arxiv.org/abs/2211.02545>`_:\n\n.. math::\n    a &= b\n\n    c &= d\n\n"
-        "Width :math:`F_{in}` of :class:`~pyg_gorela.nn.PairPose`, :obj:`None` or :meth:`forward`.\n\n"
-        "Args:\n    x (int): Size.\n\n        .. math::\n            y = x^2\n"
-    )
-    assert convert(text).split("\n") == [
-        'From ["GoRela"](https://arxiv.org/abs/2211.02545):',
-        "",
-        "",
-        "$$",
-        r"\begin{aligned}",
-        "a &= b \\\\",
-        "c &= d",
-        r"\end{aligned}",
-        "$$",
-        "",
-        "",
-        'Width $F_{in}$ of <autoref identifier="pyg_gorela.nn.PairPose" optional><code>PairPose</code></autoref>, '
-        '`None` or <autoref identifier="forward" optional><code>forward</code></autoref>.',
-        "",
-        "Args:",
-        "    x (int): Size.",
-        "",
-        "",
-        "        $$",
-        "        y = x^2",
-        "        $$",
-        "",
-        "",
-    ]
-
-
-def test_code_block_directive_becomes_a_fence():
-    convert = _rst_markup().convert
-    assert convert("Use:\n\n.. code-block:: python\n\n    x = 1\n      y\n\nDone.").split("\n") == [
-        "Use:",
-        "",
-        "",
-        "```python",
-        "x = 1",
-        "  y",
-        "```",
-        "",
-        "",
-        "Done.",
-    ]
-
-
-def test_note_directive_becomes_an_admonition():
-    convert = _rst_markup().convert
-    assert convert("Text.\n\n.. note::\n    Mind\n    this.\n\nMore.").split("\n") == [
-        "Text.",
-        "",
-        "",
-        '!!! note "Note"',
-        "    Mind",
-        "    this.",
-        "",
-        "",
-        "More.",
-    ]
-
-
-def test_site_builds_strict_with_rendered_math_and_references(tmp_path):
-    pytest.importorskip("mkdocs")
-    pytest.importorskip("mkdocstrings_handlers.python")
-    site = tmp_path / "site"
+def test_docs_build_warning_free_with_rendered_math_and_references(tmp_path):
+    pytest.importorskip("sphinx")
+    pytest.importorskip("myst_parser")
+    pytest.importorskip("furo")
+    out = tmp_path / "html"
     result = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        env={**os.environ, "NO_MKDOCS_2_WARNING": "1"},
+        [sys.executable, "-m", "sphinx", "-W", "-q", "docs", str(out)], cwd=REPO, capture_output=True, text=True
     )
     assert result.returncode == 0, result.stderr[-3000:]
-    literal = re.compile(r"\.\. [a-z-]+::|:(?:class|obj|meth|func|math|mod|attr|data|exc):`")
-    pages = glob.glob(str(site / "**" / "*.html"), recursive=True)
+    # reST markup of the docstrings, or Markdown math and MkDocs admonitions, left as text
+    literal = re.compile(r"\.\. [a-z-]+::|:(?:class|obj|meth|func|math|mod|attr|data|exc):`|\$\$|^!!! ", re.MULTILINE)
+    pages = glob.glob(str(out / "**" / "*.html"), recursive=True)
     assert len(pages) > 10
-    found = {osp.relpath(p, site): literal.findall(open(p).read()) for p in pages}
+    found = {osp.relpath(p, out): literal.findall(open(p).read()) for p in pages}
     assert {page: hits for page, hits in found.items() if hits} == {}
-    nn_page = (site / "api" / "nn" / "index.html").read_text()
-    assert nn_page.count('class="arithmatex"') > 10  # the layers' equations and shapes
+    math = 'class="math notranslate nohighlight"'
+    nn_page = (out / "api" / "nn.html").read_text()
+    assert nn_page.count(math) > 10  # the layers' equations and shapes
+    assert '<p class="rubric">Shapes</p>' in nn_page
     assert 'href="#pyg_gorela.nn.HeteroHMP"' in nn_page  # a :class: role became a link
-    assert not (site / "_ext").exists()
+    # a name as the package exports it links to its module's description
+    assert 'href="../data.html#pyg_gorela.data.lane_graph.build_lane_graph"' in nn_page
+    assert (out / "layers.html").read_text().count(math) > 10  # $...$ and $$...$$ of the Markdown
+    assert 'href="benchmarks.html#torch-compile-of-the-whole-model"' in (out / "deploy.html").read_text()

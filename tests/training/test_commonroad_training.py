@@ -171,7 +171,8 @@ def test_sim_to_real_script_one_fold(highway, folders, tmp_path, capsys):
     assert set(rows) == set(script.LABELS.values())
     assert len({row["num_agents"] for row in rows.values()}) == 1  # every model on the same vehicles
     text = page.read_text()
-    assert "Placeholder numbers" in text and "| HighwaySim, then fine-tuned on recordings |" in text
+    assert "```{admonition} Placeholder numbers\n:class: warning\n" in text  # MyST, as Sphinx reads it
+    assert "| HighwaySim, then fine-tuned on recordings |" in text
     assert "| recordings only - constant velocity along the lane |" in text and "leave-one-recording-out" in text
     assert "2 recordings of 8 to 10 s" in text
     verdict = (
