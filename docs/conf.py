@@ -6,6 +6,7 @@ read by autodoc and napoleon as they are. The build fetches nothing: no
 intersphinx; MathJax is loaded by the browser.
 """
 
+import dataclasses
 import importlib
 import inspect
 import os.path as osp
@@ -62,6 +63,18 @@ def _skip_namedtuple_fields(app, what, name, obj, skip, options):
     return None
 
 
+def _factory_defaults(app, what, name, obj, options, signature, return_annotation):
+    # A dataclass field with a default_factory shows as `=<factory>`, which is no
+    # Python: Sphinx would print the whole signature unparsed. Name the factory.
+    if not signature or "<factory>" not in signature or not dataclasses.is_dataclass(obj):
+        return None
+    for f in dataclasses.fields(obj):
+        if f.init and f.default_factory is not dataclasses.MISSING:
+            factory = getattr(f.default_factory, "__name__", "<lambda>")
+            signature = signature.replace("<factory>", "..." if factory == "<lambda>" else f"{factory}()", 1)
+    return signature, return_annotation
+
+
 def _find(name):
     r"""The object named ``name`` (``pyg_gorela.data.build_scene_graph``), or None."""
     parts = name.split(".")
@@ -103,4 +116,5 @@ def _link_public_names(app, env, node, contnode):
 
 def setup(app):
     app.connect("autodoc-skip-member", _skip_namedtuple_fields)
+    app.connect("autodoc-process-signature", _factory_defaults)
     app.connect("missing-reference", _link_public_names)
