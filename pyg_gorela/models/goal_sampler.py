@@ -90,9 +90,11 @@ def _finish(
     the agent's last real pick and probability 0.
     """
     P, K = picks.shape
-    # Carry the last real pick forward into the empty slots (slot 0 is real).
+    # Carry the last real pick forward into the empty slots. The real slots are a prefix (slot 0 always is):
+    # the samplers stop picking when an agent's candidates run out. (A cumulative max would do the same but
+    # has no ONNX translation.)
     slot = torch.arange(K, device=picks.device).expand(P, K)
-    last_real = torch.cummax(torch.where(real, slot, 0), dim=1).values
+    last_real = torch.minimum(slot, real.sum(dim=1, keepdim=True) - 1)
     picks = picks.gather(1, last_real)
     index = dense_idx.gather(1, picks)
     goal = dense_pos.gather(1, picks[..., None].expand(-1, -1, 2))
