@@ -1,9 +1,8 @@
-"""What differs between the torch releases the package supports (``torch>=2.1``).
+"""What differs between the torch releases the package supports (``torch>=2.5,<2.16``).
 
-The tracing flags moved into :mod:`torch.compiler` over several releases:
-:func:`torch.compiler.is_compiling` in 2.3 and :func:`torch.compiler.is_exporting`
-in 2.7. The layers ask these two functions instead, so that an older torch runs
-everything but :mod:`pyg_gorela.models.export`, which needs torch 2.7.
+:func:`torch.compiler.is_exporting` is torch 2.7: the layers ask :func:`is_exporting`
+instead, so that an older torch runs everything but
+:func:`pyg_gorela.models.export.export_gorela`, which says that it needs torch 2.7.
 """
 
 import torch
@@ -13,13 +12,6 @@ TORCH_VERSION = tuple(int(part) for part in torch.__version__.split(".")[:2])
 #: The lowest torch that :func:`pyg_gorela.models.export.export_gorela` runs on
 #: (:obj:`torch.export.Dim.AUTO` and :func:`torch.compiler.is_exporting`).
 EXPORT_TORCH = (2, 7)
-
-
-def is_compiling() -> bool:
-    r"""Whether ``torch.compile`` or ``torch.export`` is tracing the caller."""
-    if hasattr(torch.compiler, "is_compiling"):
-        return torch.compiler.is_compiling()
-    return torch._dynamo.is_compiling()
 
 
 def is_exporting() -> bool:

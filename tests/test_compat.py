@@ -8,20 +8,21 @@ import torch
 from pyg_gorela import compat
 
 
-def test_tracing_flags_are_false_in_eager_code():
-    assert compat.is_compiling() is False
-    assert compat.is_exporting() is False
-
-
-def test_is_compiling_is_true_inside_torch_compile():
+def test_is_exporting_only_under_torch_export():
     seen = []
 
-    def f(x):
-        seen.append(compat.is_compiling())
-        return x + 1
+    class Probe(torch.nn.Module):
+        def forward(self, x):
+            seen.append(compat.is_exporting())
+            return x + 1
 
-    torch.compile(f, backend="eager")(torch.ones(2))
-    assert seen == [True]
+    # (not asserted under torch.compile: some torch releases say True there too, pytorch#176347)
+    Probe()(torch.ones(2))
+    if compat.TORCH_VERSION >= compat.EXPORT_TORCH:
+        torch.export.export(Probe(), (torch.ones(2),), strict=False)
+        assert seen == [False, True]
+    else:
+        assert seen == [False]
 
 
 def test_torch_version_and_a_too_old_torch_named(monkeypatch):

@@ -30,12 +30,11 @@ from torch.nn import Module
 from torch_geometric.data import HeteroData
 
 from pyg_gorela.compat import EXPORT_TORCH, require_torch
-
 from pyg_gorela.geometry import to_global, to_local
-from pyg_gorela.nn.hmp import relation_key
 from pyg_gorela.losses import goal_softmax
 from pyg_gorela.models.decoder_graph import DecoderGraph
 from pyg_gorela.models.goal_sampler import GreedyGoalSampler, dense_layout, greedy_goal_sample_on_layout
+from pyg_gorela.nn.hmp import relation_key
 
 __all__ = ["GoRelaProgram", "program_inputs", "export_gorela"]
 

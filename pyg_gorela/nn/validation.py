@@ -5,14 +5,12 @@ from typing import Iterable, Optional, Sequence, Tuple
 import torch
 from torch import Tensor
 
-from pyg_gorela.compat import is_compiling
-
 
 def checking_values() -> bool:
     r"""Whether the checks that read tensor values back run: not while ``torch.compile`` or
     ``torch.export`` traces (a read-back would split the compiled graph); shapes and types are checked
     either way, and an eager call checks everything."""
-    return not is_compiling()
+    return not torch.compiler.is_compiling()
 
 
 def check_poses(pose: Tensor, name: str = "pose") -> None:
