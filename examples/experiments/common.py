@@ -16,6 +16,7 @@ from typing import Callable, Dict, Optional
 
 import numpy as np
 
+from pyg_gorela.datasets.highway_sim import SIMULATOR_VERSION
 from pyg_gorela.metrics import ForecastMetrics
 from pyg_gorela.training import SMALL, SMOKE, TrainConfig, evaluate, train
 from pyg_gorela.training.evaluation import update_metrics
@@ -141,6 +142,7 @@ def full_split_record(folder: str, model: str, seed: int, cfg: TrainConfig) -> d
     if osp.isfile(path):
         with open(path) as f:
             record = json.load(f)
+        _check_data_version(path, record)
         _check_full_split_run(path, record["config"], record["global_step"], cfg, _LOCATION_OPTIONS)
         return record
     net, run = finished_run(folder, model, seed, cfg)
@@ -177,6 +179,19 @@ def _check_training(what: str, recorded: dict, global_step: int, cfg: TrainConfi
     return steps
 
 
+def _check_data_version(what: str, record: dict) -> None:
+    """Raises ``ValueError`` naming ``what`` unless the record was trained and scored on this HighwaySim
+    version: the experiments' options name the scenes' seeds and sizes, not the traffic a version draws."""
+    version = record.get("highway_sim_version")
+    if version != SIMULATOR_VERSION:
+        written = (
+            "records no HighwaySim version (written before version 4)"
+            if version is None
+            else f"was written on HighwaySim version {version}"
+        )
+        raise ValueError(f"{what} {written}, not on version {SIMULATOR_VERSION}: rerun it into a new records folder")
+
+
 #: Options that say where a run's data and files live, not what it trains (HighwaySim is its seeds and sizes).
 _LOCATION_OPTIONS = ("out", "root")
 
@@ -205,6 +220,7 @@ def run_record(
     if path is not None and osp.isfile(path):
         with open(path) as f:
             record = json.load(f)
+        _check_data_version(path, record)
         _check_training(path, record["config"], record["global_step"], run_cfg, may_differ=_LOCATION_OPTIONS)
         return record
     net, _ = train_or_load(cfg, model, seed, run, **changes)
@@ -215,6 +231,7 @@ def run_record(
         "config": saved["config"],
         "global_step": saved["global_step"],
         "minutes": run_minutes(run),
+        "highway_sim_version": SIMULATOR_VERSION,
         "parameters": parameter_count(net),
         # runs trained before machines were recorded: the machine that records them
         "machine": started.get("machine") or machine(torch_threads(run_cfg)),
@@ -538,7 +555,8 @@ def write_results(
         "",
         "## Result",
         "",
-        f"Scale: {scale_label(cfg)}.{(' ' + scale_note) if scale_note else ''}",
+        f"Data: HighwaySim version {SIMULATOR_VERSION}. Scale: {scale_label(cfg)}."
+        + (f" {scale_note}" if scale_note else ""),
         "",
         table,
         "",

@@ -284,6 +284,15 @@ def test_records_resume_a_comparison_from_a_fresh_clone(records, common, smoke_c
     with pytest.raises(ValueError, match=r"gorela_seed0.json trained with other options than asked: \['lr'\]"):
         cfg = dataclasses.replace(smoke_config, val_every=1, lr=1e-3)
         common.run_record(cfg, "gorela", 0, osp.join(fresh, "gorela_seed0"), folder)
+    # ... nor read back on another HighwaySim version: the options name the scenes, not the traffic
+    assert record["highway_sim_version"] == common.SIMULATOR_VERSION
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    for version, says in [(None, r"records no HighwaySim version"), (2, r"was written on HighwaySim version 2")]:
+        json.dump({**record, "highway_sim_version": version}, open(stale / "gorela_seed0.json", "w"))
+        with pytest.raises(ValueError, match=rf"gorela_seed0.json {says}.*, not on version {common.SIMULATOR_VERSION}"):
+            cfg = dataclasses.replace(smoke_config, val_every=1)
+            common.run_record(cfg, "gorela", 0, osp.join(fresh, "gorela_seed0"), str(stale))
 
 
 def test_sample_efficiency_reads_the_comparison_records(records, root, tmp_path):
