@@ -1,15 +1,15 @@
 """Training throughput of the main job (``gorela train``): supervised agents per second of one training step
-(augmentation + agent sub-sampling, loss, backward, Adam step) on HighwaySim batches, for the previous recipe
-and the current one side by side, timed interleaved in one run, with the machine's float32 GEMM speed read in
+(augmentation + agent sub-sampling, loss, backward, Adam step) on HighwaySim batches, for a 4-agent recipe
+and the main job's side by side, timed interleaved in one run, with the machine's float32 GEMM speed read in
 the same run and each step's matrix-product work, so the table shows how far a step is from the machine's
 matrix-product limit::
 
     python benchmarks/bench_training.py --threads 2
 
-Recipes: ``previous`` is the main job before the recipe change (4 decoded agents per scene, 250 m decoder
-copies); ``current`` is :data:`pyg_gorela.training.SMALL` (every agent decoded, copies restricted to the lane
+Recipes: ``4 agents`` decodes 4 agents per scene with 250 m decoder copies (the main job's recipe in
+0.1.0); ``main job`` is :data:`pyg_gorela.training.SMALL` (every agent decoded, copies restricted to the lane
 nodes an agent can reach within the horizon). Both are hidden 64, 2 layers a stack, batch 8. ``--variants gatv2
-heat`` adds the current recipe with those models (what a step of the model comparison costs)::
+heat`` adds the main job's recipe with those models (what a step of the model comparison costs)::
 
     python benchmarks/bench_training.py --threads 2 --repeats 5 --variants gatv2 heat
 
@@ -49,10 +49,10 @@ from step_profile import STEP, format_table, step_categories
 from pyg_gorela.training import SMALL
 from pyg_gorela.training.run import make_datamodule, make_module
 
-#: The main job's configuration before the recipe change: the paper's epoch-based StepLR (which never fired
+#: The main job's configuration of 0.1.0: the paper's epoch-based StepLR (which never fired
 #: in 8 epochs), 4 decoded agents per training scene, decoder copies of 250 m.
-PREVIOUS = dataclasses.replace(SMALL, max_train_agents=4, decoder_radius=250.0, decoder_reach=None)
-RECIPES = {"previous": PREVIOUS, "current": SMALL}
+FOUR_AGENTS = dataclasses.replace(SMALL, max_train_agents=4, decoder_radius=250.0, decoder_reach=None)
+RECIPES = {"4 agents": FOUR_AGENTS, "main job": SMALL}
 
 
 def training_step(cfg, root: str, num_scenes: int):
@@ -300,7 +300,7 @@ def main(argv=None):
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--scenes", type=int, default=32, help="HighwaySim training scenes the steps cycle over")
     p.add_argument("--root", default=None, help="HighwaySim folder (default: a temporary one)")
-    p.add_argument("--variants", nargs="*", default=[], help="also the current recipe with these models")
+    p.add_argument("--variants", nargs="*", default=[], help="also the main job's recipe with these models")
     p.add_argument("--profile", action="store_true", help="the main job's step by category (torch profiler)")
     p.add_argument("--profile-steps", type=int, default=4, help="steps profiled")
     p.add_argument("--trees", nargs="+", default=None, help="time the main job's step of these source trees")
@@ -321,7 +321,7 @@ def main(argv=None):
         return profile_main(args)
     recipes = dict(RECIPES)
     for variant in args.variants:
-        recipes[f"current, {variant}"] = dataclasses.replace(SMALL, model=variant)
+        recipes[f"main job, {variant}"] = dataclasses.replace(SMALL, model=variant)
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
         root = args.root or osp.join(tmp, "highway_sim")
@@ -352,7 +352,7 @@ def main(argv=None):
     per_round = [[runs[n][1] / t for t in bucket] for n, bucket in zip(names, times)]
     median, low, high = paired_ratio_interval(per_round[1], per_round[0])
     print(
-        f"\ncurrent / previous agents per second: {median:.2f}x (90% bootstrap interval over the "
+        f"\nmain job / 4 agents: agents per second: {median:.2f}x (90% bootstrap interval over the "
         f"{args.repeats} rounds: {low:.2f}-{high:.2f}x)"
     )
     return rates
