@@ -274,7 +274,8 @@ def _train_options() -> Dict[str, _TrainOption]:
             "use this fraction of the training split", type=_number(float, low=0, high=1, low_open=True)
         ),
         "hidden_channels": opt("width of the embeddings and layers", type=_count, note="paper: 128"),
-        "num_layers": opt("layers per graph stack", type=_count, note="paper: 3"),
+        "num_layers": opt("layers of the lane and scene graph stacks", type=_count, note="paper: 3"),
+        "decoder_layers": opt("layers of the goal decoder's graph stack", type=_count, note="paper: 3"),
         "max_train_agents": opt("decoded agents per training scene, 'all' = paper", type=_opt_count, unset="all"),
         "decoder_radius": opt(
             "metres of map in each agent's decoder copy, 'all' = paper",
@@ -441,7 +442,7 @@ _WINDOW_OPTIONS = (
     "lane_spacing",
 )
 #: ``gorela train`` options of the model's hyper-parameters, which --init-from takes from its checkpoint.
-_MODEL_OPTIONS = ("model", "hidden_channels", "num_layers", "decoder_radius", "decoder_reach")
+_MODEL_OPTIONS = ("model", "hidden_channels", "num_layers", "decoder_layers", "decoder_radius", "decoder_reach")
 
 
 def _flag(name: str) -> str:

@@ -348,3 +348,14 @@ def test_train_help_shows_the_defaults_of_the_config():
     for shown in ("Adam learning rate (default: 0.0005;", "(default: 0.882353; the paper's epoch 15 of 17)"):
         assert shown in help_text
     assert "decoded agents per training scene, 'all' = paper (default: all)" in help_text
+
+
+def test_decoder_layers_is_an_option_of_its_own():
+    from pyg_gorela.training import FULL, SMALL
+
+    # the main job: 2 layers in the lane and scene stacks, 3 in the goal decoder; the paper's: 3 each
+    layers = ("num_lane_layers", "num_scene_layers", "num_decoder_layers")
+    assert [SMALL.model_config()[k] for k in layers] == [2, 2, 3]
+    assert [FULL.model_config()[k] for k in layers] == [3, 3, 3]
+    cfg = cli.config_from_args(cli.train_parser().parse_args(["--decoder-layers", "1", "--num-layers", "4"]))
+    assert [cfg.model_config()[k] for k in layers] == [4, 4, 1]

@@ -322,7 +322,8 @@ def _as_json(cfg: TrainConfig) -> dict:
 def _with_defaults(recorded: dict) -> dict:
     """A run record's configuration, with the options added since that run at their defaults (a new option
     must not orphan old runs)."""
-    return {**_as_json(TrainConfig()), **recorded}
+    # decoder_layers was num_layers before it was an option of its own
+    return {**_as_json(TrainConfig()), "decoder_layers": recorded.get("num_layers"), **recorded}
 
 
 def paper_verdict(paper_difference: float, low: float, high: float) -> str:
@@ -514,7 +515,8 @@ def scale_label(cfg: TrainConfig, extra: str = "") -> str:
     val = f"validation seed {cfg.val_seed}" if cfg.val_seed is not None else "validation seed = training seed"
     return (
         f"HighwaySim {cfg.num_train} train / {cfg.num_val} val scenes ({val}); hidden {cfg.hidden_channels}, "
-        f"{cfg.num_layers} layers per stack, {agents} decoded agents per training scene, decoder map copies "
+        f"{cfg.num_layers} layers per stack ({cfg.decoder_layers} in the goal decoder), {agents} decoded agents "
+        f"per training scene, decoder map copies "
         f"{copies}, batch {cfg.batch_size}, {budget}, Adam {cfg.lr:g} + {schedule}, scale augmentation "
         f"{cfg.scale_augment}{extra}"
     )

@@ -39,8 +39,9 @@ __all__ = ["TrainConfig", "SMALL", "FULL", "SMOKE", "train", "make_trainer", "Tr
 class TrainConfig:
     r"""Every option of a training run (the fields of ``gorela train --help``).
 
-    Model: ``model`` (a variant name), ``hidden_channels``, ``num_layers`` (of each of the lane, scene and
-    decoder stacks), ``max_train_agents`` (decoded agents per training scene, ``None``: all, the paper),
+    Model: ``model`` (a variant name), ``hidden_channels``, ``num_layers`` (of each of the lane and scene
+    stacks), ``decoder_layers`` (of the goal decoder's stack), ``max_train_agents`` (decoded agents per
+    training scene, ``None``: all, the paper),
     ``decoder_radius`` (each agent's map copy in the goal decoder holds the lane nodes within this many
     metres; ``None``: the whole map, the paper; HighwaySim goals lie at most ~220 m away), ``decoder_reach``
     (seconds: also restrict the copy to the lane nodes the agent can reach in that time, see
@@ -71,6 +72,7 @@ class TrainConfig:
     val_split: str = "val"
     hidden_channels: int = 64
     num_layers: int = 2
+    decoder_layers: int = 3
     max_train_agents: Optional[int] = None
     decoder_radius: Optional[float] = 250.0
     decoder_reach: Optional[float] = 6.0
@@ -111,14 +113,15 @@ class TrainConfig:
             "hidden_channels": self.hidden_channels,
             "num_lane_layers": self.num_layers,
             "num_scene_layers": self.num_layers,
-            "num_decoder_layers": self.num_layers,
+            "num_decoder_layers": self.decoder_layers,
             "decoder_radius": self.decoder_radius,
             "decoder_reach": self.decoder_reach,
             **self.model_kwargs,
         }
 
 
-#: The default: HighwaySim 384 / 64 scenes, hidden 64, 2 layers per stack, every agent decoded, each decoder
+#: The default: HighwaySim 384 / 64 scenes, hidden 64, 2 layers in the lane and scene stacks and 3 in the goal
+#: decoder (whose copies need the range to tell an agent's own lane far ahead), every agent decoded, each decoder
 #: copy restricted to the lane nodes its agent can reach within the 6 s horizon (and 250 m), batch 8, 16
 #: epochs (768 steps, where GoRela's learning curve flattens) with the rate decayed by 0.25 at 15/17 of the steps.
 SMALL = TrainConfig()
@@ -128,6 +131,7 @@ FULL = dataclasses.replace(
     SMALL,
     hidden_channels=128,
     num_layers=3,
+    decoder_layers=3,
     max_train_agents=None,
     decoder_radius=None,
     decoder_reach=None,
@@ -145,6 +149,7 @@ SMOKE = dataclasses.replace(
     SMALL,
     hidden_channels=16,
     num_layers=1,
+    decoder_layers=1,
     max_train_agents=2,
     decoder_reach=None,
     num_train=16,
@@ -199,13 +204,14 @@ def with_init_checkpoint(cfg: TrainConfig) -> TrainConfig:
 
     hp = read_checkpoint(cfg.init_from)["hyper_parameters"]
     kwargs = dict(hp.get("model_kwargs") or {})
-    layers = {kwargs.get(f"num_{stack}_layers") for stack in ("lane", "scene", "decoder")}
+    layers = {kwargs.get(f"num_{stack}_layers") for stack in ("lane", "scene")}
     return dataclasses.replace(
         cfg,
         model=hp["model"],
         model_kwargs=kwargs,  # model_config() lets these override the fields below
         hidden_channels=int(kwargs.get("hidden_channels", cfg.hidden_channels)),
         num_layers=int(layers.pop()) if len(layers) == 1 and None not in layers else cfg.num_layers,
+        decoder_layers=int(kwargs.get("num_decoder_layers", cfg.decoder_layers)),
     )
 
 

@@ -112,7 +112,7 @@ _MODEL_FLAGS = {
     "hidden_channels": "--hidden-channels",
     "num_lane_layers": "--num-layers",
     "num_scene_layers": "--num-layers",
-    "num_decoder_layers": "--num-layers",
+    "num_decoder_layers": "--decoder-layers",
     "decoder_radius": "--decoder-radius",
     "decoder_reach": "--decoder-reach",
 }

@@ -284,6 +284,18 @@ def test_records_resume_a_comparison_from_a_fresh_clone(records, common, smoke_c
     with pytest.raises(ValueError, match=r"gorela_seed0.json trained with other options than asked: \['lr'\]"):
         cfg = dataclasses.replace(smoke_config, val_every=1, lr=1e-3)
         common.run_record(cfg, "gorela", 0, osp.join(fresh, "gorela_seed0"), folder)
+    # a record from before decoder_layers was an option: its decoder had num_layers layers
+    before = tmp_path / "before_decoder_layers"
+    before.mkdir()
+    config = {k: v for k, v in record["config"].items() if k != "decoder_layers"}
+    json.dump({**record, "config": config}, open(before / "gorela_seed0.json", "w"))
+    cfg = dataclasses.replace(smoke_config, val_every=1)
+    assert cfg.decoder_layers == config["num_layers"] == 1
+    assert common.run_record(cfg, "gorela", 0, osp.join(fresh, "gorela_seed0"), str(before)) is not None
+    with pytest.raises(ValueError, match=r"trained with other options than asked: \['decoder_layers'\]"):
+        common.run_record(
+            dataclasses.replace(cfg, decoder_layers=3), "gorela", 0, osp.join(fresh, "gorela_seed0"), str(before)
+        )
     # ... nor read back on another HighwaySim version: the options name the scenes, not the traffic
     assert record["highway_sim_version"] == common.SIMULATOR_VERSION
     stale = tmp_path / "stale"
