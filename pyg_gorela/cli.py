@@ -276,6 +276,12 @@ def _train_options() -> Dict[str, _TrainOption]:
         "hidden_channels": opt("width of the embeddings and layers", type=_count, note="paper: 128"),
         "num_layers": opt("layers of the lane and scene graph stacks", type=_count, note="paper: 3"),
         "decoder_layers": opt("layers of the goal decoder's graph stack", type=_count, note="paper: 3"),
+        "pair_pose_displacement": opt(
+            "the edges' PairPose displacement terms: the paper's bearing and distance, or also Fourier terms of "
+            "the longitudinal and lateral offsets in the receiver's frame",
+            choices=["polar", "polar+cartesian"],
+            note="paper: polar",
+        ),
         "max_train_agents": opt("decoded agents per training scene, 'all' = paper", type=_opt_count, unset="all"),
         "decoder_radius": opt(
             "metres of map in each agent's decoder copy, 'all' = paper",
@@ -442,7 +448,15 @@ _WINDOW_OPTIONS = (
     "lane_spacing",
 )
 #: ``gorela train`` options of the model's hyper-parameters, which --init-from takes from its checkpoint.
-_MODEL_OPTIONS = ("model", "hidden_channels", "num_layers", "decoder_layers", "decoder_radius", "decoder_reach")
+_MODEL_OPTIONS = (
+    "model",
+    "hidden_channels",
+    "num_layers",
+    "decoder_layers",
+    "pair_pose_displacement",
+    "decoder_radius",
+    "decoder_reach",
+)
 
 
 def _flag(name: str) -> str:

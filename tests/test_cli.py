@@ -359,3 +359,28 @@ def test_decoder_layers_is_an_option_of_its_own():
     assert [FULL.model_config()[k] for k in layers] == [3, 3, 3]
     cfg = cli.config_from_args(cli.train_parser().parse_args(["--decoder-layers", "1", "--num-layers", "4"]))
     assert [cfg.model_config()[k] for k in layers] == [4, 4, 1]
+
+
+def test_pair_pose_displacement_option_reaches_the_model_and_fine_tuning(tmp_path):
+    from pyg_gorela.training import SMALL
+    from pyg_gorela.training.run import with_init_checkpoint
+    from pyg_gorela.training.run_checks import _differences
+
+    assert SMALL.model_config()["pair_pose_displacement"] in ("polar", "polar+cartesian")
+    args = cli.train_parser().parse_args(["--pair-pose-displacement", "polar+cartesian"])
+    assert cli.config_from_args(args).model_config()["pair_pose_displacement"] == "polar+cartesian"
+    with pytest.raises(cli.UsageError, match="--pair-pose-displacement: invalid choice: 'cartesian'"):
+        cli.train_parser().parse_args(["--pair-pose-displacement", "cartesian"])
+    # --init-from takes it from the checkpoint; one written before the option has the paper's PairPose
+    cases = [({"hidden_channels": 8}, "polar"), ({"pair_pose_displacement": "polar+cartesian"}, "polar+cartesian")]
+    for kwargs, expected in cases:
+        path = tmp_path / "init.ckpt"
+        torch.save({"hyper_parameters": {"model": "gorela", "model_kwargs": kwargs}, "state_dict": {}}, path)
+        cfg = with_init_checkpoint(dataclasses.replace(SMALL, init_from=str(path)))
+        assert cfg.model_config()["pair_pose_displacement"] == expected
+    # resuming such a checkpoint: the absent option is at its default there, not a difference
+    old, new = {"model_kwargs": {"hidden_channels": 8}}, {"model_kwargs": {"hidden_channels": 8}}
+    new["model_kwargs"]["pair_pose_displacement"] = "polar"
+    assert _differences(old, new) == {}
+    new["model_kwargs"]["pair_pose_displacement"] = "polar+cartesian"
+    assert _differences(old, new) == {"--pair-pose-displacement": ("polar", "polar+cartesian")}

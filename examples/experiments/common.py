@@ -322,8 +322,10 @@ def _as_json(cfg: TrainConfig) -> dict:
 def _with_defaults(recorded: dict) -> dict:
     """A run record's configuration, with the options added since that run at their defaults (a new option
     must not orphan old runs)."""
-    # decoder_layers was num_layers before it was an option of its own
-    return {**_as_json(TrainConfig()), "decoder_layers": recorded.get("num_layers"), **recorded}
+    # decoder_layers was num_layers before it was an option of its own; runs from before the PairPose option
+    # had the paper's
+    before = {"decoder_layers": recorded.get("num_layers"), "pair_pose_displacement": "polar"}
+    return {**_as_json(TrainConfig()), **before, **recorded}
 
 
 def paper_verdict(paper_difference: float, low: float, high: float) -> str:

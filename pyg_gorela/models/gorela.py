@@ -36,6 +36,7 @@ from pyg_gorela.models.mlp_decoder import MLPDecoder
 from pyg_gorela.models.scene_encoder import AGENT_EDGE_TYPES, SCENE_EDGE_TYPES, NoSceneEncoder, SceneEncoder
 from pyg_gorela.models.trajectory_completion import GOAL_SCALE, TrajectoryCompletion
 from pyg_gorela.serialization import plain_value
+from pyg_gorela.nn.pair_pose import DISPLACEMENTS
 from pyg_gorela.nn.validation import check_features, checking_values
 
 __all__ = [
@@ -72,6 +73,13 @@ class GoRelaConfig:
         hidden_channels (int): Width of every embedding. (default: 128)
         num_freqs (int): PairPose frequencies. (default: 16)
         freq_mode (str): PairPose frequencies, ``"inverse"`` or ``"paper"``.
+        pair_pose_displacement (str): The edges' PairPose displacement terms:
+            ``"polar"`` (the paper's bearing and distance) or
+            ``"polar+cartesian"``, which adds Fourier terms of the
+            displacement's longitudinal and lateral components in the
+            receiver's frame (not in the paper; still invariant, see
+            :func:`~pyg_gorela.nn.pair_pose_features`). The history inputs
+            are the paper's either way. (default: ``"polar"``)
         num_lane_layers (int): HMP layers of the lane-graph encoder.
         num_scene_layers (int): HMP layers of the scene encoder.
         num_decoder_layers (int): HMP layers of the goal decoder.
@@ -119,6 +127,7 @@ class GoRelaConfig:
     hidden_channels: int = 128
     num_freqs: int = 16
     freq_mode: str = "inverse"
+    pair_pose_displacement: str = "polar"
     num_lane_layers: int = 3
     num_scene_layers: int = 3
     num_decoder_layers: int = 3
@@ -148,6 +157,7 @@ class GoRelaConfig:
             ("decoder", ("goal", "mlp")),
             ("sampler", ("greedy", "topk")),
             ("freq_mode", ("inverse", "paper")),
+            ("pair_pose_displacement", DISPLACEMENTS),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -237,7 +247,7 @@ class GoRela(Module):
         c = config.hidden_channels
         # Each ablation is a stage chosen here, in the order the stages create their parameters.
         if config.relative:
-            self.inputs = RelativeInputs(config.num_freqs, config.freq_mode)
+            self.inputs = RelativeInputs(config.num_freqs, config.freq_mode, config.pair_pose_displacement)
         else:
             self.inputs = GlobalFrameInputs()
         self.lane_encoder = LaneGraphEncoder(self.inputs, c, config.num_lane_layers)

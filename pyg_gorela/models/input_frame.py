@@ -71,11 +71,15 @@ class RelativeInputs:
     Args:
         num_freqs (int): PairPose frequencies (of the edges and of ``data['agent'].x``).
         freq_mode (str): PairPose frequency mode.
+        displacement (str): The edges' PairPose displacement terms, ``"polar"`` (the paper) or
+            ``"polar+cartesian"`` (see :func:`~pyg_gorela.nn.pair_pose_features`); the history inputs are
+            always the paper's. (default: ``"polar"``)
     """
 
-    def __init__(self, num_freqs: int, freq_mode: str):
+    def __init__(self, num_freqs: int, freq_mode: str, displacement: str = "polar"):
         self.num_freqs = num_freqs
         self.freq_mode = freq_mode
+        self.displacement = displacement
         self.lane_channels = LANE_FEATURE_DIM
         self.history_channels = history_feature_dim(num_freqs)
         # the recorded settings of the last batch checked: a batch stores them as a tensor, whose read-back
@@ -86,7 +90,9 @@ class RelativeInputs:
         return channels
 
     def pair_pose(self, channels: int, edge_types) -> Optional[HeteroPairPose]:
-        return HeteroPairPose(channels, edge_types, self.num_freqs, freq_mode=self.freq_mode)
+        return HeteroPairPose(
+            channels, edge_types, self.num_freqs, freq_mode=self.freq_mode, displacement=self.displacement
+        )
 
     def lane_features(self, lane, dtype: torch.dtype) -> Tensor:
         return lane.x.to(dtype)
@@ -119,7 +125,10 @@ class RelativeInputs:
         return {**self.__dict__, "_last_recorded": None}  # a weak reference does not pickle
 
     def __repr__(self) -> str:
-        return f"{self.__class__.__name__}(num_freqs={self.num_freqs}, freq_mode={self.freq_mode!r})"
+        return (
+            f"{self.__class__.__name__}(num_freqs={self.num_freqs}, freq_mode={self.freq_mode!r}, "
+            f"displacement={self.displacement!r})"
+        )
 
 
 class GlobalFrameInputs:

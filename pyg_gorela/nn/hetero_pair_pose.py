@@ -7,7 +7,7 @@ from torch import Tensor
 from torch.nn import Module, ModuleDict
 from torch_geometric.typing import EdgeType, NodeType
 
-from pyg_gorela.nn.pair_pose import FreqMode, PairPose, _features_of_checked
+from pyg_gorela.nn.pair_pose import Displacement, FreqMode, PairPose, _features_of_checked
 from pyg_gorela.nn.validation import check_edge_indices, check_poses, check_relations
 
 
@@ -35,6 +35,10 @@ class HeteroPairPose(Module):
             (default: :obj:`"inverse"`)
         shared (bool, optional): One MLP for all relations.
             (default: :obj:`True`)
+        displacement (str, optional): :obj:`"polar"` (the paper) or
+            :obj:`"polar+cartesian"`, see
+            :func:`~pyg_gorela.nn.pair_pose_features`.
+            (default: :obj:`"polar"`)
 
     Shapes:
         - **input:** ``pose_dict`` ``{type: (|V_t|, 3)}``, ``edge_index_dict``
@@ -54,6 +58,7 @@ class HeteroPairPose(Module):
         num_layers: int = 2,
         freq_mode: FreqMode = "inverse",
         shared: bool = True,
+        displacement: Displacement = "polar",
     ):
         super().__init__()
         self.out_channels = out_channels
@@ -61,7 +66,7 @@ class HeteroPairPose(Module):
         self.shared = shared
 
         def make() -> PairPose:
-            return PairPose(out_channels, num_freqs, hidden_channels, num_layers, freq_mode)
+            return PairPose(out_channels, num_freqs, hidden_channels, num_layers, freq_mode, displacement=displacement)
 
         if shared:
             self.encoder = make()
@@ -106,7 +111,10 @@ class HeteroPairPose(Module):
         """:meth:`features` of checked inputs."""
         encoder = self.encoder if self.shared else self.encoders["__".join(edge_type)]
         return _features_of_checked(
-            *self._endpoints(pose_dict, edge_type, edge_index), encoder.num_freqs, encoder.freq_mode
+            *self._endpoints(pose_dict, edge_type, edge_index),
+            encoder.num_freqs,
+            encoder.freq_mode,
+            encoder.displacement,
         )
 
     def forward(
@@ -133,6 +141,7 @@ class HeteroPairPose(Module):
             torch.cat([d for _, d in ends]),
             self.encoder.num_freqs,
             self.encoder.freq_mode,
+            self.encoder.displacement,
         )
         out = self.encoder.mlp(feats.to(dtype))
         return dict(zip(present, out.split([s.size(0) for s, _ in ends])))

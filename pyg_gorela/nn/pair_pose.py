@@ -9,11 +9,20 @@ from torch_geometric.nn import MLP
 from pyg_gorela.nn.validation import check_edge_index, check_poses
 
 FreqMode = Literal["inverse", "paper"]
+Displacement = Literal["polar", "polar+cartesian"]
+DISPLACEMENTS = ("polar", "polar+cartesian")
 
 
-def pair_pose_dim(num_freqs: int = 16) -> int:
-    r"""Width of :func:`pair_pose_features`: :math:`4 + 2N`."""
-    return 4 + 2 * num_freqs
+def pair_pose_dim(num_freqs: int = 16, displacement: Displacement = "polar") -> int:
+    r"""Width of :func:`pair_pose_features`: :math:`4 + 2N`, or :math:`4 + 6N`
+    with ``displacement="polar+cartesian"``."""
+    _check_displacement(displacement)
+    return 4 + (6 if displacement == "polar+cartesian" else 2) * num_freqs
+
+
+def _check_displacement(displacement: str) -> None:
+    if displacement not in DISPLACEMENTS:
+        raise ValueError(f"displacement must be one of {DISPLACEMENTS}, got {displacement!r}")
 
 
 def pair_pose_frequencies(
@@ -44,7 +53,11 @@ def pair_pose_frequencies(
 
 
 def pair_pose_features(
-    pose_src: Tensor, pose_dst: Tensor, num_freqs: int = 16, freq_mode: FreqMode = "inverse"
+    pose_src: Tensor,
+    pose_dst: Tensor,
+    num_freqs: int = 16,
+    freq_mode: FreqMode = "inverse",
+    displacement: Displacement = "polar",
 ) -> Tensor:
     r"""The viewpoint-invariant geometry :math:`\mathbf{g}_{i \to j}` of
     edges :math:`i \to j` from `"GoRela: Go Relative for Viewpoint-Invariant
@@ -64,6 +77,21 @@ def pair_pose_features(
     finite gradients. Frequencies :math:`\omega_n` are described in
     :func:`pair_pose_frequencies`.
 
+    With ``displacement="polar+cartesian"`` (not in the paper) the
+    displacement's components in :math:`j`'s frame, longitudinal
+    :math:`u = \mathbf{v} \cdot \mathbf{h}_j` and lateral
+    :math:`w = \mathbf{v} \times \mathbf{h}_j`, are appended with the same
+    frequencies:
+
+    .. math::
+        \oplus [\sin(u\,\omega_n)]_n \oplus [\sin(w\,\omega_n)]_n
+        \oplus [\cos(u\,\omega_n)]_n \oplus [\cos(w\,\omega_n)]_n
+
+    The polar form sees a lane 3.7 m to the side and 100 m ahead only as
+    :math:`\beta \approx 2^\circ`; the lateral term :math:`w` gives that offset
+    in metres at any range. Both terms are in :math:`j`'s frame, so the
+    features stay invariant to rotations and translations of the scene.
+
     Args:
         pose_src (torch.Tensor): Source poses :math:`(x, y, \psi)` per edge,
             shape :obj:`[E, 3]`.
@@ -72,21 +100,28 @@ def pair_pose_features(
             (default: :obj:`16`)
         freq_mode (str, optional): :obj:`"inverse"` or :obj:`"paper"`.
             (default: :obj:`"inverse"`)
+        displacement (str, optional): :obj:`"polar"` (the paper's
+            :math:`\beta` and :math:`d`) or :obj:`"polar+cartesian"`.
+            (default: :obj:`"polar"`)
 
     Shapes:
         - **input:** :math:`(|\mathcal{E}|, 3)`, :math:`(|\mathcal{E}|, 3)`
-        - **output:** :math:`(|\mathcal{E}|, 4 + 2N)`
+        - **output:** :math:`(|\mathcal{E}|, 4 + 2N)`, or
+          :math:`(|\mathcal{E}|, 4 + 6N)` with ``"polar+cartesian"``
     """
+    _check_displacement(displacement)
     check_poses(pose_src, "pose_src")
     check_poses(pose_dst, "pose_dst")
     if pose_src.shape[0] != pose_dst.shape[0]:
         raise ValueError(
             f"pose_src and pose_dst must hold one pose per edge, got {pose_src.shape[0]} and {pose_dst.shape[0]} rows"
         )
-    return _features_of_checked(pose_src, pose_dst, num_freqs, freq_mode)
+    return _features_of_checked(pose_src, pose_dst, num_freqs, freq_mode, displacement)
 
 
-def _features_of_checked(pose_src: Tensor, pose_dst: Tensor, num_freqs: int, freq_mode: FreqMode) -> Tensor:
+def _features_of_checked(
+    pose_src: Tensor, pose_dst: Tensor, num_freqs: int, freq_mode: FreqMode, displacement: Displacement = "polar"
+) -> Tensor:
     """:func:`pair_pose_features` of poses gathered from checked node poses
     (the layers check those once, not the per-edge copies)."""
     # Differences first: heading terms stay exact for yaws far outside
@@ -105,14 +140,16 @@ def _features_of_checked(pose_src: Tensor, pose_dst: Tensor, num_freqs: int, fre
     cos_beta = torch.where(nonzero, dot / safe, 1.0)
     freqs = pair_pose_frequencies(num_freqs, freq_mode, pose_src.dtype, pose_src.device)
     phase = dist.unsqueeze(-1) * freqs
-    return torch.cat(
-        [
-            torch.stack([torch.sin(alpha), torch.cos(alpha), sin_beta, cos_beta], dim=-1),
-            torch.sin(phase),
-            torch.cos(phase),
-        ],
-        dim=-1,
-    )
+    parts = [
+        torch.stack([torch.sin(alpha), torch.cos(alpha), sin_beta, cos_beta], dim=-1),
+        torch.sin(phase),
+        torch.cos(phase),
+    ]
+    if displacement == "polar+cartesian":
+        # [E, 2, N] of (dot, cross) x frequencies, flattened as [u terms, w terms]
+        frame_phase = torch.stack([dot, cross], dim=-1).unsqueeze(-1) * freqs
+        parts += [torch.sin(frame_phase).flatten(1), torch.cos(frame_phase).flatten(1)]
+    return torch.cat(parts, dim=-1)
 
 
 class PairPose(torch.nn.Module):
@@ -152,6 +189,11 @@ class PairPose(torch.nn.Module):
             343 m) or the literal :obj:`"paper"` form, see
             :func:`pair_pose_frequencies`. (default: :obj:`"inverse"`)
         act (str, optional): MLP activation. (default: :obj:`"relu"`)
+        displacement (str, optional): :obj:`"polar"` (the paper) or
+            :obj:`"polar+cartesian"`, which adds Fourier terms of the
+            displacement's longitudinal and lateral components in the
+            target's frame, see :func:`pair_pose_features`.
+            (default: :obj:`"polar"`)
 
     Shapes:
         - **input:**
@@ -169,16 +211,19 @@ class PairPose(torch.nn.Module):
         num_layers: int = 2,
         freq_mode: FreqMode = "inverse",
         act: str = "relu",
+        displacement: Displacement = "polar",
     ):
         super().__init__()
         pair_pose_frequencies(num_freqs, freq_mode)  # validates both
+        _check_displacement(displacement)
         if num_layers < 1:
             raise ValueError(f"num_layers must be >= 1, got {num_layers}")
         self.out_channels = out_channels
         self.num_freqs = num_freqs
         self.freq_mode = freq_mode
+        self.displacement = displacement
         hidden = hidden_channels or out_channels
-        channels = [pair_pose_dim(num_freqs)]
+        channels = [pair_pose_dim(num_freqs, displacement)]
         channels += [hidden] * (num_layers - 1) + [out_channels]
         self.mlp = MLP(channels, act=act, norm=None, plain_last=True)
         if isinstance(self.mlp.act, torch.nn.ReLU):
@@ -203,10 +248,13 @@ class PairPose(torch.nn.Module):
             pose_dst.to(dtype).index_select(0, edge_index[1]),
             self.num_freqs,
             self.freq_mode,
+            self.displacement,
         )
         return self.mlp(feats.to(self.mlp.lins[0].weight.dtype))
 
     def __repr__(self) -> str:
+        extra = f", displacement='{self.displacement}'" if self.displacement != "polar" else ""
         return (
-            f"{self.__class__.__name__}({self.out_channels}, num_freqs={self.num_freqs}, freq_mode='{self.freq_mode}')"
+            f"{self.__class__.__name__}({self.out_channels}, num_freqs={self.num_freqs}, "
+            f"freq_mode='{self.freq_mode}'{extra})"
         )

@@ -40,8 +40,10 @@ class TrainConfig:
     r"""Every option of a training run (the fields of ``gorela train --help``).
 
     Model: ``model`` (a variant name), ``hidden_channels``, ``num_layers`` (of each of the lane and scene
-    stacks), ``decoder_layers`` (of the goal decoder's stack), ``max_train_agents`` (decoded agents per
-    training scene, ``None``: all, the paper),
+    stacks), ``decoder_layers`` (of the goal decoder's stack), ``pair_pose_displacement`` (the edges'
+    PairPose terms, ``"polar"``: the paper, or ``"polar+cartesian"``, see
+    :class:`~pyg_gorela.models.GoRelaConfig`), ``max_train_agents`` (decoded agents per training scene,
+    ``None``: all, the paper),
     ``decoder_radius`` (each agent's map copy in the goal decoder holds the lane nodes within this many
     metres; ``None``: the whole map, the paper; HighwaySim goals lie at most ~220 m away), ``decoder_reach``
     (seconds: also restrict the copy to the lane nodes the agent can reach in that time, see
@@ -73,6 +75,7 @@ class TrainConfig:
     hidden_channels: int = 64
     num_layers: int = 2
     decoder_layers: int = 3
+    pair_pose_displacement: str = "polar"
     max_train_agents: Optional[int] = None
     decoder_radius: Optional[float] = 250.0
     decoder_reach: Optional[float] = 6.0
@@ -114,6 +117,7 @@ class TrainConfig:
             "num_lane_layers": self.num_layers,
             "num_scene_layers": self.num_layers,
             "num_decoder_layers": self.decoder_layers,
+            "pair_pose_displacement": self.pair_pose_displacement,
             "decoder_radius": self.decoder_radius,
             "decoder_reach": self.decoder_reach,
             **self.model_kwargs,
@@ -212,6 +216,8 @@ def with_init_checkpoint(cfg: TrainConfig) -> TrainConfig:
         hidden_channels=int(kwargs.get("hidden_channels", cfg.hidden_channels)),
         num_layers=int(layers.pop()) if len(layers) == 1 and None not in layers else cfg.num_layers,
         decoder_layers=int(kwargs.get("num_decoder_layers", cfg.decoder_layers)),
+        # a checkpoint from before the option has the paper's PairPose
+        pair_pose_displacement=str(kwargs.get("pair_pose_displacement", "polar")),
     )
 
 

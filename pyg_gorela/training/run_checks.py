@@ -113,6 +113,7 @@ _MODEL_FLAGS = {
     "num_lane_layers": "--num-layers",
     "num_scene_layers": "--num-layers",
     "num_decoder_layers": "--decoder-layers",
+    "pair_pose_displacement": "--pair-pose-displacement",
     "decoder_radius": "--decoder-radius",
     "decoder_reach": "--decoder-reach",
 }
@@ -131,10 +132,17 @@ def _differences(saved: Dict[str, Any], wanted: Dict[str, Any]) -> Dict[str, Tup
             continue
         a, b = saved.get(name), wanted.get(name)
         if name == "model_kwargs":
+            from dataclasses import asdict
+
+            from pyg_gorela.models import GoRelaConfig
+
+            # a field absent from one side is at its default there (an option added since that run)
+            defaults = asdict(GoRelaConfig())
             a, b = dict(a or {}), dict(b or {})
             for key in sorted(set(a) | set(b)):
-                if a.get(key) != b.get(key):
-                    out.setdefault(_MODEL_FLAGS.get(key, f"model_kwargs['{key}']"), (a.get(key), b.get(key)))
+                a_value, b_value = a.get(key, defaults.get(key)), b.get(key, defaults.get(key))
+                if a_value != b_value:
+                    out.setdefault(_MODEL_FLAGS.get(key, f"model_kwargs['{key}']"), (a_value, b_value))
         elif _normal(a) != _normal(b):
             out.setdefault(_flag(name), (a, b))
     return out

@@ -6,6 +6,7 @@ from torch_geometric.testing import withDevice
 from pyg_gorela.models import GoRela, GoRelaConfig
 from pyg_gorela.models.decoder_graph import build_decoder_graph
 from pyg_gorela.models.gorela import LANE_EDGE_TYPES, VARIANTS
+from pyg_gorela.nn import PairPose, pair_pose_dim
 from pyg_gorela.testing import assert_se2_invariant, se2_invariance_error
 
 
@@ -97,6 +98,24 @@ def test_invariant_on_synthetic_scene_and_m4_is_not(scene, small):
     m4 = GoRela.variant("m4", **small).eval()
     with pytest.raises(AssertionError, match="not SE\\(2\\) invariant"):
         assert_se2_invariant(m4, scene, atol=1e-3)
+
+
+def test_cartesian_pair_pose_is_invariant_and_reaches_the_forecast(scene, small):
+    torch.manual_seed(0)
+    model = GoRela(pair_pose_displacement="polar+cartesian", **small).eval()
+    assert model.scene_encoder.pair_pose.encoder.displacement == "polar+cartesian"
+    assert_se2_invariant(model, scene, atol=1e-3)
+    # the extra terms are inputs of the edge MLPs: other weights for them give other forecasts
+    with torch.no_grad():
+        before = model(scene).trajectories
+        for m in model.modules():
+            if isinstance(m, PairPose):
+                m.mlp.lins[0].weight[:, pair_pose_dim(m.num_freqs) :] += 0.5
+        assert (model(scene).trajectories - before).abs().max() > 1e-3
+    # the history inputs are the paper's either way: the same scenes serve both
+    assert model.inputs.history_channels == GoRela(**small).inputs.history_channels
+    with pytest.raises(ValueError, match="pair_pose_displacement must be one of"):
+        GoRelaConfig(pair_pose_displacement="cartesian")
 
 
 def test_invariant_on_real_av2_scenario_in_float32(av2_scene):

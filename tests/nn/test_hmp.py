@@ -135,11 +135,12 @@ def stack_outputs(encoder, layers, data, pose_dict):
     return x_dict
 
 
+@pytest.mark.parametrize("displacement", ["polar", "polar+cartesian"])
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-9), (torch.float32, 1e-4)])
-def test_three_layer_stack_with_pair_pose_is_se2_invariant(dtype, tol):
+def test_three_layer_stack_with_pair_pose_is_se2_invariant(dtype, tol, displacement):
     torch.manual_seed(0)
     data = make_scene(dtype, channels=(16, 16))
-    encoder = HeteroPairPose(16, EDGE_TYPES).to(dtype)
+    encoder = HeteroPairPose(16, EDGE_TYPES, displacement=displacement).to(dtype)
     layers = [HeteroHMP(16, 16, EDGE_TYPES, edge_dim=16).to(dtype) for _ in range(3)]
     poses = {t: data[t].pose for t in ("lane", "agent")}
     out = stack_outputs(encoder, layers, data, poses)
@@ -153,6 +154,22 @@ def test_three_layer_stack_with_pair_pose_is_se2_invariant(dtype, tol):
     poses["agent"][0, :2] += 30.0
     out3 = stack_outputs(encoder, layers, data, poses)
     assert (out3["agent"] - out["agent"]).abs().max() > 1e-3
+
+
+def test_hetero_pair_pose_gives_each_encoder_the_displacement_terms():
+    data = make_scene(channels=(16, 16))
+    poses = {t: data[t].pose for t in ("lane", "agent")}
+    for shared in (True, False):
+        torch.manual_seed(0)
+        encoder = HeteroPairPose(8, EDGE_TYPES, shared=shared, displacement="polar+cartesian")
+        assert all(m.displacement == "polar+cartesian" for m in encoder.modules() if isinstance(m, PairPose))
+        out = encoder(poses, data.edge_index_dict)
+        for e in EDGE_TYPES:
+            ei = data[e].edge_index
+            feats = encoder.features(poses, e, ei)
+            assert feats.shape == (ei.size(1), 4 + 6 * 16)
+            mlp = encoder.encoder.mlp if shared else encoder.encoders["__".join(e)].mlp
+            assert torch.allclose(out[e], mlp(feats), atol=1e-6)
 
 
 def test_gradients_reach_every_parameter():

@@ -190,3 +190,58 @@ def test_bipartite_float32_and_float64_sides_are_promoted():
     out = layer((agent, lane), edge_index)
     expected = layer.mlp(pair_pose_features(agent.double()[edge_index[0]], lane[edge_index[1]]).float())
     torch.testing.assert_close(out, expected, atol=0, rtol=0)
+
+
+def test_cartesian_terms_match_the_displacement_in_the_targets_frame():
+    # i at (10, 1) heading east, j at the origin heading north-east: v = c_i - c_j = (10, 1), and in j's frame
+    # (x along h_j, y to its left) v is at lon = v.h_j, lateral y = v.(-sin, cos); w = v x h_j = -y.
+    src = torch.tensor([[10.0, 1.0, 0.0]], dtype=torch.float64)
+    dst = torch.tensor([[0.0, 0.0, math.pi / 4]], dtype=torch.float64)
+    out = pair_pose_features(src, dst, num_freqs=4, displacement="polar+cartesian")
+    assert out.shape == (1, pair_pose_dim(4, "polar+cartesian")) == (1, 28)
+    # the paper's features come first, unchanged
+    assert torch.equal(out[:, :12], pair_pose_features(src, dst, num_freqs=4))
+    c = math.sqrt(0.5)
+    lon, left = 10 * c + 1 * c, -10 * c + 1 * c
+    freqs = torch.exp(-4.0 * torch.arange(1, 5, dtype=torch.float64) / 4)
+    expected = torch.cat(
+        [torch.sin(lon * freqs), torch.sin(-left * freqs), torch.cos(lon * freqs), torch.cos(-left * freqs)]
+    )
+    assert torch.allclose(out[0, 12:], expected, atol=1e-12)
+
+
+def test_cartesian_features_and_module_are_se2_invariant():
+    pose = random_poses(40)
+    edge_index = get_random_edge_index(40, 40, 200)
+    moved = transform_poses(pose, 2.1, (734.5, -5120.25))
+
+    def feats(p):
+        return pair_pose_features(p[edge_index[0]], p[edge_index[1]], displacement="polar+cartesian")
+
+    assert (feats(pose) - feats(moved)).abs().max() < 1e-9
+    torch.manual_seed(0)
+    layer = PairPose(32, displacement="polar+cartesian")
+    assert layer.mlp.lins[0].weight.shape[1] == 4 + 6 * 16
+    small_move = transform_poses(pose.float(), -0.7, (12.5, 30.0))
+    assert (layer(pose.float(), edge_index) - layer(small_move, edge_index)).abs().max() < 1e-4
+    # unlike the polar terms alone, a lateral offset far ahead changes the features by more than rounding
+    ahead = torch.tensor([[100.0, 0.0, 0.0], [100.0, 3.7, 0.0]], dtype=torch.float64)
+    origin = torch.zeros(2, 3, dtype=torch.float64)
+    polar = pair_pose_features(ahead, origin)
+    both = pair_pose_features(ahead, origin, displacement="polar+cartesian")
+    assert (polar[0] - polar[1]).abs().max() < (both[0] - both[1]).abs().max()
+
+
+def test_cartesian_coincident_poses_have_finite_grads_and_bad_mode_is_named():
+    pose = torch.tensor([[1.0, 2.0, 0.3], [1.0, 2.0, 0.3]], requires_grad=True)
+    layer = PairPose(8, displacement="polar+cartesian")
+    layer(pose, torch.tensor([[0, 1], [1, 0]])).sum().backward()
+    assert torch.isfinite(pose.grad).all()
+    assert str(layer) == "PairPose(8, num_freqs=16, freq_mode='inverse', displacement='polar+cartesian')"
+    for make in (
+        lambda: PairPose(8, displacement="cartesian"),
+        lambda: pair_pose_dim(16, "cartesian"),
+        lambda: pair_pose_features(pose, pose, displacement="cartesian"),
+    ):
+        with pytest.raises(ValueError, match=r"displacement must be one of \('polar', 'polar\+cartesian'\)"):
+            make()
