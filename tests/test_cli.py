@@ -362,13 +362,16 @@ def test_decoder_layers_is_an_option_of_its_own():
 
 
 def test_pair_pose_displacement_option_reaches_the_model_and_fine_tuning(tmp_path):
-    from pyg_gorela.training import SMALL
+    from pyg_gorela.models import GoRela
+    from pyg_gorela.training import FULL, SMALL
     from pyg_gorela.training.run import with_init_checkpoint
     from pyg_gorela.training.run_checks import _differences
 
-    assert SMALL.model_config()["pair_pose_displacement"] in ("polar", "polar+cartesian")
-    args = cli.train_parser().parse_args(["--pair-pose-displacement", "polar+cartesian"])
-    assert cli.config_from_args(args).model_config()["pair_pose_displacement"] == "polar+cartesian"
+    # the main job has the Cartesian terms; the paper's configuration and the model's default do not
+    assert SMALL.model_config()["pair_pose_displacement"] == "polar+cartesian"
+    assert FULL.model_config()["pair_pose_displacement"] == GoRela().config.pair_pose_displacement == "polar"
+    args = cli.train_parser().parse_args(["--pair-pose-displacement", "polar"])
+    assert cli.config_from_args(args).model_config()["pair_pose_displacement"] == "polar"
     with pytest.raises(cli.UsageError, match="--pair-pose-displacement: invalid choice: 'cartesian'"):
         cli.train_parser().parse_args(["--pair-pose-displacement", "cartesian"])
     # --init-from takes it from the checkpoint; one written before the option has the paper's PairPose

@@ -517,8 +517,8 @@ def scale_label(cfg: TrainConfig, extra: str = "") -> str:
     val = f"validation seed {cfg.val_seed}" if cfg.val_seed is not None else "validation seed = training seed"
     return (
         f"HighwaySim {cfg.num_train} train / {cfg.num_val} val scenes ({val}); hidden {cfg.hidden_channels}, "
-        f"{cfg.num_layers} layers per stack ({cfg.decoder_layers} in the goal decoder), {agents} decoded agents "
-        f"per training scene, decoder map copies "
+        f"{cfg.num_layers} layers per stack ({cfg.decoder_layers} in the goal decoder), PairPose "
+        f"{cfg.pair_pose_displacement}, {agents} decoded agents per training scene, decoder map copies "
         f"{copies}, batch {cfg.batch_size}, {budget}, Adam {cfg.lr:g} + {schedule}, scale augmentation "
         f"{cfg.scale_augment}{extra}"
     )

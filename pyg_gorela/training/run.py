@@ -41,7 +41,7 @@ class TrainConfig:
 
     Model: ``model`` (a variant name), ``hidden_channels``, ``num_layers`` (of each of the lane and scene
     stacks), ``decoder_layers`` (of the goal decoder's stack), ``pair_pose_displacement`` (the edges'
-    PairPose terms, ``"polar"``: the paper, or ``"polar+cartesian"``, see
+    PairPose terms, ``"polar"``: the paper, or ``"polar+cartesian"``, the default, see
     :class:`~pyg_gorela.models.GoRelaConfig`), ``max_train_agents`` (decoded agents per training scene,
     ``None``: all, the paper),
     ``decoder_radius`` (each agent's map copy in the goal decoder holds the lane nodes within this many
@@ -75,7 +75,7 @@ class TrainConfig:
     hidden_channels: int = 64
     num_layers: int = 2
     decoder_layers: int = 3
-    pair_pose_displacement: str = "polar"
+    pair_pose_displacement: str = "polar+cartesian"
     max_train_agents: Optional[int] = None
     decoder_radius: Optional[float] = 250.0
     decoder_reach: Optional[float] = 6.0
@@ -125,17 +125,20 @@ class TrainConfig:
 
 
 #: The default: HighwaySim 384 / 64 scenes, hidden 64, 2 layers in the lane and scene stacks and 3 in the goal
-#: decoder (whose copies need the range to tell an agent's own lane far ahead), every agent decoded, each decoder
-#: copy restricted to the lane nodes its agent can reach within the 6 s horizon (and 250 m), batch 8, 16
-#: epochs (768 steps, where GoRela's learning curve flattens) with the rate decayed by 0.25 at 15/17 of the steps.
+#: decoder (whose copies need the range to tell an agent's own lane far ahead), PairPose with the Cartesian terms
+#: of the displacement (lateral offsets far ahead), every agent decoded, each decoder copy restricted to the lane
+#: nodes its agent can reach within the 6 s horizon (and 250 m), batch 8, 16 epochs (768 steps, where GoRela's
+#: learning curve flattens) with the rate decayed by 0.25 at 15/17 of the steps.
 SMALL = TrainConfig()
-#: The paper's configuration (Sec. IV, appendix): hidden 128, 3 layers, every agent decoded, total batch 64,
-#: 17 epochs, HighwaySim at the paper's size (70,000 frames: 60,000 train / 5,000 val here).
+#: The paper's configuration (Sec. IV, appendix): hidden 128, 3 layers, the paper's PairPose, every agent
+#: decoded, total batch 64, 17 epochs, HighwaySim at the paper's size (70,000 frames: 60,000 train / 5,000 val
+#: here).
 FULL = dataclasses.replace(
     SMALL,
     hidden_channels=128,
     num_layers=3,
     decoder_layers=3,
+    pair_pose_displacement="polar",
     max_train_agents=None,
     decoder_radius=None,
     decoder_reach=None,
