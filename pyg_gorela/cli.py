@@ -248,6 +248,7 @@ class _TrainOption:
 def _train_options() -> Dict[str, _TrainOption]:
     r"""The :class:`~pyg_gorela.training.TrainConfig` fields that are ``gorela train`` options, in the order of
     ``--help``, by field name."""
+    from pyg_gorela.nn.pair_pose import DISPLACEMENTS
     from pyg_gorela.training.datamodule import DEFAULT_HIGHWAY_ROOT
     from pyg_gorela.training.module import BASELINE_NAMES, MODEL_NAMES
 
@@ -279,7 +280,7 @@ def _train_options() -> Dict[str, _TrainOption]:
         "pair_pose_displacement": opt(
             "the edges' PairPose displacement terms: the paper's bearing and distance, or also Fourier terms of "
             "the longitudinal and lateral offsets in the receiver's frame",
-            choices=["polar", "polar+cartesian"],
+            choices=list(DISPLACEMENTS),
             note="paper: polar",
         ),
         "max_train_agents": opt("decoded agents per training scene, 'all' = paper", type=_opt_count, unset="all"),

@@ -1,6 +1,6 @@
 """Pair-wise relative positional encoding (PairPose), Sec. III of GoRela."""
 
-from typing import Literal, Optional, Tuple, Union
+from typing import Literal, Optional, Tuple, Union, get_args
 
 import torch
 from torch import Tensor
@@ -10,7 +10,7 @@ from pyg_gorela.nn.validation import check_edge_index, check_poses
 
 FreqMode = Literal["inverse", "paper"]
 Displacement = Literal["polar", "polar+cartesian"]
-DISPLACEMENTS = ("polar", "polar+cartesian")
+DISPLACEMENTS = get_args(Displacement)
 
 
 def pair_pose_dim(num_freqs: int = 16, displacement: Displacement = "polar") -> int:

@@ -19,6 +19,7 @@ from typing import Any, Dict, List, Optional
 
 import torch
 
+from pyg_gorela.models import GoRelaConfig
 from pyg_gorela.models.checkpoint import read_checkpoint
 from pyg_gorela.training.datamodule import ForecastingDataModule
 from pyg_gorela.training.evaluation import HIGHWAY_TABLE_COLUMNS, TABLE_COLUMNS, evaluate, metrics_table
@@ -219,8 +220,8 @@ def with_init_checkpoint(cfg: TrainConfig) -> TrainConfig:
         hidden_channels=int(kwargs.get("hidden_channels", cfg.hidden_channels)),
         num_layers=int(layers.pop()) if len(layers) == 1 and None not in layers else cfg.num_layers,
         decoder_layers=int(kwargs.get("num_decoder_layers", cfg.decoder_layers)),
-        # a checkpoint from before the option has the paper's PairPose
-        pair_pose_displacement=str(kwargs.get("pair_pose_displacement", "polar")),
+        # a checkpoint from before the option has the model's default, the paper's PairPose
+        pair_pose_displacement=str(kwargs.get("pair_pose_displacement", GoRelaConfig.pair_pose_displacement)),
     )
 
 

@@ -11,6 +11,7 @@ import os
 import os.path as osp
 import re
 import shutil
+from dataclasses import asdict
 from typing import Any, Dict, List, Optional, Tuple
 
 __all__ = [
@@ -132,8 +133,6 @@ def _differences(saved: Dict[str, Any], wanted: Dict[str, Any]) -> Dict[str, Tup
             continue
         a, b = saved.get(name), wanted.get(name)
         if name == "model_kwargs":
-            from dataclasses import asdict
-
             from pyg_gorela.models import GoRelaConfig
 
             # a field absent from one side is at its default there (an option added since that run)
