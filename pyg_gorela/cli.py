@@ -858,7 +858,8 @@ def stats_main(argv: Optional[List[str]] = None):
     p = _Parser(
         prog="gorela stats",
         description="Traffic statistics (speed, acceleration, jerk, distance from the lane centre, headway, "
-        "yaw rate, history noise, lane changes, slow vehicles) of two datasets side by side, with one distance "
+        "travel beyond constant speed (of all agents and of followers), yaw rate, history noise, lane changes, "
+        "slow vehicles) of two datasets side by side, with one distance "
         "each: the 1-D Wasserstein distance over the second one's interquartile range.",
     )
     p.add_argument("first", help="KIND:ROOT[:SPLIT], e.g. highway:data/highway_sim:val")

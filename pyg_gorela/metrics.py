@@ -36,6 +36,9 @@ Definitions, for one agent with ground truth :math:`y_{1..T}`, modes
   :math:`y_t - y_{t-1}` (both steps valid) longer than ``min_motion`` metres;
   if the agent never moves that much it is the x-axis of the frame. Pass
   ``target_heading`` to override it.
+* ``signed_ATE_K`` (``along_cross_track=True``): :math:`e \cdot h`, the
+  along-track error with its sign (positive: the forecast ends ahead of the
+  truth); its mean over the agents is the forecast's along-track bias.
 
 An agent whose final target step is invalid is skipped by every metric (the
 count only includes evaluated agents): FDE, MR and the Brier scores are
@@ -215,12 +218,14 @@ def forecast_errors(
         values[f'brier_minFDE_{k}'] = min_fde + brier
         if along_cross_track:
             err = pred_k[arange, best, -1] - target[:, -1]
-            ate = (err * heading).sum(-1).abs()
+            along = (err * heading).sum(-1)
+            ate = along.abs()
             cte = (err[:, 0] * heading[:, 1] - err[:, 1] * heading[:, 0]).abs()
             values[f'minATE_{k}'] = ate
             values[f'minCTE_{k}'] = cte
             values[f'brier_minATE_{k}'] = ate + brier
             values[f'brier_minCTE_{k}'] = cte + brier
+            values[f'signed_ATE_{k}'] = along
     return values, evaluated
 
 
@@ -251,7 +256,8 @@ class ForecastMetrics:
         miss_threshold (float, optional): Miss distance in metres.
             (default: :obj:`2.0`)
         along_cross_track (bool, optional): Also report ``minATE_K``,
-            ``minCTE_K`` and their Brier versions (highway scenes).
+            ``minCTE_K``, their Brier versions and ``signed_ATE_K``
+            (highway scenes).
             (default: :obj:`False`)
         min_motion (float, optional): Shortest ground-truth displacement (m)
             that defines the heading for ATE/CTE. (default: :obj:`0.01`)
@@ -293,7 +299,7 @@ class ForecastMetrics:
         for k in ks:
             names += [f'minADE_{k}', f'minFDE_{k}', f'MR_{k}', f'brier_minFDE_{k}']
             if along_cross_track:
-                names += [f'minATE_{k}', f'minCTE_{k}', f'brier_minATE_{k}', f'brier_minCTE_{k}']
+                names += [f'minATE_{k}', f'minCTE_{k}', f'brier_minATE_{k}', f'brier_minCTE_{k}', f'signed_ATE_{k}']
         self.names: List[str] = names
         self.reset()
 

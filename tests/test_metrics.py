@@ -52,6 +52,7 @@ def numpy_reference(pred, prob, target, valid, ks, miss=2.0, heading=None):
                         f'minCTE_{k}': cte,
                         f'brier_minATE_{k}': ate + (1 - probs[b]) ** 2,
                         f'brier_minCTE_{k}': cte + (1 - probs[b]) ** 2,
+                        f'signed_ATE_{k}': e @ h,
                     }
                 )
             for n, v in vals.items():
@@ -111,9 +112,11 @@ def test_along_cross_track():
     assert vals['minATE_1'].item() == pytest.approx(3.0)
     assert vals['minCTE_1'].item() == pytest.approx(1.0)
     assert vals['brier_minATE_1'].item() == pytest.approx(3.0)
+    assert vals['signed_ATE_1'].item() == pytest.approx(3.0)  # ahead of the truth
     heading = torch.tensor([0.0])  # override: along the x-axis instead
     vals, _ = forecast_errors(pred, prob, target, ks=(1,), along_cross_track=True, target_heading=heading)
     assert vals['minATE_1'].item() == pytest.approx(1.0)
+    assert vals['signed_ATE_1'].item() == pytest.approx(-1.0)  # behind it along x
     assert vals['minCTE_1'].item() == pytest.approx(3.0)
 
 

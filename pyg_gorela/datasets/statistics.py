@@ -53,6 +53,8 @@ STATISTICS: Dict[str, Tuple[str, str, str]] = {
     "jerk": ("longitudinal jerk over the future", "m/s^3", "distribution"),
     "lane_offset": ("distance from the nearest lane centre at t = 0", "m", "distribution"),
     "headway": ("time headway to the leader at t = 0 (leaders within 150 m)", "s", "distribution"),
+    "excess_travel": ("travel over the future beyond constant speed", "m", "distribution"),
+    "follower_excess_travel": ("travel over the future beyond constant speed, headway below 2 s", "m", "distribution"),
     "yaw_rate": ("yaw rate at t = 0", "rad/s", "distribution"),
     "history_noise": ("history residual from a quadratic fit (RMS)", "m", "distribution"),
     "lane_changes_per_km": ("lane changes per vehicle-km in the future", "1/km", "rate"),
@@ -70,6 +72,8 @@ LEADER_LATERAL = 1.8
 LEADER_HEADING = math.radians(30.0)
 #: Agents slower than this (m/s) have no time headway (it grows without bound at a standstill).
 HEADWAY_MIN_SPEED = 1.0
+#: Agents with a time headway below this (s) count as followers in ``follower_excess_travel``.
+FOLLOWER_HEADWAY = 2.0
 
 
 def dataset_rates(dataset) -> Tuple[float, float]:
@@ -193,7 +197,7 @@ def scene_statistics(scene: HeteroData, history_dt: float, future_dt: float) -> 
 
     # Time headway: the nearest agent ahead in the same direction within the lane's half width.
     scored_index = np.flatnonzero(scored)
-    headway: List[float] = []
+    headway = np.full(len(scored_index), np.nan)
     for a, i in enumerate(scored_index):
         if speed[a] < HEADWAY_MIN_SPEED:
             continue
@@ -208,8 +212,14 @@ def scene_statistics(scene: HeteroData, history_dt: float, future_dt: float) -> 
         if ahead.any():
             g = gap[ahead].min()
             if g < MAX_LEADER_GAP:
-                headway.append(max(g, 0.0) / speed[a])
-    out["headway"] = np.asarray(headway, dtype=np.float64)
+                headway[a] = max(g, 0.0) / speed[a]
+    out["headway"] = headway[np.isfinite(headway)]
+
+    # How far an agent drives beyond keeping its current speed: what a constant-velocity forecast misses
+    # along the track, and what a forecaster learns of drivers' responses (to their leader, for followers).
+    excess = np.linalg.norm(np.diff(path, axis=1), axis=-1).sum(1) - speed[whole] * future_dt * y.shape[1]
+    out["excess_travel"] = excess
+    out["follower_excess_travel"] = excess[headway[whole] < FOLLOWER_HEADWAY]  # NaN: no leader
 
     both = hist_obs[:, -1] & hist_obs[:, -2] if hist.shape[1] >= 2 else np.zeros(len(hist), bool)
     out["yaw_rate"] = _wrap(hist[both, -1, 2] - hist[both, -2, 2]) / history_dt

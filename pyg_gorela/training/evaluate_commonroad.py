@@ -147,7 +147,10 @@ def commonroad_tables(
             f"{100 * level:g} % intervals of a bootstrap over the {num_rec} recordings and their "
             f"{num_win} windows:\n\n" + difference_table(errors, pairs, DIFFERENCE_COLUMNS, level, resamples)
         )
-    out.append("K = 1 errors by current speed:\n\n" + speed_table(errors))
+    out.append(
+        "K = 1 errors by current speed (signed_ATE_1: the along-track error with its sign, negative where the "
+        "forecast ends short of the truth):\n\n" + speed_table(errors, ("minADE_1", "minFDE_1", "signed_ATE_1"))
+    )
     return "\n\n".join(out)
 
 

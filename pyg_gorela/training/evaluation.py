@@ -438,7 +438,7 @@ def speed_table(
 ) -> str:
     r"""A Markdown table of ``metrics`` (default: the K = 1 errors) by current speed: one row per bucket of
     ``edges`` (m/s; 0-5, 5-10, ..., > 25 by default) with its number of agents, one column per model and
-    metric; a bucket without agents shows ``-``. All models must have been evaluated on the same agents."""
+    metric, and a last row of all agents; a bucket without agents shows ``-``. All models must have been evaluated on the same agents."""
     if not errors:
         raise ValueError("'errors' is empty")
     edges = [float(e) for e in edges]
@@ -457,4 +457,6 @@ def speed_table(
         n = int(mask.sum())
         cells = [f"{e.values[m][mask].mean():.2f}" if n else "-" for _, e in items for m in metrics]
         lines.append(f"| {label} | {n} | " + " | ".join(cells) + " |")
+    cells = [f"{e.values[m].mean():.2f}" for _, e in items for m in metrics]
+    lines.append(f"| all | {len(speed)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -81,6 +81,9 @@ def test_known_scene(lane_graph):
     # two have a leader within 150 m: 25.5 m and 65.5 m at 15 m/s
     assert np.sort(st["headway"]) == pytest.approx([25.5 / 15.0, 65.5 / 15.0], abs=1e-3)
     assert np.allclose(st["yaw_rate"], 0.0) and np.allclose(st["history_noise"], 0.0, atol=1e-5)
+    # constant speeds: no travel beyond it, but for the lane changer's longer path; one follower (1.7 s)
+    assert np.allclose(st["excess_travel"], [0.0, 0.0, math.hypot(6.0, 3.5) - 6.0], atol=1e-4)
+    assert np.allclose(st["follower_excess_travel"], [0.0], atol=1e-4)
     assert st["lane_changes"][0] == 1
     # distance driven: 2 x 90 m + 72 m along, 3.5 m sideways (one 0.5 s step)
     along = 2 * 15.0 * 6.0 + 12.0 * 6.0
@@ -106,6 +109,19 @@ def test_acceleration_noise_and_rates(lane_graph):
     assert all_stats.num_scenes == 2 and all_stats.num_agents == 4
     assert all_stats.rates["slow_share"] == pytest.approx(0.5)
     assert all_stats.rates["lane_changes_per_km"] == 0.0
+
+
+def test_excess_travel_of_followers(lane_graph):
+    """Braking at 0.5 m/s^2 over the 6 s future: 9 m short of constant speed, for the follower at 1.7 s
+    headway and for its leader, which follows nobody."""
+    t = tracks(x0=[100.0, 130.0], y0=[0.0, 0.0], speed=[15.0, 15.0], accel=-0.5)
+    st = scene_statistics(build_scene_graph(lane_graph, t), H_DT, F_DT)
+    assert st["headway"] == pytest.approx([25.5 / 15.0], abs=1e-3)
+    assert np.allclose(st["excess_travel"], [-9.0, -9.0], atol=1e-3)
+    assert np.allclose(st["follower_excess_travel"], [-9.0], atol=1e-3)
+    # far behind its leader (55.5 m at 15 m/s, 3.7 s), an agent is no follower
+    t = tracks(x0=[100.0, 160.0], y0=[0.0, 0.0], speed=[15.0, 15.0], accel=-0.5)
+    assert len(scene_statistics(build_scene_graph(lane_graph, t), H_DT, F_DT)["follower_excess_travel"]) == 0
 
 
 def test_speed_limit_share():

@@ -104,15 +104,16 @@ def test_speed_table_buckets_and_counts():
     a, b = fake([1.0, 0.0], windows=3, agents=4)  # 24 agents, speeds 0..30 m/s evenly
     table = speed_table({"m": a, "cv": b}).splitlines()
     assert table[0] == "| speed (m/s) | agents | m minADE_1 | m minFDE_1 | cv minADE_1 | cv minFDE_1 |"
-    counts = [int(row.split("|")[2]) for row in table[2:]]
+    counts = [int(row.split("|")[2]) for row in table[2:-1]]
     expect = np.bincount(np.searchsorted([5, 10, 15, 20, 25], a.speed, side="right"), minlength=6)
     assert counts == expect.tolist() and sum(counts) == 24
     slow = a.speed < 5
     assert table[2].startswith(f"| 0-5 | {slow.sum()} | {a.values['minADE_1'][slow].mean():.2f} |")
-    assert table[-1].startswith("| > 25 |")
+    assert table[-2].startswith("| > 25 |")
+    assert table[-1].startswith(f"| all | 24 | {a.values['minADE_1'].mean():.2f} |")
     # an empty bucket shows '-'
     few = speed_table({"m": a.select(a.speed < 12)}).splitlines()
-    assert few[-1] == "| > 25 | 0 | - | - |"
+    assert few[-2] == "| > 25 | 0 | - | - |"
     with pytest.raises(ValueError, match="'edges' must be increasing speeds > 0"):
         speed_table({"m": a}, edges=(10, 5))
 
