@@ -147,6 +147,7 @@ def full_split_record(folder: str, model: str, seed: int, cfg: TrainConfig) -> d
         return record
     net, run = finished_run(folder, model, seed, cfg)
     return {
+        "names": METRIC_NAMES,
         "val_states": val_states(net, cfg, osp.join(run, "val_states.json")).tolist(),
         "minutes": run_minutes(run),
         "machine": started_record(run).get("machine"),
@@ -377,7 +378,8 @@ def val_states(model, cfg: TrainConfig, path: str) -> np.ndarray:
     ``path``; the columns follow ``ForecastMetrics.names`` plus the count."""
     if osp.isfile(path):
         with open(path) as f:
-            return np.asarray(json.load(f)["states"])
+            cached = json.load(f)
+        return aligned_states(cached["states"], cached["names"])
     states = batch_states(model, cfg)
     with open(path, "w") as f:
         json.dump({"names": METRIC_NAMES, "states": states.tolist()}, f)
@@ -407,6 +409,28 @@ def batch_states(model, cfg: TrainConfig, transform=None) -> np.ndarray:
 
 #: Column names of :func:`val_states` (HighwaySim: K = 1, 6 with along- and cross-track errors).
 METRIC_NAMES = ForecastMetrics(along_cross_track=True).names
+
+
+def aligned_states(states, names) -> np.ndarray:
+    """``states`` (``[batches, len(names) + 1]``: the metrics ``names`` and the agent count) with the columns of
+    :data:`METRIC_NAMES`, so that records written when the library computed other metrics read alike; a
+    metric that ``names`` lacks is NaN."""
+    states = np.asarray(states, dtype=np.float64)
+    names = list(names)
+    if states.ndim != 2 or states.shape[1] != len(names) + 1:
+        raise ValueError(f"states of shape {list(states.shape)} do not hold the {len(names)} metrics named and a count")
+    out = np.full((states.shape[0], len(METRIC_NAMES) + 1), np.nan)
+    for j, name in enumerate(METRIC_NAMES):
+        if name in names:
+            out[:, j] = states[:, names.index(name)]
+    out[:, -1] = states[:, -1]
+    return out
+
+
+def record_states(record: dict, key: str = "val_states") -> np.ndarray:
+    """A run record's per-batch ``key`` states in the columns of :data:`METRIC_NAMES` (see
+    :func:`aligned_states`)."""
+    return aligned_states(record[key], record["names"])
 
 
 def paired_difference(

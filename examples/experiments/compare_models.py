@@ -22,7 +22,6 @@ import os.path as osp
 import sys
 import time
 
-import numpy as np
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 
@@ -38,6 +37,7 @@ from common import (
     paired_difference,
     paper_verdict,
     protocol,
+    record_states,
     run_record,
     steps_per_epoch,
     training_steps,
@@ -185,7 +185,7 @@ def main(argv=None):
 
             run = osp.join(args.out, f"{trained}_seed{seed}")
             record = run_record(cfg, trained, seed, run, args.records, extras, **changes)
-            st = np.asarray(record["val_states_topk" if model == "m3" else "val_states"])
+            st = record_states(record, "val_states_topk" if model == "m3" else "val_states")
             if model != "m3":  # M3 trains nothing of its own
                 minutes.setdefault(model, []).append(record["minutes"])
                 machines.setdefault(model, []).append(record["machine"])

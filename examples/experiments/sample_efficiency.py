@@ -15,7 +15,6 @@ import sys
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 
-import numpy as np  # noqa: E402
 
 from common import (  # noqa: E402
     add_common_args,
@@ -28,6 +27,7 @@ from common import (  # noqa: E402
     minutes_cell,
     paired_difference,
     paper_verdict,
+    record_states,
     run_record,
     training_steps,
     write_results,
@@ -95,7 +95,7 @@ def main(argv=None):
                 run = osp.join(args.out, f"{key}_frac{frac:g}_seed{args.seed}")
                 record = run_record(cfg, key, args.seed, run, args.records, train_fraction=frac)
                 machines.append(record["machine"])
-            st = np.asarray(record["val_states"])
+            st = record_states(record)
             minutes[label].append(record["minutes"])
             took[label].append(minutes_cell([record["minutes"]], [record.get("machine")]))
             states[key, frac] = st

@@ -438,7 +438,8 @@ def speed_table(
 ) -> str:
     r"""A Markdown table of ``metrics`` (default: the K = 1 errors) by current speed: one row per bucket of
     ``edges`` (m/s; 0-5, 5-10, ..., > 25 by default) with its number of agents, one column per model and
-    metric, and a last row of all agents; a bucket without agents shows ``-``. All models must have been evaluated on the same agents."""
+    metric, and a last row of all agents; a bucket without agents shows ``-``. All models must have been
+    evaluated on the same agents."""
     if not errors:
         raise ValueError("'errors' is empty")
     edges = [float(e) for e in edges]

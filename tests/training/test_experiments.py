@@ -423,3 +423,17 @@ def test_cli_train_on_real_av2_scenario(av2_scenario_dir, tmp_path, capsys):
     assert "Validation (av2" in printed and "brier_minFDE_6" in printed and "minCTE" not in printed
     saved = json.load(open(osp.join(out, "metrics.json")))
     assert saved["metrics"]["num_agents"] >= 1 and saved["global_step"] == 2
+
+
+def test_records_are_read_by_metric_name(common):
+    """A record written when the library computed fewer metrics (before ``signed_ATE_K``) reads the same."""
+    import numpy as np
+
+    names = [n for n in common.METRIC_NAMES if not n.startswith("signed_")]
+    assert len(names) < len(common.METRIC_NAMES)
+    states = np.random.default_rng(0).random((3, len(names) + 1))
+    m = common.metrics_of(common.record_states({"names": names, "val_states": states.tolist()}))
+    assert m["brier_minFDE_6"] == pytest.approx(states[:, names.index("brier_minFDE_6")].sum() / states[:, -1].sum())
+    assert math.isnan(m["signed_ATE_1"]) and m["num_agents"] == pytest.approx(states[:, -1].sum())
+    with pytest.raises(ValueError, match=r"do not hold the 16 metrics named and a count"):
+        common.aligned_states(states[:, :-1], names)
