@@ -22,7 +22,6 @@ import os.path as osp
 import sys
 import time
 
-
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 
 from common import (

@@ -15,7 +15,6 @@ import sys
 
 sys.path.insert(0, osp.dirname(osp.abspath(__file__)))
 
-
 from common import (  # noqa: E402
     add_common_args,
     base_config,

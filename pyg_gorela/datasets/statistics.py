@@ -219,7 +219,7 @@ def scene_statistics(scene: HeteroData, history_dt: float, future_dt: float) -> 
     # along the track, and what a forecaster learns of drivers' responses (to their leader, for followers).
     excess = np.linalg.norm(np.diff(path, axis=1), axis=-1).sum(1) - speed[whole] * future_dt * y.shape[1]
     out["excess_travel"] = excess
-    out["follower_excess_travel"] = excess[headway[whole] < FOLLOWER_HEADWAY]  # NaN: no leader
+    out["follower_excess_travel"] = excess[headway[whole] < FOLLOWER_HEADWAY]  # no leader: NaN, not below
 
     both = hist_obs[:, -1] & hist_obs[:, -2] if hist.shape[1] >= 2 else np.zeros(len(hist), bool)
     out["yaw_rate"] = _wrap(hist[both, -1, 2] - hist[both, -2, 2]) / history_dt
