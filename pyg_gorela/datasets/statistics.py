@@ -166,7 +166,8 @@ def scene_statistics(scene: HeteroData, history_dt: float, future_dt: float) -> 
     # Longitudinal speed along the future path, 0.5 * (k-1 + k) at future_dt; its differences.
     whole = y_valid.all(1)
     path = np.concatenate([pose[whole, None, :2], y[whole]], axis=1)  # [W, F + 1, 2]
-    step_speed = np.linalg.norm(np.diff(path, axis=1), axis=-1) / future_dt
+    step_length = np.linalg.norm(np.diff(path, axis=1), axis=-1)  # [W, F]
+    step_speed = step_length / future_dt
     acceleration = np.diff(step_speed, axis=1) / future_dt
     out["acceleration"] = acceleration.ravel()
     out["jerk"] = (np.diff(acceleration, axis=1) / future_dt).ravel()
@@ -185,13 +186,13 @@ def scene_statistics(scene: HeteroData, history_dt: float, future_dt: float) -> 
         pairs = _lateral_entity_pairs(scene, entity)
         seg = np.diff(path, axis=1)
         yaw = np.concatenate([pose[whole, 2:3], np.arctan2(seg[..., 1], seg[..., 0])], axis=1)
-        moving = np.linalg.norm(seg, axis=-1) > 0.05
+        moving = step_length > 0.05
         yaw[:, 1:] = np.where(moving, yaw[:, 1:], yaw[:, :1])  # a standing car keeps its heading
         node, _ = _lane_assignment(lane_pose, lane_length, path.reshape(-1, 2), yaw.reshape(-1))
         ent = entity[node].reshape(path.shape[:2])
         for row in ent:
             changes += sum((int(a), int(b)) in pairs for a, b in zip(row[:-1], row[1:]) if a != b)
-        km = float(np.linalg.norm(seg, axis=-1).sum()) / 1000.0
+        km = float(step_length.sum()) / 1000.0
     out["lane_changes"] = np.array([changes])
     out["distance_km"] = np.array([km])
 
@@ -217,7 +218,7 @@ def scene_statistics(scene: HeteroData, history_dt: float, future_dt: float) -> 
 
     # How far an agent drives beyond keeping its current speed: what a constant-velocity forecast misses
     # along the track, and what a forecaster learns of drivers' responses (to their leader, for followers).
-    excess = np.linalg.norm(np.diff(path, axis=1), axis=-1).sum(1) - speed[whole] * future_dt * y.shape[1]
+    excess = step_length.sum(1) - speed[whole] * future_dt * y.shape[1]
     out["excess_travel"] = excess
     out["follower_excess_travel"] = excess[headway[whole] < FOLLOWER_HEADWAY]  # no leader: NaN, not below
 

@@ -453,11 +453,9 @@ def speed_table(
     labels = [f"{lo:g}-{hi:g}" for lo, hi in zip([0.0] + edges[:-1], edges)] + [f"> {edges[-1]:g}"]
     head = [f"{name} {m}" for name, _ in items for m in metrics]
     lines = ["| speed (m/s) | agents | " + " | ".join(head) + " |", "|---|---:" + "|---:" * len(head) + "|"]
-    for i, label in enumerate(labels):
-        mask = bucket == i
+    rows = [(label, bucket == i) for i, label in enumerate(labels)] + [("all", np.ones_like(bucket, dtype=bool))]
+    for label, mask in rows:
         n = int(mask.sum())
         cells = [f"{e.values[m][mask].mean():.2f}" if n else "-" for _, e in items for m in metrics]
         lines.append(f"| {label} | {n} | " + " | ".join(cells) + " |")
-    cells = [f"{e.values[m].mean():.2f}" for _, e in items for m in metrics]
-    lines.append(f"| all | {len(speed)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
