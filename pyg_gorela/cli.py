@@ -619,7 +619,11 @@ def evaluate_main(argv: Optional[List[str]] = None):
     p = _Parser(prog="gorela evaluate", description="Metrics of a checkpoint on a split.")
     p.add_argument("checkpoint", nargs="?", help="a checkpoint file (or --pretrained NAME)")
     p.add_argument("--pretrained", help="the pretrained weights shipped with the package: highway")
-    p.add_argument("--split", default="val", choices=["train", "val", "test"])
+    p.add_argument(
+        "--split",
+        default="val",
+        help="train, val or test (default: val); commonroad: any folder of --root holding *.xml",
+    )
     p.add_argument(
         "--dataset",
         choices=["highway", "av2", "commonroad"],
@@ -627,7 +631,9 @@ def evaluate_main(argv: Optional[List[str]] = None):
     )
     p.add_argument("--root", help="default: the checkpoint's")
     p.add_argument("--processed-root")
-    p.add_argument("--split-folder", help="av2: the folder name of the split (default: the checkpoint's)")
+    p.add_argument(
+        "--split-folder", help="av2, commonroad: the folder name of the split (default: the checkpoint's, or --split)"
+    )
     p.add_argument("--num-scenes", type=_opt_count, help="scenes of the split (default: the checkpoint's)")
     p.add_argument(
         "--stride",
@@ -658,9 +664,12 @@ def evaluate_main(argv: Optional[List[str]] = None):
     args.device = _check_device(args.device, "evaluate")
     if args.json:
         _check_output_file(args.json, "--json")
+    if args.dataset is not None:
+        _check_split(args.split, args.dataset)
     ckpt = _check_checkpoint(args.checkpoint)
     saved = dict(ckpt.get("datamodule_hyper_parameters", {}))
     same_data = args.dataset is None or args.dataset == saved.get("dataset")
+    _check_split(args.split, args.dataset or saved.get("dataset", "highway"))
     if (args.dataset or saved.get("dataset")) == "av2":
         folder = args.split_folder or (saved.get(f"{args.split}_split") if same_data else None) or args.split
         if args.root is None and same_data and saved.get("root") is not None:
@@ -697,6 +706,14 @@ def evaluate_main(argv: Optional[List[str]] = None):
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)
     return rows
+
+
+def _check_split(split: str, dataset: str) -> None:
+    r"""A :class:`UsageError` unless ``split`` is one of the splits of ``dataset``: HighwaySim's and a checkpoint's
+    are train, val and test; a CommonRoad split is any folder of ``--root``."""
+    if dataset != "commonroad" and split not in ("train", "val", "test"):
+        hint = " (an Argoverse 2 folder of another name: --split-folder)" if dataset == "av2" else ""
+        raise UsageError(f"evaluate: --split must be train, val or test for --dataset {dataset}, got {split!r}{hint}")
 
 
 def _require_commonroad() -> None:

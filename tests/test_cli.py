@@ -51,7 +51,15 @@ MISTAKES = [
     (["evaluate", "{t}/av2.ckpt"], "--root '{t}/gone' does not exist"),
     (["evaluate"], "evaluate: give a checkpoint file or --pretrained NAME (one of the two)"),
     (["evaluate", "x.ckpt", "--num-scenes", "0"], "evaluate: argument --num-scenes: must be at least 1, got 0"),
-    (["evaluate", "x.ckpt", "--split", "tset"], "evaluate: argument --split: invalid choice: 'tset'"),
+    (
+        ["evaluate", "x.ckpt", "--dataset", "highway", "--split", "tset"],
+        "evaluate: --split must be train, val or test for --dataset highway, got 'tset'",
+    ),
+    (
+        ["evaluate", "x.ckpt", "--dataset", "av2", "--split", "us101"],
+        "evaluate: --split must be train, val or test for --dataset av2, got 'us101' (an Argoverse 2 folder of "
+        "another name: --split-folder)",
+    ),
     (
         ["evaluate", "{t}/missing.ckpt", "--device", "gpu"],
         "evaluate: --device gpu does not work here: Expected one of cpu, cuda, ",

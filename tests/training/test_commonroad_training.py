@@ -151,6 +151,19 @@ def test_evaluate_with_a_stride(highway, folders, capsys):
     assert set(rows) == {"gorela", "constant_velocity", "constant_velocity_lane"}
 
 
+def test_evaluate_takes_any_folder_as_a_commonroad_split(highway, folders, tmp_path, capsys):
+    # a folder named after its recordings, as ../shared/data/commonroad/us101 is
+    os.symlink(osp.join(folders, "val"), tmp_path / "us101")
+    argv = ["evaluate", highway, "--dataset", "commonroad", "--root", str(tmp_path), "--split", "us101"]
+    assert cli.main(argv + ["--stride", "1"]) == 0
+    assert "2 scenes from 1 of 1 files" in capsys.readouterr().out
+    assert cli.main(argv[:-1] + ["nowhere"]) == 2
+    assert "evaluate: " in capsys.readouterr().err
+    # a checkpoint's own split (HighwaySim here) is still one of three
+    assert cli.main(["evaluate", highway, "--split", "us101"]) == 2
+    assert "evaluate: --split must be train, val or test for --dataset highway, got 'us101'" in capsys.readouterr().err
+
+
 def load_script():
     spec = importlib.util.spec_from_file_location("sim_to_real", osp.join(REPO, "examples/experiments/sim_to_real.py"))
     module = importlib.util.module_from_spec(spec)
