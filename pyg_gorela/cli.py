@@ -664,12 +664,13 @@ def evaluate_main(argv: Optional[List[str]] = None):
     args.device = _check_device(args.device, "evaluate")
     if args.json:
         _check_output_file(args.json, "--json")
-    if args.dataset is not None:
+    if args.dataset is not None:  # before the checkpoint is read
         _check_split(args.split, args.dataset)
     ckpt = _check_checkpoint(args.checkpoint)
     saved = dict(ckpt.get("datamodule_hyper_parameters", {}))
+    if args.dataset is None:  # the checkpoint's own data
+        _check_split(args.split, saved.get("dataset", "highway"))
     same_data = args.dataset is None or args.dataset == saved.get("dataset")
-    _check_split(args.split, args.dataset or saved.get("dataset", "highway"))
     if (args.dataset or saved.get("dataset")) == "av2":
         folder = args.split_folder or (saved.get(f"{args.split}_split") if same_data else None) or args.split
         if args.root is None and same_data and saved.get("root") is not None:

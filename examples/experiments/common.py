@@ -250,6 +250,8 @@ def run_record(
 
 def machines_note(machines: list) -> str:
     """A sentence on the machines that the runs' minutes were measured on (their records' ``machine``)."""
+    if not machines:
+        return ""
     by_cpu = {}
     for m in machines:
         by_cpu.setdefault((m["cpu"], m["threads"]), []).append(m["gemm_gmacs"])
@@ -259,11 +261,7 @@ def machines_note(machines: list) -> str:
         + " GMAC/s)"
         for (cpu, threads), g in sorted(by_cpu.items())
     ]
-    return (
-        f"Training minutes (wall clock, pauses included) of the {len(machines)} runs: " + "; ".join(parts) + "."
-        if machines
-        else ""
-    )
+    return f"Training minutes (wall clock, pauses included) of the {len(machines)} runs: " + "; ".join(parts) + "."
 
 
 def minutes_cell(minutes: list, machines: list) -> str:
